@@ -1,0 +1,101 @@
+"""Single-integrator velocity to unicycle commands, and unicycle kinematics (Section IV-E).
+
+Poonawala et al., IV.17–IV.20, with the sign of IV.20 corrected (algorithm.md §5): the printed
+v = −k_p cos(e_θ)‖τ‖ drives every robot backwards, against τ. We use v = +k_p cos(e_θ)‖τ‖ and
+wrap e_θ into (−π, π]. See docs/decisions.md.
+
+Units: [m, m/s, rad, rad/s]. Wheel speeds are in m/s; millimetres live only in bridge/.
+"""
+
+from __future__ import annotations
+
+import math
+
+TWO_PI = 2.0 * math.pi
+TAU_EPS = 1e-9  # [m/s] below this ‖τ‖ the heading is undefined: hold still
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap an angle into (−π, π] [rad].
+
+    >>> wrap_angle(math.pi)
+    3.141592653589793
+    >>> wrap_angle(-math.pi)
+    3.141592653589793
+    >>> round(wrap_angle(3 * math.pi / 2), 12)
+    -1.570796326795
+    """
+    w = math.atan2(math.sin(a), math.cos(a))
+    return math.pi if w == -math.pi else w
+
+
+def unicycle_command(
+    tau_x: float,
+    tau_y: float,
+    theta: float,
+    *,
+    k_p: float,
+    K_theta: float,
+    v_max: float,
+    omega_max: float,
+    v_sign: float = 1.0,
+) -> tuple[float, float, float]:
+    """IV.18–IV.20: (τ, θ) → (v, ω, e_θ), with the corrected sign and saturation.
+
+    θ_d = atan2(τ_y, τ_x) (IV.18); e_θ = wrap(θ − θ_d); v = v_sign·k_p cos(e_θ)‖τ‖ (IV.20,
+    v_sign = +1 is the corrected law, −1 the printed one, kept only for the negative test);
+    ω = −K_θ e_θ. |v| ≤ v_max, |ω| ≤ omega_max. With ‖τ‖ ≈ 0 the robot holds still.
+    """
+    norm = math.hypot(tau_x, tau_y)
+    if not norm > TAU_EPS:  # also catches NaN
+        return 0.0, 0.0, 0.0
+    e_theta = wrap_angle(theta - math.atan2(tau_y, tau_x))
+    v = v_sign * k_p * math.cos(e_theta) * norm
+    omega = -K_theta * e_theta
+    v = max(-v_max, min(v_max, v))
+    omega = max(-omega_max, min(omega_max, omega))
+    return v, omega, e_theta
+
+
+def wheel_speeds(v: float, omega: float, wheel_base: float) -> tuple[float, float]:
+    """(v, ω) → (right, left) wheel speeds [m/s] of a differential drive (Create: right first)."""
+    half = 0.5 * wheel_base * omega
+    return v + half, v - half
+
+
+def body_twist(v_right: float, v_left: float, wheel_base: float) -> tuple[float, float]:
+    """(right, left) wheel speeds [m/s] → (v [m/s], ω [rad/s])."""
+    return 0.5 * (v_right + v_left), (v_right - v_left) / wheel_base
+
+
+def limit_wheel_speeds(
+    v: float, omega: float, wheel_base: float, wheel_speed_max: float
+) -> tuple[float, float]:
+    """Scale (v, ω) so neither wheel exceeds wheel_speed_max [m/s], keeping the curvature.
+
+    Clamping each wheel separately (as the Create firmware does at ±500 mm/s) would bend the
+    path; scaling both keeps the commanded turning radius. The bridge applies this before the
+    Create ever sees a command, so its own clamp never engages.
+    """
+    right, left = wheel_speeds(v, omega, wheel_base)
+    peak = max(abs(right), abs(left))
+    if peak <= wheel_speed_max:
+        return v, omega
+    s = wheel_speed_max / peak
+    return v * s, omega * s
+
+
+def integrate_unicycle(
+    x: float, y: float, theta: float, v: float, omega: float, dt: float
+) -> tuple[float, float, float]:
+    """Exact IV.17 flow for constant (v, ω) over dt; θ is returned wrapped to (−π, π]."""
+    if abs(omega) < 1e-9:
+        c, s = math.cos(theta), math.sin(theta)
+        return x + v * dt * c, y + v * dt * s, wrap_angle(theta + omega * dt)
+    theta1 = theta + omega * dt
+    rad = v / omega
+    return (
+        x + rad * (math.sin(theta1) - math.sin(theta)),
+        y - rad * (math.cos(theta1) - math.cos(theta)),
+        wrap_angle(theta1),
+    )
