@@ -1,0 +1,490 @@
+"""THE wire schema of fiedler: key space, versioned binary encoding, validation.
+
+Every process meets the others only through the keys and records defined here. The
+encoding is explicit `struct` packing (little-endian, float64 for every physical quantity
+so a lockstep run reproduces the in-process simulator bit for bit); no pickle.
+
+Key space (``<ns>`` = ``fiedler/<fleet>``; ``<id>`` = robot id as decimal, 1..999):
+
+======================================  ==============  =================================
+key                                     record          published by
+======================================  ==============  =================================
+``<ns>/mocap/<id>``                     MocapPose       mocap adapter, every frame
+``<ns>/agent/<id>/state``               AgentState      agent, after every tick
+``<ns>/agent/<id>/diag``                Diag            agent, after every tick
+``<ns>/cmd/<id>``                       Command         agent, after every tick
+``<ns>/sim/truth/<id>``                 TruePose        loopback bridge (simulation only)
+``<ns>/status/<process>``               Status          every process, a few Hz
+``<ns>/estop``                          Estop           anyone (operator, tests)
+``<ns>/alive/<role>/<id>``              liveliness      agent | bridge | mocap | recorder
+======================================  ==============  =================================
+
+Record layout: a 4-byte header ``b"FD"``, version (u8), type (u8), then the body of the type.
+Decoding never raises: `decode` returns ``(record, None)`` or ``(None, reason)``, and the
+caller counts the reason. A record is rejected when its size is wrong, the header is unknown,
+the type does not belong on the key, the id in the body differs from the id in the key, the
+id is not in the fleet, or a float that must be finite is not.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from collections import Counter
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+MAGIC = b"FD"
+VERSION = 1
+HEADER = struct.Struct("<2sBB")
+MAX_JSON_BYTES = 8192  # [B] bound on Status and Diag bodies
+MAX_PAYLOAD_BYTES = HEADER.size + MAX_JSON_BYTES + 16
+ROLES = ("agent", "bridge", "mocap", "recorder")
+
+
+class MsgType(IntEnum):
+    MOCAP_POSE = 1
+    AGENT_STATE = 2
+    COMMAND = 3
+    TRUE_POSE = 4
+    ESTOP = 5
+    STATUS = 6
+    DIAG = 7
+
+
+# ----------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True, slots=True)
+class MocapPose:
+    """One robot in one mocap frame. occluded: no pose (x, y, theta are NaN on the wire).
+
+    t_capture [s]: capture time (lockstep: experiment time frame·dt; real time: Unix time,
+    already corrected by the source's reported latency). t_pub [s]: Unix time of publication.
+    """
+
+    robot_id: int
+    frame: int
+    t_capture: float
+    t_pub: float
+    x: float
+    y: float
+    theta: float
+    occluded: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class AgentState:
+    """What an agent tells its peers after its tick of mocap frame `frame`.
+
+    est = (y, z1, z2, w1, w2): the Yang et al. estimator state. t_capture: the capture stamp
+    of the mocap frame used; t_pub: Unix time of publication (the source time stamp).
+    """
+
+    robot_id: int
+    seq: int
+    frame: int
+    t_capture: float
+    t_pub: float
+    x: float
+    y: float
+    theta: float
+    est: tuple[float, float, float, float, float]
+    lambda2_hat: float
+    released: bool
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """(v [m/s], ω [rad/s]) for one robot, computed from mocap frame `frame`."""
+
+    robot_id: int
+    seq: int
+    frame: int
+    t_capture: float
+    t_pub: float
+    v: float
+    omega: float
+
+
+@dataclass(frozen=True, slots=True)
+class TruePose:
+    """Simulated ground truth of a loopback robot after `step` integration steps.
+
+    Lockstep: step n is the pose at the start of mocap frame n, t_sim = n·dt.
+    """
+
+    robot_id: int
+    step: int
+    t_sim: float
+    x: float
+    y: float
+    theta: float
+    v: float
+    omega: float
+
+
+@dataclass(frozen=True, slots=True)
+class Estop:
+    """Emergency stop: engaged=True stops every bridge until a record with engaged=False."""
+
+    engaged: bool
+    t_pub: float
+
+
+@dataclass(frozen=True, slots=True)
+class Status:
+    """A process's health and counters (a JSON object, at most MAX_JSON_BYTES)."""
+
+    process: str
+    body: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class Diag:
+    """An agent's per-tick diagnostics (fields of agent.tick.Diagnostics, JSON)."""
+
+    robot_id: int
+    frame: int
+    body: dict[str, Any]
+
+
+Record = MocapPose | AgentState | Command | TruePose | Estop | Status | Diag
+
+# ----------------------------------------------------------------------------- structs
+
+_MOCAP = struct.Struct("<HBQdd3d")
+_STATE = struct.Struct("<HBQQdd3d5dd")
+_CMD = struct.Struct("<HBQQdddd")
+_TRUTH = struct.Struct("<HQd3ddd")
+_ESTOP = struct.Struct("<Bd")
+_DIAG_HEAD = struct.Struct("<HQ")
+
+_F_OCCLUDED = 1
+_F_RELEASED = 1
+
+
+def _head(t: MsgType) -> bytes:
+    return HEADER.pack(MAGIC, VERSION, int(t))
+
+
+def _finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+def encode(rec: Record) -> bytes:
+    """Serialize one record (header + body). Raises ValueError on a record that would be
+    rejected by `decode` (non-finite values, oversized JSON), so bad data never leaves."""
+    if isinstance(rec, MocapPose):
+        if rec.occluded:
+            x = y = th = math.nan
+        else:
+            x, y, th = rec.x, rec.y, rec.theta
+            if not _finite(x, y, th):
+                raise ValueError(f"non-finite pose for robot {rec.robot_id}: {(x, y, th)}")
+        body = _MOCAP.pack(
+            rec.robot_id, _F_OCCLUDED if rec.occluded else 0, rec.frame, rec.t_capture,
+            rec.t_pub, x, y, th,
+        )
+        return _head(MsgType.MOCAP_POSE) + body
+    if isinstance(rec, AgentState):
+        vals = (rec.x, rec.y, rec.theta, *rec.est, rec.lambda2_hat)
+        if not _finite(*vals):
+            raise ValueError(f"non-finite agent state for robot {rec.robot_id}: {vals}")
+        body = _STATE.pack(
+            rec.robot_id, _F_RELEASED if rec.released else 0, rec.seq, rec.frame,
+            rec.t_capture, rec.t_pub, *vals,
+        )
+        return _head(MsgType.AGENT_STATE) + body
+    if isinstance(rec, Command):
+        if not _finite(rec.v, rec.omega):
+            raise ValueError(f"non-finite command for robot {rec.robot_id}")
+        body = _CMD.pack(
+            rec.robot_id, 0, rec.seq, rec.frame, rec.t_capture, rec.t_pub, rec.v, rec.omega
+        )
+        return _head(MsgType.COMMAND) + body
+    if isinstance(rec, TruePose):
+        vals = (rec.x, rec.y, rec.theta, rec.v, rec.omega)
+        if not _finite(*vals):
+            raise ValueError(f"non-finite true pose for robot {rec.robot_id}")
+        return _head(MsgType.TRUE_POSE) + _TRUTH.pack(rec.robot_id, rec.step, rec.t_sim, *vals)
+    if isinstance(rec, Estop):
+        return _head(MsgType.ESTOP) + _ESTOP.pack(1 if rec.engaged else 0, rec.t_pub)
+    if isinstance(rec, Status):
+        data = json.dumps({"process": rec.process, **rec.body}, allow_nan=False).encode()
+        if len(data) > MAX_JSON_BYTES:
+            raise ValueError(f"status of {rec.process} is {len(data)} B > {MAX_JSON_BYTES}")
+        return _head(MsgType.STATUS) + data
+    if isinstance(rec, Diag):
+        data = json.dumps(rec.body, allow_nan=False).encode()
+        if len(data) > MAX_JSON_BYTES:
+            raise ValueError(f"diag of robot {rec.robot_id} is {len(data)} B")
+        return _head(MsgType.DIAG) + _DIAG_HEAD.pack(rec.robot_id, rec.frame) + data
+    raise TypeError(f"not a wire record: {type(rec).__name__}")
+
+
+# ----------------------------------------------------------------------------- keys
+
+
+@dataclass(frozen=True, slots=True)
+class KeySpace:
+    """The keys of one fleet. fleet: a single key chunk (no '/', '*', '$', '?', '#')."""
+
+    fleet: str
+
+    def __post_init__(self) -> None:
+        if not self.fleet or any(c in self.fleet for c in "/*$?# "):
+            raise ValueError(f"invalid fleet name {self.fleet!r}: one key chunk, no / * $ ? #")
+
+    @property
+    def ns(self) -> str:
+        return f"fiedler/{self.fleet}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.ns}/**"
+
+    def mocap(self, rid: int | str) -> str:
+        return f"{self.ns}/mocap/{rid}"
+
+    def state(self, rid: int | str) -> str:
+        return f"{self.ns}/agent/{rid}/state"
+
+    def diag(self, rid: int | str) -> str:
+        return f"{self.ns}/agent/{rid}/diag"
+
+    def cmd(self, rid: int | str) -> str:
+        return f"{self.ns}/cmd/{rid}"
+
+    def truth(self, rid: int | str) -> str:
+        return f"{self.ns}/sim/truth/{rid}"
+
+    def status(self, process: str) -> str:
+        return f"{self.ns}/status/{process}"
+
+    @property
+    def estop(self) -> str:
+        return f"{self.ns}/estop"
+
+    def alive(self, role: str, ident: int | str) -> str:
+        if role not in ROLES:
+            raise ValueError(f"unknown liveliness role {role!r}; roles are {ROLES}")
+        return f"{self.ns}/alive/{role}/{ident}"
+
+    def alive_all(self, role: str = "*") -> str:
+        return f"{self.ns}/alive/{role}/*"
+
+    def classify(self, key: str) -> tuple[MsgType | None, str | None]:
+        """Key → (expected record type, id or process chunk). (None, None) if not ours;
+        liveliness keys give (None, "<role>/<id>")."""
+        prefix = self.ns + "/"
+        if not key.startswith(prefix):
+            return None, None
+        parts = key[len(prefix):].split("/")
+        match parts:
+            case ["mocap", rid]:
+                return MsgType.MOCAP_POSE, rid
+            case ["agent", rid, "state"]:
+                return MsgType.AGENT_STATE, rid
+            case ["agent", rid, "diag"]:
+                return MsgType.DIAG, rid
+            case ["cmd", rid]:
+                return MsgType.COMMAND, rid
+            case ["sim", "truth", rid]:
+                return MsgType.TRUE_POSE, rid
+            case ["status", proc]:
+                return MsgType.STATUS, proc
+            case ["estop"]:
+                return MsgType.ESTOP, ""
+            case ["alive", role, ident]:
+                return None, f"{role}/{ident}"
+        return None, None
+
+
+def parse_id(chunk: str | None, known_ids: frozenset[int] | None) -> int | None:
+    """A key's id chunk → robot id, or None when it is not a known robot id."""
+    if chunk is None or not chunk.isdigit() or len(chunk) > 3:
+        return None
+    rid = int(chunk)
+    if known_ids is not None and rid not in known_ids:
+        return None
+    return rid
+
+
+# ----------------------------------------------------------------------------- decode
+
+_FIXED_SIZE = {
+    MsgType.MOCAP_POSE: _MOCAP.size,
+    MsgType.AGENT_STATE: _STATE.size,
+    MsgType.COMMAND: _CMD.size,
+    MsgType.TRUE_POSE: _TRUTH.size,
+    MsgType.ESTOP: _ESTOP.size,
+}
+
+
+def _json_object(data: bytes) -> dict[str, Any] | None:
+    try:
+        obj = json.loads(data.decode("utf-8"), parse_constant=_reject_constant)
+    except (UnicodeDecodeError, ValueError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"non-finite JSON constant {name}")
+
+
+def decode(
+    payload: bytes,
+    expected: MsgType,
+    key_id: int | str | None = None,
+    known_ids: frozenset[int] | None = None,
+) -> tuple[Record | None, str | None]:
+    """Validate and decode one payload received on a key that carries `expected` records.
+
+    key_id: the robot id (int) or process name (str) parsed from the key; the body must
+    agree. known_ids: the fleet's robot ids. Returns (record, None) or (None, reason) where
+    reason is a short counter name: size, magic, version, type, json, id, unknown_id, nonfinite.
+    """
+    n = len(payload)
+    if n < HEADER.size or n > MAX_PAYLOAD_BYTES:
+        return None, "size"
+    magic, version, mtype = HEADER.unpack_from(payload)
+    if magic != MAGIC:
+        return None, "magic"
+    if version != VERSION:
+        return None, "version"
+    if mtype != int(expected):
+        return None, "type"
+    body = payload[HEADER.size:]
+    fixed = _FIXED_SIZE.get(expected)
+    if fixed is not None and len(body) != fixed:
+        return None, "size"
+
+    def id_ok(rid: int) -> str | None:
+        if known_ids is not None and rid not in known_ids:
+            return "unknown_id"
+        if key_id is not None and rid != key_id:
+            return "id"
+        return None
+
+    if expected is MsgType.MOCAP_POSE:
+        rid, flags, frame, t_cap, t_pub, x, y, th = _MOCAP.unpack(body)
+        if (bad := id_ok(rid)) is not None:
+            return None, bad
+        occluded = bool(flags & _F_OCCLUDED)
+        if flags & ~_F_OCCLUDED:
+            return None, "flags"
+        if not _finite(t_cap, t_pub):
+            return None, "nonfinite"
+        if not occluded and not _finite(x, y, th):
+            return None, "nonfinite"
+        if occluded:
+            x = y = th = math.nan
+        return MocapPose(rid, frame, t_cap, t_pub, x, y, th, occluded), None
+    if expected is MsgType.AGENT_STATE:
+        vals = _STATE.unpack(body)
+        rid, flags, seq, frame, t_cap, t_pub = vals[:6]
+        if (bad := id_ok(rid)) is not None:
+            return None, bad
+        floats = vals[4:]
+        if not _finite(*floats):
+            return None, "nonfinite"
+        x, y, th = vals[6:9]
+        est = tuple(vals[9:14])
+        return AgentState(
+            rid, seq, frame, t_cap, t_pub, x, y, th, est, vals[14], bool(flags & _F_RELEASED)  # type: ignore[arg-type]
+        ), None
+    if expected is MsgType.COMMAND:
+        rid, _flags, seq, frame, t_cap, t_pub, v, om = _CMD.unpack(body)
+        if (bad := id_ok(rid)) is not None:
+            return None, bad
+        if not _finite(t_cap, t_pub, v, om):
+            return None, "nonfinite"
+        return Command(rid, seq, frame, t_cap, t_pub, v, om), None
+    if expected is MsgType.TRUE_POSE:
+        rid, step, t_sim, x, y, th, v, om = _TRUTH.unpack(body)
+        if (bad := id_ok(rid)) is not None:
+            return None, bad
+        if not _finite(t_sim, x, y, th, v, om):
+            return None, "nonfinite"
+        return TruePose(rid, step, t_sim, x, y, th, v, om), None
+    if expected is MsgType.ESTOP:
+        engaged, t_pub = _ESTOP.unpack(body)
+        if engaged > 1:
+            return None, "flags"
+        if not _finite(t_pub):
+            return None, "nonfinite"
+        return Estop(bool(engaged), t_pub), None
+    if expected is MsgType.STATUS:
+        obj = _json_object(body)
+        if obj is None or not isinstance(obj.get("process"), str):
+            return None, "json"
+        proc = obj.pop("process")
+        if key_id is not None and proc != key_id:
+            return None, "id"
+        return Status(proc, obj), None
+    if expected is MsgType.DIAG:
+        if len(body) < _DIAG_HEAD.size:
+            return None, "size"
+        rid, frame = _DIAG_HEAD.unpack_from(body)
+        if (bad := id_ok(rid)) is not None:
+            return None, bad
+        obj = _json_object(body[_DIAG_HEAD.size:])
+        if obj is None:
+            return None, "json"
+        return Diag(rid, frame, obj), None
+    return None, "type"  # pragma: no cover - every MsgType is handled above
+
+
+class RejectCounter:
+    """Counts rejected messages by key kind and reason (e.g. ``mocap.nonfinite``).
+
+    Not thread-safe on its own: each process updates it from its single worker thread.
+    """
+
+    def __init__(self) -> None:
+        self.counts: Counter[str] = Counter()
+
+    def add(self, kind: str, reason: str) -> None:
+        self.counts[f"{kind}.{reason}"] += 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.counts)
+
+
+def decode_sample(
+    keys: KeySpace,
+    key: str,
+    payload: bytes,
+    known_ids: frozenset[int] | None,
+    rejects: RejectCounter | None = None,
+) -> Record | None:
+    """Classify a key of the fleet, validate its payload, count the reject if any."""
+    mtype, chunk = keys.classify(key)
+    if mtype is None:
+        if rejects is not None and chunk is None:
+            rejects.add("key", "unknown")
+        return None
+    kind = mtype.name.lower()
+    key_id: int | str | None
+    if mtype is MsgType.STATUS:
+        key_id = chunk
+    elif mtype is MsgType.ESTOP:
+        key_id = None
+    else:
+        key_id = parse_id(chunk, known_ids)
+        if key_id is None:
+            if rejects is not None:
+                rejects.add(kind, "unknown_id")
+            return None
+    rec, reason = decode(payload, mtype, key_id, known_ids)
+    if rec is None and rejects is not None:
+        rejects.add(kind, reason or "unknown")
+    return rec
