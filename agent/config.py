@@ -143,21 +143,87 @@ class SimConfig(_Model):
 
 
 class RuntimeConfig(_Model):
-    """Distributed-runtime options (issue 3). Extended by the runtime; extra keys allowed."""
+    """Distributed-runtime options (issue 3; docs/runtime.md): fleet, clock, Zenoh, timeouts."""
 
-    model_config = ConfigDict(extra="allow", frozen=True)
+    fleet: str | None = Field(
+        None, description="Fleet namespace (key chunk); default: the experiment name."
+    )
+    clock: Literal["realtime", "lockstep"] = Field(
+        "realtime", description="realtime (hardware) or lockstep (deterministic loopback)."
+    )
+    neighbor_max_age_s: PositiveFloat = Field(
+        0.2, description="[s] a peer state computed from a mocap frame older than this "
+        "(in frames: round(age·rate_hz)) is not used."
+    )
+    own_pose_max_age_s: PositiveFloat = Field(
+        0.1, description="[s] without a fresh own mocap pose the agent commands zero."
+    )
+    lockstep_timeout_s: PositiveFloat = Field(
+        10.0, description="[s] wall time a lockstep participant waits for a live peer."
+    )
+    start_timeout_s: PositiveFloat = Field(
+        30.0, description="[s] wall time to wait for every process to come up."
+    )
+    status_hz: PositiveFloat = Field(4.0, description="[Hz] status publication rate.")
+    zenoh_mode: Literal["peer", "client", "router"] = "peer"
+    listen: list[str] = Field(default_factory=list, description="Zenoh listen endpoints.")
+    connect: list[str] = Field(default_factory=list, description="Zenoh connect endpoints.")
+    multicast_scouting: bool = Field(
+        False, description="Zenoh multicast scouting (off: works without multicast)."
+    )
+    multicast_interface: str | None = Field(
+        None, description="Interface for multicast scouting, e.g. 'eth0' (default auto)."
+    )
+    gossip: bool = Field(True, description="Zenoh gossip scouting (keep on in peer mode).")
+    lease_ms: Annotated[int, Field(ge=500, le=600_000)] = Field(
+        10_000, description="[ms] Zenoh link lease: how fast a frozen/partitioned peer is "
+        "declared gone."
+    )
+    zenoh_config: str | None = Field(
+        None, description="Path to a Zenoh json5 config used as the base (passed through)."
+    )
 
 
 class BridgeConfig(_Model):
-    """Bridge options (deadman, loopback simulator, Create backend)."""
+    """Bridge options (deadman, loopback simulator). Hardware backends add their own keys
+    (extra keys are allowed and handed to the backend factory)."""
 
     model_config = ConfigDict(extra="allow", frozen=True)
+
+    backend: str = Field("loopback", description="loopback | virtual-create | create.")
+    deadman_s: PositiveFloat = Field(
+        0.2, description="[s] zero the wheels when no fresh command came for this long."
+    )
+    integration_hz: Annotated[float, Field(ge=100.0, le=10_000.0)] = Field(
+        200.0, description="[Hz] loopback integration rate (real-time clock)."
+    )
+    truth_hz: PositiveFloat = Field(100.0, description="[Hz] loopback true-pose publication.")
+    actuation_delay_s: NonNegFloat = Field(
+        0.0, description="[s] loopback: delay between a command and the wheels."
+    )
+    dead_zone_m_s: NonNegFloat = Field(
+        0.0, description="[m/s] loopback: wheel speeds below this do not move the wheel."
+    )
 
 
 class MocapConfig(_Model):
-    """Mocap adapter options (simulated source, VICON UDP, CSV replay, sanity gate)."""
+    """Mocap adapter options. The simulated source's fields are here; VICON sources add
+    their own keys (extra keys are allowed and handed to mocap.sources)."""
 
     model_config = ConfigDict(extra="allow", frozen=True)
+
+    source: str = Field("sim", description="sim | vicon-udp | replay.")
+    rate_hz: PositiveFloat | None = Field(None, description="[Hz] default: rate_hz.")
+    noise_m: NonNegFloat = Field(0.0, description="[m] sim: std of position noise.")
+    noise_rad: NonNegFloat = Field(0.0, description="[rad] sim: std of heading noise.")
+    latency_s: NonNegFloat = Field(0.0, description="[s] sim: capture-to-publish latency.")
+    dropout_probability: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
+        0.0, description="sim: per-body, per-frame probability that an occlusion starts."
+    )
+    dropout_frames: Annotated[int, Field(ge=1, le=10_000)] = Field(
+        1, description="sim: frames an occlusion lasts."
+    )
+    seed: Annotated[int, Field(ge=0)] | None = Field(None, description="sim noise seed.")
 
 
 class PaperRef(_Model):
