@@ -1,0 +1,1043 @@
+"""MCAP experiment log: the writer the simulator and the recorder use, and the reader for reports.
+
+The layout is the contract in docs/architecture.md ("MCAP log layout") and is documented field by
+field in docs/log_format.md. In short: one JSON message per channel and frame, JSON Schemas with
+Foxglove's well-known names for poses, transforms and the scene, and `fiedler.*` schemas for the
+rest. Times: `log_time` = `publish_time` = experiment time in integer nanoseconds, t = 0 at frame
+0; every method of `LogWriter` takes `t` in seconds of experiment time. Lengths are metres,
+angles radians, speeds m/s and rad/s.
+
+`LogWriter` is not thread-safe: it is meant to be driven from one thread (the simulator loop, or
+the recorder process, which serializes its calls). Chunks are compressed (ZSTD) and small, so a
+writer killed mid-run leaves a file that `read_log` reads up to the last complete chunk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import io
+import json
+import logging
+import math
+import re
+import struct
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, Footer, Message, Metadata
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+
+from agent.config import ExperimentConfig, parse_config
+
+logger = logging.getLogger(__name__)
+
+LOG_FORMAT_VERSION = "1"
+"""Version of the layout in docs/log_format.md; stored in the `experiment` metadata record."""
+
+DEFAULT_CHUNK_SIZE = 256 * 1024
+"""[bytes, uncompressed] chunk size: at 100 Hz and six robots about 1 s of data per chunk, which
+bounds what a killed writer loses."""
+
+METADATA_NAME = "experiment"
+WORLD_FRAME = "world"
+
+_NS_PER_S = 1_000_000_000
+_SCENE_CIRCLE_POINTS = 32  # per circle: smooth enough on screen, small enough for the file
+
+_ROBOT_TOPIC = re.compile(r"/robots/(\d+)/(pose|true_pose|estimator|command|diagnostics)")
+_STATUS_TOPIC = re.compile(r"/processes/(.+)/status")
+
+# Everything a damaged (truncated, half-written) file can make the mcap reader raise. zstandard
+# and lz4 report corrupt frames as ZstdError (an Exception subclass) and RuntimeError.
+try:  # pragma: no cover - zstandard is a hard dependency of mcap
+    from zstandard import ZstdError as _ZstdError
+except ImportError:  # pragma: no cover
+    _ZstdError = McapError
+_DAMAGED_FILE_ERRORS: tuple[type[BaseException], ...] = (
+    McapError,
+    struct.error,
+    EOFError,
+    ValueError,
+    RuntimeError,
+    UnicodeDecodeError,
+    _ZstdError,
+)
+
+
+# --------------------------------------------------------------------------------------------
+# JSON helpers
+
+
+def json_safe(value: Any) -> Any:
+    """Convert a value into plain JSON types; non-finite floats (NaN, ±inf) become None (null).
+
+    Accepts mappings (keys become strings), sequences and numpy arrays (lists), numpy scalars,
+    bools, ints, floats, strings, None, enums (their value) and dataclass instances (their
+    fields). Anything else is written as its `str()`, so that one odd diagnostic field cannot stop
+    a recording.
+    """
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, enum.Enum):
+        return json_safe(value.value)
+    if isinstance(value, Mapping):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: json_safe(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, np.ndarray):
+        return [json_safe(v) for v in value.tolist()]
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return str(value)
+
+
+def _dumps(value: Any) -> bytes:
+    # allow_nan=False: after json_safe there is nothing non-finite left; fail loudly otherwise.
+    return json.dumps(json_safe(value), allow_nan=False, separators=(",", ":")).encode("utf-8")
+
+
+def _fiedler_version() -> str:
+    try:
+        return importlib_metadata.version("fiedler")
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def seconds_to_ns(t: float) -> int:
+    """Experiment time [s, t = 0 at frame 0] to MCAP log_time [integer ns]; rejects t < 0."""
+    tf = float(t)
+    if not math.isfinite(tf) or tf < 0.0:
+        raise ValueError(f"experiment time must be finite and >= 0 s, got {t!r}")
+    return round(tf * _NS_PER_S)
+
+
+def _stamp(ns: int) -> dict[str, int]:
+    sec, nsec = divmod(ns, _NS_PER_S)
+    return {"sec": sec, "nsec": nsec}
+
+
+def _yaw_quaternion(theta: float) -> dict[str, float]:
+    half = 0.5 * float(theta)
+    return {"x": 0.0, "y": 0.0, "z": math.sin(half), "w": math.cos(half)}
+
+
+def _quaternion_yaw(q: Mapping[str, Any]) -> float:
+    """Yaw [rad, (−π, π]] of a quaternion; NaN if a component is missing (null)."""
+    try:
+        x, y, z, w = (float(q[k]) for k in ("x", "y", "z", "w"))
+    except (KeyError, TypeError):
+        return math.nan
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+# --------------------------------------------------------------------------------------------
+# JSON Schemas. Foxglove recognises its types by name only; these minimal schemas document the
+# fields we write. The fiedler.* schemas use "null" alongside "number" because NaN/inf are null.
+
+
+def _schemas() -> dict[str, dict[str, Any]]:
+    num = {"type": "number"}
+    nnum = {"type": ["number", "null"]}
+    time = {
+        "type": "object",
+        "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+    }
+    vec3 = {"type": "object", "properties": {"x": nnum, "y": nnum, "z": nnum}}
+    quat = {"type": "object", "properties": {"x": nnum, "y": nnum, "z": nnum, "w": nnum}}
+    pose = {
+        "type": "object",
+        "properties": {
+            "position": {"$ref": "#/$defs/Vector3"},
+            "orientation": {"$ref": "#/$defs/Quaternion"},
+        },
+    }
+    color = {"type": "object", "properties": {"r": num, "g": num, "b": num, "a": num}}
+    defs = {"Time": time, "Vector3": vec3, "Quaternion": quat, "Pose": pose, "Color": color}
+
+    def obj(title: str, props: dict[str, Any], **extra: Any) -> dict[str, Any]:
+        return {"title": title, "type": "object", "properties": props, "$defs": defs, **extra}
+
+    ref = {k: {"$ref": f"#/$defs/{k}"} for k in defs}
+    pose_in_frame = obj(
+        "foxglove.PoseInFrame",
+        {"timestamp": ref["Time"], "frame_id": {"type": "string"}, "pose": ref["Pose"]},
+    )
+    frame_transform = {
+        "type": "object",
+        "properties": {
+            "timestamp": ref["Time"],
+            "parent_frame_id": {"type": "string"},
+            "child_frame_id": {"type": "string"},
+            "translation": ref["Vector3"],
+            "rotation": ref["Quaternion"],
+        },
+    }
+    frame_transforms = obj(
+        "foxglove.FrameTransforms", {"transforms": {"type": "array", "items": frame_transform}}
+    )
+    sphere = {
+        "type": "object",
+        "properties": {"pose": ref["Pose"], "size": ref["Vector3"], "color": ref["Color"]},
+    }
+    line = {
+        "type": "object",
+        "properties": {
+            "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+            "pose": ref["Pose"],
+            "thickness": num,
+            "scale_invariant": {"type": "boolean"},
+            "points": {"type": "array", "items": ref["Vector3"]},
+            "color": ref["Color"],
+            "colors": {"type": "array", "items": ref["Color"]},
+            "indices": {"type": "array", "items": {"type": "integer"}},
+        },
+    }
+    text = {
+        "type": "object",
+        "properties": {
+            "pose": ref["Pose"],
+            "billboard": {"type": "boolean"},
+            "font_size": num,
+            "scale_invariant": {"type": "boolean"},
+            "color": ref["Color"],
+            "text": {"type": "string"},
+        },
+    }
+    entity = {
+        "type": "object",
+        "properties": {
+            "timestamp": ref["Time"],
+            "frame_id": {"type": "string"},
+            "id": {"type": "string"},
+            "lifetime": {"type": "object", "properties": time["properties"]},
+            "frame_locked": {"type": "boolean"},
+            "metadata": {"type": "array", "items": {"type": "object"}},
+            "spheres": {"type": "array", "items": sphere},
+            "lines": {"type": "array", "items": line},
+            "texts": {"type": "array", "items": text},
+        },
+    }
+    scene_update = obj(
+        "foxglove.SceneUpdate",
+        {
+            "deletions": {"type": "array", "items": {"type": "object"}},
+            "entities": {"type": "array", "items": entity},
+        },
+    )
+
+    def own(title: str, description: str, props: dict[str, Any], **extra: Any) -> dict[str, Any]:
+        return {
+            "title": title,
+            "description": description,
+            "type": "object",
+            "properties": props,
+            **extra,
+        }
+
+    estimator = own(
+        "fiedler.EstimatorState",
+        "Yang et al. λ2 estimator state of one robot [y, z1, z2, w1, w2], its λ2 estimate and "
+        "whether the robot has been released to move.",
+        {
+            "y": nnum,
+            "z1": nnum,
+            "z2": nnum,
+            "w1": nnum,
+            "w2": nnum,
+            "lambda2_hat": nnum,
+            "released": {"type": "boolean"},
+        },
+    )
+    command = own(
+        "fiedler.Command",
+        "Unicycle command of one robot after saturation: v [m/s], omega [rad/s].",
+        {"v": nnum, "omega": nnum},
+    )
+    diagnostics = own(
+        "fiedler.Diagnostics",
+        "Per-tick diagnostics of one robot (fields of agent.tick.Diagnostics); vectors are "
+        "[x, y] lists in m/s; NaN/inf are written as null.",
+        {
+            "lambda2_hat": nnum,
+            "beta2": nnum,
+            "n_neighbors": {"type": "integer"},
+            "released": {"type": "boolean"},
+            "e_theta": nnum,
+            "v": nnum,
+            "omega": nnum,
+            "tau_c": {"type": "array", "items": nnum},
+            "tau_f": {"type": "array", "items": nnum},
+            "tau_a": {"type": "array", "items": nnum},
+            "tau": {"type": "array", "items": nnum},
+        },
+        additionalProperties=True,
+    )
+    fleet = own(
+        "fiedler.FleetConnectivity",
+        "Ground-truth connectivity of the whole fleet from all poses: lambda2 of the Laplacian, "
+        "det M, minimum pairwise distance d_min [m] and the robot ids of that pair.",
+        {
+            "lambda2": nnum,
+            "det_m": nnum,
+            "d_min": nnum,
+            "d_min_pair": {"type": ["array", "null"], "items": {"type": "integer"}},
+        },
+    )
+    status = own(
+        "fiedler.ProcessStatus",
+        "Status of one runtime process (free-form fields besides `process`).",
+        {"process": {"type": "string"}},
+        additionalProperties=True,
+    )
+    event = own(
+        "fiedler.Event",
+        "Something that happened: kind (e.g. release, stop, error), message, robot id or null.",
+        {
+            "kind": {"type": "string"},
+            "message": {"type": "string"},
+            "robot_id": {"type": ["integer", "null"]},
+        },
+    )
+    return {
+        s["title"]: s
+        for s in (
+            pose_in_frame,
+            frame_transforms,
+            scene_update,
+            estimator,
+            command,
+            diagnostics,
+            fleet,
+            status,
+            event,
+        )
+    }
+
+
+SCHEMA_NAMES = (
+    "foxglove.PoseInFrame",
+    "foxglove.FrameTransforms",
+    "foxglove.SceneUpdate",
+    "fiedler.EstimatorState",
+    "fiedler.Command",
+    "fiedler.Diagnostics",
+    "fiedler.FleetConnectivity",
+    "fiedler.ProcessStatus",
+    "fiedler.Event",
+)
+
+
+# --------------------------------------------------------------------------------------------
+# Writer
+
+
+class LogWriter:
+    """Write one experiment to an MCAP file (layout: docs/log_format.md).
+
+    `LogWriter(path, config, source="simulate")` creates (truncates) `path`, writes the header,
+    the `experiment` metadata record, every schema and the `/scene` message at t = 0. Each method
+    takes `t` [s] of experiment time (t = 0 at frame 0, must be ≥ 0); log_time = publish_time =
+    round(t · 1e9) ns. Use as a context manager or call `close()` (idempotent), which writes the
+    summary and footer. Not thread-safe: call from one thread.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        config: ExperimentConfig,
+        *,
+        source: str,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        compression: str = "zstd",
+    ) -> None:
+        try:
+            ctype = {
+                "zstd": CompressionType.ZSTD,
+                "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE,
+            }[compression]
+        except KeyError:
+            raise ValueError(
+                f"compression must be zstd, lz4 or none, got {compression!r}"
+            ) from None
+        if chunk_size <= 0:
+            raise ValueError(f"chunk_size must be > 0 bytes, got {chunk_size}")
+        self.path = Path(path)
+        self.config = config
+        self.source = source
+        self._closed = False
+        self._channels: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self._file = self.path.open("wb")
+        try:
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=ctype)
+            version = _fiedler_version()
+            self._writer.start(profile="", library=f"fiedler {version}")
+            self._writer.add_metadata(
+                METADATA_NAME,
+                {
+                    "config": json.dumps(config.model_dump(mode="json")),
+                    "source": source,
+                    "fiedler_version": version,
+                    "log_format_version": LOG_FORMAT_VERSION,
+                },
+            )
+            self._schema_ids = {
+                name: self._writer.register_schema(
+                    name=name, encoding=SchemaEncoding.JSONSchema, data=_dumps(schema)
+                )
+                for name, schema in _schemas().items()
+            }
+            self._write_scene()
+        except BaseException:
+            self._file.close()
+            raise
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        # Finish the file even when the experiment raised: a complete log of a failed run is
+        # the most useful artefact there is.
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def flush(self) -> None:
+        """Close the open chunk and push everything written so far to the OS."""
+        self._check_open()
+        self._writer.flush()
+        self._file.flush()
+
+    def close(self) -> None:
+        """Write summary and footer and close the file; calling it again does nothing."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+    # -- channels -------------------------------------------------------------------------
+
+    def pose(
+        self, t: float, robot_id: int, x: float, y: float, theta: float, *, truth: bool = False
+    ) -> None:
+        """Pose [m, m, rad; world frame] of robot `robot_id` at experiment time t [s].
+
+        truth=False: the pose the agent used (mocap) on `/robots/<id>/pose`, plus the
+        world → robot_<id> transform on `/tf`. truth=True: the simulated true pose on
+        `/robots/<id>/true_pose` (no transform).
+        """
+        ns = seconds_to_ns(t)
+        rid = int(robot_id)
+        q = _yaw_quaternion(theta)
+        position = {"x": float(x), "y": float(y), "z": 0.0}
+        msg = {
+            "timestamp": _stamp(ns),
+            "frame_id": WORLD_FRAME,
+            "pose": {"position": position, "orientation": q},
+        }
+        kind = "true_pose" if truth else "pose"
+        self._write(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns, msg, rid)
+        if not truth:
+            tf = {
+                "transforms": [
+                    {
+                        "timestamp": _stamp(ns),
+                        "parent_frame_id": WORLD_FRAME,
+                        "child_frame_id": f"robot_{rid}",
+                        "translation": position,
+                        "rotation": q,
+                    }
+                ]
+            }
+            self._write("/tf", "foxglove.FrameTransforms", ns, tf)
+
+    def estimator(
+        self,
+        t: float,
+        robot_id: int,
+        est: Sequence[float],
+        lambda2_hat: float,
+        released: bool,
+    ) -> None:
+        """Estimator state est = [y, z1, z2, w1, w2], its λ2 estimate [-] and the release flag."""
+        values = [float(v) for v in est]
+        if len(values) != 5:
+            raise ValueError(
+                f"estimator state must have 5 entries [y,z1,z2,w1,w2], got {len(values)}"
+            )
+        msg = dict(zip(("y", "z1", "z2", "w1", "w2"), values, strict=True))
+        msg["lambda2_hat"] = float(lambda2_hat)
+        msg["released"] = bool(released)
+        rid = int(robot_id)
+        self._write(
+            f"/robots/{rid}/estimator", "fiedler.EstimatorState", seconds_to_ns(t), msg, rid
+        )
+
+    def command(self, t: float, robot_id: int, v: float, omega: float) -> None:
+        """Command sent to the robot: v [m/s], omega [rad/s] (after saturation)."""
+        rid = int(robot_id)
+        msg = {"v": float(v), "omega": float(omega)}
+        self._write(f"/robots/{rid}/command", "fiedler.Command", seconds_to_ns(t), msg, rid)
+
+    def diagnostics(self, t: float, robot_id: int, diag: Mapping[str, Any] | Any) -> None:
+        """Per-tick diagnostics: any mapping (or dataclass) of JSON-able values, written as is.
+
+        Typical fields: lambda2_hat, beta2, n_neighbors, released, tau_c, tau_f, tau_a, tau
+        ([x, y] in m/s), e_theta [rad], v [m/s], omega [rad/s]. NaN/inf are written as null.
+        """
+        data = json_safe(diag)
+        if not isinstance(data, dict):
+            raise TypeError(
+                f"diagnostics must be a mapping or dataclass, got {type(diag).__name__}"
+            )
+        rid = int(robot_id)
+        self._write(
+            f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", seconds_to_ns(t), data, rid
+        )
+
+    def fleet(
+        self,
+        t: float,
+        lambda2: float,
+        det_m: float,
+        d_min: float,
+        d_min_pair: Sequence[int] | None,
+    ) -> None:
+        """Ground truth over all robots: λ2 [-], det M [-], min distance d_min [m], its id pair."""
+        pair = None if d_min_pair is None else [int(i) for i in d_min_pair]
+        msg = {
+            "lambda2": float(lambda2),
+            "det_m": float(det_m),
+            "d_min": float(d_min),
+            "d_min_pair": pair,
+        }
+        self._write("/fleet/connectivity", "fiedler.FleetConnectivity", seconds_to_ns(t), msg)
+
+    def event(self, t: float, kind: str, message: str, robot_id: int | None = None) -> None:
+        """A discrete event on `/events` (kind e.g. "release", "stop", "error")."""
+        msg = {
+            "kind": str(kind),
+            "message": str(message),
+            "robot_id": None if robot_id is None else int(robot_id),
+        }
+        self._write("/events", "fiedler.Event", seconds_to_ns(t), msg)
+
+    def status(self, t: float, process: str, mapping: Mapping[str, Any]) -> None:
+        """Status of a runtime process on `/processes/<process>/status` (free-form fields)."""
+        fields = json_safe(mapping)
+        if not isinstance(fields, dict):
+            raise TypeError(f"status must be a mapping, got {type(mapping).__name__}")
+        if fields.get("process", process) != process:
+            raise ValueError("status mapping may not contain a different 'process' key")
+        msg = {"process": str(process), **fields}
+        self._write(f"/processes/{process}/status", "fiedler.ProcessStatus", seconds_to_ns(t), msg)
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"LogWriter for {self.path} is closed")
+
+    def _channel(self, topic: str, schema: str, robot_id: int | None) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            meta = {} if robot_id is None else {"robot_id": str(robot_id)}
+            cid = self._writer.register_channel(
+                topic=topic,
+                message_encoding=MessageEncoding.JSON,
+                schema_id=self._schema_ids[schema],
+                metadata=meta,
+            )
+            self._channels[topic] = cid
+            self._sequence[cid] = 0
+        return cid
+
+    def _write(
+        self, topic: str, schema: str, ns: int, msg: Mapping[str, Any], robot_id: int | None = None
+    ) -> None:
+        self._check_open()
+        cid = self._channel(topic, schema, robot_id)
+        seq = self._sequence[cid]
+        self._sequence[cid] = seq + 1
+        self._writer.add_message(
+            channel_id=cid, log_time=ns, publish_time=ns, data=_dumps(msg), sequence=seq
+        )
+
+    def _write_scene(self) -> None:
+        cfg = self.config
+        stamp = _stamp(0)
+        identity = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": _yaw_quaternion(0.0)}
+        entities: list[dict[str, Any]] = []
+        goals = [r for r in cfg.robots if r.goal is not None]
+        if goals:
+            spheres = [
+                {
+                    "pose": {
+                        "position": {"x": r.goal[0], "y": r.goal[1], "z": 0.0},
+                        "orientation": _yaw_quaternion(0.0),
+                    },
+                    "size": {"x": 0.1, "y": 0.1, "z": 0.1},
+                    "color": {"r": 0.1, "g": 0.7, "b": 0.2, "a": 0.9},
+                }
+                for r in goals
+                if r.goal is not None
+            ]
+            entities.append(_entity("goals", stamp, spheres=spheres))
+        for robot in cfg.robots:
+            cx, cy = robot.start.x, robot.start.y
+            lines = [
+                {
+                    "type": 1,  # LINE_LOOP
+                    "pose": identity,
+                    "thickness": 0.01,
+                    "scale_invariant": False,
+                    "points": _circle(cx, cy, radius),
+                    "color": color,
+                    "colors": [],
+                    "indices": [],
+                }
+                for radius, color in (
+                    (cfg.control.r, {"r": 0.9, "g": 0.1, "b": 0.1, "a": 0.8}),
+                    (cfg.control.R, {"r": 0.9, "g": 0.6, "b": 0.1, "a": 0.6}),
+                )
+            ]
+            entities.append(_entity(f"robot_{robot.id}_start", stamp, lines=lines))
+        self._write("/scene", "foxglove.SceneUpdate", 0, {"deletions": [], "entities": entities})
+
+
+def _circle(cx: float, cy: float, radius: float) -> list[dict[str, float]]:
+    angles = np.linspace(0.0, 2.0 * math.pi, _SCENE_CIRCLE_POINTS, endpoint=False)
+    return [
+        {"x": cx + radius * math.cos(a), "y": cy + radius * math.sin(a), "z": 0.0} for a in angles
+    ]
+
+
+def _entity(eid: str, stamp: dict[str, int], **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+    return {
+        "timestamp": stamp,
+        "frame_id": WORLD_FRAME,
+        "id": eid,
+        "lifetime": {"sec": 0, "nsec": 0},  # zero: stays until replaced
+        "frame_locked": False,
+        "metadata": [],
+        **primitives,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Reader
+
+
+def _f(a: Iterable[Any]) -> np.ndarray:
+    """Float array; None (null) becomes NaN."""
+    return np.array([math.nan if v is None else float(v) for v in a], dtype=float)
+
+
+@dataclass(frozen=True)
+class PoseSeries:
+    """Poses of one robot: t [s], x [m], y [m], theta [rad, (−π, π]] (world frame)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    theta: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @property
+    def xy(self) -> np.ndarray:
+        """(n, 2) positions [m]."""
+        return np.column_stack([self.x, self.y]) if len(self.t) else np.zeros((0, 2))
+
+
+@dataclass(frozen=True)
+class EstimatorSeries:
+    """Estimator of one robot: t [s], state (n, 5) [y, z1, z2, w1, w2], λ̂2 [-], released."""
+
+    t: np.ndarray
+    state: np.ndarray
+    lambda2_hat: np.ndarray
+    released: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass(frozen=True)
+class CommandSeries:
+    """Commands of one robot: t [s], v [m/s], omega [rad/s]."""
+
+    t: np.ndarray
+    v: np.ndarray
+    omega: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass(frozen=True)
+class RobotLog:
+    """Everything logged for one robot; series are empty when a channel is absent.
+
+    `diagnostics` maps each field name to an array aligned with `diagnostics_t` [s]: float
+    (NaN where null or missing) for numbers, bool when every value is a bool, (n, k) float for
+    lists of numbers, object otherwise.
+    """
+
+    robot_id: int
+    pose: PoseSeries
+    true_pose: PoseSeries
+    estimator: EstimatorSeries
+    command: CommandSeries
+    diagnostics_t: np.ndarray
+    diagnostics: dict[str, np.ndarray]
+
+    @property
+    def best_pose(self) -> PoseSeries:
+        """The simulated truth when logged, else the pose the agent used."""
+        return self.true_pose if len(self.true_pose) else self.pose
+
+
+@dataclass(frozen=True)
+class FleetSeries:
+    """Fleet ground truth: t [s], λ2 [-], det M [-], d_min [m], d_min_pair (n, 2) ids (-1: none)."""
+
+    t: np.ndarray
+    lambda2: np.ndarray
+    det_m: np.ndarray
+    d_min: np.ndarray
+    d_min_pair: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+
+@dataclass(frozen=True)
+class Event:
+    """An `/events` message: t [s], kind, message, robot id (None: fleet-wide)."""
+
+    t: float
+    kind: str
+    message: str
+    robot_id: int | None
+
+
+@dataclass(frozen=True)
+class StatusRecord:
+    """A `/processes/<process>/status` message: t [s], process name, the other fields."""
+
+    t: float
+    process: str
+    fields: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class LogData:
+    """One experiment log as read from its MCAP file (times in seconds of experiment time)."""
+
+    path: Path
+    config: ExperimentConfig
+    source: str
+    fiedler_version: str
+    metadata: dict[str, str]
+    robots: dict[int, RobotLog]
+    fleet: FleetSeries
+    events: list[Event]
+    statuses: list[StatusRecord]
+    truncated: bool
+    message_count: int
+    topic_counts: dict[str, int] = field(default_factory=dict)
+
+    def robot(self, robot_id: int) -> RobotLog:
+        return self.robots[robot_id]
+
+    @property
+    def t_end(self) -> float:
+        """[s] the latest log time of any message read (0 for an empty log)."""
+        ends = [self.fleet.t[-1]] if len(self.fleet) else []
+        for r in self.robots.values():
+            for s in (r.pose, r.true_pose, r.estimator, r.command):
+                if len(s):
+                    ends.append(s.t[-1])
+        return float(max(ends)) if ends else 0.0
+
+
+class LogFormatError(ValueError):
+    """The file is not a fiedler log (no readable `experiment` metadata record)."""
+
+
+_Raw = tuple[str, int, bytes]  # topic, log_time [ns], JSON payload
+
+
+def read_log(path: str | Path) -> LogData:
+    """Read an experiment log written by `LogWriter`, from the MCAP file alone.
+
+    A complete file is read through its index, in log-time order. A file without a valid
+    summary (a writer killed mid-run) is read as a stream up to the first broken record; what
+    was read is returned, sorted by log time, with `truncated=True`.
+
+    Raises FileNotFoundError, LogFormatError (no `experiment` metadata) and ConfigError (the
+    stored config does not validate).
+    """
+    p = Path(path)
+    data = p.read_bytes()  # logs are tens of MB at most; one read makes both passes cheap
+    try:
+        metadata, raw = _read_indexed(data)
+        truncated = False
+    except _DAMAGED_FILE_ERRORS as err:
+        logger.warning("%s: no usable index (%s); reading it as a stream", p, err)
+        metadata, raw, truncated = _read_stream(data)
+        if truncated:
+            logger.warning(
+                "%s: truncated; read %d messages up to the first broken record", p, len(raw)
+            )
+    return _assemble(p, metadata, raw, truncated)
+
+
+def _read_indexed(data: bytes) -> tuple[dict[str, dict[str, str]], list[_Raw]]:
+    reader = SeekingReader(io.BytesIO(data))
+    # Raises on a file without a footer (killed writer); a complete file without a summary is
+    # read linearly by mcap itself.
+    reader.get_summary()
+    metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    raw = [
+        (channel.topic, message.log_time, message.data)
+        for _, channel, message in reader.iter_messages(log_time_order=True)
+    ]
+    return metadata, raw
+
+
+def _read_stream(data: bytes) -> tuple[dict[str, dict[str, str]], list[_Raw], bool]:
+    metadata: dict[str, dict[str, str]] = {}
+    channels: dict[int, Channel] = {}
+    raw: list[_Raw] = []
+
+    def take(record: object) -> None:
+        if isinstance(record, Channel):
+            channels[record.id] = record
+        elif isinstance(record, Message):
+            ch = channels.get(record.channel_id)
+            if ch is not None:
+                raw.append((ch.topic, record.log_time, record.data))
+        elif isinstance(record, Metadata):
+            metadata[record.name] = dict(record.metadata)
+
+    reader = StreamReader(io.BytesIO(data), emit_chunks=True)
+    complete = False
+    try:
+        for record in reader.records:
+            if isinstance(record, Chunk):
+                # All-or-nothing per chunk: a cut chunk fails to decompress or its CRC mismatches.
+                for inner in breakup_chunk(record, validate_crc=True):
+                    take(inner)
+            else:
+                take(record)
+            if isinstance(record, Footer):
+                complete = True
+    except _DAMAGED_FILE_ERRORS as err:
+        logger.debug("stream read stopped: %r", err)
+    raw.sort(key=lambda r: r[1])  # stable: ties keep file order, as the indexed reader does
+    return metadata, raw, not complete
+
+
+def _assemble(
+    path: Path, metadata: dict[str, dict[str, str]], raw: list[_Raw], truncated: bool
+) -> LogData:
+    exp = metadata.get(METADATA_NAME)
+    if exp is None or "config" not in exp:
+        raise LogFormatError(f"{path}: no '{METADATA_NAME}' metadata record with a config")
+    try:
+        config_data = json.loads(exp["config"])
+    except json.JSONDecodeError as err:
+        raise LogFormatError(f"{path}: experiment config is not JSON ({err})") from None
+    config = parse_config(config_data, f"{path} (experiment metadata)")
+
+    poses: dict[tuple[int, str], list[tuple[float, float, float, float]]] = {}
+    est: dict[int, list[tuple[float, list[Any], Any, bool]]] = {}
+    cmd: dict[int, list[tuple[float, Any, Any]]] = {}
+    diag: dict[int, list[tuple[float, dict[str, Any]]]] = {}
+    fleet: list[tuple[float, Any, Any, Any, Any]] = []
+    events: list[Event] = []
+    statuses: list[StatusRecord] = []
+    counts: dict[str, int] = {}
+    bad = 0
+    ids: set[int] = set(config.robot_ids)
+
+    for topic, ns, payload in raw:
+        counts[topic] = counts.get(topic, 0) + 1
+        if topic in ("/tf", "/scene"):
+            continue
+        t = ns / _NS_PER_S
+        try:
+            msg = json.loads(payload)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            bad += 1
+            continue
+        if not isinstance(msg, dict):
+            bad += 1
+            continue
+        m = _ROBOT_TOPIC.fullmatch(topic)
+        if m:
+            rid, kind = int(m.group(1)), m.group(2)
+            ids.add(rid)
+            if kind in ("pose", "true_pose"):
+                pose = msg.get("pose") or {}
+                pos = pose.get("position") or {}
+                poses.setdefault((rid, kind), []).append(
+                    (t, pos.get("x"), pos.get("y"), _quaternion_yaw(pose.get("orientation") or {}))
+                )
+            elif kind == "estimator":
+                state = [msg.get(k) for k in ("y", "z1", "z2", "w1", "w2")]
+                est.setdefault(rid, []).append(
+                    (t, state, msg.get("lambda2_hat"), bool(msg.get("released")))
+                )
+            elif kind == "command":
+                cmd.setdefault(rid, []).append((t, msg.get("v"), msg.get("omega")))
+            else:
+                diag.setdefault(rid, []).append((t, msg))
+        elif topic == "/fleet/connectivity":
+            fleet.append(
+                (t, msg.get("lambda2"), msg.get("det_m"), msg.get("d_min"), msg.get("d_min_pair"))
+            )
+        elif topic == "/events":
+            rid = msg.get("robot_id")
+            events.append(
+                Event(
+                    t,
+                    str(msg.get("kind", "")),
+                    str(msg.get("message", "")),
+                    None if rid is None else int(rid),
+                )
+            )
+        else:
+            sm = _STATUS_TOPIC.fullmatch(topic)
+            if sm:
+                fields = {k: v for k, v in msg.items() if k != "process"}
+                statuses.append(StatusRecord(t, str(msg.get("process", sm.group(1))), fields))
+    if bad:
+        logger.warning("%s: skipped %d undecodable messages", path, bad)
+
+    robots = {
+        rid: RobotLog(
+            robot_id=rid,
+            pose=_pose_series(poses.get((rid, "pose"), [])),
+            true_pose=_pose_series(poses.get((rid, "true_pose"), [])),
+            estimator=_estimator_series(est.get(rid, [])),
+            command=CommandSeries(
+                t=_f(c[0] for c in cmd.get(rid, [])),
+                v=_f(c[1] for c in cmd.get(rid, [])),
+                omega=_f(c[2] for c in cmd.get(rid, [])),
+            ),
+            diagnostics_t=_f(d[0] for d in diag.get(rid, [])),
+            diagnostics=_diag_arrays([d[1] for d in diag.get(rid, [])]),
+        )
+        for rid in sorted(ids)
+    }
+    pairs = np.full((len(fleet), 2), -1, dtype=int)
+    for i, row in enumerate(fleet):
+        pair = row[4]
+        if isinstance(pair, list) and len(pair) == 2 and all(isinstance(v, int) for v in pair):
+            pairs[i] = pair
+    return LogData(
+        path=path,
+        config=config,
+        source=exp.get("source", ""),
+        fiedler_version=exp.get("fiedler_version", "unknown"),
+        metadata=dict(exp),
+        robots=robots,
+        fleet=FleetSeries(
+            t=_f(r[0] for r in fleet),
+            lambda2=_f(r[1] for r in fleet),
+            det_m=_f(r[2] for r in fleet),
+            d_min=_f(r[3] for r in fleet),
+            d_min_pair=pairs,
+        ),
+        events=events,
+        statuses=statuses,
+        truncated=truncated,
+        message_count=len(raw),
+        topic_counts=counts,
+    )
+
+
+def _pose_series(rows: list[tuple[float, Any, Any, float]]) -> PoseSeries:
+    return PoseSeries(
+        t=_f(r[0] for r in rows),
+        x=_f(r[1] for r in rows),
+        y=_f(r[2] for r in rows),
+        theta=_f(r[3] for r in rows),
+    )
+
+
+def _estimator_series(rows: list[tuple[float, list[Any], Any, bool]]) -> EstimatorSeries:
+    state = np.array(
+        [[math.nan if v is None else float(v) for v in r[1]] for r in rows], dtype=float
+    )
+    return EstimatorSeries(
+        t=_f(r[0] for r in rows),
+        state=state.reshape(len(rows), 5),
+        lambda2_hat=_f(r[2] for r in rows),
+        released=np.array([r[3] for r in rows], dtype=bool),
+    )
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _diag_arrays(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Column arrays from diagnostics messages whose keys may vary (missing → NaN/None)."""
+    keys: dict[str, None] = {}
+    for row in rows:
+        keys.update(dict.fromkeys(row))
+    out: dict[str, np.ndarray] = {}
+    for key in keys:
+        values = [row.get(key) for row in rows]
+        present = [v for v in values if v is not None]
+        if present and len(present) == len(values) and all(isinstance(v, bool) for v in present):
+            out[key] = np.array(values, dtype=bool)
+        elif all(_is_number(v) or isinstance(v, bool) for v in present):
+            out[key] = _f(values)
+        elif all(
+            isinstance(v, list) and all(x is None or _is_number(x) for x in v) for v in present
+        ):
+            width = max(len(v) for v in present)
+            arr = np.full((len(values), width), math.nan)
+            for i, v in enumerate(values):
+                if v is not None:
+                    arr[i, : len(v)] = [math.nan if x is None else float(x) for x in v]
+            out[key] = arr
+        else:
+            out[key] = np.array(values, dtype=object)
+    return out
