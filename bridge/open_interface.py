@@ -353,8 +353,9 @@ def mm_s_from_m_s(speed_m_s: float) -> int:
 
     Half-away-from-zero keeps the conversion odd-symmetric (forward and reverse commands of the
     same size give the same magnitude) and, unlike Python's round(), has no parity surprises.
-    Float artefacts are NOT corrected: 0.0285 m/s is 28.499999… mm/s and becomes 28. The
-    robot's speed controller only resolves ~28.5 mm/s steps anyway (Create 2 OI spec, Drive).
+    The rounding applies to the float product, so a speed within one ulp of a .5 tie may fall
+    either way; that is far below the ~28.5 mm/s steps the robot's speed controller resolves
+    (Create 2 OI spec, Drive).
     """
     if not math.isfinite(speed_m_s):
         raise OIRangeError("wheel speed [m/s] must be finite", speed_m_s)
@@ -653,6 +654,20 @@ class StreamParser:
             del buf[:1]
         return frames
 
+    @staticmethod
+    def _layout_plausible(buf: bytearray, n: int) -> bool:
+        """Walk [id][data]… over the bytes already here: known ids that end exactly at N."""
+        pos, end = 2, n + 2
+        while pos < end and pos < len(buf):
+            spec = SENSOR_PACKETS.get(buf[pos])
+            size = spec.size if spec is not None else None
+            if size is None and buf[pos] in GROUP_PACKETS:
+                size = packet_size(buf[pos])
+            if size is None:
+                return False
+            pos += 1 + size
+        return pos <= end
+
     def _check_candidate(self, buf: bytearray) -> SensorFrame | str:
         """'wait' (need more bytes), 'reject' (not a frame start), 'corrupt', or the frame."""
         if len(buf) < 2:
@@ -663,6 +678,8 @@ class StreamParser:
         for pos, pid in self._id_pos:  # early layout check on the bytes already here
             if pos < len(buf) and buf[pos] != pid:
                 return "reject"
+        if self._n is None and not self._layout_plausible(buf, n):
+            return "reject"
         if len(buf) < n + 3:
             return "wait"
         if sum(buf[: n + 3]) & 0xFF:
