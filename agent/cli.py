@@ -30,6 +30,7 @@ def config_schema() -> None:
 # --- command registration -------------------------------------------------------------------
 # Each area defines its commands in its own module and registers them here, one line each.
 # (keep this block sorted; one `register(app)` call per module)
+from bridge.cli import register as _reg_bridge_hw; _reg_bridge_hw(app)  # noqa: E402, E702, I001
 # --- end of command registration ------------------------------------------------------------
 
 
