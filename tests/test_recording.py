@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -282,3 +283,20 @@ def test_lifecycle_and_argument_checks(tmp_path: Path) -> None:
             w2.estimator(0.0, 1, [1.0, 2.0], 1.0, False)
         with pytest.raises(ValueError):
             w2.status(0.0, "agent_1", {"process": "other"})
+
+
+def test_diagnostics_accepts_a_dataclass_with_numpy_fields(tmp_path: Path) -> None:
+    """agent.tick.Diagnostics is a dataclass; the simulator may pass it without converting."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Diag:
+        lambda2_hat: float
+        tau: np.ndarray
+        released: np.bool_
+
+    path = tmp_path / "dc.mcap"
+    with LogWriter(path, small_config(), source="simulate") as w:
+        w.diagnostics(0.0, 2, Diag(1.25, np.array([0.1, np.nan]), np.bool_(True)))
+    d = read_log(path).robot(2).diagnostics
+    assert d["lambda2_hat"][0] == 1.25 and d["released"][0]
+    assert d["tau"][0, 0] == 0.1 and np.isnan(d["tau"][0, 1])
