@@ -119,6 +119,9 @@ class EstimatorConfig(_Model):
     lambda2_max: PositiveFloat | None = Field(
         None, description="Upper bound on λ2 used to validate gains; default N."
     )
+    lambda_max: PositiveFloat | None = Field(
+        None, description="Upper bound on λ_N of L and of the consensus graph; default N."
+    )
 
 
 class ReleaseConfig(_Model):
@@ -260,7 +263,7 @@ class ExperimentConfig(_Model):
         names = [r.subject for r in robots]
         if len(set(names)) != len(names):
             raise ValueError(f"mocap names must be unique, got {names}")
-        return robots
+        return sorted(robots, key=lambda r: r.id)  # peers are always handled in id order
 
     @property
     def dt(self) -> float:

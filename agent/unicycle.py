@@ -42,18 +42,17 @@ def unicycle_command(
 ) -> tuple[float, float, float]:
     """IV.18–IV.20: (τ, θ) → (v, ω, e_θ), with the corrected sign and saturation.
 
-    θ_d = atan2(τ_y, τ_x) (IV.18); e_θ = wrap(θ − θ_d); v = v_sign·k_p cos(e_θ)‖τ‖ (IV.20,
-    v_sign = +1 is the corrected law, −1 the printed one, kept only for the negative test);
-    ω = −K_θ e_θ. |v| ≤ v_max, |ω| ≤ omega_max. With ‖τ‖ ≈ 0 the robot holds still.
+    θ_d = atan2(τ_y, τ_x) (IV.18); e_θ = wrap(θ − θ_d) ∈ (−π, π]; v = v_sign·k_p cos(e_θ)‖τ‖
+    (IV.20; v_sign = +1 is the corrected law, −1 the printed one, kept only for the negative
+    test); ω = −K_θ e_θ; |v| ≤ v_max, |ω| ≤ omega_max. With ‖τ‖ ≈ 0 (or NaN) the heading is
+    undefined and the robot holds still.
     """
     norm = math.hypot(tau_x, tau_y)
     if not norm > TAU_EPS:  # also catches NaN
         return 0.0, 0.0, 0.0
     e_theta = wrap_angle(theta - math.atan2(tau_y, tau_x))
-    v = v_sign * k_p * math.cos(e_theta) * norm
-    omega = -K_theta * e_theta
-    v = max(-v_max, min(v_max, v))
-    omega = max(-omega_max, min(omega_max, omega))
+    v = max(-v_max, min(v_max, v_sign * k_p * math.cos(e_theta) * norm))
+    omega = max(-omega_max, min(omega_max, -K_theta * e_theta))
     return v, omega, e_theta
 
 

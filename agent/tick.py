@@ -1,0 +1,455 @@
+"""The per-agent tick: one control step of robot k from the information it really has.
+
+Inputs are robot k's own mocap pose and, for each peer heard from, the peer's last published
+position and estimator state. Robot k keeps only peers within ρ2 (its neighbours N_k, II.3),
+runs one step of the Yang et al. λ2 estimator, and computes (Poonawala et al. IV.16)
+
+    τ_k = −k_c β2(λ̂2) g_k − k_f (x_k − x_kd) − k_a ∇_{x_k} V_a,
+
+then maps τ_k to unicycle (v, ω) with IV.18–IV.20 (corrected sign). The robot holds still until
+its estimate has settled (release test, algorithm.md §1.3) and while its own pose is unusable.
+
+Everything is batched over agents (leading axis B): the simulator passes the whole fleet at
+once, the agent process passes B = 1 through `agent_tick`. Both run the very same operations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from agent.config import ExperimentConfig
+from agent.connectivity import (
+    det_gain,
+    global_logdet_gradient,
+    gradient_coefficients,
+    local_leverage,
+)
+from agent.estimator import (
+    EstimatorGains,
+    consensus_weights,
+    estimator_matrices,
+    estimator_step,
+    gains_from_config,
+    initial_estimator_state,
+    lambda2_estimate,
+    validate_gains,
+)
+from agent.graph import bump_terms
+from agent.potentials import avoidance_coefficients
+from agent.unicycle import unicycle_command
+
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+FAR = 1.0e6  # [m] where invalid peers are parked so they never count as neighbours
+
+
+@dataclass(frozen=True, slots=True)
+class TickParams:
+    """Everything the tick needs besides its inputs; floats and small arrays, built once.
+
+    Per-robot fields (robot_ids, goals, has_goal, pinned) have the batch length B.
+    """
+
+    robot_ids: tuple[int, ...]
+    goals: FloatArray  # (B, 2) [m]
+    has_goal: BoolArray  # (B,)
+    pinned: BoolArray  # (B,)
+    mode: Literal["decentralized", "centralized", "logdet"]
+    k_c: float
+    k_f: float
+    k_a: float
+    K_theta: float
+    k_p: float
+    alpha_bar: float
+    alpha_bar_det: float
+    alpha_lower: float
+    rho1: float
+    rho2: float
+    R: float
+    r: float
+    lambda_floor: float
+    local_graph: Literal["induced", "star"]
+    weight_floor: float
+    v_max: float
+    omega_max: float
+    gains: EstimatorGains
+    substeps: int
+    consensus: Literal["smooth", "binary", "weighted"]
+    consensus_rho1: float
+    dt: float
+    hold_ticks: int
+    window_ticks: int
+    tolerance: float
+    neighbor_tolerance: float
+    v_sign: float = 1.0  # −1 reproduces the printed (wrong) sign of IV.20: negative tests only
+    formation_gain: FloatArray = field(init=False)  # (B, 1): −k_f where a goal exists, else 0
+    movable: BoolArray = field(init=False)  # (B,): not pinned
+    est_matrices: tuple[FloatArray, FloatArray] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "formation_gain", np.where(self.has_goal, -self.k_f, 0.0)[:, None])
+        object.__setattr__(self, "movable", ~self.pinned)
+        object.__setattr__(self, "est_matrices", estimator_matrices(self.gains))
+
+    @classmethod
+    def for_robots(cls, cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
+        """Parameters for a batch of robots; validates the estimator gains (EstimatorGainError)."""
+        c, est = cfg.control, cfg.estimator
+        robots = [cfg.robot(i) for i in robot_ids]
+        n = len(cfg.robots)
+        gains = gains_from_config(est)
+        lambda2_max = est.lambda2_max or float(n)
+        lambda_max = est.lambda_max or float(n)
+        validate_gains(
+            gains, dt=cfg.dt / est.substeps, lambda2_max=lambda2_max, lambda_max=lambda_max
+        )
+        return cls(
+            robot_ids=tuple(robot_ids),
+            goals=np.array([r.goal if r.goal is not None else (0.0, 0.0) for r in robots], float),
+            has_goal=np.array([r.goal is not None for r in robots]),
+            pinned=np.array([r.pinned for r in robots]),
+            mode=c.mode,
+            k_c=c.k_c,
+            k_f=c.k_f,
+            k_a=c.k_a,
+            K_theta=c.K_theta,
+            k_p=c.k_p,
+            alpha_bar=c.alpha_bar,
+            alpha_bar_det=c.alpha_bar_det,
+            alpha_lower=c.alpha_lower,
+            rho1=c.rho1,
+            rho2=c.rho2,
+            R=c.R,
+            r=c.r,
+            lambda_floor=c.lambda_floor,
+            local_graph=c.local_graph,
+            weight_floor=c.weight_floor,
+            v_max=cfg.limits.v_max,
+            omega_max=cfg.limits.omega_max,
+            gains=gains,
+            substeps=est.substeps,
+            consensus=est.consensus,
+            consensus_rho1=est.consensus_rho1 if est.consensus_rho1 is not None else c.rho2 - 0.3,
+            dt=cfg.dt,
+            hold_ticks=int(round(cfg.release.hold_s * cfg.rate_hz)),
+            window_ticks=max(1, int(round(cfg.release.window_s * cfg.rate_hz))),
+            tolerance=cfg.release.tolerance,
+            neighbor_tolerance=cfg.release.neighbor_tolerance,
+        )
+
+    @classmethod
+    def from_config(cls, cfg: ExperimentConfig, robot_id: int) -> TickParams:
+        """Parameters of one robot (B = 1), as the agent process uses them."""
+        return cls.for_robots(cfg, [robot_id])
+
+    @classmethod
+    def for_fleet(cls, cfg: ExperimentConfig) -> TickParams:
+        """Parameters of every robot in config order (B = N), as the simulator uses them."""
+        return cls.for_robots(cfg, cfg.robot_ids)
+
+    def with_printed_iv20_sign(self) -> TickParams:
+        """The same parameters with the paper's printed IV.20 sign (v = −k_p cos e ‖τ‖)."""
+        return replace(self, v_sign=-1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class AgentState:
+    """What an agent carries from one tick to the next (batched over B agents)."""
+
+    est: FloatArray  # (B, 5) estimator state (y, z1, z2, w1, w2)
+    released: BoolArray  # (B,) latched once the release test passes
+    hist: FloatArray  # (B, W) ring buffer of λ̂2 over the release window
+    ticks: int  # ticks done so far
+
+
+def initial_agent_state(params: TickParams, seed: int) -> AgentState:
+    """Random y_k(0) ~ U(−1, 1) from rng([seed, id]): the same for simulator and agent process."""
+    est = np.stack(
+        [initial_estimator_state(np.random.default_rng([seed, rid])) for rid in params.robot_ids]
+    )
+    b = len(params.robot_ids)
+    return AgentState(
+        est=est,
+        released=np.zeros(b, dtype=bool),
+        hist=np.full((b, params.window_ticks), np.nan),
+        ticks=0,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class FleetDiagnostics:
+    """Per-agent diagnostics of one tick, batched (arrays of length B)."""
+
+    lambda2_hat: FloatArray
+    lambda2_used: FloatArray
+    beta2: FloatArray
+    n_neighbors: npt.NDArray[np.int64]
+    released: BoolArray
+    pose_ok: BoolArray
+    tau_c: FloatArray  # (B, 2)
+    tau_f: FloatArray
+    tau_a: FloatArray
+    tau: FloatArray
+    e_theta: FloatArray
+    v: FloatArray
+    omega: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class FleetOutput:
+    v: FloatArray  # (B,) [m/s]
+    omega: FloatArray  # (B,) [rad/s]
+    tau: FloatArray  # (B, 2) [m/s] single-integrator velocity, saturated, zero when holding
+    state: AgentState
+    diag: FleetDiagnostics
+
+
+@dataclass(frozen=True, slots=True)
+class Diagnostics:
+    """One agent's diagnostics of one tick (published on its diagnostics channel)."""
+
+    lambda2_hat: float
+    lambda2_used: float
+    beta2: float
+    n_neighbors: int
+    released: bool
+    pose_ok: bool
+    tau_c: tuple[float, float]
+    tau_f: tuple[float, float]
+    tau_a: tuple[float, float]
+    tau: tuple[float, float]
+    e_theta: float
+    v: float
+    omega: float
+
+
+@dataclass(frozen=True, slots=True)
+class TickOutput:
+    v: float  # [m/s]
+    omega: float  # [rad/s]
+    est: FloatArray  # (5,) estimator state to publish to peers
+    state: AgentState
+    diag: Diagnostics
+
+
+def fleet_tick(
+    own_pose: FloatArray,
+    peer_xy: FloatArray,
+    peer_est: FloatArray,
+    peer_valid: BoolArray,
+    params: TickParams,
+    state: AgentState,
+    lambda2_override: FloatArray | None = None,
+) -> FleetOutput:
+    """One tick of B agents (IV.3, IV.14–IV.16, IV.18–IV.20 and the Yang et al. estimator).
+
+    own_pose (B, 3) [m, m, rad]; peer_xy (B, M, 2) [m]; peer_est (B, M, 5); peer_valid (B, M)
+    marks which peer slots hold data. Non-finite own poses stop the robot and freeze its
+    estimator; non-finite peer data is ignored. lambda2_override (B,) replaces λ̂2 (oracle).
+    """
+    p = params
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _fleet_tick(own_pose, peer_xy, peer_est, peer_valid, p, state, lambda2_override)
+
+
+def _fleet_tick(
+    own_pose: FloatArray,
+    peer_xy: FloatArray,
+    peer_est: FloatArray,
+    peer_valid: BoolArray,
+    p: TickParams,
+    state: AgentState,
+    lambda2_override: FloatArray | None,
+) -> FleetOutput:
+    n_b, n_m = peer_valid.shape
+    own_ok = np.isfinite(np.sum(own_pose, axis=-1))
+    valid = peer_valid & np.isfinite(np.sum(peer_xy, axis=-1) + np.sum(peer_est, axis=-1))
+    own = np.where(own_ok[:, None], own_pose, 0.0)
+
+    # Every distance among {k} ∪ peers, and the bump terms of all of them, in one pass.
+    nodes = np.empty((n_b, n_m + 1, 2))
+    nodes[:, 0] = own[:, :2]
+    nodes[:, 1:] = np.where(valid[..., None], peer_xy, FAR)
+    diff = nodes[:, :, None, :] - nodes[:, None, :, :]
+    dist = np.sqrt(np.sum(diff * diff, axis=-1))
+    psi, log_slope = bump_terms(dist, p.rho1, p.rho2)
+    d = dist[:, 0, 1:]
+    rel = diff[:, 0, 1:, :]  # x_k − x_j
+    nb = valid & (d < p.rho2)
+    pest = np.where(valid[..., None], peer_est, 0.0)
+
+    # λ2 estimator (Yang et al.) on the bump-weighted graph, consensus on c_ij (§1.6).
+    a = psi[:, 0, 1:] * nb
+    if p.consensus == "smooth":
+        c = bump_terms(d, p.consensus_rho1, p.rho2)[0] * nb
+    else:
+        c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
+    est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
+    if not own_ok.all():
+        est = np.where(own_ok[:, None], est, state.est)
+    lam_hat = lambda2_estimate(est, p.gains)
+    lam_used = lam_hat if lambda2_override is None else np.asarray(lambda2_override, float)
+
+    ticks = state.ticks + 1
+    if state.released.all():
+        released, hist = state.released, state.hist
+    else:
+        released, hist = _release_test(p, state, ticks, lam_hat, pest, nb, own_ok, lambda2_override)
+
+    # Connectivity (IV.3a/b or IV.2 / Section III) and avoidance (IV.15) as weights on x_k − x_j.
+    if p.mode == "decentralized":
+        lev = local_leverage(
+            psi[:, 0, 1:], psi[:, 1:, 1:], nb, local_graph=p.local_graph, weight_floor=p.weight_floor
+        )
+        beta2 = np.minimum(1.0 - p.alpha_bar**2 / np.maximum(lam_used, p.lambda_floor) ** 2, 0.0)
+        coef_c = (-p.k_c * beta2)[:, None] * gradient_coefficients(lev, log_slope[:, 0, 1:], d)
+        tau_c = np.sum(coef_c[..., None] * rel, axis=-2)
+    else:
+        beta2, tau_c = _centralized_terms(p, nodes, valid)
+    coef_a = -p.k_a * avoidance_coefficients(d * d, valid, p.r, p.R)
+    tau_a = np.sum(coef_a[..., None] * rel, axis=-2)
+    tau_f = p.formation_gain * (own[:, :2] - p.goals)
+    tau = tau_c + tau_f + tau_a
+
+    move = released & own_ok & p.movable
+    v = np.zeros(n_b)
+    omega = np.zeros(n_b)
+    e_theta = np.zeros(n_b)
+    tau_sat = np.zeros((n_b, 2))
+    for b in np.flatnonzero(move):
+        tx, ty = float(tau[b, 0]), float(tau[b, 1])
+        v[b], omega[b], e_theta[b] = unicycle_command(
+            tx, ty, float(own[b, 2]),
+            k_p=p.k_p, K_theta=p.K_theta, v_max=p.v_max, omega_max=p.omega_max, v_sign=p.v_sign,
+        )
+        norm = math.hypot(tx, ty)
+        scale = p.v_max / norm if norm > p.v_max else 1.0
+        if math.isfinite(norm):
+            tau_sat[b] = (tx * scale, ty * scale)
+
+    new_state = AgentState(est=est, released=released, hist=hist, ticks=ticks)
+    diag = FleetDiagnostics(
+        lambda2_hat=lam_hat,
+        lambda2_used=lam_used,
+        beta2=beta2,
+        n_neighbors=np.sum(nb, axis=-1),
+        released=released,
+        pose_ok=own_ok,
+        tau_c=tau_c,
+        tau_f=tau_f,
+        tau_a=tau_a,
+        tau=tau,
+        e_theta=e_theta,
+        v=v,
+        omega=omega,
+    )
+    return FleetOutput(v=v, omega=omega, tau=tau_sat, state=new_state, diag=diag)
+
+
+def _release_test(
+    p: TickParams,
+    state: AgentState,
+    ticks: int,
+    lam_hat: FloatArray,
+    pest: FloatArray,
+    nb: BoolArray,
+    own_ok: BoolArray,
+    lambda2_override: FloatArray | None,
+) -> tuple[BoolArray, FloatArray]:
+    """Release once λ̂2 varied < tolerance over the window and agrees with the neighbours'."""
+    hist = state.hist.copy()
+    hist[:, state.ticks % p.window_ticks] = lam_hat
+    if lambda2_override is not None:
+        ready = np.full(lam_hat.shape, ticks >= p.hold_ticks)
+    else:
+        spread = np.max(hist, axis=-1) - np.min(hist, axis=-1)  # NaN until the window is full
+        settled = spread <= p.tolerance * np.abs(lam_hat)
+        nb_lam = lambda2_estimate(pest, p.gains)
+        gap = np.abs(nb_lam - lam_hat[:, None]) <= p.neighbor_tolerance * np.abs(lam_hat)[:, None]
+        agree = np.all(gap | ~nb, axis=-1)
+        ready = (ticks >= p.hold_ticks) & settled & agree & (lam_hat > 0.0)
+    return state.released | (ready & own_ok), hist
+
+
+def _centralized_terms(
+    p: TickParams, nodes: FloatArray, valid: BoolArray
+) -> tuple[FloatArray, FloatArray]:
+    """IV.2 (β(det M) with det M thresholds) or Section III (always ascend log det M)."""
+    n_b = nodes.shape[0]
+    beta = np.zeros(n_b)
+    tau_c = np.zeros((n_b, 2))
+    for b in range(n_b):
+        g_b, det_m = global_logdet_gradient(
+            nodes[b, 0], nodes[b, 1:][valid[b]], p.rho1, p.rho2, weight_floor=p.weight_floor
+        )
+        beta[b] = -1.0 if p.mode == "logdet" else det_gain(det_m, p.alpha_bar_det, p.alpha_lower)
+        tau_c[b] = -p.k_c * beta[b] * g_b
+    return beta, tau_c
+
+
+def _pair(a: FloatArray) -> tuple[float, float]:
+    return (float(a[0]), float(a[1]))
+
+
+def agent_diagnostics(diag: FleetDiagnostics, b: int) -> Diagnostics:
+    """Row b of a batched diagnostics record."""
+    return Diagnostics(
+        lambda2_hat=float(diag.lambda2_hat[b]),
+        lambda2_used=float(diag.lambda2_used[b]),
+        beta2=float(diag.beta2[b]),
+        n_neighbors=int(diag.n_neighbors[b]),
+        released=bool(diag.released[b]),
+        pose_ok=bool(diag.pose_ok[b]),
+        tau_c=_pair(diag.tau_c[b]),
+        tau_f=_pair(diag.tau_f[b]),
+        tau_a=_pair(diag.tau_a[b]),
+        tau=_pair(diag.tau[b]),
+        e_theta=float(diag.e_theta[b]),
+        v=float(diag.v[b]),
+        omega=float(diag.omega[b]),
+    )
+
+
+def agent_tick(
+    own_pose: npt.ArrayLike,
+    peer_ids: npt.ArrayLike,
+    peer_xy: npt.ArrayLike,
+    peer_est: npt.ArrayLike,
+    params: TickParams,
+    state: AgentState,
+    lambda2_override: float | None = None,
+) -> TickOutput:
+    """One tick of one agent (B = 1): what `fiedler agent` calls on every mocap frame.
+
+    own_pose (3,) [m, m, rad]; peer_ids (m,) ascending; peer_xy (m, 2); peer_est (m, 5): each
+    peer's last published position and estimator state. Returns (v, ω), the estimator state to
+    publish, the new AgentState and Diagnostics.
+    """
+    ids = np.asarray(peer_ids)
+    xy = np.asarray(peer_xy, dtype=float).reshape(1, -1, 2)
+    est = np.asarray(peer_est, dtype=float).reshape(1, -1, 5)
+    if ids.shape[0] != xy.shape[1] or ids.shape[0] != est.shape[1]:
+        raise ValueError(f"peer arrays disagree: {ids.shape[0]} ids, {xy.shape[1]} xy, {est.shape[1]} est")
+    override = None if lambda2_override is None else np.array([lambda2_override], float)
+    out = fleet_tick(
+        np.asarray(own_pose, dtype=float).reshape(1, 3),
+        xy,
+        est,
+        np.ones((1, xy.shape[1]), dtype=bool),
+        params,
+        state,
+        override,
+    )
+    return TickOutput(
+        v=float(out.v[0]),
+        omega=float(out.omega[0]),
+        est=out.state.est[0].copy(),
+        state=out.state,
+        diag=agent_diagnostics(out.diag, 0),
+    )
