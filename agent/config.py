@@ -155,8 +155,9 @@ class RuntimeConfig(_Model):
         "realtime", description="realtime (hardware) or lockstep (deterministic loopback)."
     )
     neighbor_max_age_s: PositiveFloat = Field(
-        0.2, description="[s] a peer state computed from a mocap frame older than this "
-        "(in frames: round(age·rate_hz)) is not used."
+        0.2,
+        description="[s] a peer state computed from a mocap frame older than this "
+        "(in frames: round(age·rate_hz)) is not used.",
     )
     own_pose_max_age_s: PositiveFloat = Field(
         0.1, description="[s] without a fresh own mocap pose the agent commands zero."
@@ -179,8 +180,8 @@ class RuntimeConfig(_Model):
     )
     gossip: bool = Field(True, description="Zenoh gossip scouting (keep on in peer mode).")
     lease_ms: Annotated[int, Field(ge=500, le=600_000)] = Field(
-        10_000, description="[ms] Zenoh link lease: how fast a frozen/partitioned peer is "
-        "declared gone."
+        10_000,
+        description="[ms] Zenoh link lease: how fast a frozen/partitioned peer is declared gone.",
     )
     zenoh_config: str | None = Field(
         None, description="Path to a Zenoh json5 config used as the base (passed through)."
@@ -305,7 +306,9 @@ def _format_errors(source: str, err: ValidationError) -> str:
 def parse_config(data: Any, source: str = "<config>") -> ExperimentConfig:
     """Validate an already-parsed mapping; errors name the source, the field and the problem."""
     if not isinstance(data, dict):
-        raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
+        raise ConfigError(
+            f"{source}: expected a mapping at the top level, got {type(data).__name__}"
+        )
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as err:

@@ -103,7 +103,9 @@ def connectivity_gradient(
     return np.sum(coef[..., None] * diff[:, 0, 1:, :], axis=-2), lev
 
 
-def connectivity_gain(lambda2_hat: npt.ArrayLike, alpha_bar: float, lambda_floor: float) -> FloatArray:
+def connectivity_gain(
+    lambda2_hat: npt.ArrayLike, alpha_bar: float, lambda_floor: float
+) -> FloatArray:
     """β2 = min{1 − ᾱ²/λ̂2², 0} (IV.3b), with λ̂2 floored so that |β2| ≤ ᾱ²/floor² − 1.
 
     ᾱ here is a threshold on λ2 (IV.3b), not the det M threshold of IV.2 (docs/decisions.md).

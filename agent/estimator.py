@@ -92,7 +92,8 @@ def validate_gains(
     if dt >= bound:
         problems.append(
             f"Euler step {dt * 1e3:.3g} ms is above the PI-consensus stability bound "
-            f"{bound * 1e3:.3g} ms (γ, K_P, K_I = {g.gamma}, {g.K_P}, {g.K_I}; μ ≤ {lambda_max:.3g}); "
+            f"{bound * 1e3:.3g} ms (γ, K_P, K_I = {g.gamma}, {g.K_P}, {g.K_I}; "
+            f"μ ≤ {lambda_max:.3g}); "
             "raise estimator.substeps or lower the gains"
         )
     if dt * (g.k2 * lambda_max + g.k1) > 1.0:
@@ -189,11 +190,15 @@ def centralized_power_iteration_limit(lambda2: float, gains: EstimatorGains) -> 
 def gains_from_config(cfg: object) -> EstimatorGains:
     """EstimatorGains from an agent.config.EstimatorConfig (duck-typed to avoid a cycle)."""
     return EstimatorGains(
-        k1=cfg.k1, k2=cfg.k2, k3=cfg.k3, gamma=cfg.gamma, K_P=cfg.K_P, K_I=cfg.K_I  # type: ignore[attr-defined]
+        k1=cfg.k1,
+        k2=cfg.k2,
+        k3=cfg.k3,
+        gamma=cfg.gamma,
+        K_P=cfg.K_P,
+        K_I=cfg.K_I,  # type: ignore[attr-defined]
     )
 
 
 def default_lambda_bounds(n_robots: int) -> tuple[float, float]:
     """(λ2,max, λ_N,max) for n robots with weights ≤ 1: both ≤ N (complete graph K_N)."""
     return float(n_robots), float(n_robots)
-

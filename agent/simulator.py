@@ -43,11 +43,17 @@ LOSS_STREAM = 2
 class SimLog(Protocol):
     """What the simulator writes to (agent.recording.LogWriter satisfies it)."""
 
-    def pose(self, t: float, robot_id: int, x: float, y: float, theta: float, *, truth: bool = False) -> None: ...
-    def estimator(self, t: float, robot_id: int, est: list[float], lambda2_hat: float, released: bool) -> None: ...
+    def pose(
+        self, t: float, robot_id: int, x: float, y: float, theta: float, *, truth: bool = False
+    ) -> None: ...
+    def estimator(
+        self, t: float, robot_id: int, est: list[float], lambda2_hat: float, released: bool
+    ) -> None: ...
     def command(self, t: float, robot_id: int, v: float, omega: float) -> None: ...
     def diagnostics(self, t: float, robot_id: int, diag: dict) -> None: ...
-    def fleet(self, t: float, lambda2: float, det_m: float, d_min: float, d_min_pair: tuple[int, int]) -> None: ...
+    def fleet(
+        self, t: float, lambda2: float, det_m: float, d_min: float, d_min_pair: tuple[int, int]
+    ) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -180,7 +186,9 @@ def simulate(
             peer_xy = np.stack([rx_xy[k, others[k]] for k in range(n)])
             peer_est = np.stack([rx_est[k, others[k]] for k in range(n)])
             peer_valid = np.stack([rx_valid[k, others[k]] for k in range(n)])
-            out: FleetOutput = fleet_tick(measured, peer_xy, peer_est, peer_valid, p, state, override)
+            out: FleetOutput = fleet_tick(
+                measured, peer_xy, peer_est, peer_valid, p, state, override
+            )
             state = out.state
             v, omega, tau, est = out.v, out.omega, out.tau, out.state.est
             lam_hat, released = out.diag.lambda2_hat, out.diag.released

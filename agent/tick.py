@@ -305,7 +305,11 @@ def _fleet_tick(
     # Connectivity (IV.3a/b or IV.2 / Section III) and avoidance (IV.15) as weights on x_k − x_j.
     if p.mode == "decentralized":
         lev = local_leverage(
-            psi[:, 0, 1:], psi[:, 1:, 1:], nb, local_graph=p.local_graph, weight_floor=p.weight_floor
+            psi[:, 0, 1:],
+            psi[:, 1:, 1:],
+            nb,
+            local_graph=p.local_graph,
+            weight_floor=p.weight_floor,
         )
         beta2 = np.minimum(1.0 - p.alpha_bar**2 / np.maximum(lam_used, p.lambda_floor) ** 2, 0.0)
         coef_c = (-p.k_c * beta2)[:, None] * gradient_coefficients(lev, log_slope[:, 0, 1:], d)
@@ -325,8 +329,14 @@ def _fleet_tick(
     for b in np.flatnonzero(move):
         tx, ty = float(tau[b, 0]), float(tau[b, 1])
         v[b], omega[b], e_theta[b] = unicycle_command(
-            tx, ty, float(own[b, 2]),
-            k_p=p.k_p, K_theta=p.K_theta, v_max=p.v_max, omega_max=p.omega_max, v_sign=p.v_sign,
+            tx,
+            ty,
+            float(own[b, 2]),
+            k_p=p.k_p,
+            K_theta=p.K_theta,
+            v_max=p.v_max,
+            omega_max=p.omega_max,
+            v_sign=p.v_sign,
         )
         norm = math.hypot(tx, ty)
         scale = p.v_max / norm if norm > p.v_max else 1.0
@@ -435,7 +445,9 @@ def agent_tick(
     xy = np.asarray(peer_xy, dtype=float).reshape(1, -1, 2)
     est = np.asarray(peer_est, dtype=float).reshape(1, -1, 5)
     if ids.shape[0] != xy.shape[1] or ids.shape[0] != est.shape[1]:
-        raise ValueError(f"peer arrays disagree: {ids.shape[0]} ids, {xy.shape[1]} xy, {est.shape[1]} est")
+        raise ValueError(
+            f"peer arrays disagree: {ids.shape[0]} ids, {xy.shape[1]} xy, {est.shape[1]} est"
+        )
     override = None if lambda2_override is None else np.array([lambda2_override], float)
     out = fleet_tick(
         np.asarray(own_pose, dtype=float).reshape(1, 3),
