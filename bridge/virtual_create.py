@@ -24,6 +24,7 @@ import os
 import threading
 import time
 import tty
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -144,9 +145,12 @@ class VirtualCreate:
         self.counters = VirtualCreateCounters()
         self.stream_ids: tuple[int, ...] = ()
         self.streaming = False
+        self.received: deque[bytes] = deque(maxlen=512)  # recent complete commands, for tests
         self._pending = bytearray()  # host bytes of an incomplete command
         self._out = bytearray()  # Sensors / Query List replies and injected bytes
-        self._next_frame_t: float | None = None
+        self._next_frame_t: float | None = None  # [s] when the next stream frame is due
+        self._stream_t0 = 0.0
+        self._stream_n = 0
         self._frame_index = 0
         self._noise_state = 0x2545F491  # xorshift state: deterministic "garbage"
         # Odometry accumulators: distance/angle since the last frame (Create 1, packets 19/20)
@@ -174,6 +178,7 @@ class VirtualCreate:
             del self._pending[:length]
             self.counters.commands += 1
             self.counters.opcodes[op] = self.counters.opcodes.get(op, 0) + 1
+            self.received.append(cmd)
             self._execute(cmd)
 
     def _known_opcodes(self) -> dict[int, int]:
@@ -415,13 +420,15 @@ class VirtualCreate:
         if not (self.streaming and self.stream_ids and self.mode != oi.OIMode.OFF):
             return out
         if self._next_frame_t is None:
-            self._next_frame_t = now
+            self._next_frame_t, self._stream_t0, self._stream_n = now, now, 0
         frames = []
         while now >= self._next_frame_t and len(frames) < _MAX_BACKLOG_FRAMES:
             frames.append(self.frame())
-            self._next_frame_t += oi.STREAM_PERIOD_S
-        if now >= self._next_frame_t:
-            self._next_frame_t = now + oi.STREAM_PERIOD_S  # drop the backlog, like a UART
+            self._stream_n += 1
+            # t0 + n·T, not repeated += T: no drift of the 15 ms grid from float rounding
+            self._next_frame_t = self._stream_t0 + self._stream_n * oi.STREAM_PERIOD_S
+        if now >= self._next_frame_t:  # far behind: drop the backlog, like a UART would
+            self._next_frame_t, self._stream_t0, self._stream_n = now, now, 0
         return out + b"".join(frames)
 
 
