@@ -35,6 +35,7 @@ from mocap.vicon_datagram import ViconFrame, ViconItem, item_pose2d, parse_datag
 log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 51001
+MAX_DRAIN = 1000  # datagrams drained per read at most (10 s of backlog at 100 Hz)
 RECV_BYTES = 65535  # largest UDP payload: an oversize datagram is then seen and rejected whole
 
 
@@ -130,7 +131,10 @@ class ViconUdpSource:
             t_recv = self._clock()
             frame = self._parse(data)
         if self._latest_only:
-            while (data := self._recv(0.0)) is not None:
+            # bounded, so a flood of datagrams cannot keep read() from returning
+            for _ in range(MAX_DRAIN):
+                if (data := self._recv(0.0)) is None:
+                    break
                 newer = self._parse(data)
                 if newer is not None:
                     self._count("superseded")
