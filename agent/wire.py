@@ -166,6 +166,23 @@ _F_OCCLUDED = 1
 _F_RELEASED = 1
 
 
+def json_clean(value: Any) -> Any:
+    """Plain JSON types only: non-finite floats → None, tuples → lists, unknown → str."""
+    if value is None or isinstance(value, bool | str | int):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): json_clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_clean(v) for v in value]
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return f if math.isfinite(f) else None
+
+
 def _head(t: MsgType) -> bytes:
     return HEADER.pack(MAGIC, VERSION, int(t))
 
@@ -213,12 +230,13 @@ def encode(rec: Record) -> bytes:
     if isinstance(rec, Estop):
         return _head(MsgType.ESTOP) + _ESTOP.pack(1 if rec.engaged else 0, rec.t_pub)
     if isinstance(rec, Status):
-        data = json.dumps({"process": rec.process, **rec.body}, allow_nan=False).encode()
+        obj = json_clean({"process": rec.process, **rec.body})
+        data = json.dumps(obj, allow_nan=False).encode()
         if len(data) > MAX_JSON_BYTES:
             raise ValueError(f"status of {rec.process} is {len(data)} B > {MAX_JSON_BYTES}")
         return _head(MsgType.STATUS) + data
     if isinstance(rec, Diag):
-        data = json.dumps(rec.body, allow_nan=False).encode()
+        data = json.dumps(json_clean(rec.body), allow_nan=False).encode()
         if len(data) > MAX_JSON_BYTES:
             raise ValueError(f"diag of robot {rec.robot_id} is {len(data)} B")
         return _head(MsgType.DIAG) + _DIAG_HEAD.pack(rec.robot_id, rec.frame) + data

@@ -1,0 +1,438 @@
+"""The agent process loop: one robot's brain on Zenoh (`fiedler agent CONFIG --id K`).
+
+Threads: Zenoh callbacks only hand raw payloads to an `Inbox` (bounded deques under one
+condition variable); everything else (decoding, validation, the tick, publishing) runs on the
+agent's own thread in `AgentLoop.run`, which wakes on every mocap frame of its robot.
+
+Per mocap frame n (docs/runtime.md, "Agent"):
+1. decode and validate the own pose; occluded / invalid / absent → publish a zero command;
+2. drop neighbour states by the age policy: a peer state computed from mocap frame f is used
+   at frame n only if n − f ≤ round(neighbor_max_age_s · rate_hz) (counter `stale_dropped`);
+   peers whose liveliness token disappeared are forgotten at once (counter `peers_left`);
+3. lockstep only: wait (with a deadline) until every live peer's state of frame n − 1 is in,
+   and use exactly that one (the simulator's one-tick-old information);
+4. `agent_tick` with peers sorted by id; publish AgentState, Command and Diag for frame n.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from agent import wire
+from agent.config import ExperimentConfig
+from agent.recording import json_safe
+from agent.tick import TickParams, agent_tick, initial_agent_state
+
+log = logging.getLogger(__name__)
+
+PEER_HISTORY = 8  # states kept per peer (lockstep needs n−1 while n may already be in)
+MOCAP_QUEUE = 16  # own mocap frames kept when the tick falls behind (oldest dropped)
+IDLE_WAIT_S = 0.05  # [s] wake-up period without mocap frames (status, stop flag, pose age)
+
+
+Liveness = tuple[int, bool]  # (robot id, alive)
+
+
+class Inbox:
+    """Thread-safe handover from Zenoh callback threads to the agent thread."""
+
+    def __init__(self, own_id: int, known_ids: frozenset[int]) -> None:
+        self.own_id = own_id
+        self.known_ids = known_ids
+        self.cond = threading.Condition()
+        self.mocap: deque[tuple[bytes, float]] = deque(maxlen=MOCAP_QUEUE)
+        self.peers: dict[int, deque[bytes]] = {}
+        self.liveliness: deque[tuple[int, bool]] = deque(maxlen=4096)
+        self.mocap_overflow = 0
+        self.key_rejects = 0
+        self.generation = 0
+
+    # -- called on Zenoh threads: no decoding, no Zenoh calls ----------------------------
+    def on_mocap(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        with self.cond:
+            if len(self.mocap) == self.mocap.maxlen:
+                self.mocap_overflow += 1
+            self.mocap.append((data, time.monotonic()))
+            self.generation += 1
+            self.cond.notify_all()
+
+    def on_peer_state(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        parts = key.rsplit("/", 2)  # .../agent/<id>/state
+        rid = wire.parse_id(parts[-2] if len(parts) == 3 else None, self.known_ids)
+        data = sample.payload.to_bytes()
+        with self.cond:
+            if rid is None or rid == self.own_id:
+                self.key_rejects += 1
+                return
+            slot = self.peers.get(rid)
+            if slot is None:
+                slot = self.peers[rid] = deque(maxlen=PEER_HISTORY)
+            slot.append(data)
+            self.generation += 1
+            self.cond.notify_all()
+
+    def on_liveliness(self, sample: zenoh.Sample) -> None:
+        rid = wire.parse_id(str(sample.key_expr).rsplit("/", 1)[-1], self.known_ids)
+        if rid is None:
+            return
+        with self.cond:
+            self.liveliness.append((rid, sample.kind == zenoh.SampleKind.PUT))
+            self.generation += 1
+            self.cond.notify_all()
+
+    # -- called on the agent thread -------------------------------------------------------
+    def take(self) -> tuple[list[tuple[bytes, float]], dict[int, list[bytes]], list[Liveness]]:
+        with self.cond:
+            mocap = list(self.mocap)
+            self.mocap.clear()
+            peers = {k: list(v) for k, v in self.peers.items() if v}
+            for v in self.peers.values():
+                v.clear()
+            live = list(self.liveliness)
+            self.liveliness.clear()
+        return mocap, peers, live
+
+    def wait(self, generation: int, timeout: float) -> int:
+        """Block until something new arrived after `generation` or timeout [s]."""
+        with self.cond:
+            if self.generation == generation:
+                self.cond.wait(timeout)
+            return self.generation
+
+
+@dataclass
+class AgentCounters:
+    ticks: int = 0
+    zero_commands: int = 0
+    occluded: int = 0
+    no_pose: int = 0
+    stale_dropped: int = 0
+    peers_left: int = 0
+    peers_joined: int = 0
+    lockstep_timeouts: int = 0
+    duplicate_frames: int = 0
+    late_frames: int = 0
+    tick_ms_max: float = 0.0
+
+
+@dataclass
+class PeerBook:
+    """The agent thread's view of its peers: liveliness and the last few decoded states."""
+
+    alive: set[int] = field(default_factory=set)
+    states: dict[int, deque[wire.AgentState]] = field(default_factory=dict)
+
+    def add(self, st: wire.AgentState) -> None:
+        slot = self.states.setdefault(st.robot_id, deque(maxlen=PEER_HISTORY))
+        if slot and st.frame < slot[-1].frame and slot[-1].frame - st.frame > 10 * PEER_HISTORY:
+            slot.clear()  # the peer restarted with a new frame count
+        if slot and any(s.frame == st.frame for s in slot):
+            return  # a re-publication (lockstep stall recovery)
+        slot.append(st)
+
+    def forget(self, rid: int) -> None:
+        self.states.pop(rid, None)
+
+    def at_frame(self, rid: int, frame: int) -> wire.AgentState | None:
+        for s in reversed(self.states.get(rid, ())):
+            if s.frame == frame:
+                return s
+        return None
+
+    def latest(self, rid: int) -> wire.AgentState | None:
+        slot = self.states.get(rid)
+        return slot[-1] if slot else None
+
+
+class AgentLoop:
+    """One agent: owns its publishers and runs the tick on the calling thread."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        cfg: ExperimentConfig,
+        robot_id: int,
+        keys: wire.KeySpace,
+        *,
+        clock: str = "realtime",
+        stop: threading.Event,
+        wall: Callable[[], float] = time.time,
+    ) -> None:
+        self.session = session
+        self.cfg = cfg
+        self.rid = robot_id
+        self.keys = keys
+        self.lockstep = clock == "lockstep"
+        self.stop = stop
+        self.wall = wall
+        self.known = frozenset(cfg.robot_ids)
+        cfg.robot(robot_id)  # raises ConfigError for an unknown id
+        self.params = TickParams.from_config(cfg, robot_id)
+        self.state = initial_agent_state(self.params, seed=cfg.seed)
+        self.inbox = Inbox(robot_id, self.known)
+        self.rejects = wire.RejectCounter()
+        self.counters = AgentCounters()
+        self.peers = PeerBook()
+        self.max_age_frames = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
+        self.seq = 0
+        self.last_frame = -1
+        self.last_pose_mono = -math.inf
+        self.last_out: tuple[wire.AgentState, wire.Command, wire.Diag] | None = None
+        self.last_status = -math.inf
+        self.status_period = 1.0 / cfg.runtime.status_hz
+        self.phase = "starting"
+        self.view: dict[str, Any] = {}
+        self._declared: list[Any] = []
+
+    # -- setup / teardown -------------------------------------------------------------------
+    def declare(self) -> None:
+        s, k = self.session, self.keys
+        rt = zenoh.Priority.REAL_TIME
+        self.pub_state = s.declare_publisher(k.state(self.rid), priority=rt, express=True)
+        self.pub_cmd = s.declare_publisher(k.cmd(self.rid), priority=rt, express=True)
+        self.pub_diag = s.declare_publisher(k.diag(self.rid), express=True)
+        self.pub_status = s.declare_publisher(k.status(f"agent-{self.rid}"))
+        self._declared += [self.pub_state, self.pub_cmd, self.pub_diag, self.pub_status]
+        self._declared.append(s.declare_subscriber(k.mocap(self.rid), self.inbox.on_mocap))
+        self._declared.append(
+            s.declare_subscriber(f"{k.ns}/agent/*/state", self.inbox.on_peer_state)
+        )
+        self._declared.append(
+            s.liveliness().declare_subscriber(
+                k.alive_all("agent"), self.inbox.on_liveliness, history=True
+            )
+        )
+        self.token = s.liveliness().declare_token(k.alive("agent", self.rid))
+
+    def undeclare(self) -> None:
+        for ent in reversed(self._declared):
+            try:
+                ent.undeclare()
+            except zenoh.ZError as err:  # pragma: no cover - session already closing
+                log.debug("undeclare failed: %s", err)
+        self._declared.clear()
+
+    # -- main loop --------------------------------------------------------------------------
+    def run(self) -> None:
+        """Tick on every own mocap frame until `stop` is set; then command zero."""
+        self.declare()
+        try:
+            if self.lockstep:
+                self._wait_for_fleet()
+            gen = 0
+            while not self.stop.is_set():
+                gen = self.inbox.wait(gen, IDLE_WAIT_S)
+                mocap, peers, live = self.inbox.take()
+                self._absorb(peers, live)
+                for data, t_recv in mocap:
+                    self._on_frame(data, t_recv)
+                if not mocap:
+                    self._check_pose_age()
+                self._maybe_status()
+        finally:
+            self.phase = "stopped"
+            self._publish_zero(self.last_frame, math.nan)
+            self._maybe_status(force=True)
+            self.token.undeclare()
+            self.undeclare()
+
+    def _wait_for_fleet(self) -> None:
+        """Lockstep start: wait until every configured peer's token is visible."""
+        deadline = time.monotonic() + self.cfg.runtime.start_timeout_s
+        want = set(self.known) - {self.rid}
+        gen = 0
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            _, peers, live = self.inbox.take()
+            self._absorb(peers, live)
+            if want <= self.peers.alive:
+                return
+            gen = self.inbox.wait(gen, IDLE_WAIT_S)
+        if not self.stop.is_set():
+            log.warning("agent %d: peers %s not seen before start", self.rid,
+                        sorted(want - self.peers.alive))
+
+    def _absorb(self, peers: dict[int, list[bytes]], live: list[tuple[int, bool]]) -> None:
+        for rid, up in live:
+            if rid == self.rid:
+                continue
+            if up and rid not in self.peers.alive:
+                self.peers.alive.add(rid)
+                self.counters.peers_joined += 1
+            elif not up and rid in self.peers.alive:
+                self.peers.alive.discard(rid)
+                self.peers.forget(rid)
+                self.counters.peers_left += 1
+                log.info("agent %d: peer %d left", self.rid, rid)
+        for rid, payloads in peers.items():
+            for data in payloads:
+                rec, reason = wire.decode(data, wire.MsgType.AGENT_STATE, rid, self.known)
+                if rec is None:
+                    self.rejects.add("agent_state", reason or "unknown")
+                elif rid in self.peers.alive:
+                    self.peers.add(rec)  # type: ignore[arg-type]
+
+    def _on_frame(self, data: bytes, t_recv: float) -> None:
+        rec, reason = wire.decode(data, wire.MsgType.MOCAP_POSE, self.rid, self.known)
+        if rec is None:
+            self.rejects.add("mocap", reason or "unknown")
+            return
+        assert isinstance(rec, wire.MocapPose)
+        n = rec.frame
+        if n == self.last_frame and self.last_out is not None:
+            # Lockstep stall recovery: the mocap re-sent a frame; re-send our answer.
+            self.counters.duplicate_frames += 1
+            self._publish(*self.last_out)
+            return
+        if n < self.last_frame and self.last_frame - n < 100:
+            self.counters.late_frames += 1
+            return
+        if rec.occluded:
+            self.counters.occluded += 1
+            self.phase = "occluded"
+            self._publish_zero(n, rec.t_capture)
+            self.last_frame = n
+            return
+        self.last_pose_mono = t_recv
+        if self.lockstep:
+            self._wait_for_peers(n - 1)
+        ids, xy, est, age = self._peer_arrays(n)
+        t0 = time.perf_counter()
+        out = agent_tick(
+            np.array([rec.x, rec.y, rec.theta]), ids, xy, est, self.params, self.state
+        )
+        self.counters.tick_ms_max = max(self.counters.tick_ms_max, 1e3 * (time.perf_counter() - t0))
+        self.state = out.state
+        self.counters.ticks += 1
+        self.last_frame = n
+        self.seq += 1
+        now = self.wall()
+        diag = out.diag
+        released = bool(diag.released)
+        l2 = float(diag.lambda2_hat)
+        est_out = tuple(float(v) for v in np.asarray(out.est, dtype=float).reshape(5))
+        v, om = float(out.v), float(out.omega)
+        if not (math.isfinite(v) and math.isfinite(om)):
+            log.error("agent %d: non-finite command from the tick at frame %d", self.rid, n)
+            v = om = 0.0
+        state_msg = wire.AgentState(
+            self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
+            est_out, l2 if math.isfinite(l2) else 0.0, released,  # type: ignore[arg-type]
+        )
+        cmd = wire.Command(self.rid, self.seq, n, rec.t_capture, now, v, om)
+        body = json_safe(dataclasses.asdict(diag) if dataclasses.is_dataclass(diag) else diag)
+        diag_msg = wire.Diag(self.rid, n, body if isinstance(body, dict) else {})
+        if not all(math.isfinite(x) for x in est_out):
+            log.error("agent %d: non-finite estimator state at frame %d", self.rid, n)
+            self._publish_zero(n, rec.t_capture)
+        else:
+            self._publish(state_msg, cmd, diag_msg)
+            self.last_out = (state_msg, cmd, diag_msg)
+        self.phase = "released" if released else "warm-up"
+        self.view = {
+            "frame": n, "lambda2_hat": l2, "pose": [rec.x, rec.y, rec.theta], "v": v,
+            "omega": om, "n_neighbors": int(diag.n_neighbors),
+            "peers_used": [int(i) for i in ids], "msg_age_frames": age,
+        }
+
+    def _wait_for_peers(self, frame: int) -> None:
+        """Lockstep: block until every live peer's state of `frame` is in (or it leaves)."""
+        if frame < 0:
+            return
+        deadline = time.monotonic() + self.cfg.runtime.lockstep_timeout_s
+        gen = -1
+        while not self.stop.is_set():
+            missing = [p for p in self.peers.alive if self.peers.at_frame(p, frame) is None]
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                self.counters.lockstep_timeouts += 1
+                log.warning("agent %d: no state of frame %d from %s", self.rid, frame, missing)
+                return
+            gen = self.inbox.wait(gen, IDLE_WAIT_S)
+            _, peers, live = self.inbox.take()
+            self._absorb(peers, live)
+
+    def _peer_arrays(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        ids: list[int] = []
+        xy: list[tuple[float, float]] = []
+        est: list[tuple[float, ...]] = []
+        age = 0
+        for rid in sorted(self.peers.alive):
+            if self.lockstep:
+                st = self.peers.at_frame(rid, n - 1)
+            else:
+                st = self.peers.latest(rid)
+                if st is not None and n - st.frame > self.max_age_frames:
+                    self.counters.stale_dropped += 1
+                    st = None
+            if st is None:
+                continue
+            ids.append(rid)
+            xy.append((st.x, st.y))
+            est.append(st.est)
+            age = max(age, n - st.frame)
+        return (
+            np.array(ids, dtype=int),
+            np.array(xy, dtype=float).reshape(-1, 2),
+            np.array(est, dtype=float).reshape(-1, 5),
+            age,
+        )
+
+    def _check_pose_age(self) -> None:
+        if self.last_frame < 0 and self.last_out is None:
+            return
+        age = time.monotonic() - self.last_pose_mono
+        if age > self.cfg.runtime.own_pose_max_age_s and self.phase != "no-pose":
+            self.counters.no_pose += 1
+            self.phase = "no-pose"
+            self._publish_zero(self.last_frame, math.nan)
+
+    def _publish(self, st: wire.AgentState, cmd: wire.Command, diag: wire.Diag) -> None:
+        self.pub_state.put(wire.encode(st))
+        self.pub_cmd.put(wire.encode(cmd))
+        try:
+            self.pub_diag.put(wire.encode(diag))
+        except ValueError as err:
+            log.debug("diag not published: %s", err)
+
+    def _publish_zero(self, frame: int, t_capture: float) -> None:
+        self.counters.zero_commands += 1
+        self.seq += 1
+        t_cap = t_capture if math.isfinite(t_capture) else self.wall()
+        cmd = wire.Command(self.rid, self.seq, max(frame, 0), t_cap, self.wall(), 0.0, 0.0)
+        self.pub_cmd.put(wire.encode(cmd))
+        self.view.update(v=0.0, omega=0.0)
+
+    def status_body(self) -> dict[str, Any]:
+        with self.inbox.cond:
+            overflow, key_rejects = self.inbox.mocap_overflow, self.inbox.key_rejects
+        return json_safe({
+            "role": "agent", "robot_id": self.rid, "state": self.phase,
+            "peers_alive": sorted(self.peers.alive), **self.view,
+            "counters": {**dataclasses.asdict(self.counters), "mocap_overflow": overflow},
+            "rejects": {**self.rejects.as_dict(), "key.peer": key_rejects},
+            "rejects_total": self.rejects.total + key_rejects,
+        })
+
+    def _maybe_status(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now - self.last_status < self.status_period:
+            return
+        self.last_status = now
+        try:
+            self.pub_status.put(wire.encode(wire.Status(f"agent-{self.rid}", self.status_body())))
+        except ValueError as err:
+            log.warning("status not published: %s", err)

@@ -1,0 +1,243 @@
+"""The `record` process: the whole fleet namespace into one MCAP file.
+
+Same layout as `fiedler simulate` (agent.recording.LogWriter), source "run", plus the true λ2
+computed from the mocap poses (`/fleet/connectivity`): when the first record of mocap frame
+n + 1 arrives, frame n is complete and λ2, det M and d_min of the poses of frame n are logged
+(an occluded robot keeps its last mocap pose; before its first pose it is left out).
+
+Time base: every frame-stamped record (mocap pose, agent state, command, diagnostics, true
+pose) is logged at t = (frame − frame₀)·dt, frame₀ being the first mocap frame seen, so a
+lockstep log lines up with a simulator log tick by tick. Status records and liveliness events
+are logged at the experiment time of the latest mocap frame.
+
+Zenoh callbacks only append raw samples to a bounded deque; the recorder thread decodes,
+validates (rejects counted) and writes. The writer's small chunks mean a killed recorder leaves
+a file readable up to its last chunk; SIGINT/SIGTERM finalize it (summary and footer).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from agent import wire
+from agent.config import ExperimentConfig
+from agent.graph import algebraic_connectivity, det_reduced_laplacian, laplacian, weight_matrix
+from agent.recording import LogWriter
+
+log = logging.getLogger(__name__)
+
+QUEUE_MAX = 200_000  # raw samples buffered (≈ 30 s of a 20-robot fleet)
+
+
+def fleet_connectivity(
+    poses: dict[int, tuple[float, float]], rho1: float, rho2: float
+) -> tuple[float, float, float, tuple[int, int] | None]:
+    """(λ2, det M, d_min [m], closest pair) of the given positions (ids ascending)."""
+    ids = sorted(poses)
+    if len(ids) < 2:
+        return math.nan, math.nan, math.nan, None
+    xy = np.array([poses[i] for i in ids], dtype=float)
+    lap = laplacian(weight_matrix(xy, rho1, rho2))
+    lam2 = float(algebraic_connectivity(lap))
+    det_m = float(det_reduced_laplacian(lap))
+    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
+    d[np.diag_indices(len(ids))] = np.inf
+    i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+    return lam2, det_m, float(d[i, j]), (ids[min(i, j)], ids[max(i, j)])
+
+
+class Recorder:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: wire.KeySpace,
+        cfg: ExperimentConfig,
+        out: Path,
+        *,
+        stop: threading.Event,
+        lockstep: bool = False,
+    ) -> None:
+        self.lockstep = lockstep
+        self.last_logged: dict[tuple[str, int], Any] = {}
+        self.session = session
+        self.keys = keys
+        self.cfg = cfg
+        self.out = out
+        self.stop = stop
+        self.known = frozenset(cfg.robot_ids)
+        self.dt = cfg.dt
+        self.rejects = wire.RejectCounter()
+        self.cond = threading.Condition()
+        self._q: deque[tuple[str, bytes, bool, bool]] = deque(maxlen=QUEUE_MAX)
+        self.overflow = 0
+        self.frame0: int | None = None
+        self.cur_frame: int | None = None
+        self.frame_poses: dict[int, tuple[float, float]] = {}
+        self.last_pose: dict[int, tuple[float, float]] = {}
+        self.counts: dict[str, int] = {}
+        self.last_status = -math.inf
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), False,
+                sample.kind == zenoh.SampleKind.PUT)
+        with self.cond:
+            if len(self._q) == self._q.maxlen:
+                self.overflow += 1
+            self._q.append(item)
+            self.cond.notify()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), b"", True, sample.kind == zenoh.SampleKind.PUT)
+        with self.cond:
+            self._q.append(item)
+            self.cond.notify()
+
+    def t_of(self, frame: int) -> float:
+        if self.frame0 is None:
+            return 0.0
+        return max(0, frame - self.frame0) * self.dt
+
+    @property
+    def t_now(self) -> float:
+        return self.t_of(self.cur_frame) if self.cur_frame is not None else 0.0
+
+    def run(self) -> None:
+        s, k = self.session, self.keys
+        declared: list[Any] = [
+            s.declare_subscriber(k.all, self._on_sample),
+            s.liveliness().declare_subscriber(f"{k.ns}/alive/**", self._on_alive, history=True),
+        ]
+        pub_status = s.declare_publisher(k.status("recorder"))
+        declared.append(pub_status)
+        with LogWriter(self.out, self.cfg, source="run") as writer:
+            declared.append(s.liveliness().declare_token(k.alive("recorder", "0")))
+            try:
+                while True:
+                    with self.cond:
+                        if not self._q and not self.stop.is_set():
+                            self.cond.wait(0.05)
+                        items = list(self._q)
+                        self._q.clear()
+                    for key, data, is_alive, put in items:
+                        self._write(writer, key, data, is_alive, put)
+                    now = time.monotonic()
+                    if now - self.last_status > 0.5:
+                        self.last_status = now
+                        pub_status.put(wire.encode(wire.Status("recorder", self.status_body())))
+                    if self.stop.is_set() and not items:
+                        break
+                self._finish_frame(writer)
+                writer.event(self.t_now, "stop", "recorder finalized the log")
+            finally:
+                for ent in reversed(declared):
+                    try:
+                        ent.undeclare()
+                    except zenoh.ZError as err:  # pragma: no cover
+                        log.debug("undeclare failed: %s", err)
+        log.info("recorder: %s finalized (%s)", self.out, self.counts)
+
+    def status_body(self) -> dict[str, Any]:
+        return {"role": "recorder", "state": "stopping" if self.stop.is_set() else "recording",
+                "out": str(self.out), "frame": self.cur_frame, "counts": dict(self.counts),
+                "overflow": self.overflow, "rejects": self.rejects.as_dict(),
+                "rejects_total": self.rejects.total}
+
+    def _count(self, what: str) -> None:
+        self.counts[what] = self.counts.get(what, 0) + 1
+
+    def _write(self, w: LogWriter, key: str, data: bytes, is_alive: bool, put: bool) -> None:
+        if is_alive:
+            _, chunk = self.keys.classify(key)
+            if chunk is not None:
+                role, _, ident = chunk.partition("/")
+                rid = wire.parse_id(ident, self.known)
+                kind = "join" if put else "leave"
+                w.event(self.t_now, kind, f"{role} {ident} {'joined' if put else 'left'}", rid)
+                self._count(f"event.{kind}")
+            return
+        if not put:
+            return
+        rec = wire.decode_sample(self.keys, key, data, self.known, self.rejects)
+        if rec is None:
+            return
+        if self._duplicate(rec):
+            self._count("duplicate")
+            return
+        if isinstance(rec, wire.MocapPose):
+            self._on_mocap(w, rec)
+        elif self.frame0 is None:
+            if isinstance(rec, wire.Status):
+                w.status(0.0, rec.process, rec.body)
+            return  # nothing frame-stamped before the first mocap frame
+        elif isinstance(rec, wire.AgentState):
+            w.estimator(self.t_of(rec.frame), rec.robot_id, rec.est, rec.lambda2_hat,
+                        rec.released)
+        elif isinstance(rec, wire.Command):
+            w.command(self.t_of(rec.frame), rec.robot_id, rec.v, rec.omega)
+        elif isinstance(rec, wire.Diag):
+            w.diagnostics(self.t_of(rec.frame), rec.robot_id, rec.body)
+        elif isinstance(rec, wire.TruePose):
+            t = rec.step * self.dt if self.lockstep else self.t_now
+            w.pose(t, rec.robot_id, rec.x, rec.y, rec.theta, truth=True)
+        elif isinstance(rec, wire.Status):
+            w.status(self.t_now, rec.process, rec.body)
+        elif isinstance(rec, wire.Estop):
+            w.event(self.t_now, "estop", "engaged" if rec.engaged else "released")
+        self._count(type(rec).__name__)
+
+    def _duplicate(self, rec: wire.Record) -> bool:
+        """Lockstep stall recovery re-sends records: log each (robot, frame) once."""
+        if isinstance(rec, wire.TruePose):
+            key, mark = ("truth", rec.robot_id), rec.step
+        elif isinstance(rec, wire.MocapPose | wire.AgentState | wire.Diag):
+            key, mark = (type(rec).__name__, rec.robot_id), rec.frame
+        elif isinstance(rec, wire.Command):
+            key, mark = ("cmd", rec.robot_id), (rec.frame, rec.v, rec.omega)
+            if self.last_logged.get(key) == mark:
+                return True
+            self.last_logged[key] = mark
+            return False
+        else:
+            return False
+        last = self.last_logged.get(key)
+        if last is not None and mark <= last and last - mark < 1000:
+            return True
+        self.last_logged[key] = mark
+        return False
+
+    def _on_mocap(self, w: LogWriter, rec: wire.MocapPose) -> None:
+        if self.frame0 is None:
+            self.frame0 = rec.frame
+            self.cur_frame = rec.frame
+        assert self.cur_frame is not None
+        if rec.frame < self.frame0:
+            return
+        if rec.frame > self.cur_frame:
+            self._finish_frame(w)
+            self.cur_frame = rec.frame
+        elif rec.frame < self.cur_frame:
+            self._count("mocap_late")
+        t = self.t_of(rec.frame)
+        if not rec.occluded:
+            w.pose(t, rec.robot_id, rec.x, rec.y, rec.theta)
+            if rec.frame == self.cur_frame:
+                self.frame_poses[rec.robot_id] = (rec.x, rec.y)
+        self._count("MocapPose")
+
+    def _finish_frame(self, w: LogWriter) -> None:
+        if self.cur_frame is None or not self.frame_poses:
+            return
+        self.last_pose.update(self.frame_poses)
+        self.frame_poses = {}
+        c = self.cfg.control
+        lam2, det_m, d_min, pair = fleet_connectivity(self.last_pose, c.rho1, c.rho2)
+        w.fleet(self.t_of(self.cur_frame), lam2, det_m, d_min, pair)

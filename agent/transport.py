@@ -1,0 +1,111 @@
+"""Zenoh configuration and session lifetime for every fiedler process.
+
+`zenoh_config` builds a `zenoh.Config` from the experiment's `runtime:` section (optionally
+on top of a Zenoh json5 file passed through), with command-line endpoints taking precedence.
+Defaults work on one machine without multicast: peer mode, multicast scouting off, gossip
+on (protocols.md §3: peers do not forward between two other peers; gossip lets them meet).
+
+`open_session` is a context manager that always closes the session: an open session with
+callback subscribers hangs interpreter exit, and atexit cannot close it (protocols.md §3).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import zenoh
+
+from agent.config import ConfigError, RuntimeConfig
+
+log = logging.getLogger(__name__)
+
+
+def zenoh_config(
+    rt: RuntimeConfig,
+    *,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    mode: str | None = None,
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """The Zenoh config of one process. listen/connect/mode/config_file override rt."""
+    path = config_file or rt.zenoh_config
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as err:
+            raise ConfigError(f"{p}: cannot read Zenoh config ({err.strerror})") from None
+        try:
+            cfg = zenoh.Config.from_json5(text)
+        except zenoh.ZError as err:
+            raise ConfigError(f"{p}: invalid Zenoh json5: {err}") from None
+    else:
+        cfg = zenoh.Config()
+    _insert(cfg, "mode", mode or rt.zenoh_mode)
+    listen_eps = list(listen) or list(rt.listen)
+    connect_eps = list(connect) or list(rt.connect)
+    if listen_eps:
+        _insert(cfg, "listen/endpoints", listen_eps)
+    if connect_eps:
+        _insert(cfg, "connect/endpoints", connect_eps)
+        _insert(cfg, "connect/exit_on_failure", False)
+    if path is None:
+        _insert(cfg, "scouting/multicast/enabled", rt.multicast_scouting)
+        if rt.multicast_interface:
+            _insert(cfg, "scouting/multicast/interface", rt.multicast_interface)
+        _insert(cfg, "scouting/gossip/enabled", rt.gossip)
+        _insert(cfg, "transport/link/tx/lease", rt.lease_ms)
+    return cfg
+
+
+def _insert(cfg: zenoh.Config, key: str, value: object) -> None:
+    try:
+        cfg.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as err:
+        raise ConfigError(f"zenoh config {key}={value!r}: {err}") from None
+
+
+@contextmanager
+def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
+    """Open a Zenoh session and close it on every exit path."""
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as err:
+        raise ConfigError(f"cannot open Zenoh session: {err}") from None
+    try:
+        yield session
+    finally:
+        close_session(session)
+
+
+def close_session(session: zenoh.Session) -> None:
+    """Close a session, idempotently; a failing close is logged, never raised."""
+    try:
+        if not session.is_closed():
+            session.close()
+    except zenoh.ZError as err:  # pragma: no cover - closing twice or a broken link
+        log.warning("zenoh session close failed: %s", err)
+
+
+def free_tcp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """n distinct TCP ports that were free a moment ago (held open together while chosen)."""
+    socks: list[socket.socket] = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind((host, 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def tcp_endpoint(port: int, host: str = "127.0.0.1") -> str:
+    return f"tcp/{host}:{port}"

@@ -1,0 +1,291 @@
+"""The bridge process: one robot's commands from Zenoh to its `DriveBackend`.
+
+`BridgeService.run` (on the calling thread) subscribes to `<ns>/cmd/<id>` and `<ns>/estop`,
+validates every record (rejects are counted, never raised), and drives the backend:
+
+* real-time clock: a fresh valid command is applied at once; when none arrived for
+  `deadman_s` [s] (default 0.2) the backend is stopped (counter `deadman_trips`);
+  `backend.poll()` runs at the backend's rate (the loopback integrates there);
+* lockstep (loopback only): the robot advances exactly one step of dt per mocap frame n, with
+  the command of frame n; a robot whose agent is gone or silent for `lockstep_timeout_s` takes
+  its last command for at most round(deadman_s · rate_hz) frames, then zero;
+* estop: an engaged Estop stops the robot and holds it until an Estop(engaged=False).
+
+Simulation backends expose their true pose, which is published on `<ns>/sim/truth/<id>`.
+On exit (stop flag) the backend is stopped and closed in `finally`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from typing import Any, Protocol
+
+import zenoh
+
+from agent import wire
+from agent.ports import BackendStatus, DriveBackend
+from agent.state import Pose2D
+
+log = logging.getLogger(__name__)
+
+REPUBLISH_S = 0.1  # [s] lockstep: re-send the current true pose while nothing advances
+
+
+class SimulatedRobot(Protocol):
+    """A backend with a ground truth (loopback, virtual Create): what sim/truth publishes."""
+
+    @property
+    def pose(self) -> Pose2D: ...
+
+    applied: tuple[float, float]
+    t_sim: float
+    steps: int
+
+    def step(self, v: float, omega: float, dt: float) -> None: ...
+
+
+@dataclass
+class BridgeCounters:
+    commands: int = 0
+    deadman_trips: int = 0
+    estops: int = 0
+    lockstep_steps: int = 0
+    lockstep_timeouts: int = 0
+    stale_frames: int = 0
+
+
+class BridgeService:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: wire.KeySpace,
+        robot_id: int,
+        backend: DriveBackend,
+        *,
+        known_ids: frozenset[int],
+        deadman_s: float,
+        rate_hz: float,
+        poll_hz: float = 200.0,
+        truth_hz: float = 100.0,
+        lockstep: bool = False,
+        lockstep_timeout_s: float = 10.0,
+        status_hz: float = 4.0,
+        stop: threading.Event,
+    ) -> None:
+        self.session = session
+        self.keys = keys
+        self.rid = robot_id
+        self.backend = backend
+        self.known = known_ids
+        self.deadman_s = deadman_s
+        self.dt = 1.0 / rate_hz
+        self.deadman_frames = max(1, round(deadman_s * rate_hz))
+        self.poll_period = 1.0 / poll_hz
+        self.truth_period = 1.0 / truth_hz
+        self.lockstep = lockstep
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self.status_period = 1.0 / status_hz
+        self.stop = stop
+        self.sim: SimulatedRobot | None = backend if hasattr(backend, "step") else None  # type: ignore[assignment]
+        if lockstep and self.sim is None:
+            raise ValueError("lockstep needs a simulated backend (loopback)")
+        self.rejects = wire.RejectCounter()
+        self.counters = BridgeCounters()
+        self.cond = threading.Condition()
+        self._inbox: deque[tuple[str, bytes, float]] = deque(maxlen=256)
+        self._agent_alive: bool | None = None
+        self._declared: list[Any] = []
+        self.estop = False
+        self.last_cmd: wire.Command | None = None
+        self.last_cmd_mono = -math.inf
+        self.driving = False
+        self.mocap_frame = -1  # lockstep: highest mocap frame seen for this robot
+        self.state = "idle"
+        self.backend_status = BackendStatus(ok=True)
+        self._seen = (-1, 0.0)  # lockstep: (frame, when its mocap pose was first seen)
+
+    # -- Zenoh callbacks: hand over only ------------------------------------------------------
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
+        with self.cond:
+            self._inbox.append(item)
+            self.cond.notify_all()
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        with self.cond:
+            self._agent_alive = sample.kind == zenoh.SampleKind.PUT
+            self.cond.notify_all()
+
+    def declare(self) -> None:
+        s, k = self.session, self.keys
+        self.pub_truth = s.declare_publisher(k.truth(self.rid), express=True)
+        self.pub_status = s.declare_publisher(k.status(f"bridge-{self.rid}"))
+        self._declared += [self.pub_truth, self.pub_status]
+        self._declared.append(s.declare_subscriber(k.cmd(self.rid), self._on_sample))
+        self._declared.append(s.declare_subscriber(k.estop, self._on_sample))
+        if self.lockstep:
+            self._declared.append(s.declare_subscriber(k.mocap(self.rid), self._on_sample))
+        self._declared.append(
+            s.liveliness().declare_subscriber(k.alive("agent", self.rid), self._on_alive,
+                                              history=True)
+        )
+        self._declared.append(s.liveliness().declare_token(k.alive("bridge", self.rid)))
+
+    def undeclare(self) -> None:
+        for ent in reversed(self._declared):
+            try:
+                ent.undeclare()
+            except zenoh.ZError as err:  # pragma: no cover
+                log.debug("undeclare failed: %s", err)
+        self._declared.clear()
+
+    # -- main loop ----------------------------------------------------------------------------
+    def run(self) -> None:
+        self.declare()
+        last_truth = last_status = -math.inf
+        try:
+            self._publish_truth()
+            while not self.stop.is_set():
+                with self.cond:
+                    if not self._inbox:
+                        self.cond.wait(self.poll_period)
+                    items = list(self._inbox)
+                    self._inbox.clear()
+                now = time.monotonic()
+                for key, data, t_recv in items:
+                    self._handle(key, data, t_recv)
+                if self.lockstep:
+                    self._lockstep_advance(now)
+                    if now - last_truth >= REPUBLISH_S:
+                        self._publish_truth()
+                        last_truth = now
+                else:
+                    self._deadman(now)
+                    self.backend_status = self.backend.poll()
+                    if self.sim is not None and now - last_truth >= self.truth_period:
+                        self._publish_truth()
+                        last_truth = now
+                if now - last_status >= self.status_period:
+                    self._publish_status()
+                    last_status = now
+        finally:
+            self.state = "stopped"
+            try:
+                self.backend.stop()
+            finally:
+                self.backend.close()
+                self._publish_status()
+                self.undeclare()
+
+    def _handle(self, key: str, data: bytes, t_recv: float) -> None:
+        rec = wire.decode_sample(self.keys, key, data, self.known, self.rejects)
+        if isinstance(rec, wire.Estop):
+            if rec.engaged and not self.estop:
+                self.counters.estops += 1
+                log.warning("bridge %d: emergency stop", self.rid)
+                self.backend.stop()
+                self.driving = False
+            self.estop = rec.engaged
+            self.state = "estop" if rec.engaged else "idle"
+        elif isinstance(rec, wire.Command):
+            self.counters.commands += 1
+            if self.last_cmd is not None and rec.frame < self.last_cmd.frame \
+                    and self.last_cmd.frame - rec.frame < 100:
+                self.counters.stale_frames += 1  # out of order: keep the newer one
+                return
+            self.last_cmd = rec
+            self.last_cmd_mono = t_recv
+            if not self.lockstep and not self.estop:
+                self.backend.drive(rec.v, rec.omega)
+                self.driving = rec.v != 0.0 or rec.omega != 0.0
+                self.state = "driving" if self.driving else "zero"
+        elif isinstance(rec, wire.MocapPose):
+            self.mocap_frame = max(self.mocap_frame, rec.frame)
+
+    def _deadman(self, now: float) -> None:
+        if self.estop:
+            return
+        if now - self.last_cmd_mono > self.deadman_s and self.state != "deadman" \
+                and self.last_cmd is not None:
+            self.counters.deadman_trips += 1
+            log.warning("bridge %d: deadman (no command for %.3f s)", self.rid, self.deadman_s)
+            self.backend.stop()
+            self.driving = False
+            self.state = "deadman"
+
+    def _lockstep_advance(self, now: float) -> None:
+        """Advance one step per mocap frame whose command is in (or given up on)."""
+        assert self.sim is not None
+        while True:
+            n = self.sim.steps  # the true pose published is that of frame n
+            if self.mocap_frame < n:
+                return  # frame n not out yet
+            cmd = self.last_cmd
+            if cmd is not None and cmd.frame == n:
+                v, om = cmd.v, cmd.omega
+            else:
+                with self.cond:
+                    agent_alive = self._agent_alive
+                waited = now - self._frame_seen_mono(n, now)
+                if agent_alive and waited < self.lockstep_timeout_s:
+                    return  # wait for the command of frame n
+                if agent_alive:
+                    self.counters.lockstep_timeouts += 1
+                last = cmd.frame if cmd is not None else -10**9
+                if cmd is not None and n - last <= self.deadman_frames:
+                    v, om = cmd.v, cmd.omega
+                else:
+                    if self.state != "deadman":
+                        self.counters.deadman_trips += 1
+                        self.state = "deadman"
+                    v = om = 0.0
+            if self.estop:
+                v = om = 0.0
+            self.sim.step(v, om, self.dt)
+            self.counters.lockstep_steps += 1
+            self.driving = v != 0.0 or om != 0.0
+            if self.state != "deadman" or self.driving:
+                self.state = "estop" if self.estop else ("driving" if self.driving else "zero")
+            self._publish_truth()
+
+    def _frame_seen_mono(self, n: int, now: float) -> float:
+        if self._seen[0] != n:
+            self._seen = (n, now)
+        return self._seen[1]
+
+    def _publish_truth(self) -> None:
+        if self.sim is None:
+            return
+        p = self.sim.pose
+        v, om = self.sim.applied
+        rec = wire.TruePose(self.rid, self.sim.steps, self.sim.t_sim, p.x, p.y, p.theta, v, om)
+        try:
+            self.pub_truth.put(wire.encode(rec))
+        except ValueError as err:
+            log.error("bridge %d: true pose not published: %s", self.rid, err)
+
+    def status_body(self) -> dict[str, Any]:
+        b = self.backend_status
+        return {
+            "role": "bridge", "robot_id": self.rid, "state": self.state, "estop": self.estop,
+            "last_cmd": None if self.last_cmd is None else
+            {"v": self.last_cmd.v, "omega": self.last_cmd.omega, "frame": self.last_cmd.frame},
+            "applied": list(self.sim.applied) if self.sim is not None else None,
+            "backend": {"ok": b.ok, "mode": b.mode, "reason": b.reason,
+                        "battery_v": b.battery_v, "counters": dict(b.counters)},
+            "counters": asdict(self.counters), "rejects": self.rejects.as_dict(),
+            "rejects_total": self.rejects.total,
+        }
+
+    def _publish_status(self) -> None:
+        try:
+            self.pub_status.put(
+                wire.encode(wire.Status(f"bridge-{self.rid}", self.status_body()))
+            )
+        except (ValueError, zenoh.ZError) as err:
+            log.warning("bridge %d: status not published: %s", self.rid, err)
