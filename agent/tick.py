@@ -375,7 +375,8 @@ def _release_test(
     """Release once λ̂2 varied < tolerance over the window and agrees with the neighbours'."""
     hist = state.hist.copy()
     hist[:, state.ticks % p.window_ticks] = lam_hat
-    if lambda2_override is not None:
+    if lambda2_override is not None or p.mode != "decentralized":
+        # The law does not use λ̂2 (oracle, IV.2, Section III): only the hold time applies.
         ready = np.full(lam_hat.shape, ticks >= p.hold_ticks)
     else:
         spread = np.max(hist, axis=-1) - np.min(hist, axis=-1)  # NaN until the window is full
