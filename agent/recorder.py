@@ -174,6 +174,8 @@ class Recorder:
             return
         if isinstance(rec, wire.MocapPose):
             self._on_mocap(w, rec)
+        elif isinstance(rec, wire.TruePose) and self.lockstep:
+            w.pose(rec.step * self.dt, rec.robot_id, rec.x, rec.y, rec.theta, truth=True)
         elif self.frame0 is None:
             if isinstance(rec, wire.Status):
                 w.status(0.0, rec.process, rec.body)
@@ -186,8 +188,7 @@ class Recorder:
         elif isinstance(rec, wire.Diag):
             w.diagnostics(self.t_of(rec.frame), rec.robot_id, rec.body)
         elif isinstance(rec, wire.TruePose):
-            t = rec.step * self.dt if self.lockstep else self.t_now
-            w.pose(t, rec.robot_id, rec.x, rec.y, rec.theta, truth=True)
+            w.pose(self.t_now, rec.robot_id, rec.x, rec.y, rec.theta, truth=True)
         elif isinstance(rec, wire.Status):
             w.status(self.t_now, rec.process, rec.body)
         elif isinstance(rec, wire.Estop):

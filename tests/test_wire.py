@@ -1,0 +1,153 @@
+"""The wire schema: round trips, key space, and validation that drops instead of raising."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agent import wire
+
+KNOWN = frozenset({1, 2, 3})
+KEYS = wire.KeySpace("testfleet")
+
+RECORDS: list[tuple[wire.Record, wire.MsgType, object]] = [
+    (wire.MocapPose(2, 17, 0.17, 1.7e9, 0.5, -1.25, 3.0), wire.MsgType.MOCAP_POSE, 2),
+    (wire.MocapPose(2, 18, 0.18, 1.7e9, math.nan, math.nan, math.nan, occluded=True),
+     wire.MsgType.MOCAP_POSE, 2),
+    (wire.AgentState(3, 9, 17, 0.17, 1.7e9, 0.1, 0.2, -0.3, (1.0, 2.0, 3.0, 4.0, 5.0), 0.8,
+                     True), wire.MsgType.AGENT_STATE, 3),
+    (wire.Command(1, 4, 17, 0.17, 1.7e9, 0.25, -1.5), wire.MsgType.COMMAND, 1),
+    (wire.TruePose(1, 200, 2.0, 0.1, 0.2, 0.3, 0.0, 0.0), wire.MsgType.TRUE_POSE, 1),
+    (wire.Estop(True, 1.7e9), wire.MsgType.ESTOP, None),
+    (wire.Status("agent-1", {"state": "warm-up", "counters": {"ticks": 3}}),
+     wire.MsgType.STATUS, "agent-1"),
+    (wire.Diag(2, 5, {"lambda2_hat": 1.5, "tau": [0.1, 0.2]}), wire.MsgType.DIAG, 2),
+]
+
+
+@pytest.mark.parametrize(("rec", "mtype", "key_id"), RECORDS)
+def test_every_record_round_trips(rec: wire.Record, mtype: wire.MsgType, key_id: object) -> None:
+    data = wire.encode(rec)
+    got, reason = wire.decode(data, mtype, key_id, KNOWN)  # type: ignore[arg-type]
+    assert reason is None
+    if isinstance(rec, wire.MocapPose) and rec.occluded:
+        assert isinstance(got, wire.MocapPose) and got.occluded and math.isnan(got.x)
+    else:
+        assert got == rec
+
+
+def test_floats_travel_as_float64_bit_exact() -> None:
+    x = 0.1 + 0.2  # not representable in float32
+    rec = wire.MocapPose(1, 0, 0.0, 0.0, x, -x, math.pi)
+    got, _ = wire.decode(wire.encode(rec), wire.MsgType.MOCAP_POSE, 1, KNOWN)
+    assert isinstance(got, wire.MocapPose) and got.x == x and got.theta == math.pi
+
+
+def test_encode_refuses_non_finite_values() -> None:
+    with pytest.raises(ValueError, match="non-finite"):
+        wire.encode(wire.MocapPose(1, 0, 0.0, 0.0, math.nan, 0.0, 0.0))
+    with pytest.raises(ValueError, match="non-finite"):
+        wire.encode(wire.Command(1, 0, 0, 0.0, 0.0, math.inf, 0.0))
+
+
+def test_status_json_drops_non_finite_floats_to_null() -> None:
+    data = wire.encode(wire.Status("mocap", {"latency": math.nan}))
+    got, _ = wire.decode(data, wire.MsgType.STATUS, "mocap")
+    assert isinstance(got, wire.Status) and got.body == {"latency": None}
+
+
+def _raw_mocap(rid: int, x: float, flags: int = 0) -> bytes:
+    body = struct.pack("<HBQdd3d", rid, flags, 1, 0.0, 0.0, x, 0.0, 0.0)
+    return wire.HEADER.pack(wire.MAGIC, wire.VERSION, int(wire.MsgType.MOCAP_POSE)) + body
+
+
+@pytest.mark.parametrize(
+    ("payload", "key_id", "reason"),
+    [
+        (b"", 1, "size"),
+        (b"FD\x01", 1, "size"),
+        (b"XX" + _raw_mocap(1, 0.0)[2:], 1, "magic"),
+        (b"FD\x09" + _raw_mocap(1, 0.0)[3:], 1, "version"),
+        (_raw_mocap(1, 0.0)[:-1], 1, "size"),
+        (_raw_mocap(1, 0.0) + b"\x00", 1, "size"),
+        (_raw_mocap(1, math.nan), 1, "nonfinite"),
+        (_raw_mocap(1, math.inf), 1, "nonfinite"),
+        (_raw_mocap(1, 0.0, flags=0x80), 1, "flags"),
+        (_raw_mocap(2, 0.0), 1, "id"),
+        (_raw_mocap(42, 0.0), 42, "unknown_id"),
+        (wire.encode(wire.Command(1, 0, 0, 0.0, 0.0, 0.0, 0.0)), 1, "type"),
+        (b"\x00" * 100_000, 1, "size"),
+    ],
+)
+def test_invalid_mocap_payloads_are_rejected_with_a_reason(
+    payload: bytes, key_id: int, reason: str
+) -> None:
+    rec, why = wire.decode(payload, wire.MsgType.MOCAP_POSE, key_id, KNOWN)
+    assert rec is None and why == reason
+
+
+def test_status_must_be_a_json_object_naming_its_key() -> None:
+    head = wire.HEADER.pack(wire.MAGIC, wire.VERSION, int(wire.MsgType.STATUS))
+    for body, reason in [(b"[1,2]", "json"), (b"\xff\xfe", "json"), (b'{"process": 3}', "json"),
+                         (b'{"process": "x", "v": NaN}', "json"),
+                         (b'{"process": "bridge-2"}', "id")]:
+        rec, why = wire.decode(head + body, wire.MsgType.STATUS, "bridge-1")
+        assert rec is None and why == reason
+
+
+def test_key_space_classifies_every_key() -> None:
+    k = KEYS
+    assert k.classify(k.mocap(3)) == (wire.MsgType.MOCAP_POSE, "3")
+    assert k.classify(k.state(2)) == (wire.MsgType.AGENT_STATE, "2")
+    assert k.classify(k.diag(2)) == (wire.MsgType.DIAG, "2")
+    assert k.classify(k.cmd(1)) == (wire.MsgType.COMMAND, "1")
+    assert k.classify(k.truth(1)) == (wire.MsgType.TRUE_POSE, "1")
+    assert k.classify(k.status("agent-1")) == (wire.MsgType.STATUS, "agent-1")
+    assert k.classify(k.estop) == (wire.MsgType.ESTOP, "")
+    assert k.classify(k.alive("bridge", 4)) == (None, "bridge/4")
+    assert k.classify("fiedler/other/mocap/1") == (None, None)
+    assert k.classify(k.ns + "/mocap/1/extra") == (None, None)
+
+
+def test_fleet_names_must_be_one_key_chunk() -> None:
+    for bad in ("", "a/b", "a*", "x$", "sp ace"):
+        with pytest.raises(ValueError, match="fleet"):
+            wire.KeySpace(bad)
+
+
+def test_decode_sample_counts_rejects_by_kind_and_reason() -> None:
+    rejects = wire.RejectCounter()
+    good = wire.encode(wire.Command(1, 0, 0, 0.0, 0.0, 0.1, 0.0))
+    assert wire.decode_sample(KEYS, KEYS.cmd(1), good, KNOWN, rejects) is not None
+    assert wire.decode_sample(KEYS, KEYS.cmd(7), good, KNOWN, rejects) is None
+    assert wire.decode_sample(KEYS, KEYS.cmd("x"), good, KNOWN, rejects) is None
+    assert wire.decode_sample(KEYS, KEYS.cmd(2), good, KNOWN, rejects) is None
+    assert wire.decode_sample(KEYS, KEYS.ns + "/bogus", good, KNOWN, rejects) is None
+    assert rejects.as_dict() == {"command.unknown_id": 2, "command.id": 1, "key.unknown": 1}
+
+
+@settings(max_examples=400, deadline=None)
+@given(payload=st.binary(max_size=200), mtype=st.sampled_from(list(wire.MsgType)))
+def test_random_bytes_never_raise(payload: bytes, mtype: wire.MsgType) -> None:
+    rec, reason = wire.decode(payload, mtype, 1, KNOWN)
+    assert (rec is None) != (reason is None)
+
+
+@settings(max_examples=200, deadline=None)
+@given(rec=st.sampled_from([r for r, _, _ in RECORDS]), data=st.data())
+def test_mutated_records_never_raise_and_never_carry_non_finite_poses(
+    rec: wire.Record, data: st.DataObject
+) -> None:
+    raw = bytearray(wire.encode(rec))
+    i = data.draw(st.integers(0, len(raw) - 1))
+    raw[i] = data.draw(st.integers(0, 255))
+    mtype = next(m for r, m, _ in RECORDS if r is rec)
+    got, _ = wire.decode(bytes(raw), mtype, None, KNOWN)
+    if isinstance(got, wire.MocapPose) and not got.occluded:
+        assert all(math.isfinite(v) for v in (got.x, got.y, got.theta))
+    if isinstance(got, wire.Command):
+        assert math.isfinite(got.v) and math.isfinite(got.omega)
