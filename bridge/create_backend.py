@@ -149,6 +149,7 @@ class CreateBackend:
         self._connected_at = 0.0
         self._last_frame_t: float | None = None
         self._last_restart_t = 0.0
+        self._mode_confirmed = False
         self._bytes_since_connect = 0
         self._counters = {
             "frames": 0,
@@ -192,6 +193,7 @@ class CreateBackend:
         self._connected_at = now
         self._bytes_since_connect = 0
         self._last_frame_t = None
+        self._mode_confirmed = False  # a frame has shown Safe/Full since this connect
         self._parser.reset()
         self._link_reason = ""
         self._backoff = self.backoff_min_s
@@ -340,6 +342,18 @@ class CreateBackend:
                     "cable connected? (in Passive it sleeps after 5 min: press Power)"
                 )
             return
+        mode = self.sensors.oi_mode if self.sensors is not None else None
+        if mode in (oi.OIMode.SAFE, oi.OIMode.FULL):
+            self._mode_confirmed = True
+        elif (
+            not self._mode_confirmed
+            and not self._fault
+            and now - self._last_restart_t >= self.restart_period_s
+        ):
+            # Frames flow but the mode command was lost (robot not ready right after Start):
+            # ask again, at the restart cadence, until a frame confirms Safe/Full once.
+            self._last_restart_t = now
+            self._write(oi.full() if self.full else oi.safe())
         age = now - self._last_frame_t
         if age > self.no_data_timeout_s:
             self._link_reason = (

@@ -142,6 +142,7 @@ class VirtualCreate:
         self.garbage_only = False  # fault: send noise instead of frames (wrong baud)
         self.corrupt_every = corrupt_every  # fault: corrupt every n-th frame's checksum
         self.garbage_every = garbage_every  # fault: put garbage before every n-th frame
+        self.lose_mode_commands = 0  # fault: ignore the next n Safe/Full (robot not ready)
         self.counters = VirtualCreateCounters()
         self.stream_ids: tuple[int, ...] = ()
         self.streaming = False
@@ -213,6 +214,9 @@ class VirtualCreate:
             return
         if op == oi.Opcode.START:
             self._enter(oi.OIMode.PASSIVE)
+        elif op in (oi.Opcode.SAFE, oi.Opcode.CONTROL, oi.Opcode.FULL) and self.lose_mode_commands:
+            self.lose_mode_commands -= 1
+            self.counters.ignored_commands += 1
         elif op in (oi.Opcode.SAFE, oi.Opcode.CONTROL):
             self._enter(oi.OIMode.SAFE)
         elif op == oi.Opcode.FULL:

@@ -312,6 +312,18 @@ def test_no_bytes_at_all_say_is_the_robot_on(shell: VirtualCreateShell) -> None:
         wait_core(shell, lambda c: c.counters.opcodes.get(128, 0) >= 2, "a re-sent Start", b)
 
 
+@pytest.mark.parametrize("model", ["create2"])
+def test_lost_safe_command_is_resent_until_a_frame_confirms_safe(
+    shell: VirtualCreateShell,
+) -> None:
+    shell.with_core(lambda c: setattr(c, "lose_mode_commands", 2))
+    with CreateBackend(str(shell.link), "create2", **FAST) as b:  # type: ignore[arg-type]
+        wait_for(b, lambda s: s.mode == "passive", "frames in Passive")
+        st = wait_for(b, _ok, "Safe after re-sent mode commands")
+    assert st.mode == "safe"
+    assert shell.with_core(lambda c: c.counters.opcodes[oi.Opcode.SAFE]) >= 3
+
+
 def test_missing_port_raises_an_actionable_error(tmp_path: Path) -> None:
     with pytest.raises(CreatePortError) as info:
         CreateBackend(str(tmp_path / "nope"), "create1")
