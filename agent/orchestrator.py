@@ -60,6 +60,7 @@ class RunOptions:
     status: bool = True
     log_level: str = "warning"
     python: str = sys.executable
+    connect: tuple[str, ...] = ()  # extra endpoints every process connects to (tools, tests)
 
 
 @dataclass
@@ -123,6 +124,8 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
         for j, ep in enumerate(rendezvous):
             if j != i:
                 args += ["--connect", ep]
+        for ep in opts.connect:
+            args += ["--connect", ep]
         return args
 
     cfg_path = str(opts.config_path)
@@ -248,7 +251,8 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     watch = Watch()
-    zc = zenoh_config(cfg.runtime, listen=[tcp_endpoint(ports[2])], connect=rendezvous)
+    zc = zenoh_config(cfg.runtime, listen=[tcp_endpoint(ports[2])],
+                      connect=[*rendezvous, *opts.connect])
     session = zenoh.open(zc)
     keys = wire.KeySpace(opts.fleet)
     ents = [

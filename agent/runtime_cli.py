@@ -345,6 +345,9 @@ def register(app: typer.Typer) -> None:
             help="loopback or virtual-create.")] = "loopback",
         mocap: Annotated[str, typer.Option(help="sim or vicon-udp.")] = "sim",
         fleet: FleetOpt = None,
+        connect: Annotated[list[str] | None, typer.Option(
+            "--connect", help="Extra Zenoh endpoint every process connects to, e.g. a "
+            "monitoring session or router (repeatable).")] = None,
         report_dir: Annotated[Path | None, typer.Option(
             help="Where the report goes (default: next to the MCAP, <stem>_report/).")] = None,
         no_report: Annotated[bool, typer.Option("--no-report", help="Skip the report.")] = False,
@@ -366,6 +369,7 @@ def register(app: typer.Typer) -> None:
             config_path=config, duration_s=duration, out=out, clock=_clock(cfg, clock),
             backend=backend, mocap=mocap, fleet=fleet_name(cfg, fleet),
             report_dir=report_dir, report=not no_report, status=status, log_level=log_level,
+            connect=tuple(connect or ()),
         )
         code = run_fleet(cfg, opts)
         raise typer.Exit(code)

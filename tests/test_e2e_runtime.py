@@ -1,0 +1,330 @@
+"""End to end: `fiedler run` starts real OS processes on real Zenoh sessions (issue 3).
+
+Every test uses its own fleet namespace and free ports, and waits on conditions with
+deadlines (status records seen on a test-owned Zenoh session, /proc), never on blind sleeps.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from agent import wire
+from agent.config import load_config
+from agent.recording import read_log
+from agent.transport import free_tcp_ports
+
+pytestmark = pytest.mark.e2e
+
+CONFIGS = Path(__file__).parent / "configs"
+FORMATION = CONFIGS / "runtime_three.yaml"
+HOLD = CONFIGS / "runtime_hold.yaml"
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def fleet_pids(fleet: str) -> dict[str, int]:
+    """Live child processes of a fleet's run (by their command line): name → pid."""
+    out: dict[str, int] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                argv = f.read().split(b"\0")
+            with open(f"/proc/{entry}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    continue
+        except OSError:
+            continue
+        args = [a.decode(errors="replace") for a in argv]
+        if "agent.cli" not in args or fleet not in args:
+            continue
+        role = args[args.index("agent.cli") + 1]
+        if role == "run":
+            continue  # the orchestrator itself, not one of its children
+        rid = args[args.index("--id") + 1] if "--id" in args else ""
+        out[f"{role}-{rid}" if rid else role] = int(entry)
+    return out
+
+
+@dataclass
+class Monitor:
+    """A test-owned Zenoh session that the whole fleet connects to (--connect)."""
+
+    session: zenoh.Session
+    keys: wire.KeySpace
+    endpoint: str
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    statuses: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def on_status(self, sample: zenoh.Sample) -> None:
+        proc = str(sample.key_expr).rsplit("/", 1)[-1]
+        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.STATUS, proc)
+        if isinstance(rec, wire.Status):
+            with self.lock:
+                self.statuses[proc] = rec.body
+
+    def status(self, proc: str) -> dict[str, Any]:
+        with self.lock:
+            return dict(self.statuses.get(proc, {}))
+
+
+@dataclass
+class Run:
+    proc: subprocess.Popen[bytes]
+    out: Path
+    fleet: str
+
+    @property
+    def report_dir(self) -> Path:
+        return self.out.with_name(self.out.stem + "_report")
+
+    def summary(self) -> dict[str, Any]:
+        return json.loads((self.report_dir / "run.json").read_text())
+
+    def output(self) -> str:
+        assert self.proc.stdout is not None
+        return self.proc.stdout.read().decode(errors="replace")
+
+
+def start_run(tmp: Path, config: Path, *args: str, connect: str | None = None) -> Run:
+    fleet = f"t{uuid.uuid4().hex[:10]}"
+    out = tmp / "run.mcap"
+    argv = [sys.executable, "-m", "agent.cli", "run", str(config), "--out", str(out),
+            "--fleet", fleet, "--no-status", *args]
+    if connect:
+        argv += ["--connect", connect]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    return Run(proc, out, fleet)
+
+
+def finish(run: Run, timeout: float) -> int:
+    try:
+        return run.proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        run.proc.kill()
+        for pid in fleet_pids(run.fleet).values():
+            os.kill(pid, signal.SIGKILL)
+        raise AssertionError(f"fiedler run did not end within {timeout} s") from None
+
+
+def true_xy(log: Any, rid: int) -> tuple[np.ndarray, np.ndarray]:
+    tp = log.robots[rid].true_pose
+    return tp.t, np.column_stack([tp.x, tp.y])
+
+
+# ----------------------------------------------------------------------------- tests
+
+
+def test_lockstep_run_reaches_the_formation_and_equals_the_simulator(tmp_path: Path) -> None:
+    """From the MCAP alone: λ2 > 0 always, d_min > r, goals within 5 cm; and the distributed
+    lockstep run reproduces `agent.simulator.simulate` (same config, seed; mocap noise 0)."""
+    from agent.simulator import simulate
+
+    run = start_run(tmp_path, FORMATION, "--clock", "lockstep")
+    rc = finish(run, 120)
+    assert rc == 0, run.output()
+    cfg = load_config(FORMATION)
+    log = read_log(run.out)
+    assert not log.truncated and log.source == "run"
+    assert len(log.fleet) == cfg.n_ticks
+    assert np.all(log.fleet.lambda2 > 0.0)
+    assert np.nanmin(log.fleet.d_min) > cfg.control.r
+    for r in cfg.robots:
+        p = log.robots[r.id].pose
+        assert math.hypot(p.x[-1] - r.goal[0], p.y[-1] - r.goal[1]) < 0.05
+
+    sim = simulate(cfg, engine="per-agent")
+    worst = 0.0
+    for k, rid in enumerate(sim.ids):
+        t, xy = true_xy(log, rid)
+        assert len(t) == cfg.n_ticks + 1  # steps 0..n: start pose and the pose after each tick
+        theta = log.robots[rid].true_pose.theta
+        worst = max(worst, float(np.abs(xy[:-1] - sim.pose[:, k, :2]).max()),
+                    float(np.abs(np.angle(np.exp(1j * (theta[:-1] - sim.pose[:, k, 2])))).max()))
+        cmd = log.robots[rid].command
+        worst = max(worst, float(np.abs(cmd.v[: cfg.n_ticks] - sim.command[:, k, 0]).max()))
+    assert worst < 1e-9, f"lockstep run differs from the simulator by {worst:.3g}"
+    assert (run.report_dir / "metrics.json").exists()
+
+
+def test_sigkill_of_an_agent_is_survived_and_reported(tmp_path: Path) -> None:
+    """Real-time clock. Its bridge zeros within the deadman, its neighbours see it leave and
+    stop using it, every other process keeps running, and `run` exits non-zero naming it."""
+    fleet_cfg = load_config(FORMATION)
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "7")
+    try:
+        mon, run = next(gen)
+        wait_for(lambda: mon.status("agent-3").get("state") == "released", 40,
+                 "agent 3 released")
+        pids = fleet_pids(run.fleet)
+        t_kill = time.monotonic()
+        os.kill(pids["agent-3"], signal.SIGKILL)
+        wait_for(lambda: mon.status("bridge-3").get("state") == "deadman", 5, "bridge-3 deadman")
+        t_deadman = time.monotonic() - t_kill
+        wait_for(lambda: 3 not in mon.status("agent-1").get("peers_alive", [3])
+                 and 3 not in mon.status("agent-2").get("peers_alive", [3]), 5,
+                 "agents 1 and 2 to see agent 3 leave")
+        for a in ("agent-1", "agent-2"):
+            assert 3 not in mon.status(a).get("peers_used", [3])
+            assert mon.status(a)["counters"]["peers_left"] >= 1
+        alive = fleet_pids(run.fleet)
+        assert "agent-3" not in alive
+        assert {"agent-1", "agent-2", "bridge-1", "bridge-2", "bridge-3", "mocap",
+                "record"} <= set(alive)
+        rc = finish(run, 60)
+    finally:
+        gen.close()
+    assert rc != 0
+    summary = run.summary()
+    assert [d["process"] for d in summary["died"]] == ["agent-3"]
+    assert summary["exit_codes"]["agent-1"] == 0 and summary["exit_codes"]["bridge-3"] == 0
+    # the deadman fired within deadman_s (+ the status period and scheduling slack)
+    assert t_deadman < fleet_cfg.bridge.deadman_s + 1.0 / fleet_cfg.runtime.status_hz + 0.3
+    b3 = summary["final_status"]["bridge-3"]
+    assert b3["counters"]["deadman_trips"] >= 1
+    # robot 3 stands still in the recorded truth after the kill; 1 and 2 keep moving to goals
+    log = read_log(run.out)
+    leave = [e.t for e in log.events if e.kind == "leave" and e.message == "agent 3 left"]
+    assert leave, [e.message for e in log.events]
+    t, xy = true_xy(log, 3)
+    after = xy[t > leave[0] + fleet_cfg.bridge.deadman_s + 0.1]
+    assert len(after) > 10 and np.ptp(after, axis=0).max() < 1e-9
+    d1 = log.robots[1].diagnostics
+    t1 = log.robots[1].diagnostics_t
+    assert np.all(d1["n_neighbors"][t1 > leave[0] + 0.1] <= 1)
+    assert "agent-3" in run.output()
+
+
+def monitor_for_run(tmp: Path, config: Path, *args: str) -> Iterator[tuple[Monitor, Run]]:
+    """Generator fixture: a monitor session, and a run whose processes connect to it."""
+    fleet_run: Run | None = None
+    port = free_tcp_ports(1)[0]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(cfg)
+    try:
+        fleet_run = start_run(tmp, config, *args, connect=endpoint)
+        mon = Monitor(session, wire.KeySpace(fleet_run.fleet), endpoint)
+        sub = session.declare_subscriber(f"{mon.keys.ns}/status/*", mon.on_status)
+        try:
+            yield mon, fleet_run
+        finally:
+            sub.undeclare()
+    finally:
+        session.close()
+        if fleet_run is not None and fleet_run.proc.poll() is None:
+            fleet_run.proc.kill()
+            for pid in fleet_pids(fleet_run.fleet).values():
+                os.kill(pid, signal.SIGKILL)
+
+
+def _garbage(keys: wire.KeySpace) -> list[tuple[str, bytes]]:
+    head = {t: wire.HEADER.pack(wire.MAGIC, wire.VERSION, int(t)) for t in wire.MsgType}
+    nan_pose = head[wire.MsgType.MOCAP_POSE] + (
+        b"\x01\x00" + b"\x00" + (5).to_bytes(8, "little") + b"\x00" * 16 + b"\x00\x00\xf8\x7f" * 6)
+    nan_cmd = head[wire.MsgType.COMMAND] + b"\x01\x00\x00" + b"\x00" * 16 + b"\x00" * 16 + (
+        b"\x00\x00\x00\x00\x00\x00\xf8\x7f" * 2)
+    junk = [b"", b"\x00", os.urandom(64), b"FD\x01", b"FD\x07\x01" + os.urandom(40),
+            b"\xff" * 70_000, nan_pose, nan_cmd]
+    out: list[tuple[str, bytes]] = []
+    for rid in ("1", "2", "3", "42", "0", "abc", "-1"):
+        for key in (keys.mocap(rid), keys.state(rid), keys.cmd(rid), keys.truth(rid),
+                    keys.diag(rid)):
+            out += [(key, j) for j in junk]
+    # well-formed records in the wrong place: wrong id in the body, unknown ids, wrong type
+    out += [(keys.cmd(1), wire.encode(wire.Command(2, 1, 1, 0.0, 0.0, 0.3, 1.0))),
+            (keys.cmd(1), wire.encode(wire.MocapPose(1, 1, 0.0, 0.0, 5.0, 5.0, 0.0))),
+            (keys.mocap(2), wire.encode(wire.MocapPose(1, 99, 0.0, 0.0, 5.0, 5.0, 0.0))),
+            (keys.mocap(42), wire.encode(wire.Command(1, 1, 1, 0.0, 0.0, 0.3, 1.0))),
+            (keys.state(9), b"x" * 10)]
+    for proc in ("agent-1", "bridge-1", "mocap", "recorder", "zzz"):
+        out += [(keys.status(proc), j) for j in junk]
+    out += [(keys.estop, j) for j in junk]
+    out += [(keys.ns + "/unknown/key", b"junk"), (keys.ns + "/mocap/1/extra", b"junk")]
+    return out
+
+
+def test_foreign_garbage_on_every_key_is_rejected_and_moves_nothing(tmp_path: Path) -> None:
+    gen = monitor_for_run(tmp_path, HOLD)
+    try:
+        mon, run = next(gen)
+        wait_for(lambda: mon.status("mocap").get("frame", -1) > 50, 40, "the run to start")
+        messages = _garbage(mon.keys)
+        for _ in range(20):
+            for key, payload in messages:
+                mon.session.put(key, payload)
+            time.sleep(0.02)  # pace the flood over ~0.5 s of frames, not a wait-for-condition
+        wait_for(lambda: all(mon.status(f"agent-{i}").get("rejects_total", 0) > 0
+                             and mon.status(f"bridge-{i}").get("rejects_total", 0) > 0
+                             for i in (1, 2, 3)), 10, "rejects counted by agents and bridges")
+        rc = finish(run, 60)
+    finally:
+        gen.close()
+    assert rc == 0, run.output()
+    summary = run.summary()
+    assert not summary["died"]
+    assert summary["final_status"]["recorder"]["rejects_total"] > 0
+    log = read_log(run.out)
+    cfg = load_config(HOLD)
+    for r in cfg.robots:
+        _, xy = true_xy(log, r.id)
+        drift = np.hypot(xy[:, 0] - r.start.x, xy[:, 1] - r.start.y).max()
+        assert drift < 0.01, f"robot {r.id} moved {drift:.3f} m"
+    assert np.all(log.fleet.lambda2 > 0)
+
+
+def test_ctrl_c_stops_every_child_within_3_s_with_robots_zeroed(tmp_path: Path) -> None:
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "60")
+    try:
+        mon, run = next(gen)
+        wait_for(lambda: mon.status("agent-1").get("state") == "released"
+                 and abs(mon.status("agent-1").get("v", 0.0)) > 1e-3, 40, "robot 1 moving")
+        children = fleet_pids(run.fleet)
+        assert len(children) == 8
+        t0 = time.monotonic()
+        run.proc.send_signal(signal.SIGINT)
+        wait_for(lambda: not fleet_pids(run.fleet), 3.0, "every child process to be gone")
+        gone = time.monotonic() - t0
+        rc = finish(run, 30)
+    finally:
+        gen.close()
+    assert rc == 130
+    assert gone < 3.0
+    summary = run.summary()
+    assert not summary["died"] and not summary["unclean_stop"], summary
+    log = read_log(run.out)
+    assert not log.truncated
+    for rid in (1, 2, 3):
+        cmd = log.robots[rid].command
+        assert cmd.v[-1] == 0.0 and cmd.omega[-1] == 0.0
+        assert summary["final_status"][f"bridge-{rid}"]["applied"] == [0.0, 0.0]
