@@ -36,12 +36,10 @@ def grounded_leverage(w_k: FloatArray, w_nn: FloatArray) -> FloatArray:
     L_g = diag(w_k + w_nn·1) − w_nn, positive definite when G_k is connected, and
     R_kj = (L_g⁻¹)_jj. A bridge edge gets ℓ → 1, an edge with a strong parallel path ℓ → 0.
     """
-    m = w_k.shape[-1]
     l_g = -w_nn
-    idx = np.arange(m)
-    l_g[..., idx, idx] = w_k + np.sum(w_nn, axis=-1)
-    inv = np.linalg.inv(l_g)
-    return w_k * inv[..., idx, idx]
+    diag = np.einsum("...ii->...i", l_g)  # a writable view of the diagonal
+    diag += w_k + w_nn.sum(-1)
+    return w_k * np.einsum("...ii->...i", np.linalg.inv(l_g))
 
 
 def local_leverage(
@@ -62,9 +60,8 @@ def local_leverage(
     mask = nb_mask.astype(float)
     if local_graph == "star" or nb_mask.shape[-1] == 0:
         return mask
-    m = nb_mask.shape[-1]
-    pair = mask[..., :, None] * mask[..., None, :]
-    w_nn = psi_nn * pair * (1.0 - np.eye(m))
+    w_nn = psi_nn * (mask[..., :, None] * mask[..., None, :])
+    np.einsum("...ii->...i", w_nn)[...] = 0.0
     w_k = np.where(nb_mask, np.maximum(psi_kj, weight_floor), 1.0)
     return grounded_leverage(w_k, w_nn) * mask
 

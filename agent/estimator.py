@@ -168,7 +168,7 @@ def estimator_step(
     wts[..., 0] = a
     wts[..., 1:] = c[..., None]
     for _ in range(substeps):
-        lap = np.sum(wts * (s[:, None, :] - nb), axis=-2)  # (B, 5): Σ_j w_ij (s_i − s_j)
+        lap = (wts * (s[:, None, :] - nb)).sum(-2)  # (B, 5): Σ_j w_ij (s_i − s_j)
         ds = s @ mat_a + lap @ mat_c
         y = s[:, 0]
         ds[:, 0] -= gains.k3 * y * s[:, 2]

@@ -267,17 +267,18 @@ def _fleet_tick(
     state: AgentState,
     lambda2_override: FloatArray | None,
 ) -> FleetOutput:
-    n_b, n_m = peer_valid.shape
-    own_ok = np.isfinite(np.sum(own_pose, axis=-1))
-    valid = peer_valid & np.isfinite(np.sum(peer_xy, axis=-1) + np.sum(peer_est, axis=-1))
+    own_ok = np.isfinite(own_pose.sum(-1))
+    valid = peer_valid & np.isfinite(peer_xy.sum(-1) + peer_est.sum(-1))
     own = np.where(own_ok[:, None], own_pose, 0.0)
+    peer_xy, peer_est, valid = _nearby_peers(own[:, :2], peer_xy, peer_est, valid, max(p.rho2, p.R))
+    n_b, n_m = valid.shape
 
     # Every distance among {k} ∪ peers, and the bump terms of all of them, in one pass.
     nodes = np.empty((n_b, n_m + 1, 2))
     nodes[:, 0] = own[:, :2]
     nodes[:, 1:] = np.where(valid[..., None], peer_xy, FAR)
     diff = nodes[:, :, None, :] - nodes[:, None, :, :]
-    dist = np.sqrt(np.sum(diff * diff, axis=-1))
+    dist = np.sqrt((diff * diff).sum(-1))
     psi, log_slope = bump_terms(dist, p.rho1, p.rho2)
     d = dist[:, 0, 1:]
     rel = diff[:, 0, 1:, :]  # x_k − x_j
@@ -313,11 +314,11 @@ def _fleet_tick(
         )
         beta2 = np.minimum(1.0 - p.alpha_bar**2 / np.maximum(lam_used, p.lambda_floor) ** 2, 0.0)
         coef_c = (-p.k_c * beta2)[:, None] * gradient_coefficients(lev, log_slope[:, 0, 1:], d)
-        tau_c = np.sum(coef_c[..., None] * rel, axis=-2)
+        tau_c = (coef_c[..., None] * rel).sum(-2)
     else:
         beta2, tau_c = _centralized_terms(p, nodes, valid)
     coef_a = -p.k_a * avoidance_coefficients(d * d, valid, p.r, p.R)
-    tau_a = np.sum(coef_a[..., None] * rel, axis=-2)
+    tau_a = (coef_a[..., None] * rel).sum(-2)
     tau_f = p.formation_gain * (own[:, :2] - p.goals)
     tau = tau_c + tau_f + tau_a
 
@@ -348,7 +349,7 @@ def _fleet_tick(
         lambda2_hat=lam_hat,
         lambda2_used=lam_used,
         beta2=beta2,
-        n_neighbors=np.sum(nb, axis=-1),
+        n_neighbors=nb.sum(-1),
         released=released,
         pose_ok=own_ok,
         tau_c=tau_c,
@@ -360,6 +361,28 @@ def _fleet_tick(
         omega=omega,
     )
     return FleetOutput(v=v, omega=omega, tau=tau_sat, state=new_state, diag=diag)
+
+
+def _nearby_peers(
+    own_xy: FloatArray, peer_xy: FloatArray, peer_est: FloatArray, valid: BoolArray, reach: float
+) -> tuple[FloatArray, FloatArray, BoolArray]:
+    """Keep, per agent and in id order, only valid peers closer than `reach` [m].
+
+    Peers beyond max(ρ2, R) influence neither the estimator nor any term of τ_k, so dropping
+    them early turns the O(N³) local-graph work of a large fleet into O(degree³). With every
+    peer in reach (small fleets) the arrays pass through untouched.
+    """
+    delta = np.where(valid[..., None], peer_xy - own_xy[:, None, :], FAR)
+    keep = valid & ((delta * delta).sum(-1) < reach * reach)
+    m_max = int(keep.sum(-1).max()) if keep.size else 0
+    if m_max == keep.shape[-1]:
+        return peer_xy, peer_est, valid
+    order = np.argsort(~keep, axis=-1, kind="stable")[:, :m_max]
+    return (
+        np.take_along_axis(peer_xy, order[..., None], axis=1),
+        np.take_along_axis(peer_est, order[..., None], axis=1),
+        np.take_along_axis(keep, order, axis=1),
+    )
 
 
 def _release_test(
