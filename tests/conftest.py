@@ -1,0 +1,12 @@
+"""Shared test settings: hypothesis without deadlines (CI has 2 loaded cores) and derandomized,
+so a failure reproduces from the same clone."""
+
+from hypothesis import HealthCheck, settings
+
+settings.register_profile(
+    "fiedler",
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+settings.load_profile("fiedler")
