@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from agent.config import ExperimentConfig
-from agent.graph import det_reduced_laplacian, laplacian, pairwise_distances, weight_matrix
+from agent.graph import bump, det_reduced_laplacian, laplacian, pairwise_distances
 from agent.tick import (
     AgentState,
     FleetOutput,
@@ -66,17 +66,22 @@ class FleetMetrics:
     d_min_pair: tuple[int, int]
 
 
-def fleet_metrics(xy: FloatArray, ids: list[int], rho1: float, rho2: float) -> FleetMetrics:
-    """True λ2, det M and the closest pair of the configuration xy (N, 2) [m]."""
-    lap = laplacian(weight_matrix(xy, rho1, rho2))
-    eig = np.linalg.eigvalsh(lap)
+def fleet_metrics(
+    xy: FloatArray, ids: list[int], rho1: float, rho2: float, *, with_det: bool = True
+) -> FleetMetrics:
+    """True λ2, det M (NaN unless with_det) and the closest pair of xy (N, 2) [m]."""
     dist = pairwise_distances(xy)
     n = xy.shape[0]
-    dist[np.arange(n), np.arange(n)] = np.inf
-    i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    w = bump(dist, rho1, rho2)
+    np.einsum("ii->i", w)[...] = 0.0
+    lap = laplacian(w)
+    eig = np.linalg.eigvalsh(lap)
+    np.einsum("ii->i", dist)[...] = np.inf
+    flat = int(np.argmin(dist))
+    i, j = divmod(flat, n)
     return FleetMetrics(
         lambda2=float(eig[1]),
-        det_m=det_reduced_laplacian(lap),
+        det_m=det_reduced_laplacian(lap) if with_det else float("nan"),
         d_min=float(dist[i, j]),
         d_min_pair=(ids[min(i, j)], ids[max(i, j)]),
     )
@@ -115,8 +120,10 @@ class SimResult:
         return np.hypot(*(self.pose[:, k, :2] - self.pose[0, k, :2]).T)
 
 
-def _peer_tables(n: int) -> list[npt.NDArray[np.intp]]:
-    return [np.array([j for j in range(n) if j != k], dtype=np.intp) for k in range(n)]
+def _peer_tables(n: int) -> npt.NDArray[np.intp]:
+    """(N, N−1) indices: row k lists every robot but k, in id order."""
+    idx = np.arange(n)
+    return np.array([np.delete(idx, k) for k in range(n)], dtype=np.intp).reshape(n, n - 1)
 
 
 def simulate(
@@ -155,6 +162,7 @@ def simulate(
     rng_loss = np.random.default_rng([cfg.seed, LOSS_STREAM])
     x = np.array([[r.start.x, r.start.y, r.start.theta] for r in cfg.robots], dtype=float)
     others = _peer_tables(n)
+    rows = np.arange(n)[:, None]
     rx_xy = np.zeros((n, n, 2))
     rx_est = np.zeros((n, n, 5))
     rx_valid = np.zeros((n, n), dtype=bool)
@@ -173,7 +181,7 @@ def simulate(
         t = step * dt
         pose_hist[step] = x
         if step % fleet_every == 0:
-            metrics = fleet_metrics(x[:, :2], ids, rho1, rho2)
+            metrics = fleet_metrics(x[:, :2], ids, rho1, rho2, with_det=log is not None)
             lam_true[step], dmin_hist[step] = metrics.lambda2, metrics.d_min
         measured = x.copy()
         if sim.pose_noise_m > 0.0:
@@ -183,9 +191,9 @@ def simulate(
         override = np.full(n, metrics.lambda2) if sim.oracle else None
 
         if engine == "batched":
-            peer_xy = np.stack([rx_xy[k, others[k]] for k in range(n)])
-            peer_est = np.stack([rx_est[k, others[k]] for k in range(n)])
-            peer_valid = np.stack([rx_valid[k, others[k]] for k in range(n)])
+            peer_xy = rx_xy[rows, others]
+            peer_est = rx_est[rows, others]
+            peer_valid = rx_valid[rows, others]
             out: FleetOutput = fleet_tick(
                 measured, peer_xy, peer_est, peer_valid, p, state, override
             )
@@ -266,6 +274,7 @@ def _step_world(
         moving = np.hypot(tau[:, 0], tau[:, 1]) > 0
         new[moving, 2] = np.arctan2(tau[moving, 1], tau[moving, 0])
         return new
+    # The loopback bridge runs these very functions: a lockstep run stays bit-identical.
     for k in range(x.shape[0]):
         vk, wk = limit_wheel_speeds(float(v[k]), float(omega[k]), float(wheel_base[k]), wheel_max)
         new[k] = integrate_unicycle(float(x[k, 0]), float(x[k, 1]), float(x[k, 2]), vk, wk, dt)

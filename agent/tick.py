@@ -47,6 +47,7 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 FAR = 1.0e6  # [m] where invalid peers are parked so they never count as neighbours
+COMPACT_ABOVE = 16  # peers: above this many, drop those out of reach before the O(m³) work
 
 
 @dataclass(frozen=True, slots=True)
@@ -372,6 +373,8 @@ def _nearby_peers(
     them early turns the O(N³) local-graph work of a large fleet into O(degree³). With every
     peer in reach (small fleets) the arrays pass through untouched.
     """
+    if valid.shape[-1] <= COMPACT_ABOVE:
+        return peer_xy, peer_est, valid
     delta = np.where(valid[..., None], peer_xy - own_xy[:, None, :], FAR)
     keep = valid & ((delta * delta).sum(-1) < reach * reach)
     m_max = int(keep.sum(-1).max()) if keep.size else 0
