@@ -250,3 +250,28 @@ def test_excess_latency_fails_safe_by_never_releasing(option):
     assert np.all(res.command == 0.0)
     assert np.all(np.isfinite(res.pose))
     np.testing.assert_array_equal(res.final_pose, res.pose[0])
+
+
+class _DiagLog:
+    """Collects the per-robot diagnostics the simulator logs (SimLog protocol)."""
+
+    def __init__(self) -> None:
+        self.n_neighbors: dict[tuple[float, int], int] = {}
+
+    def pose(self, *args, **kwargs) -> None: ...
+    def estimator(self, *args, **kwargs) -> None: ...
+    def command(self, *args, **kwargs) -> None: ...
+    def fleet(self, *args, **kwargs) -> None: ...
+
+    def diagnostics(self, t: float, robot_id: int, diag: dict) -> None:
+        self.n_neighbors[(round(t, 6), robot_id)] = diag["n_neighbors"]
+
+
+def test_neighbour_information_is_one_tick_old():
+    # frame 0: nobody has published yet, so every robot ticks with no neighbours; from frame 1
+    # on each robot uses what its peers published after their previous tick
+    cfg = load_config(CONFIGS / "formation.yaml")
+    log = _DiagLog()
+    simulate(cfg, log=log, n_ticks=3)
+    assert all(log.n_neighbors[(0.0, r)] == 0 for r in cfg.robot_ids)
+    assert all(log.n_neighbors[(0.01, r)] == 5 for r in cfg.robot_ids)  # all within ρ2

@@ -345,3 +345,39 @@ def test_shipped_configs_load():
         cfg = load_config(f)
         TickParams.for_fleet(cfg)  # gains valid for every shipped experiment
         assert dataclasses.is_dataclass(TickParams.from_config(cfg, cfg.robot_ids[0]))
+
+
+def test_config_defaults_are_the_documented_choices():
+    # docs/decisions.md: values the paper leaves open
+    cfg = parse_config(copy.deepcopy(BASE))
+    c, lim, est = cfg.control, cfg.limits, cfg.estimator
+    assert c.k_p == 1.0 and c.K_theta == 5.0
+    assert (lim.v_max, lim.omega_max, lim.wheel_speed_max) == (0.3, 3.0, 0.5)
+    assert c.lambda_floor == 0.25 and c.weight_floor == 1e-12
+    assert c.local_graph == "induced" and est.consensus == "smooth"
+    assert (est.k1, est.k2, est.k3, est.gamma, est.K_P, est.K_I) == (14, 2, 14, 20, 25, 15)
+    params = TickParams.for_fleet(cfg)
+    assert params.consensus_rho1 == pytest.approx(c.rho2 - 0.3)
+    assert params.v_sign == 1.0 and params.with_printed_iv20_sign().v_sign == -1.0
+
+
+@pytest.mark.parametrize(
+    ("name", "column", "gains"),
+    [
+        ("formation", "Exp 4", {"k_f": 1.0, "k_a": 0.1, "alpha_bar": 1.0, "R": 0.7, "r": 0.4}),
+        ("dragged", "Exp 2", {"k_f": 1.0, "k_a": 1.0, "alpha_bar": 1.0, "R": 1.0, "r": 0.45}),
+        ("table_v1_exp1", "Exp 1", {"k_f": 0.0, "k_a": 0.1, "alpha_bar": 20.0, "R": 0.7}),
+        ("table_v1_exp3", "Exp 3", {"k_f": 0.0, "k_a": 0.1, "alpha_bar": 1.0, "R": 0.7}),
+    ],
+)
+def test_table_v1_columns_map_to_the_shipped_experiments(name, column, gains):
+    cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / f"{name}.yaml")
+    assert cfg.paper.table_column == column
+    c = cfg.control
+    assert (c.k_c, c.K_theta, c.alpha_lower, c.rho1, c.rho2) == (1.0, 5.0, 0.0, 0.7, 2.3)
+    for key, value in gains.items():
+        assert getattr(c, key) == value, key
+    if name == "dragged":  # text experiment 2 with N = 6; robot 4 has no goal
+        assert len(cfg.robots) == 6
+        assert cfg.robot(4).goal is None
+        assert all(cfg.robot(r).goal is not None for r in (1, 2, 3, 5, 6))
