@@ -34,10 +34,16 @@ def bump_terms(d: FloatArray, rho1: float, rho2: float) -> tuple[FloatArray, Flo
     return psi, -one_minus_psi * (ia * ia + ib * ib)
 
 
+def bump_value(d: FloatArray, rho1: float, rho2: float) -> FloatArray:
+    """ψ(d) alone, in the same arithmetic as bump_terms (hot path; needs np.errstate)."""
+    s = 1.0 / np.maximum(d - rho1, _TINY) - 1.0 / np.maximum(rho2 - d, _TINY)
+    return 1.0 / (1.0 + np.exp(-s))
+
+
 def bump(d: npt.ArrayLike, rho1: float, rho2: float) -> FloatArray:
     """ψ(d) of (II.1): 1 for d ≤ ρ1, smooth logistic step on (ρ1, ρ2), 0 for d ≥ ρ2."""
     with np.errstate(over="ignore"):
-        return bump_terms(np.asarray(d, dtype=float), rho1, rho2)[0]
+        return bump_value(np.asarray(d, dtype=float), rho1, rho2)
 
 
 def bump_derivative(d: npt.ArrayLike, rho1: float, rho2: float) -> FloatArray:

@@ -39,7 +39,7 @@ from agent.estimator import (
     lambda2_estimate,
     validate_gains,
 )
-from agent.graph import bump_terms
+from agent.graph import bump_terms, bump_value
 from agent.potentials import avoidance_coefficients
 from agent.unicycle import unicycle_command
 
@@ -268,28 +268,35 @@ def _fleet_tick(
     state: AgentState,
     lambda2_override: FloatArray | None,
 ) -> FleetOutput:
-    own_ok = np.isfinite(own_pose.sum(-1))
-    valid = peer_valid & np.isfinite(peer_xy.sum(-1) + peer_est.sum(-1))
-    own = np.where(own_ok[:, None], own_pose, 0.0)
+    if np.isfinite(own_pose.sum() + peer_xy.sum() + peer_est.sum()):  # the usual case
+        own_ok = np.ones(own_pose.shape[0], dtype=bool)
+        valid, own = peer_valid, own_pose
+    else:
+        own_ok = np.isfinite(own_pose.sum(-1))
+        valid = peer_valid & np.isfinite(peer_xy.sum(-1) + peer_est.sum(-1))
+        own = np.where(own_ok[:, None], own_pose, 0.0)
+        peer_xy = np.where(valid[..., None], peer_xy, FAR)
+        peer_est = np.where(valid[..., None], peer_est, 0.0)
     peer_xy, peer_est, valid = _nearby_peers(own[:, :2], peer_xy, peer_est, valid, max(p.rho2, p.R))
     n_b, n_m = valid.shape
+    all_valid = bool(valid.all())
 
     # Every distance among {k} ∪ peers, and the bump terms of all of them, in one pass.
     nodes = np.empty((n_b, n_m + 1, 2))
     nodes[:, 0] = own[:, :2]
-    nodes[:, 1:] = np.where(valid[..., None], peer_xy, FAR)
+    nodes[:, 1:] = peer_xy if all_valid else np.where(valid[..., None], peer_xy, FAR)
     diff = nodes[:, :, None, :] - nodes[:, None, :, :]
     dist = np.sqrt((diff * diff).sum(-1))
     psi, log_slope = bump_terms(dist, p.rho1, p.rho2)
     d = dist[:, 0, 1:]
     rel = diff[:, 0, 1:, :]  # x_k − x_j
     nb = valid & (d < p.rho2)
-    pest = np.where(valid[..., None], peer_est, 0.0)
+    pest = peer_est if all_valid else np.where(valid[..., None], peer_est, 0.0)
 
     # λ2 estimator (Yang et al.) on the bump-weighted graph, consensus on c_ij (§1.6).
     a = psi[:, 0, 1:] * nb
     if p.consensus == "smooth":
-        c = bump_terms(d, p.consensus_rho1, p.rho2)[0] * nb
+        c = bump_value(d, p.consensus_rho1, p.rho2) * nb
     else:
         c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
     est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
