@@ -280,12 +280,21 @@ def test_naive_pinv_form_loses_the_bridge_barrier_so_the_robust_form_is_needed()
     np.testing.assert_allclose(naive_pinv_gradient(K_POS, NEIGHBOURS), g_far, atol=1e-9)
 
 
-@pytest.mark.parametrize("eps", [0.10, 0.03, 0.02, 0.01, 0.003])
+@pytest.mark.parametrize("eps", [0.10, 0.03, 0.02, 0.01, 0.003, 0.001, 0.0005])
 def test_pendant_barrier_grows_like_inverse_square_of_the_gap(eps):
     g, _ = gradient_of(np.zeros(2), np.array([[RHO2 - eps, 0.0]]))
+    # below ≈ 1.3 mm ψ underflows to exactly 0: only the 1e-12 weight clip keeps G_k connected
     assert g[0] > 0.0
     assert g[0] == pytest.approx(1.0 / eps**2, rel=0.01)
     assert np.all(np.isfinite(g))
+
+
+def test_weight_clip_is_what_keeps_an_underflowed_edge_in_the_local_graph():
+    eps = 0.0005
+    assert float(bump(RHO2 - eps, RHO1, RHO2)) == 0.0  # the weight itself is gone
+    g, lev = gradient_of(np.zeros(2), np.array([[-0.3, 0.0], [RHO2 - eps, 0.0]]))
+    assert lev[1] == pytest.approx(1.0, abs=1e-12)
+    assert g[0] == pytest.approx(1.0 / eps**2, rel=0.01)
 
 
 # ---------------------------------------------------------------------------------------------
