@@ -19,7 +19,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--oracle", action="store_true")
     args = ap.parse_args()
-    print("| config | λ2 start → final (min) | d_min [m] (r) | release [s] | final goal error mean / max [m] | max |λ̂2 − λ2| moving |")
+    print(
+        "| config | λ2 start → final (min) | d_min [m] (r) | release [s] "
+        "| final goal error mean / max [m] | max |λ̂2 − λ2| moving |"
+    )
     print("|---|---|---|---|---|---|")
     for path in sorted(Path("configs").glob("*.yaml")):
         cfg = load_config(path)
@@ -34,7 +37,8 @@ def main() -> None:
         est_err = np.abs(res.lambda2_hat - res.lambda2[:, None])[moving]
         est = f"{est_err.max():.3f}" if est_err.size else "–"
         print(
-            f"| {path.name} | {res.lambda2[0]:.3f} → {res.lambda2[-1]:.4f} ({np.nanmin(res.lambda2):.3f}) "
+            f"| {path.name} | {res.lambda2[0]:.3f} → {res.lambda2[-1]:.4f} "
+            f"({np.nanmin(res.lambda2):.3f}) "
             f"| {np.nanmin(res.d_min):.3f} ({cfg.control.r}) | {t_rel} | {err} | {est} |"
         )
 
