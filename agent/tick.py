@@ -92,11 +92,17 @@ class TickParams:
     formation_gain: FloatArray = field(init=False)  # (B, 1): −k_f where a goal exists, else 0
     movable: BoolArray = field(init=False)  # (B,): not pinned
     est_matrices: tuple[FloatArray, FloatArray] = field(init=False)
+    est_restart: FloatArray = field(init=False)  # (B, 5): where a diverged estimator restarts
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "formation_gain", np.where(self.has_goal, -self.k_f, 0.0)[:, None])
         object.__setattr__(self, "movable", ~self.pinned)
         object.__setattr__(self, "est_matrices", estimator_matrices(self.gains))
+        # ±0.5 by id parity: non-zero and not a constant vector, so the power iteration escapes.
+        y0 = np.array([0.5 if rid % 2 else -0.5 for rid in self.robot_ids])
+        restart = np.zeros((len(self.robot_ids), 5))
+        restart[:, 0], restart[:, 1], restart[:, 2] = y0, y0, y0 * y0
+        object.__setattr__(self, "est_restart", restart)
 
     @classmethod
     def for_robots(cls, cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
@@ -200,6 +206,7 @@ class FleetDiagnostics:
     e_theta: FloatArray
     v: FloatArray
     omega: FloatArray
+    estimator_reset: BoolArray  # (B,) the estimator diverged this tick and was restarted
 
 
 @dataclass(frozen=True, slots=True)
@@ -228,6 +235,7 @@ class Diagnostics:
     e_theta: float
     v: float
     omega: float
+    estimator_reset: bool
 
 
 @dataclass(frozen=True, slots=True)
@@ -302,6 +310,17 @@ def _fleet_tick(
     est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
     if not own_ok.all():
         est = np.where(own_ok[:, None], est, state.est)
+    est_reset = np.zeros(n_b, dtype=bool)
+    if not np.isfinite(est.sum()):
+        # A diverged estimator (e.g. far too much message delay, algorithm.md §1.5) must not
+        # leave the robot stuck: restart it from a non-zero state and hold until it re-settles.
+        est_reset = ~np.all(np.isfinite(est), axis=-1)
+        est = np.where(est_reset[:, None], p.est_restart, est)
+        state = replace(
+            state,
+            released=state.released & ~est_reset,
+            hist=np.where(est_reset[:, None], np.nan, state.hist),
+        )
     lam_hat = lambda2_estimate(est, p.gains)
     lam_used = lam_hat if lambda2_override is None else np.asarray(lambda2_override, float)
 
@@ -367,6 +386,7 @@ def _fleet_tick(
         e_theta=e_theta,
         v=v,
         omega=omega,
+        estimator_reset=est_reset,
     )
     return FleetOutput(v=v, omega=omega, tau=tau_sat, state=new_state, diag=diag)
 
@@ -457,6 +477,7 @@ def agent_diagnostics(diag: FleetDiagnostics, b: int) -> Diagnostics:
         e_theta=float(diag.e_theta[b]),
         v=float(diag.v[b]),
         omega=float(diag.omega[b]),
+        estimator_reset=bool(diag.estimator_reset[b]),
     )
 
 

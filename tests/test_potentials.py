@@ -76,7 +76,8 @@ def test_avoidance_is_repulsive_between_r_and_R(d):
     xj = d * np.array([np.cos(ang), np.sin(ang)])
     push = -grad_k(np.array([[0.0, 0.0], xj]), 0)
     assert push @ (np.zeros(2) - xj) > 0.0
-    assert abs(push[0] * xj[1] - push[1] * xj[0]) < 1e-9 * np.linalg.norm(push)  # along the line of centres
+    # along the line of centres
+    assert abs(push[0] * xj[1] - push[1] * xj[0]) < 1e-9 * np.linalg.norm(push)
 
 
 def test_avoidance_grows_without_bound_towards_r():

@@ -191,6 +191,22 @@ def test_release_is_latched():
     assert out.diag.released
 
 
+def test_a_diverged_estimator_restarts_and_the_robot_stops_until_it_resettles():
+    """Too much message delay can blow the estimator up (algorithm.md §1.5): never stay stuck
+    on NaN, never move on it."""
+    cfg = make_cfg()
+    params, state = released_agent(cfg)
+    ids, xy, est = peers_of(cfg, 1)
+    broken = dataclasses.replace(state, est=np.full_like(state.est, np.inf))
+    out = agent_tick(start_pose(cfg, 1), ids, xy, est, params, broken)
+    assert out.diag.estimator_reset
+    assert (out.v, out.omega) == (0.0, 0.0)
+    assert not out.diag.released
+    assert np.all(np.isfinite(out.est)) and out.est[0] != 0.0
+    healthy = agent_tick(start_pose(cfg, 1), ids, xy, est, params, state)
+    assert not healthy.diag.estimator_reset
+
+
 def test_after_release_the_command_moves_towards_the_goal():
     cfg = make_cfg()
     params, state = released_agent(cfg)
