@@ -48,6 +48,7 @@ BoolArray = npt.NDArray[np.bool_]
 
 FAR = 1.0e6  # [m] where invalid peers are parked so they never count as neighbours
 COMPACT_ABOVE = 16  # peers: above this many, drop those out of reach before the O(m³) work
+SPLIT_BUMP_ABOVE = 2048  # distance-matrix entries: above this, ψ'/ψ on the k–j row only
 
 
 @dataclass(frozen=True, slots=True)
@@ -295,8 +296,13 @@ def _fleet_tick(
     nodes[:, 1:] = peer_xy if all_valid else np.where(valid[..., None], peer_xy, FAR)
     diff = nodes[:, :, None, :] - nodes[:, None, :, :]
     dist = np.sqrt((diff * diff).sum(-1))
-    psi, log_slope = bump_terms(dist, p.rho1, p.rho2)
     d = dist[:, 0, 1:]
+    if dist.size <= SPLIT_BUMP_ABOVE:  # one call: cheapest for a single agent
+        psi, log_slope_all = bump_terms(dist, p.rho1, p.rho2)
+        log_slope = log_slope_all[:, 0, 1:]
+    else:  # ψ'/ψ is only needed on the k–j row: half the exp() work for large fleets
+        psi = bump_value(dist, p.rho1, p.rho2)
+        log_slope = bump_terms(d, p.rho1, p.rho2)[1]
     rel = diff[:, 0, 1:, :]  # x_k − x_j
     nb = valid & (d < p.rho2)
     pest = peer_est if all_valid else np.where(valid[..., None], peer_est, 0.0)
@@ -340,7 +346,7 @@ def _fleet_tick(
             weight_floor=p.weight_floor,
         )
         beta2 = np.minimum(1.0 - p.alpha_bar**2 / np.maximum(lam_used, p.lambda_floor) ** 2, 0.0)
-        coef_c = (-p.k_c * beta2)[:, None] * gradient_coefficients(lev, log_slope[:, 0, 1:], d)
+        coef_c = (-p.k_c * beta2)[:, None] * gradient_coefficients(lev, log_slope, d)
         tau_c = (coef_c[..., None] * rel).sum(-2)
     else:
         beta2, tau_c = _centralized_terms(p, nodes, valid)

@@ -65,10 +65,11 @@ def bench_tick(degree: int, reps: int) -> list[float]:
     samples = []
     batch = 50
     for _ in range(reps):
-        t0 = time.perf_counter()
+        # Thread CPU time: on a shared 2-core machine wall time also counts waiting for a core.
+        t0 = time.thread_time()
         for _ in range(batch):
             agent_tick(own, ids, peer_xy, peer_est, params, state)
-        samples.append((time.perf_counter() - t0) / batch * 1e6)
+        samples.append((time.thread_time() - t0) / batch * 1e6)
     return samples
 
 
@@ -90,7 +91,7 @@ def main() -> None:
     args = ap.parse_args()
     reps = 20 if args.quick else 60
 
-    print("## Per-agent tick (agent_tick, released robot, B = 1)\n")
+    print("## Per-agent tick (agent_tick, released robot, B = 1; thread CPU time)\n")
     print("| degree | median [µs] | p90 [µs] |")
     print("|---:|---:|---:|")
     for degree in (1, 3, 5, 8, 12, 20):
