@@ -254,6 +254,8 @@ class MocapService:
         self.wait_for = wait_for
         self.agents = agents or _Presence(self.known)
         self.bridges = bridges or _Presence(self.known)
+        # before the subscriber: with history=True its callback may run during the declare
+        self._recorder_up = threading.Event()
         self._declared: list[Any] = [
             session.liveliness().declare_subscriber(
                 keys.alive_all("agent"), self.agents.on_sample, history=True),
@@ -262,7 +264,6 @@ class MocapService:
             session.liveliness().declare_subscriber(
                 keys.alive_all("recorder"), self._on_recorder, history=True),
         ]
-        self._recorder_up = threading.Event()
         self.source: PoseSource = source or SimMocapSource(
             session, keys, cfg, lockstep=lockstep, bridges=self.bridges)
         self.subject_to_id = {r.subject: r.id for r in cfg.robots}
