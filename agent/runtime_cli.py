@@ -1,4 +1,5 @@
-"""Runtime commands of `fiedler`: agent, bridge, mocap, record, run, router.
+"""Runtime commands of `fiedler`: agent, bridge, mocap, record, run, router, virtual-create,
+vicon-emulator.
 
 This module is part of the composition root (registered from agent/cli.py): it is where the
 agent, bridge and mocap packages are joined, each process gets its Zenoh session
@@ -154,17 +155,93 @@ def make_backend(
                       "Create is a create backend on the pty of `fiedler virtual-create`)")
 
 
-def make_source(name: str, cfg: ExperimentConfig, path: Path | None) -> PoseSource | None:
-    """A pose source by name; None means the simulated mocap (built by the service)."""
+def make_source(name: str, cfg: ExperimentConfig, path: Path | None, *,
+                host: str | None = None, port: int | None = None) -> PoseSource | None:
+    """A pose source by name; None means the simulated mocap (built by the service).
+
+    host/port (vicon-udp): the local UDP address to bind; they override
+    `mocap: {vicon_udp: {host, port}}` of the config.
+    """
     if name == "sim":
+        if host is not None or port is not None:
+            raise ConfigError("--host/--port are for --source vicon-udp, not sim")
         return None
     from mocap.errors import MocapError
     from mocap.sources import open_source
 
+    opts: dict[str, object] = {"path": str(path)} if path else {}
+    if host is not None or port is not None:
+        if name != "vicon-udp":
+            raise ConfigError(f"--host/--port are for --source vicon-udp, not {name}")
+        opts.update({k: v for k, v in (("host", host), ("port", port)) if v is not None})
     try:
-        return open_source(name, config=cfg, **({"path": str(path)} if path else {}))
+        return open_source(name, config=cfg, **opts)
     except (MocapError, OSError, ValueError) as err:
         raise ConfigError(f"mocap source {name!r}: {err}") from None
+
+
+def _serve_virtual_robot(
+    cfg: ExperimentConfig, robot_id: int, core: object, *, link: Path | None, rate_hz: float,
+    truth_hz: float | None, fleet: str | None, listen: list[str] | None,
+    connect: list[str] | None, zcfg: Path | None,
+) -> None:
+    """`fiedler virtual-create --config --id`: the emulator as robot <id> of the loopback world.
+
+    Publishes TruePose on sim/truth/<id> (every round(rate_hz / truth_hz) ticks), a status
+    `vcreate-<id>` at runtime.status_hz, and the token alive/vcreate/<id>; closes the session
+    after the emulator has stopped and read the host's last bytes.
+    """
+    import dataclasses
+
+    from bridge.cli import describe_final, mode_name, serve_virtual_create
+    from bridge.virtual_create import TruePosePublisher, VirtualCreate, VirtualCreateShell
+
+    assert isinstance(core, VirtualCreate)
+    hz = truth_hz or cfg.bridge.truth_hz
+    if not (hz > 0 and hz <= rate_hz):
+        raise ConfigError(f"--truth-hz must be in (0, --rate-hz = {rate_hz}], got {hz}")
+    every = max(1, round(rate_hz / hz))
+    keys = wire.KeySpace(fleet_name(cfg, fleet))
+    zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), config_file=zcfg)
+    name = f"vcreate-{robot_id}"
+
+    def body(c: VirtualCreate, state: str) -> dict[str, object]:
+        p = c.pose
+        return {"role": "vcreate", "robot_id": robot_id, "state": state, "model": c.model,
+                "mode": mode_name(c), "wheels_mm_s": [c.right_mm_s, c.left_mm_s],
+                "pose": [p.x, p.y, p.theta], "final": describe_final(c) if state == "stopped"
+                else None, "counters": {f.name: getattr(c.counters, f.name)
+                                        for f in dataclasses.fields(c.counters)
+                                        if f.name != "opcodes"}}
+
+    with stop_on_signals() as stop, open_session(zc) as session:
+        pub = session.declare_publisher(keys.truth(robot_id), express=True)
+        pub_status = session.declare_publisher(keys.status(name))
+        # the "vcreate" role is outside wire.ROLES (agents, bridges and mocap never wait for
+        # it); the recorder logs its join/leave events and the orchestrator sees it go.
+        token = session.liveliness().declare_token(f"{keys.ns}/alive/vcreate/{robot_id}")
+        publisher = TruePosePublisher(pub.put, robot_id, core, 1.0 / rate_hz, every=every)
+
+        def put_status(shell: VirtualCreateShell) -> None:
+            rec = wire.Status(name, shell.with_core(lambda c: body(c, "running")))
+            try:
+                pub_status.put(wire.encode(rec))
+            except (ValueError, zenoh.ZError) as err:
+                log.warning("%s: status not published: %s", name, err)
+
+        try:
+            serve_virtual_create(core, link=link, rate_hz=rate_hz, stop=stop, on_pose=publisher,
+                                 every_s=1.0 / cfg.runtime.status_hz, on_period=put_status)
+        finally:
+            try:
+                pub_status.put(wire.encode(wire.Status(name, body(core, "stopped"))))
+            except (ValueError, zenoh.ZError) as err:
+                log.warning("%s: final status not published: %s", name, err)
+            for ent in (token, pub_status, pub):
+                try:
+                    ent.undeclare()
+                except zenoh.ZError as err:  # pragma: no cover
+                    log.debug("undeclare failed: %s", err)
 
 
 # --------------------------------------------------------------------------- commands
@@ -250,6 +327,12 @@ def register(app: typer.Typer) -> None:
             "mocap.source.")] = None,
         replay_file: Annotated[Path | None, typer.Option(
             "--file", help="CSV export for --source replay.")] = None,
+        host: Annotated[str | None, typer.Option(
+            help="vicon-udp: local address to receive Tracker's UDP stream on (default "
+            "mocap.vicon_udp.host, else 0.0.0.0: every interface).")] = None,
+        port: Annotated[int | None, typer.Option(
+            min=1, max=65535, help="vicon-udp: UDP port Tracker sends to (default "
+            "mocap.vicon_udp.port, else 51001).")] = None,
         duration: Annotated[float | None, typer.Option(
             help="[s] publish this long, then report done (default: duration_s for sim, "
             "forever otherwise).")] = None,
@@ -271,7 +354,7 @@ def register(app: typer.Typer) -> None:
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
             name = source or cfg.mocap.source
-            src = make_source(name, cfg, replay_file)
+            src = make_source(name, cfg, replay_file, host=host, port=port)
             rate = cfg.mocap.rate_hz or cfg.rate_hz
             if duration is not None:
                 frames: int | None = round(duration * rate)
@@ -333,6 +416,168 @@ def register(app: typer.Typer) -> None:
             while not stop.wait(0.2):
                 pass
 
+    @app.command("virtual-create")
+    def virtual_create_cmd(
+        config: Annotated[Path | None, typer.Option(
+            "--config", exists=True, dir_okay=False,
+            help="Experiment YAML. With --id the robot's model and start pose come from it and "
+            "the emulated true pose is published on <ns>/sim/truth/<id> over Zenoh (what "
+            "`fiedler run --backend virtual-create` starts). Without: a bare pty emulator, no "
+            "network.")] = None,
+        robot_id: Annotated[int | None, typer.Option(
+            "--id", help="Robot id in --config (required with --config).")] = None,
+        model: Annotated[str | None, typer.Option(
+            help="create1 (57600 baud) or create2 (115200); default: the robot's model in "
+            "--config, else create1.")] = None,
+        link: Annotated[Path | None, typer.Option(
+            help="Also make this path a symlink to the pty slave (removed on exit).")] = None,
+        start_x: Annotated[float | None, typer.Option(
+            help="Start x in m; default: the robot's start in --config, else 0.")] = None,
+        start_y: Annotated[float | None, typer.Option(
+            help="Start y in m; default: the robot's start in --config, else 0.")] = None,
+        start_theta_deg: Annotated[float | None, typer.Option(
+            help="Start heading in deg, CCW; default: the robot's start in --config, else 0.")]
+        = None,
+        rate_hz: Annotated[float, typer.Option(
+            help="Physics and output loop rate in Hz (>= 100; the OI streams every 15 ms).")]
+        = 200.0,
+        truth_hz: Annotated[float | None, typer.Option(
+            help="True-pose publication rate in Hz with --config (rounded to a divisor of "
+            "--rate-hz); default bridge.truth_hz (100).")] = None,
+        inject_corrupt_every: Annotated[int, typer.Option(
+            min=0, help="Corrupt the checksum of every N-th stream frame (0: never).")] = 0,
+        inject_garbage_every: Annotated[int, typer.Option(
+            min=0, help="Send 7 noise bytes before every N-th stream frame (0: never).")] = 0,
+        wrong_baud: Annotated[bool, typer.Option(
+            help="Send only noise, as a host at the wrong baud would see.")] = False,
+        fleet: FleetOpt = None,
+        listen: ListenOpt = None,
+        connect: ConnectOpt = None,
+        zenoh_cfg: ZenohCfgOpt = None,
+        log_level: LogLevelOpt = "warning",
+    ) -> None:
+        """Run a byte-exact iRobot Create OI emulator on a pseudo-terminal until SIGINT/SIGTERM.
+
+        Prints `virtual <model> on /dev/pts/N` when the pty is ready; point `fiedler bridge
+        --backend create --port <pty or --link>` at it. With --config/--id it is robot <id> of
+        the loopback world: it publishes its true pose (sim/truth), a status record
+        (vcreate-<id>) and a liveliness token (alive/vcreate/<id>). On exit it prints the OI
+        mode and the last commands it received (a bridge stopped before it leaves Passive/Off).
+        """
+        import math
+
+        from bridge.cli import VirtualCreateArgError, build_virtual_create, serve_virtual_create
+
+        _setup_logging(log_level)
+        if (config is None) != (robot_id is None):
+            raise ConfigError("--config and --id go together: --config CONFIG --id K runs "
+                              "robot K of the experiment; neither runs a bare emulator")
+        robot = None
+        cfg = None
+        if config is not None and robot_id is not None:
+            cfg = load_config(config)
+            robot = cfg.robot(robot_id)
+
+        def pick(given: float | None, from_cfg: float | None) -> float:
+            return given if given is not None else (from_cfg if from_cfg is not None else 0.0)
+
+        start = Pose2D(
+            pick(start_x, robot.start.x if robot else None),
+            pick(start_y, robot.start.y if robot else None),
+            math.radians(pick(start_theta_deg, robot.start.theta_deg if robot else None)),
+        )
+        try:
+            core = build_virtual_create(
+                model or (robot.model if robot else "create1"), start, rate_hz=rate_hz,
+                corrupt_every=inject_corrupt_every, garbage_every=inject_garbage_every,
+                wrong_baud=wrong_baud)
+        except VirtualCreateArgError as err:
+            raise ConfigError(str(err)) from None
+        if cfg is None or robot is None:
+            with stop_on_signals() as stop:
+                serve_virtual_create(core, link=link, rate_hz=rate_hz, stop=stop)
+            return
+        _serve_virtual_robot(cfg, robot.id, core, link=link, rate_hz=rate_hz,
+                             truth_hz=truth_hz, fleet=fleet, listen=listen, connect=connect,
+                             zcfg=zenoh_cfg)
+
+    @app.command("vicon-emulator")
+    def vicon_emulator_cmd(
+        config: ConfigArg,
+        host: Annotated[str, typer.Option(
+            help="Where to send the datagrams: the host running `fiedler mocap --source "
+            "vicon-udp`.")] = "127.0.0.1",
+        port: Annotated[int, typer.Option(
+            min=1, max=65535, help="UDP port to send to (Tracker's default is 51001).")] = 51001,
+        noise_mm: Annotated[float | None, typer.Option(
+            "--noise-mm", help="Std of position noise in mm; default mocap.noise_m.")] = None,
+        noise_deg: Annotated[float | None, typer.Option(
+            "--noise-deg", help="Std of yaw (and roll/pitch) noise in deg; default "
+            "mocap.noise_rad.")] = None,
+        latency_ms: Annotated[float | None, typer.Option(
+            "--latency-ms", help="Capture-to-send latency in ms; default mocap.latency_s.")]
+        = None,
+        dropout: Annotated[float | None, typer.Option(
+            "--dropout", help="Probability in [0, 1) that a whole frame is not sent (a frame "
+            "gap); default mocap.dropout_probability.")] = None,
+        occlude: Annotated[list[str] | None, typer.Option(
+            "--occlude", help="SUBJECT:T0:T1: leave the subject out of frames captured from "
+            "T0 to T1 s (repeatable; adds to mocap.vicon_emulator.occlusions).")] = None,
+        swap: Annotated[list[str] | None, typer.Option(
+            "--swap", help="SUBJECT_A:SUBJECT_B:T0:T1: exchange the two names from T0 to T1 s "
+            "(repeatable; adds to mocap.vicon_emulator.swaps).")] = None,
+        occlusion_style: Annotated[str | None, typer.Option(
+            help="How an occluded subject is sent: omit (left out) or zeros (all six values "
+            "0.0); default omit.")] = None,
+        seed: Annotated[int | None, typer.Option(help="Noise seed (default: the config's).")]
+        = None,
+        duration: Annotated[float | None, typer.Option(
+            help="Stop after this many seconds (default: until SIGINT/SIGTERM).")] = None,
+        wait_mocap: Annotated[bool, typer.Option(
+            "--wait-mocap", help="Send nothing until the fleet's mocap adapter runs, so "
+            "that T0/T1 are experiment time (fiedler run).")] = False,
+        fleet: FleetOpt = None,
+        listen: ListenOpt = None,
+        connect: ConnectOpt = None,
+        zenoh_cfg: ZenohCfgOpt = None,
+        log_level: LogLevelOpt = "warning",
+    ) -> None:
+        """Emulate a Vicon Tracker: the loopback world's true poses (sim/truth) in, real Tracker
+        UDP Object Stream datagrams out at the mocap rate (100 Hz), with noise, latency,
+        dropouts, occlusions and identity swaps. Feed it to `fiedler mocap --source vicon-udp`.
+        """
+        import math
+
+        from mocap.vicon_emulator import ViconEmulator, emulator_options, run_emulator
+
+        _setup_logging(log_level)
+        cfg = load_config(config)
+        try:
+            opts = emulator_options(
+                cfg, occlude=occlude or (), swap=swap or (),
+                noise_m=None if noise_mm is None else noise_mm / 1000.0,
+                noise_rad=None if noise_deg is None else math.radians(noise_deg),
+                latency_s=None if latency_ms is None else latency_ms / 1000.0,
+                dropout_p=dropout, occlusion_style=occlusion_style, seed=seed,
+            )
+            ViconEmulator([r.subject for r in cfg.robots], **opts)  # type: ignore[arg-type]
+        except ValueError as err:
+            raise ConfigError(f"vicon-emulator: {err}") from None
+
+        def body(s: zenoh.Session, c: ExperimentConfig, k: wire.KeySpace,
+                 stop: threading.Event) -> None:
+            try:
+                run_emulator(c, host, port, session=s, stop=stop, duration_s=duration, keys=k,
+                             wait_for_mocap=wait_mocap, **opts)
+            except ValueError as err:  # ViconEmulator's parameter checks
+                raise ConfigError(f"vicon-emulator: {err}") from None
+            except OSError as err:
+                raise ConfigError(f"vicon-emulator: cannot send to {host}:{port}: {err}") \
+                    from None
+
+        typer.echo(f"vicon emulator -> udp {host}:{port}", color=False)
+        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+
     @app.command("run")
     def run_cmd(
         config: ConfigArg,
@@ -342,8 +587,13 @@ def register(app: typer.Typer) -> None:
             help="MCAP file (default runs/<name>-<time>.mcap).", dir_okay=False)] = None,
         clock: ClockOpt = None,
         backend: Annotated[str, typer.Option(
-            help="loopback or virtual-create.")] = "loopback",
-        mocap: Annotated[str, typer.Option(help="sim or vicon-udp.")] = "sim",
+            help="loopback (simulated Create in the bridge) or virtual-create (the serial "
+            "path: per robot a `fiedler virtual-create` OI emulator on a pty and a bridge "
+            "with --backend create on it; real time only).")] = "loopback",
+        mocap: Annotated[str, typer.Option(
+            help="sim (sampled true poses) or vicon-udp (`fiedler vicon-emulator` sends "
+            "Tracker UDP datagrams to `fiedler mocap --source vicon-udp`; real time only).")]
+        = "sim",
         fleet: FleetOpt = None,
         connect: Annotated[list[str] | None, typer.Option(
             "--connect", help="Extra Zenoh endpoint every process connects to, e.g. a "

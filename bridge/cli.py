@@ -1,88 +1,113 @@
-"""`fiedler virtual-create`: an emulated iRobot Create on a pseudo-terminal.
+"""The pty side of `fiedler virtual-create`: an emulated iRobot Create on a pseudo-terminal.
 
-Registered by agent/cli.py (`register(app)`). The command prints the pty slave path (and makes
-`--link PATH` point at it), then runs the emulator until SIGINT or SIGTERM. Point a
-CreateBackend (or any OI client at the model's baud) at the printed path or the link.
+The command itself is registered by agent/runtime_cli.py, the composition root, because with
+`--config CONFIG --id K` it also opens a Zenoh session and publishes the robot's true pose on
+`<ns>/sim/truth/<K>` (bridge/ may not import agent.transport). This module holds what needs no
+network: argument checks (`build_virtual_create`), the serve loop (`serve_virtual_create`:
+prints the pty slave path, makes `--link PATH` point at it, runs the emulator until the stop
+flag is set) and the exit line (`describe_final`) that scripts and tests read.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import signal
 import threading
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Literal
 
 import typer
 
 from agent.state import Pose2D
+from bridge import open_interface as oi
 from bridge.virtual_create import VirtualCreate, VirtualCreateShell
 
 log = logging.getLogger(__name__)
 
+_MODE_NAMES = {
+    oi.OIMode.OFF: "off",
+    oi.OIMode.PASSIVE: "passive",
+    oi.OIMode.SAFE: "safe",
+    oi.OIMode.FULL: "full",
+}
 
-def virtual_create(
-    model: Annotated[str, typer.Option(help="create1 (57600 baud) or create2 (115200).")] = (
-        "create1"
-    ),
-    link: Annotated[
-        Path | None, typer.Option(help="Also make this path a symlink to the pty slave.")
-    ] = None,
-    start_x: Annotated[float, typer.Option(help="Start x, metres.")] = 0.0,
-    start_y: Annotated[float, typer.Option(help="Start y, metres.")] = 0.0,
-    start_theta_deg: Annotated[float, typer.Option(help="Start heading, deg CCW.")] = 0.0,
-    rate_hz: Annotated[float, typer.Option(help="Physics and output loop rate, Hz (>= 100).")] = (
-        200.0
-    ),
-    inject_corrupt_every: Annotated[
-        int, typer.Option(min=0, help="Corrupt the checksum of every N-th frame (0: never).")
-    ] = 0,
-    inject_garbage_every: Annotated[
-        int, typer.Option(min=0, help="Send 7 noise bytes before every N-th frame (0: never).")
-    ] = 0,
-    wrong_baud: Annotated[
-        bool, typer.Option(help="Send only noise, as a host at the wrong baud would see.")
-    ] = False,
-) -> None:
-    """Run a byte-exact iRobot Create OI emulator on a pseudo-terminal until SIGINT/SIGTERM."""
+
+class VirtualCreateArgError(ValueError):
+    """A bad `fiedler virtual-create` argument; the message says which and why."""
+
+
+def build_virtual_create(
+    model: str,
+    start: Pose2D,
+    *,
+    rate_hz: float,
+    corrupt_every: int = 0,
+    garbage_every: int = 0,
+    wrong_baud: bool = False,
+) -> VirtualCreate:
+    """A VirtualCreate from command-line values; VirtualCreateArgError on bad ones."""
     if model not in ("create1", "create2"):
-        typer.secho(f"error: --model must be create1 or create2, got {model!r}", err=True)
-        raise typer.Exit(2)
-    if not (math.isfinite(start_x) and math.isfinite(start_y) and math.isfinite(start_theta_deg)):
-        typer.secho("error: the start pose must be finite", err=True)
-        raise typer.Exit(2)
+        raise VirtualCreateArgError(f"--model must be create1 or create2, got {model!r}")
+    if not (math.isfinite(start.x) and math.isfinite(start.y) and math.isfinite(start.theta)):
+        raise VirtualCreateArgError("the start pose must be finite")
     if not rate_hz >= 100.0:
-        typer.secho(f"error: --rate-hz must be >= 100, got {rate_hz}", err=True)
-        raise typer.Exit(2)
-    m: Literal["create1", "create2"] = "create1" if model == "create1" else "create2"
+        raise VirtualCreateArgError(f"--rate-hz must be >= 100, got {rate_hz}")
     core = VirtualCreate(
-        m,
-        pose=Pose2D(start_x, start_y, math.radians(start_theta_deg)),
-        corrupt_every=inject_corrupt_every,
-        garbage_every=inject_garbage_every,
+        "create1" if model == "create1" else "create2",
+        pose=start,
+        corrupt_every=corrupt_every,
+        garbage_every=garbage_every,
     )
     core.garbage_only = wrong_baud
-    stop = threading.Event()
+    return core
 
-    def _on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: stopping the virtual create", signum)
-        stop.set()
 
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with VirtualCreateShell(core, link=link, rate_hz=rate_hz) as shell:
-            where = f" (link {link})" if link is not None else ""
-            typer.echo(f"virtual {m} on {shell.slave_path}{where}", color=False)
-            # The line above is what scripts wait for; make sure it leaves the pipe now.
-            typer.get_text_stream("stdout").flush()
-            shell.run(stop)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    typer.echo("virtual create stopped")
+def mode_name(core: VirtualCreate) -> str:
+    return _MODE_NAMES.get(core.mode, str(int(core.mode)))
+
+
+def describe_final(core: VirtualCreate, n_commands: int = 4) -> str:
+    """One line on how the robot was left: OI mode, wheel set points, the last commands.
+
+    e.g. `mode off, wheels 0/0 mm/s, last commands: 145 0 0 0 0 | 128 | 173`.
+    """
+    last = list(core.received)[-n_commands:]
+    cmds = " | ".join(" ".join(str(b) for b in c) for c in last) or "none"
+    return (f"mode {mode_name(core)}, wheels {core.right_mm_s}/{core.left_mm_s} mm/s, "
+            f"last commands: {cmds}")
+
+
+def serve_virtual_create(
+    core: VirtualCreate,
+    *,
+    link: Path | None,
+    rate_hz: float,
+    stop: threading.Event,
+    on_pose: Callable[[Pose2D], None] | None = None,
+    every_s: float = 0.25,
+    on_period: Callable[[VirtualCreateShell], None] | None = None,
+) -> None:
+    """Run the emulator on a new pty until `stop`: prints `virtual <model> on <pty>[ (link
+    <link>)]` once the pty (and link) exist, calls on_period(shell) every `every_s` [s] from
+    this thread, and on exit prints `virtual create stopped: <describe_final>` after the
+    host's last bytes were read."""
+    with VirtualCreateShell(core, link=link, rate_hz=rate_hz, on_pose=on_pose) as shell:
+        where = f" (link {link})" if link is not None else ""
+        typer.echo(f"virtual {core.model} on {shell.slave_path}{where}", color=False)
+        # The line above is what scripts wait for; make sure it leaves the pipe now.
+        typer.get_text_stream("stdout").flush()
+        shell.start()
+        try:
+            while not stop.wait(every_s):
+                if on_period is not None:
+                    on_period(shell)
+        finally:
+            shell.close()  # stops the loop, drains the host's last bytes, removes the link
+    typer.echo(f"virtual create stopped: {describe_final(core)}")
+    typer.get_text_stream("stdout").flush()
 
 
 def register(app: typer.Typer) -> None:
-    """Add `virtual-create` to the `fiedler` command."""
-    app.command("virtual-create")(virtual_create)
+    """Kept for agent/cli.py's registration list: `virtual-create` is registered by
+    agent.runtime_cli.register (it needs the composition root's Zenoh session)."""
+    del app

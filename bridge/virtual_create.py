@@ -570,12 +570,29 @@ class VirtualCreateShell:
         self._thread.start()
         return self
 
+    def drain_input(self) -> None:
+        """Feed whatever the host wrote and the loop has not read yet (no physics step).
+
+        close() calls it before the pty goes, so the last bytes a bridge sent just before it
+        exited (zero wheels, Passive, Stop) reach the core even if the loop had stopped.
+        """
+        with self._lock:
+            if self._master < 0:
+                return
+            try:
+                while data := os.read(self._master, 4096):
+                    self.core.feed(data)
+            except (BlockingIOError, OSError):
+                pass  # nothing more (EAGAIN), or no host has the port open (EIO)
+
     def close(self) -> None:
-        """Stop the loop, close the pty and remove the link. Idempotent."""
+        """Stop the loop, read the host's last bytes, close the pty, remove the link.
+        Idempotent."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        self.drain_input()
         with self._lock:
             self._close_pty()
             if self.link is not None and self.link.is_symlink():
@@ -594,19 +611,34 @@ class TruePosePublisher:
 
     put: e.g. `session.declare_publisher(keys.truth(robot_id)).put` (the composition root owns
     the Zenoh session). step counts shell ticks; t_sim = step · period [s]; v, ω come from the
-    core's current wheel speeds. Encoding errors (a non-finite pose) are logged, never raised.
+    core's current wheel speeds. every: publish only every n-th tick (a 200 Hz shell publishes
+    at 100 Hz with every=2), the step numbers still count every tick. Encoding errors (a
+    non-finite pose) are logged, never raised.
     """
 
     def __init__(
-        self, put: Callable[[bytes], object], robot_id: int, core: VirtualCreate, period: float
+        self,
+        put: Callable[[bytes], object],
+        robot_id: int,
+        core: VirtualCreate,
+        period: float,
+        *,
+        every: int = 1,
     ) -> None:
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
         self._put = put
         self.robot_id = robot_id
         self._core = core
         self._period = period  # [s]
+        self._every = every
         self.step = 0
+        self.published = 0
 
     def __call__(self, pose: Pose2D) -> None:
+        if self.step % self._every:
+            self.step += 1
+            return
         v, omega = body_twist(
             self._core.right_mm_s / 1000.0, self._core.left_mm_s / 1000.0, self._core.wheel_base
         )
@@ -623,5 +655,6 @@ class TruePosePublisher:
         self.step += 1
         try:
             self._put(wire.encode(rec))
+            self.published += 1
         except ValueError as err:
             log.error("virtual create %d: true pose not published: %s", self.robot_id, err)

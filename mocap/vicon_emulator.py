@@ -29,7 +29,7 @@ import numpy as np
 
 from agent.config import ExperimentConfig
 from agent.state import Pose2D
-from agent.wire import KeySpace, RejectCounter, TruePose, decode_sample
+from agent.wire import KeySpace, MsgType, RejectCounter, Status, TruePose, decode, decode_sample
 from mocap.vicon_datagram import MM_PER_M, ViconItem, pack_datagram
 
 log = logging.getLogger(__name__)
@@ -202,8 +202,8 @@ class TruePoseCache:
     """Latest true pose per subject from TruePose records. on_sample may run on a Zenoh thread:
     it only decodes and stores under a lock (no work in callbacks)."""
 
-    def __init__(self, config: ExperimentConfig) -> None:
-        self.keys = KeySpace(config.runtime.fleet or config.name)
+    def __init__(self, config: ExperimentConfig, keys: KeySpace | None = None) -> None:
+        self.keys = keys or KeySpace(config.runtime.fleet or config.name)
         self._subject = {r.id: r.subject for r in config.robots}
         self._known = frozenset(self._subject)
         self._lock = threading.Lock()
@@ -221,6 +221,87 @@ class TruePoseCache:
             return dict(self._poses)
 
 
+def parse_window(text: str, *, names: int) -> tuple[list[str], float, float]:
+    """`A:T0:T1` (names=1) or `A:B:T0:T1` (names=2) -> ([names], t0, t1) [s]; ValueError
+    with the expected form otherwise (subject names may not contain ':')."""
+    form = "SUBJECT:T0:T1" if names == 1 else "SUBJECT_A:SUBJECT_B:T0:T1"
+    parts = text.split(":")
+    if len(parts) != names + 2 or not all(parts[:names]):
+        raise ValueError(f"{text!r}: expected {form} (times in seconds)")
+    try:
+        t0, t1 = float(parts[names]), float(parts[names + 1])
+    except ValueError:
+        raise ValueError(f"{text!r}: expected {form}; the times must be numbers") from None
+    if not (math.isfinite(t0) and math.isfinite(t1) and 0.0 <= t0 < t1):
+        raise ValueError(f"{text!r}: need 0 <= T0 < T1, both finite")
+    return parts[:names], t0, t1
+
+
+def _windows(value: object, names: int) -> list[tuple[list[str], float, float]]:
+    if not isinstance(value, list | tuple):
+        raise ValueError(f"expected a list of windows, got {value!r}")
+    out = []
+    for item in value:
+        if isinstance(item, str):
+            out.append(parse_window(item, names=names))
+        elif isinstance(item, Mapping):
+            keys = ("subject",) if names == 1 else ("a", "b")
+            try:
+                out.append(([str(item[k]) for k in keys], float(item["t_start"]),
+                            float(item["t_end"])))
+            except (KeyError, TypeError, ValueError):
+                raise ValueError(f"window {dict(item)!r}: needs {', '.join(keys)}, t_start, "
+                                 "t_end") from None
+        else:
+            raise ValueError(f"window {item!r}: expected a string or a mapping")
+    return out
+
+
+EMULATOR_KEYS = ("noise_m", "noise_rad", "latency_s", "dropout_p", "occlusions", "swaps",
+                 "seed", "occlusion_style", "max_items_per_datagram")
+
+
+def emulator_options(
+    config: ExperimentConfig,
+    *,
+    occlude: Sequence[str] = (),
+    swap: Sequence[str] = (),
+    **overrides: object,
+) -> dict[str, object]:
+    """ViconEmulator keyword options for `config`: the simulated mocap's noise_m, noise_rad,
+    latency_s and dropout_probability (as dropout_p, a whole-frame drop) from `mocap:`, then
+    the `mocap: {vicon_emulator: {...}}` section, then `overrides` (None values ignored);
+    `occlude` / `swap` windows are added to the section's.
+
+    occlusions / swaps may be strings `SUBJECT:T0:T1` / `A:B:T0:T1` or mappings
+    `{subject, t_start, t_end}` / `{a, b, t_start, t_end}`; they become Occlusion / Swap.
+    Raises ValueError naming the bad key or window.
+    """
+    m = config.mocap
+    opts: dict[str, object] = {"noise_m": m.noise_m, "noise_rad": m.noise_rad,
+                               "latency_s": m.latency_s, "dropout_p": m.dropout_probability}
+    section = (m.model_extra or {}).get("vicon_emulator", {}) or {}
+    if not isinstance(section, Mapping):
+        raise ValueError(f"mocap.vicon_emulator must be a mapping, got {section!r}")
+    unknown = sorted(set(section) - set(EMULATOR_KEYS))
+    if unknown:
+        raise ValueError(f"mocap.vicon_emulator: unknown keys {unknown}; known: "
+                         f"{list(EMULATOR_KEYS)}")
+    opts.update(section)
+    opts.update({k: v for k, v in overrides.items() if v is not None})
+    subjects = {r.subject for r in config.robots}
+    occ_in = [*_windows(opts.get("occlusions", []), 1), *_windows(list(occlude), 1)]
+    swap_in = [*_windows(opts.get("swaps", []), 2), *_windows(list(swap), 2)]
+    occ = [Occlusion(n[0], t0, t1) for n, t0, t1 in occ_in]
+    swaps = [Swap(n[0], n[1], t0, t1) for n, t0, t1 in swap_in]
+    for name in [o.subject for o in occ] + [x for sw in swaps for x in (sw.a, sw.b)]:
+        if name not in subjects:
+            raise ValueError(f"unknown subject {name!r} in an occlusion/swap; subjects are "
+                             f"{sorted(subjects)}")
+    opts["occlusions"], opts["swaps"] = occ, swaps
+    return opts
+
+
 def run_emulator(
     config: ExperimentConfig,
     host: str = "127.0.0.1",
@@ -229,26 +310,45 @@ def run_emulator(
     session: object,
     stop: threading.Event,
     duration_s: float | None = None,
+    keys: KeySpace | None = None,
+    wait_for_mocap: bool = False,
     **emulator_options: object,
 ) -> int:
     """Process shell: emulate Tracker for the loopback world of `config` until `stop`.
 
-    session: an open zenoh.Session (subscribed to `<ns>/sim/truth/*`). emulator_options go to
-    ViconEmulator (noise_m, noise_rad, latency_s, dropout_p, occlusions, swaps, seed, ...);
-    rate_hz defaults to config.mocap.rate_hz or config.rate_hz. Returns datagrams sent.
+    session: an open zenoh.Session (subscribed to `<ns>/sim/truth/*`). keys: the fleet's key
+    space (default from runtime.fleet or the config name). wait_for_mocap: send nothing until
+    the fleet's mocap adapter reports state `running` in its status, so that emulator time 0
+    (occlusion and swap windows) is the experiment's t = 0 to within one status period.
+    emulator_options go to ViconEmulator (noise_m, noise_rad, latency_s, dropout_p,
+    occlusions, swaps, seed, ...); rate_hz defaults to config.mocap.rate_hz or
+    config.rate_hz. Returns datagrams sent.
     """
-    cache = TruePoseCache(config)
+    cache = TruePoseCache(config, keys)
     options = {"rate_hz": config.mocap.rate_hz or config.rate_hz, "seed": config.seed,
                **emulator_options}
     emulator = ViconEmulator([r.subject for r in config.robots], **options)  # type: ignore[arg-type]
+    mocap_running = threading.Event()
 
     def on_sample(sample: object) -> None:
         cache.on_sample(str(sample.key_expr), sample.payload.to_bytes())  # type: ignore[attr-defined]
 
-    sub = session.declare_subscriber(cache.keys.truth("*"), on_sample)  # type: ignore[attr-defined]
+    def on_status(sample: object) -> None:
+        rec, _ = decode(sample.payload.to_bytes(), MsgType.STATUS, "mocap")  # type: ignore[attr-defined]
+        if isinstance(rec, Status) and rec.body.get("state") == "running":
+            mocap_running.set()
+
+    subs = [session.declare_subscriber(cache.keys.truth("*"), on_sample)]  # type: ignore[attr-defined]
+    if wait_for_mocap:
+        subs.append(session.declare_subscriber(cache.keys.status("mocap"), on_status))  # type: ignore[attr-defined]
     try:
+        if wait_for_mocap:
+            log.info("vicon emulator: waiting for the mocap adapter to run")
+            while not stop.is_set() and not mocap_running.wait(0.05):
+                pass
         log.info("vicon emulator: %s -> udp %s:%d at %g Hz", cache.keys.truth("*"), host, port,
                  emulator.rate_hz)
         return emulate_udp(emulator, cache.poses, (host, port), stop=stop, duration_s=duration_s)
     finally:
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
