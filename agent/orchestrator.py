@@ -8,11 +8,21 @@ mocap's); multicast scouting is off and gossip on, so peers learn of each other 
 directly (protocols.md §3). The orchestrator has its own session, used only to watch
 status records and liveliness: it takes no part in the control loop.
 
+Hardware path on one machine: `--backend virtual-create` adds one `fiedler virtual-create
+--config --id K --link <tmp>/create<K>` per robot (the byte-exact OI emulator on a pty, which
+publishes the true pose) and starts each bridge as `--backend create --port <link> --model
+<robot.model>` only once its link exists; `--mocap vicon-udp` adds `fiedler vicon-emulator`
+(real Tracker datagrams from the true poses, to a free UDP port on 127.0.0.1, timed from the
+mocap adapter's start) and runs the adapter as `--source vicon-udp --port <that port>`. Both
+are real time only: lockstep needs the loopback world.
+
 The run ends when the mocap adapter reports `done` (its frame budget spent). Then, in order:
-agents (SIGTERM → each publishes a zero command), bridges (→ wheels stopped), mocap, recorder
-(→ MCAP finalized). Ctrl-C/SIGTERM on `fiedler run` does the same with short deadlines (every
-child gone within 3 s). Afterwards the report is written (agent.report) and the exit code is
-0 only if no process died, every process stopped cleanly and the safety checks passed.
+agents (SIGTERM → each publishes a zero command), bridges (→ wheels stopped; a Create
+backend sends zero wheels, Passive and Stop), virtual Creates (they read those bytes first),
+mocap and Vicon emulator, recorder (→ MCAP finalized). Ctrl-C/SIGTERM on `fiedler run` does
+the same with short deadlines (every child gone within 3 s). Afterwards the report is written
+(agent.report) and the exit code is 0 only if no process died, every process stopped cleanly
+and the safety checks passed.
 """
 
 from __future__ import annotations
@@ -21,9 +31,12 @@ import contextlib
 import json
 import logging
 import os
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -45,6 +58,18 @@ EXIT_OK = 0
 EXIT_FAILED = 1  # a process died, a stop was unclean or a safety check failed
 EXIT_INTERRUPTED = 130
 
+BACKENDS = ("loopback", "virtual-create")
+MOCAPS = ("sim", "vicon-udp")
+VITAL_ROLES = ("mocap", "recorder", "emulator")  # the run cannot go on without these
+# stop order; roles in one tuple are stopped together
+STOP_ORDER: tuple[tuple[str, ...], ...] = (
+    ("agent",), ("bridge",), ("vcreate",), ("mocap", "emulator"), ("recorder",))
+LINK_TIMEOUT_S = 15.0  # [s] for a virtual Create's pty link to appear
+
+
+class StartError(RuntimeError):
+    """A child could not be started (e.g. a virtual Create never made its pty)."""
+
 
 @dataclass(frozen=True)
 class RunOptions:
@@ -65,10 +90,11 @@ class RunOptions:
 
 @dataclass
 class Child:
-    name: str  # agent-3, bridge-3, mocap, recorder
+    name: str  # agent-3, bridge-3, vcreate-3, mocap, emulator, recorder
     role: str
     argv: list[str]
     log_path: Path
+    needs: Path | None = None  # start only once this path exists (a virtual Create's pty link)
     proc: subprocess.Popen[bytes] | None = None
     died: bool = False  # exited before the orchestrator asked it to
     stopped_by_us: bool = False
@@ -112,11 +138,31 @@ def _default_out(cfg: ExperimentConfig) -> Path:
     return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
 
 
+def free_udp_port(host: str = "127.0.0.1") -> int:
+    """A UDP port that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def n_zenoh_ports(cfg: ExperimentConfig, opts: RunOptions) -> int:
+    """Zenoh listen ports plan_children needs (rendezvous 2, orchestrator, one per child)."""
+    n = len(cfg.robot_ids)
+    return 2 * n + 3 + (n if opts.backend == "virtual-create" else 0) + \
+        (1 if opts.mocap == "vicon-udp" else 0)
+
+
 def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: Path,
-                  ports: list[int]) -> tuple[list[Child], list[str]]:
-    """The child processes with their argv; ports[0], ports[1] are the rendezvous."""
+                  ports: list[int], *, link_dir: Path | None = None,
+                  udp_port: int | None = None) -> tuple[list[Child], list[str]]:
+    """The child processes with their argv; ports[0], ports[1] are the rendezvous.
+
+    link_dir: where the virtual Creates' pty links go (--backend virtual-create);
+    udp_port: where the Vicon emulator sends and the mocap adapter listens (--mocap vicon-udp).
+    """
     base = [opts.python, "-m", "agent.cli"]
     common = ["--fleet", opts.fleet, "--clock", opts.clock, "--log-level", opts.log_level]
+    no_clock = ["--fleet", opts.fleet, "--log-level", opts.log_level]
     rendezvous = [tcp_endpoint(ports[0]), tcp_endpoint(ports[1])]
 
     def zargs(i: int) -> list[str]:
@@ -136,15 +182,44 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
     ]
     mocap_args = [*base, "mocap", cfg_path, "--source", opts.mocap, "--wait-recorder", *common,
                   *zargs(1)]
-    if opts.duration_s is not None:
+    if opts.mocap == "vicon-udp":
+        if udp_port is None:
+            raise ValueError("--mocap vicon-udp needs a UDP port")
+        mocap_args += ["--host", "127.0.0.1", "--port", str(udp_port),
+                       # a hardware source has no frame budget of its own
+                       "--duration", repr(opts.duration_s or cfg.duration_s)]
+    elif opts.duration_s is not None:
         mocap_args += ["--duration", repr(opts.duration_s)]
     children.append(Child("mocap", "mocap", mocap_args, log_dir / "mocap.log"))
     i = 3  # ports[2] is the orchestrator's own
+    if opts.mocap == "vicon-udp":
+        children.append(Child(
+            "emulator", "emulator",
+            [*base, "vicon-emulator", cfg_path, "--host", "127.0.0.1", "--port", str(udp_port),
+             "--wait-mocap", *no_clock, *zargs(i)], log_dir / "vicon-emulator.log"))
+        i += 1
+    links: dict[int, Path] = {}
+    if opts.backend == "virtual-create":
+        if link_dir is None:
+            raise ValueError("--backend virtual-create needs a directory for the pty links")
+        for rid in cfg.robot_ids:
+            links[rid] = link_dir / f"create{rid}"
+            children.append(Child(
+                f"vcreate-{rid}", "vcreate",
+                [*base, "virtual-create", "--config", cfg_path, "--id", str(rid),
+                 "--link", str(links[rid]), *no_clock, *zargs(i)],
+                log_dir / f"vcreate-{rid}.log"))
+            i += 1
     for rid in cfg.robot_ids:
+        if opts.backend == "virtual-create":
+            backend = ["--backend", "create", "--port", str(links[rid]),
+                       "--model", cfg.robot(rid).model]
+        else:
+            backend = ["--backend", opts.backend]
         children.append(Child(
             f"bridge-{rid}", "bridge",
-            [*base, "bridge", cfg_path, "--id", str(rid), "--backend", opts.backend, *common,
-             *zargs(i)], log_dir / f"bridge-{rid}.log"))
+            [*base, "bridge", cfg_path, "--id", str(rid), *backend, *common, *zargs(i)],
+            log_dir / f"bridge-{rid}.log", needs=links.get(rid)))
         i += 1
     for rid in cfg.robot_ids:
         children.append(Child(
@@ -162,9 +237,16 @@ class Fleet:
         self.children = children
         self.pgid: int | None = None
 
-    def start(self) -> None:
+    def start(self, stop: threading.Event | None = None) -> None:
+        """Start every child in order; a child with `needs` waits for that path first.
+
+        Raises StartError when the path does not appear within LINK_TIMEOUT_S or its
+        producer died (the message names the log to read).
+        """
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         for c in self.children:
+            if c.needs is not None:
+                self._wait_path(c.needs, stop)
             c.log_path.parent.mkdir(parents=True, exist_ok=True)
             with c.log_path.open("wb") as logf:
                 c.proc = subprocess.Popen(
@@ -175,6 +257,19 @@ class Fleet:
                 self.pgid = c.proc.pid
             log.info("started %s (pid %d)", c.name, c.proc.pid)
 
+    def _wait_path(self, path: Path, stop: threading.Event | None) -> None:
+        deadline = time.monotonic() + LINK_TIMEOUT_S
+        while not path.exists():
+            for c in self.children:
+                if c.proc is not None and c.rc is not None and str(path) in c.argv:
+                    raise StartError(f"{c.name} exited (code {c.rc}) before creating {path}; "
+                                     f"log: {c.log_path}")
+            if time.monotonic() > deadline:
+                raise StartError(f"{path} did not appear within {LINK_TIMEOUT_S:.0f} s")
+            if stop is not None and stop.is_set():
+                raise StartError("interrupted while starting")
+            time.sleep(0.01)
+
     def check(self) -> list[Child]:
         """Children that died since the last check (exited without being asked)."""
         newly = []
@@ -184,8 +279,9 @@ class Fleet:
                 newly.append(c)
         return newly
 
-    def stop_role(self, role: str, timeout: float) -> None:
-        group = [c for c in self.children if c.role == role and c.rc is None]
+    def stop_role(self, role: str | tuple[str, ...], timeout: float) -> None:
+        roles = (role,) if isinstance(role, str) else role
+        group = [c for c in self.children if c.role in roles and c.rc is None]
         for c in group:
             c.stopped_by_us = True
             try:
@@ -194,7 +290,7 @@ class Fleet:
             except ProcessLookupError:
                 pass
         for c in self.children:
-            if c.role == role:
+            if c.role in roles:
                 c.stopped_by_us = True
         deadline = time.monotonic() + timeout
         for c in group:
@@ -208,10 +304,12 @@ class Fleet:
                 c.proc.wait(1.0)
 
     def stop_all(self, fast: bool) -> None:
-        t = {"agent": 0.8, "bridge": 0.6, "mocap": 0.4, "recorder": 1.0} if fast else \
-            {"agent": 5.0, "bridge": 5.0, "mocap": 5.0, "recorder": 20.0}
-        for role in ("agent", "bridge", "mocap", "recorder"):
-            self.stop_role(role, t[role])
+        """Stop in STOP_ORDER (fast: Ctrl-C deadlines, 3 s in all), then SIGKILL the rest."""
+        t = {"agent": 0.7, "bridge": 0.6, "vcreate": 0.3, "mocap": 0.4, "recorder": 1.0} \
+            if fast else {"agent": 5.0, "bridge": 5.0, "vcreate": 5.0, "mocap": 5.0,
+                          "recorder": 20.0}
+        for roles in STOP_ORDER:
+            self.stop_role(roles, t[roles[0]])
         self.kill_group()
 
     def kill_group(self) -> None:
@@ -228,21 +326,20 @@ class Fleet:
 def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     """Run the experiment; returns the process exit code."""
     console = Console(stderr=True)
-    if opts.backend != "loopback":
-        console.print(f"[red]error:[/] --backend {opts.backend} is not supported by `fiedler "
-                      "run` yet; use --backend loopback")
-        return 2
-    if opts.mocap != "sim":
-        console.print(f"[red]error:[/] --mocap {opts.mocap} is not supported by `fiedler run` "
-                      "yet; use --mocap sim")
+    problem = check_options(opts)
+    if problem:
+        console.print(f"[red]error:[/] {problem}")
         return 2
     out = opts.out or _default_out(cfg)
     out.parent.mkdir(parents=True, exist_ok=True)
     report_dir = opts.report_dir or out.with_name(out.stem + "_report")
     log_dir = report_dir / "logs"
-    n = len(cfg.robot_ids)
-    ports = free_tcp_ports(2 * n + 3)
-    children, rendezvous = plan_children(cfg, opts, out, log_dir, ports)
+    ports = free_tcp_ports(n_zenoh_ports(cfg, opts))
+    link_dir = Path(tempfile.mkdtemp(prefix="fiedler-run-")) \
+        if opts.backend == "virtual-create" else None
+    udp_port = free_udp_port() if opts.mocap == "vicon-udp" else None
+    children, rendezvous = plan_children(cfg, opts, out, log_dir, ports, link_dir=link_dir,
+                                         udp_port=udp_port)
     fleet = Fleet(children)
     interrupted = threading.Event()
 
@@ -263,8 +360,13 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     outcome = "incomplete"
     t_start = time.monotonic()
     try:
-        fleet.start()
-        outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console)
+        try:
+            fleet.start(interrupted)
+        except StartError as err:
+            console.print(f"[red]the fleet did not start: {err}[/]")
+            outcome = "start-failed"
+        else:
+            outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console)
     finally:
         fleet.stop_all(fast=interrupted.is_set() or outcome != "done")
         for e in ents:
@@ -272,6 +374,8 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         close_session(session)
         for s, h in old.items():
             signal.signal(s, h)
+        if link_dir is not None:
+            shutil.rmtree(link_dir, ignore_errors=True)
     wall = time.monotonic() - t_start
     statuses, _ = watch.snapshot()
     unclean = [c.name for c in children if c.killed
@@ -305,6 +409,19 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     return EXIT_OK
 
 
+def check_options(opts: RunOptions) -> str | None:
+    """Why these run options cannot work, or None."""
+    if opts.backend not in BACKENDS:
+        return f"--backend must be one of {', '.join(BACKENDS)}, got {opts.backend!r}"
+    if opts.mocap not in MOCAPS:
+        return f"--mocap must be one of {', '.join(MOCAPS)}, got {opts.mocap!r}"
+    if opts.clock == "lockstep" and (opts.backend != "loopback" or opts.mocap != "sim"):
+        return (f"--clock lockstep needs --backend loopback --mocap sim (got --backend "
+                f"{opts.backend} --mocap {opts.mocap}): a serial Create and a Tracker stream "
+                "run on their own clocks, as on hardware; use --clock realtime")
+    return None
+
+
 def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Watch,
                interrupted: threading.Event, deaths: list[dict[str, Any]],
                console: Console) -> str:
@@ -325,7 +442,7 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
                 deaths.append({"process": c.name, "rc": c.rc, "mocap_frame": last_frame})
                 console.print(f"[red]process {c.name} died (exit code {c.rc}); "
                               f"log: {c.log_path}[/]")
-                if c.role in ("mocap", "recorder"):
+                if c.role in VITAL_ROLES:
                     return "vital-process-died"
             statuses, ages = watch.snapshot()
             m = statuses.get("mocap", {})
