@@ -6,137 +6,24 @@ deadlines (status records seen on a test-owned Zenoh session, /proc), never on b
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
-import subprocess
-import sys
-import threading
 import time
-import uuid
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
-import zenoh
+from e2e_support import CONFIGS, finish, fleet_pids, monitor_for_run, start_run, true_xy, wait_for
 
 from agent import wire
 from agent.config import load_config
 from agent.recording import read_log
-from agent.transport import free_tcp_ports
 
 pytestmark = pytest.mark.e2e
 
-CONFIGS = Path(__file__).parent / "configs"
 FORMATION = CONFIGS / "runtime_three.yaml"
 HOLD = CONFIGS / "runtime_hold.yaml"
-
-
-# ----------------------------------------------------------------------------- helpers
-
-
-def wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-
-
-def fleet_pids(fleet: str) -> dict[str, int]:
-    """Live child processes of a fleet's run (by their command line): name → pid."""
-    out: dict[str, int] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                argv = f.read().split(b"\0")
-            with open(f"/proc/{entry}/stat") as f:
-                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
-                    continue
-        except OSError:
-            continue
-        args = [a.decode(errors="replace") for a in argv]
-        if "agent.cli" not in args or fleet not in args:
-            continue
-        role = args[args.index("agent.cli") + 1]
-        if role == "run":
-            continue  # the orchestrator itself, not one of its children
-        rid = args[args.index("--id") + 1] if "--id" in args else ""
-        out[f"{role}-{rid}" if rid else role] = int(entry)
-    return out
-
-
-@dataclass
-class Monitor:
-    """A test-owned Zenoh session that the whole fleet connects to (--connect)."""
-
-    session: zenoh.Session
-    keys: wire.KeySpace
-    endpoint: str
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    statuses: dict[str, dict[str, Any]] = field(default_factory=dict)
-
-    def on_status(self, sample: zenoh.Sample) -> None:
-        proc = str(sample.key_expr).rsplit("/", 1)[-1]
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.STATUS, proc)
-        if isinstance(rec, wire.Status):
-            with self.lock:
-                self.statuses[proc] = rec.body
-
-    def status(self, proc: str) -> dict[str, Any]:
-        with self.lock:
-            return dict(self.statuses.get(proc, {}))
-
-
-@dataclass
-class Run:
-    proc: subprocess.Popen[bytes]
-    out: Path
-    fleet: str
-
-    @property
-    def report_dir(self) -> Path:
-        return self.out.with_name(self.out.stem + "_report")
-
-    def summary(self) -> dict[str, Any]:
-        return json.loads((self.report_dir / "run.json").read_text())
-
-    def output(self) -> str:
-        assert self.proc.stdout is not None
-        return self.proc.stdout.read().decode(errors="replace")
-
-
-def start_run(tmp: Path, config: Path, *args: str, connect: str | None = None) -> Run:
-    fleet = f"t{uuid.uuid4().hex[:10]}"
-    out = tmp / "run.mcap"
-    argv = [sys.executable, "-m", "agent.cli", "run", str(config), "--out", str(out),
-            "--fleet", fleet, "--no-status", *args]
-    if connect:
-        argv += ["--connect", connect]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    return Run(proc, out, fleet)
-
-
-def finish(run: Run, timeout: float) -> int:
-    try:
-        return run.proc.wait(timeout)
-    except subprocess.TimeoutExpired:
-        run.proc.kill()
-        for pid in fleet_pids(run.fleet).values():
-            os.kill(pid, signal.SIGKILL)
-        raise AssertionError(f"fiedler run did not end within {timeout} s") from None
-
-
-def true_xy(log: Any, rid: int) -> tuple[np.ndarray, np.ndarray]:
-    tp = log.robots[rid].true_pose
-    return tp.t, np.column_stack([tp.x, tp.y])
 
 
 # ----------------------------------------------------------------------------- tests
@@ -220,32 +107,6 @@ def test_sigkill_of_an_agent_is_survived_and_reported(tmp_path: Path) -> None:
     t1 = log.robots[1].diagnostics_t
     assert np.all(d1["n_neighbors"][t1 > leave[0] + 0.1] <= 1)
     assert "agent-3" in run.output()
-
-
-def monitor_for_run(tmp: Path, config: Path, *args: str) -> Iterator[tuple[Monitor, Run]]:
-    """Generator fixture: a monitor session, and a run whose processes connect to it."""
-    fleet_run: Run | None = None
-    port = free_tcp_ports(1)[0]
-    endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
-    cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
-    try:
-        fleet_run = start_run(tmp, config, *args, connect=endpoint)
-        mon = Monitor(session, wire.KeySpace(fleet_run.fleet), endpoint)
-        sub = session.declare_subscriber(f"{mon.keys.ns}/status/*", mon.on_status)
-        try:
-            yield mon, fleet_run
-        finally:
-            sub.undeclare()
-    finally:
-        session.close()
-        if fleet_run is not None and fleet_run.proc.poll() is None:
-            fleet_run.proc.kill()
-            for pid in fleet_pids(fleet_run.fleet).values():
-                os.kill(pid, signal.SIGKILL)
 
 
 def _garbage(keys: wire.KeySpace) -> list[tuple[str, bytes]]:
