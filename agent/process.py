@@ -47,9 +47,15 @@ Liveness = tuple[int, bool]  # (robot id, alive)
 class Inbox:
     """Thread-safe handover from Zenoh callback threads to the agent thread."""
 
-    def __init__(self, own_id: int, known_ids: frozenset[int]) -> None:
+    def __init__(self, own_id: int, known_ids: frozenset[int], *,
+                 wake_on_peers: bool = True) -> None:
         self.own_id = own_id
         self.known_ids = known_ids
+        # Real time: peer states are only read at the next own mocap frame, so they need not
+        # wake the agent thread (5 peers × 100 Hz of wake-ups, each a GIL hand-over, were the
+        # largest cost between frame arrival and command; docs/runtime.md "Benchmarks").
+        # Lockstep waits for them (_wait_for_peers), so there they do wake it.
+        self.wake_on_peers = wake_on_peers
         self.cond = threading.Condition()
         self.mocap: deque[tuple[bytes, float]] = deque(maxlen=MOCAP_QUEUE)
         self.peers: dict[int, deque[bytes]] = {}
@@ -81,8 +87,9 @@ class Inbox:
             if slot is None:
                 slot = self.peers[rid] = deque(maxlen=PEER_HISTORY)
             slot.append(data)
-            self.generation += 1
-            self.cond.notify_all()
+            if self.wake_on_peers:
+                self.generation += 1
+                self.cond.notify_all()
 
     def on_liveliness(self, sample: zenoh.Sample) -> None:
         rid = wire.parse_id(str(sample.key_expr).rsplit("/", 1)[-1], self.known_ids)
@@ -182,7 +189,7 @@ class AgentLoop:
         cfg.robot(robot_id)  # raises ConfigError for an unknown id
         self.params = TickParams.from_config(cfg, robot_id)
         self.state = initial_agent_state(self.params, seed=cfg.seed)
-        self.inbox = Inbox(robot_id, self.known)
+        self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep)
         self.rejects = wire.RejectCounter()
         self.counters = AgentCounters()
         self.peers = PeerBook()
@@ -190,7 +197,7 @@ class AgentLoop:
         self.seq = 0
         self.last_frame = -1
         self.last_pose_mono = -math.inf
-        self.last_out: tuple[wire.AgentState, wire.Command, wire.Diag] | None = None
+        self.last_out: tuple[bytes, bytes, bytes | None] | None = None  # state, cmd, diag
         self.last_status = -math.inf
         self.status_period = 1.0 / cfg.runtime.status_hz
         self.phase = "starting"
@@ -206,10 +213,14 @@ class AgentLoop:
         self.pub_diag = s.declare_publisher(k.diag(self.rid), express=True)
         self.pub_status = s.declare_publisher(k.status(f"agent-{self.rid}"))
         self._declared += [self.pub_state, self.pub_cmd, self.pub_diag, self.pub_status]
-        self._declared.append(s.declare_subscriber(k.mocap(self.rid), self.inbox.on_mocap))
-        self._declared.append(
-            s.declare_subscriber(f"{k.ns}/agent/*/state", self.inbox.on_peer_state)
-        )
+        # indirect=False: the Inbox callbacks (a deque append under a lock, no Zenoh calls) run
+        # on Zenoh's receive thread instead of being forwarded to a helper Python thread: one
+        # thread hand-over (a context switch and a GIL transfer) less per message.
+        direct = zenoh.handlers.Callback
+        self._declared.append(s.declare_subscriber(
+            k.mocap(self.rid), direct(self.inbox.on_mocap, indirect=False)))
+        self._declared.append(s.declare_subscriber(
+            f"{k.ns}/agent/*/state", direct(self.inbox.on_peer_state, indirect=False)))
         self._declared.append(
             s.liveliness().declare_subscriber(
                 k.alive_all("agent"), self.inbox.on_liveliness, history=True
@@ -294,7 +305,7 @@ class AgentLoop:
         if n == self.last_frame and self.last_out is not None:
             # Lockstep stall recovery: the mocap re-sent a frame; re-send our answer.
             self.counters.duplicate_frames += 1
-            self._publish(*self.last_out)
+            self._publish_encoded(*self.last_out)
             return
         if n < self.last_frame and self.last_frame - n < 100:
             self.counters.late_frames += 1
@@ -327,18 +338,24 @@ class AgentLoop:
         if not (math.isfinite(v) and math.isfinite(om)):
             log.error("agent %d: non-finite command from the tick at frame %d", self.rid, n)
             v = om = 0.0
-        state_msg = wire.AgentState(
-            self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
-            est_out, l2 if math.isfinite(l2) else 0.0, released,  # type: ignore[arg-type]
-        )
-        cmd = wire.Command(self.rid, self.seq, n, rec.t_capture, now, v, om)
-        body = json_safe(dataclasses.asdict(diag) if dataclasses.is_dataclass(diag) else diag)
-        diag_msg = wire.Diag(self.rid, n, body if isinstance(body, dict) else {})
         if not all(math.isfinite(x) for x in est_out):
             log.error("agent %d: non-finite estimator state at frame %d", self.rid, n)
             self._publish_zero(n, rec.t_capture)
         else:
-            self._publish(state_msg, cmd, diag_msg)
+            # Latency-critical first: the command (→ bridge), then the state (→ peers, needed
+            # only at their next frame), then the diagnostics (JSON, the slowest to encode).
+            cmd = wire.encode(wire.Command(self.rid, self.seq, n, rec.t_capture, now, v, om))
+            self.pub_cmd.put(cmd)
+            state_msg = wire.encode(wire.AgentState(
+                self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
+                est_out, l2 if math.isfinite(l2) else 0.0, released,  # type: ignore[arg-type]
+            ))
+            self.pub_state.put(state_msg)
+            body = json_safe(diag)  # a dataclass: its fields, JSON-safe (as asdict + json_safe)
+            diag_msg = self._encode_diag(
+                wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
+            if diag_msg is not None:
+                self.pub_diag.put(diag_msg)
             self.last_out = (state_msg, cmd, diag_msg)
         self.phase = "released" if released else "warm-up"
         self.view = {
@@ -400,13 +417,19 @@ class AgentLoop:
             self.phase = "no-pose"
             self._publish_zero(self.last_frame, math.nan)
 
-    def _publish(self, st: wire.AgentState, cmd: wire.Command, diag: wire.Diag) -> None:
-        self.pub_state.put(wire.encode(st))
-        self.pub_cmd.put(wire.encode(cmd))
+    def _publish_encoded(self, state: bytes, cmd: bytes, diag: bytes | None) -> None:
+        self.pub_cmd.put(cmd)
+        self.pub_state.put(state)
+        if diag is not None:
+            self.pub_diag.put(diag)
+
+    @staticmethod
+    def _encode_diag(diag: wire.Diag) -> bytes | None:
         try:
-            self.pub_diag.put(wire.encode(diag))
+            return wire.encode(diag)
         except ValueError as err:
             log.debug("diag not published: %s", err)
+            return None
 
     def _publish_zero(self, frame: int, t_capture: float) -> None:
         self.counters.zero_commands += 1
