@@ -371,6 +371,7 @@ class MocapService:
 
     def status_body(self) -> dict[str, Any]:
         src_rejects = getattr(self.source, "rejects", None)
+        src_counters = getattr(self.source, "counters", None)  # e.g. ViconUdpSource's
         return {
             "role": "mocap", "state": self.state, "frame": self.last_frame,
             "frames": self.counters.frames, "max_frames": self.max_frames,
@@ -378,6 +379,7 @@ class MocapService:
             "agents_alive": sorted(self.agents.snapshot()),
             "bridges_alive": sorted(self.bridges.snapshot()),
             "rejects": src_rejects.as_dict() if src_rejects is not None else {},
+            "source": dict(src_counters) if isinstance(src_counters, Mapping) else {},
         }
 
     def _status(self, force: bool = False) -> None:

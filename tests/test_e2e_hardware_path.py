@@ -1,0 +1,234 @@
+"""End to end over the hardware path (issue 4): `fiedler run --backend virtual-create --mocap
+vicon-udp` drives every robot through the real serial bytes (CreateBackend ↔ a byte-exact
+virtual Create on a pty) and every pose through real Tracker UDP datagrams (Vicon emulator →
+ViconUdpSource → sanity gate), as separate OS processes on real Zenoh sessions.
+
+Each test has its own fleet namespace (hence its own Zenoh keys) and free ports chosen by
+`fiedler run`, and waits only on process exit with a deadline. Checks come from the recorded
+MCAP (agent.recording.read_log), run.json and the per-process logs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from agent.config import ExperimentConfig, load_config, parse_config
+from agent.recording import read_log
+
+pytestmark = pytest.mark.e2e
+
+REPO = Path(__file__).resolve().parents[1]
+FORMATION = REPO / "configs" / "formation.yaml"
+THREE = Path(__file__).parent / "configs" / "runtime_three.yaml"
+HW = ("--backend", "virtual-create", "--mocap", "vicon-udp")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def write_config(base: Path, tmp: Path, **changes: Any) -> tuple[Path, ExperimentConfig]:
+    """A validated copy of `base` with top-level sections merged from `changes`."""
+    data = load_config(base).model_dump(mode="json")
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            data[key] = {**data[key], **value}
+        else:
+            data[key] = value
+    cfg = parse_config(data)
+    path = tmp / f"{cfg.name}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path, cfg
+
+
+def fleet_pids(fleet: str) -> dict[str, int]:
+    """Live (non-zombie) `python -m agent.cli` processes of this fleet, but not `run`."""
+    out: dict[str, int] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                args = [a.decode(errors="replace") for a in f.read().split(b"\0")]
+            with open(f"/proc/{entry}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                    continue
+        except OSError:
+            continue
+        if "agent.cli" not in args or fleet not in args:
+            continue
+        role = args[args.index("agent.cli") + 1]
+        if role != "run":
+            rid = args[args.index("--id") + 1] if "--id" in args else ""
+            out[f"{role}-{rid}" if rid else role] = int(entry)
+    return out
+
+
+def run_fleet(tmp: Path, config: Path, *args: str, timeout: float) -> tuple[int, str, Path, str]:
+    """`fiedler run CONFIG --backend virtual-create --mocap vicon-udp ...` to completion.
+
+    Returns (exit code, output, MCAP path, fleet). On timeout everything is killed and the
+    test fails; either way no process of the fleet may be left.
+    """
+    fleet = f"hw{uuid.uuid4().hex[:10]}"
+    out = tmp / "run.mcap"
+    argv = [sys.executable, "-m", "agent.cli", "run", str(config), *HW, "--out", str(out),
+            "--fleet", fleet, "--no-status", *args]
+    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        output, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        for pid in fleet_pids(fleet).values():
+            os.kill(pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"fiedler run did not end within {timeout} s")
+    left = fleet_pids(fleet)
+    for pid in left.values():
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"orphan processes after fiedler run: {left}"
+    return proc.returncode, output.decode(errors="replace"), out, fleet
+
+
+def report(out: Path) -> dict[str, Any]:
+    return json.loads((out.with_name(out.stem + "_report") / "run.json").read_text())
+
+
+def vcreate_exit_line(out: Path, rid: int) -> str:
+    log = (out.with_name(out.stem + "_report") / "logs" / f"vcreate-{rid}.log").read_text()
+    lines = [ln for ln in log.splitlines() if ln.startswith("virtual create stopped:")]
+    assert lines, f"vcreate-{rid} never reported how it was left:\n{log[-2000:]}"
+    return lines[-1]
+
+
+# ----------------------------------------------------------------------------- tests
+
+
+def test_formation_over_serial_and_vicon_udp_meets_the_loopback_checks(tmp_path: Path) -> None:
+    """The formation experiment (hold 2 s, 14 s instead of 9 s, 40 s; robots 4-6 made Create 2
+    so both stop sequences are exercised) from the MCAP alone: true λ2 > 0 at every frame,
+    d_min > r, every robot within 5 cm of its goal; exit 0, no orphans; and each bridge,
+    stopped by `run` before its virtual Create, left the robot with zero wheels, Passive and
+    (Create 2) Stop on the wire."""
+    base = load_config(FORMATION)
+    robots = [{**r.model_dump(mode="json"), "model": "create2" if r.id >= 4 else "create1"}
+              for r in base.robots]
+    config, cfg = write_config(FORMATION, tmp_path, name="formation_hw", robots=robots,
+                               release={"hold_s": 2.0}, duration_s=14.0)
+    rc, output, out, _ = run_fleet(tmp_path, config, timeout=110)
+    assert rc == 0, output
+
+    log = read_log(out)
+    assert not log.truncated and log.source == "run"
+    n_frames = round(cfg.duration_s * cfg.rate_hz)
+    assert len(log.fleet) >= 0.95 * n_frames  # one connectivity record per mocap frame
+    assert np.all(log.fleet.lambda2 > 0.0), f"min true λ2 {np.nanmin(log.fleet.lambda2)}"
+    assert np.nanmin(log.fleet.d_min) > cfg.control.r
+    for r in cfg.robots:
+        p = log.robots[r.id].pose
+        assert r.goal is not None
+        err = math.hypot(p.x[-1] - r.goal[0], p.y[-1] - r.goal[1])
+        assert err < 0.05, f"robot {r.id} ends {err:.3f} m from its goal"
+        moved = math.hypot(p.x[-1] - r.start.x, p.y[-1] - r.start.y)
+        assert moved > 0.2, f"robot {r.id} barely moved ({moved:.3f} m)"
+
+    summary = report(out)
+    mocap = summary["final_status"]["mocap"]
+    # the poses came through the Tracker datagram parser, and none was malformed
+    assert mocap["source"]["datagrams"] >= n_frames and mocap["source"]["malformed"] == 0
+    assert mocap["gate"]["published"] >= 0.95 * n_frames * len(cfg.robots)
+    assert mocap["gate"]["jump_rejected"] == 0 and mocap["gate"]["acquire_rejected"] == 0
+    for r in cfg.robots:
+        backend = summary["final_status"][f"bridge-{r.id}"]["backend"]
+        assert backend["counters"]["frames"] > 0  # OI sensor stream parsed over the pty
+        assert backend["counters"]["corrupt_frames"] == 0
+        line = vcreate_exit_line(out, r.id)
+        expected = "mode off" if r.model == "create2" else "mode passive"
+        assert expected in line and "wheels 0/0 mm/s" in line, line
+        last = line.split("last commands:")[1]
+        cmds = [c.strip() for c in last.split("|")]
+        assert "128" in cmds, line  # Passive
+        assert ("173" in cmds) == (r.model == "create2"), line  # Stop: Create 2 only
+        assert summary["exit_codes"][f"vcreate-{r.id}"] == 0
+
+
+def test_occluded_body_gets_no_pose_and_its_robot_stops(tmp_path: Path) -> None:
+    """The emulator leaves create1 out of the frames captured from 2.5 s to 4.0 s (while it
+    drives at ≈ 0.2 m/s): no pose of robot 1 is published or recorded in that window, its
+    agent commands zero, its bridge holds zero, its true pose stands still; the others go on."""
+    t0, t1 = 2.5, 4.0
+    config, cfg = write_config(
+        THREE, tmp_path, name="three_occluded",
+        mocap={"vicon_emulator": {"occlusions": [f"create1:{t0}:{t1}"]}})
+    rc, output, out, _ = run_fleet(tmp_path, config, timeout=90)
+    log = read_log(out)
+    assert not log.truncated
+
+    slack = 0.1  # [s] frames in flight and the command/deadman path
+    pose1 = log.robots[1].pose
+    inside = (pose1.t >= t0 + slack) & (pose1.t < t1 - slack)
+    assert not inside.any(), f"robot 1 had {inside.sum()} poses while occluded"
+    assert ((pose1.t > t0 - 0.5) & (pose1.t < t0)).any()  # it was seen right before
+    assert (pose1.t > t1 + 0.5).any()  # and again after the occlusion
+    for rid in (2, 3):  # the other bodies stay visible
+        p = log.robots[rid].pose
+        assert ((p.t >= t0) & (p.t < t1)).sum() > 0.9 * (t1 - t0) * cfg.rate_hz
+
+    cmd = log.robots[1].command
+    during = (cmd.t >= t0 + slack) & (cmd.t < t1 - slack)
+    assert during.sum() > 0.5 * (t1 - t0) * cfg.rate_hz  # the agent kept answering frames
+    assert np.all(cmd.v[during] == 0.0) and np.all(cmd.omega[during] == 0.0)
+    before = (cmd.t > t0 - 0.5) & (cmd.t < t0)
+    assert np.abs(cmd.v[before]).max() > 0.05  # it was driving when the body vanished
+
+    bridge = [s for s in log.statuses if s.process == "bridge-1"
+              and t0 + 0.3 <= s.t < t1 - slack]
+    assert bridge, "no bridge-1 status recorded during the occlusion"
+    for s in bridge:
+        last = s.fields.get("last_cmd") or {}
+        assert last.get("v") == 0.0 and last.get("omega") == 0.0, s.fields
+        assert s.fields.get("state") in ("zero", "deadman"), s.fields
+
+    tp = log.robots[1].true_pose
+    still = (tp.t >= t0 + 0.3) & (tp.t < t1 - slack)
+    assert still.sum() > 10
+    xy = np.column_stack([tp.x[still], tp.y[still]])
+    assert np.ptp(xy, axis=0).max() < 2e-3, "robot 1 moved while its body was occluded"
+
+    mocap = report(out)["final_status"]["mocap"]
+    n_occ = (t1 - t0) * cfg.rate_hz
+    assert mocap["source"]["occluded_missing"] >= 0.9 * n_occ
+    assert mocap["counters"]["occluded"] >= 0.9 * n_occ
+    assert rc == 0, output  # the fleet stayed connected and collision-free throughout
+
+
+def test_lockstep_with_hardware_backends_is_refused_clearly() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent.cli", "run", str(THREE), *HW, "--clock", "lockstep",
+         "--no-status", "--fleet", f"hw{uuid.uuid4().hex[:10]}"],
+        cwd=REPO, capture_output=True, text=True, timeout=30)
+    text = re.sub(r"\s+", " ", proc.stdout + proc.stderr)
+    assert proc.returncode == 2
+    assert "--clock lockstep needs --backend loopback --mocap sim" in text
+    assert "Traceback" not in text
+
+
+def test_virtual_create_config_without_id_is_a_clear_error(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent.cli", "virtual-create", "--config", str(THREE),
+         "--link", str(tmp_path / "vc")],
+        cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2
+    assert "--config and --id go together" in proc.stderr and "Traceback" not in proc.stderr
