@@ -18,8 +18,9 @@ are real time only: lockstep needs the loopback world.
 
 The run ends when the mocap adapter reports `done` (its frame budget spent). Then, in order:
 agents (SIGTERM → each publishes a zero command), bridges (→ wheels stopped; a Create
-backend sends zero wheels, Passive and Stop), virtual Creates (they read those bytes first),
-mocap and Vicon emulator, recorder (→ MCAP finalized). Ctrl-C/SIGTERM on `fiedler run` does
+backend sends zero wheels, Passive and Stop), then together the virtual Creates (they read
+those bytes first), the mocap adapter and the Vicon emulator, last the recorder (→ MCAP
+finalized). Ctrl-C/SIGTERM on `fiedler run` does
 the same with short deadlines (every child gone within 3 s). Afterwards the report is written
 (agent.report) and the exit code is 0 only if no process died, every process stopped cleanly
 and the safety checks passed.
@@ -63,7 +64,7 @@ MOCAPS = ("sim", "vicon-udp")
 VITAL_ROLES = ("mocap", "recorder", "emulator")  # the run cannot go on without these
 # stop order; roles in one tuple are stopped together
 STOP_ORDER: tuple[tuple[str, ...], ...] = (
-    ("agent",), ("bridge",), ("vcreate",), ("mocap", "emulator"), ("recorder",))
+    ("agent",), ("bridge",), ("vcreate", "mocap", "emulator"), ("recorder",))
 LINK_TIMEOUT_S = 15.0  # [s] for a virtual Create's pty link to appear
 
 
@@ -305,10 +306,9 @@ class Fleet:
 
     def stop_all(self, fast: bool) -> None:
         """Stop in STOP_ORDER (fast: Ctrl-C deadlines, 3 s in all), then SIGKILL the rest."""
-        t = {"agent": 0.7, "bridge": 0.6, "vcreate": 0.3, "mocap": 0.4, "recorder": 1.0} \
-            if fast else {"agent": 5.0, "bridge": 5.0, "vcreate": 5.0, "mocap": 5.0,
-                          "recorder": 20.0}
-        for roles in STOP_ORDER:
+        t = {"agent": 0.7, "bridge": 0.6, "vcreate": 0.6, "recorder": 1.0} if fast else \
+            {"agent": 5.0, "bridge": 5.0, "vcreate": 5.0, "recorder": 20.0}
+        for roles in STOP_ORDER:  # keyed by the group's first role
             self.stop_role(roles, t[roles[0]])
         self.kill_group()
 
