@@ -114,8 +114,10 @@ def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_pat
     λ2: Weyl's inequality and Gershgorin on ΔL give |Δλ2| ≤ 2·max_i Σ_j|Δa_ij| ≤
     4(N−1)·max|ψ'|·ε for positions within ε (max over the distances visited ± 2ε). Final
     positions: both runs end at rest at the goal (the law's fixed point), within 1 cm.
-    The release frame must be the same in both (the config releases by hold time: the settling
-    test on λ̂2 would make it depend on message timing, which real time does not reproduce).
+    The release frame must be the same in both up to frames the mocap skipped before it (the
+    hold is counted in ticks); the comparison shifts the run by that many frames. The config
+    releases by hold time: the settling test on λ̂2 would make the release depend on message
+    timing, which real time does not reproduce.
     """
     from agent.simulator import simulate
 
@@ -144,23 +146,34 @@ def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_pat
     assert np.nanmin(log.fleet.d_min) > cfg.control.R
     assert np.all(sim.lambda2 > cfg.control.alpha_bar)
 
-    # δ_max: how late each frame was sampled against the ideal grid t_0 + n·dt (the mocap's
-    # own capture stamps, seen by this test), spread over the run; a skipped frame shows here
-    # as the next frame's lateness. Plus the truth step and the frame → wheels latency.
+    # The release: after hold_s counted in the agent's own ticks, so frames the mocap skipped
+    # before it (an overloaded machine) delay it by as many frames; one shift s for the fleet.
+    shifts = []
+    for k, rid in enumerate(sim.ids):
+        est = log.robots[rid].estimator
+        f_rt = round(est.t[np.argmax(est.released)] / dt)
+        shifts.append(f_rt - int(np.argmax(sim.released[:, k])))
+    shift = int(np.median(shifts))
+    assert 0 <= shift <= 20 and all(abs(x - shift) <= 1 for x in shifts), shifts
+    f_release = int(np.argmax(sim.released[:, 0])) + shift
+
+    # δ_max: how late each frame from the release on was sampled against the ideal grid
+    # t_0 + n·dt (the mocap's capture stamps, seen by this test; a skipped frame shows as the
+    # next frame's lateness), plus the truth step and the frame → wheels latency.
     fr, t_cap = watch.series()
     assert len(fr) > 0.8 * cfg.duration_s * cfg.rate_hz
-    late = t_cap - fr * dt
+    late = (t_cap - fr * dt)[fr >= f_release]
     delta_max = float(late.max() - late.min()) + 0.005 + 0.010
     assert delta_max <= 0.1, f"frames up to {1e3 * delta_max:.0f} ms late: machine overloaded?"
-    frames = np.rint(log.fleet.t / dt).astype(int)
+    frames = np.rint(log.fleet.t / dt).astype(int) - shift
     u = sim.command[:, :, :1] * np.stack([np.cos(sim.pose[:, :, 2]),
                                            np.sin(sim.pose[:, :, 2])], axis=-1)
     tv = float(np.linalg.norm(np.diff(u, axis=0), axis=-1).sum(axis=0).max())
-    eps = (tv + v_max) * delta_max
+    eps = (tv + v_max) * delta_max + v_max * dt  # + one frame of per-robot release offset
     worst = 0.0
     for k, rid in enumerate(sim.ids):
         rl = log.robots[rid]
-        f = np.rint(rl.pose.t / dt).astype(int)
+        f = np.clip(np.rint(rl.pose.t / dt).astype(int) - shift, 0, None)
         ok = f < len(sim.pose)
         dev = np.hypot(rl.pose.x[ok] - sim.pose[f[ok], k, 0], rl.pose.y[ok] - sim.pose[f[ok], k, 1])
         worst = max(worst, float(dev.max()))
@@ -171,9 +184,6 @@ def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_pat
         final = math.hypot(rl.pose.x[-1] - sim.final_pose[k, 0],
                            rl.pose.y[-1] - sim.final_pose[k, 1])
         assert final < 0.01, f"robot {rid}: final positions {final:.4f} m apart"
-        t_rel = rl.estimator.t[np.argmax(rl.estimator.released)]
-        f_rel_sim = int(np.argmax(sim.released[:, k]))
-        assert abs(round(t_rel / dt) - f_rel_sim) <= 1, (t_rel, f_rel_sim * dt)
 
     # max |ψ'| over the pair distances the simulated run visits, widened by 2ε (mean-value
     # theorem: Δa_ij = ψ'(ξ)·Δd_ij with |Δd_ij| ≤ 2ε and ξ between the two runs' distances)
@@ -183,12 +193,18 @@ def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_pat
     d = np.linspace(pair.min() - 2 * eps, pair.max() + 2 * eps, 20001)
     lip = float(np.abs(bump_derivative(d, cfg.control.rho1, cfg.control.rho2)).max())
     tol_l2 = 4 * (len(cfg.robots) - 1) * lip * eps
-    ok = frames < len(sim.lambda2)
+    # only frames with every robot's pose in the log: the recorder computes /fleet/connectivity
+    # from the poses it has, and may lack one at the very first frame (seen: λ2 of 2 robots)
+    complete = set.intersection(*(set(np.rint(log.robots[r].pose.t / dt).astype(int).tolist())
+                                  for r in cfg.robot_ids))
+    ok = np.isin(frames + shift, list(complete))
+    frames = np.clip(frames, 0, None)
+    ok &= frames < len(sim.lambda2)
     dl2 = np.abs(log.fleet.lambda2[ok] - sim.lambda2[frames[ok]])
     assert dl2.max() <= tol_l2, f"λ2 differs by {dl2.max():.4f} > {tol_l2:.4f}"
     print(f"real time vs simulator: worst {worst * 1e3:.1f} mm (bound {eps * 1e3:.1f} mm, "
           f"TV {tv:.2f} m/s, δ_max {delta_max * 1e3:.0f} ms); |Δλ2| {dl2.max():.4f} "
-          f"(bound {tol_l2:.4f})")
+          f"(bound {tol_l2:.4f}); release shift {shift} frames")
 
 
 def test_estop_stops_every_robot_and_the_run_survives(tmp_path: Path) -> None:
