@@ -2,9 +2,10 @@
 
 For each N it runs `fiedler run` (real-time clock, loopback, simulated mocap) on a ring of N
 robots that hold still, samples CPU and RSS of every child with psutil, and counts from the
-recorded MCAP the missed ticks: mocap frames for which a robot has no command logged.
+processes' own final counters the missed ticks: mocap frames an agent never ticked (the mocap
+skips frame numbers when it overruns; an agent drops frames beyond its 16-frame queue).
 
-    .venv/bin/python bench/capacity.py --robots 6 10 20 --seconds 10
+    .venv/bin/python bench/capacity.py --robots 6 10 20 --seconds 15
 
 A fleet "holds" the rate when missed ticks < 1 % for every robot.
 """
@@ -40,22 +41,42 @@ def ring(n: int, rate: float, seconds: float) -> dict:
             "control": {"rho1": 0.7, "rho2": 2.3}}
 
 
-def sample(proc: psutil.Process, stop: threading.Event, out: dict[int, list]) -> None:
-    """Every second: CPU % (since the previous sample of the same process) and RSS."""
+def sample(proc: psutil.Process, stop: threading.Event, out: dict[int, dict]) -> None:
+    """Every second, for every child: (t, user+system CPU seconds, RSS) and its role."""
     seen: dict[int, psutil.Process] = {}
     while not stop.is_set():
         try:
-            for c in proc.children(recursive=True):
-                p = seen.setdefault(c.pid, c)
-                try:
-                    cpu = p.cpu_percent(None)
-                    row = out.setdefault(c.pid, [" ".join(p.cmdline()[3:5]), 0.0, 0])
-                    row[1], row[2] = max(row[1], cpu), p.memory_info().rss
-                except psutil.Error:
-                    pass
+            children = proc.children(recursive=True)
         except psutil.Error:
             return
+        for c in children:
+            p = seen.setdefault(c.pid, c)
+            try:
+                with p.oneshot():
+                    cpu = p.cpu_times()
+                    row = out.setdefault(c.pid, {"role": p.cmdline()[3], "samples": []})
+                    row["samples"].append((time.monotonic(), cpu.user + cpu.system,
+                                           p.memory_info().rss))
+            except (psutil.Error, IndexError):
+                pass
         stop.wait(1.0)
+
+
+def steady_cpu(samples: list[tuple[float, float, int]]) -> float | None:
+    """Median CPU % over the 1 s intervals of a process's life: robust against the import
+    burst at start-up and the stop sequence, which last less than the steady part."""
+    if len(samples) < 3:
+        return None
+    t, c = np.array([s[0] for s in samples]), np.array([s[1] for s in samples])
+    return float(np.median(np.diff(c) / np.diff(t)) * 100)
+
+
+def per_role(stats: dict[int, dict], role: str) -> tuple[float | None, float | None]:
+    rows = [r for r in stats.values() if r["role"] == role]
+    cpu = [x for x in (steady_cpu(r["samples"]) for r in rows) if x is not None]
+    rss = [max(s[2] for s in r["samples"]) for r in rows if r["samples"]]
+    return (float(np.mean(cpu)) if cpu else None,
+            float(np.mean(rss)) / 2**20 if rss else None)
 
 
 def run_one(n: int, rate: float, seconds: float) -> dict:
@@ -64,29 +85,49 @@ def run_one(n: int, rate: float, seconds: float) -> dict:
     cfg.write_text(yaml.safe_dump(ring(n, rate, seconds)))
     out = tmp / "run.mcap"
     t0 = time.monotonic()
+    psutil.cpu_percent(None)
     p = subprocess.Popen([sys.executable, "-m", "agent.cli", "run", str(cfg), "--out", str(out),
                           "--no-status", "--no-report"], cwd=ROOT,
                          stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     stop = threading.Event()
-    stats: dict[int, list] = {}
+    stats: dict[int, dict] = {}
     th = threading.Thread(target=sample, args=(psutil.Process(p.pid), stop, stats), daemon=True)
     th.start()
     rc = p.wait(seconds + 180)
+    machine_cpu = psutil.cpu_percent(None)
     stop.set()
     th.join()
+    # Missed ticks from the processes' own final counters (run.json): the mocap's frame
+    # numbers run 0..last (it skips numbers when it overruns by > 5 periods) and every agent
+    # counts its ticks; a frame an agent never ticked (skipped, or dropped from its 16-frame
+    # queue) is a missed tick. The MCAP is checked too, but the recorder can fall behind
+    # on its own (it decodes every message of the fleet), which is not the control loop.
+    summary = json.loads((tmp / "run_report" / "run.json").read_text())
+    final = summary["final_status"]
+    span = int(final["mocap"]["frame"]) + 1
+    ticks = {rid: int(final.get(f"agent-{rid}", {}).get("counters", {}).get("ticks", 0))
+             for rid in range(1, n + 1)}
+    missed = {rid: max(0, span - t) / span for rid, t in ticks.items()}
+    overflow = sum(int(final.get(f"agent-{rid}", {}).get("counters", {})
+                       .get("mocap_overflow", 0)) for rid in range(1, n + 1))
     log = read_log(out)
-    frames = len(log.fleet)
-    missed = {rid: max(0, frames - len(r.command)) / max(frames, 1)
-              for rid, r in log.robots.items()}
-    agents = [v for v in stats.values() if v[0].startswith("agent")]
-    bridges = [v for v in stats.values() if v[0].startswith("bridge")]
+    dt = 1.0 / rate
+    rec_missing = {rid: 1 - len(np.unique(np.rint(r.command.t / dt))) / span
+                   for rid, r in log.robots.items()}
+    agent_cpu, agent_rss = per_role(stats, "agent")
+    bridge_cpu, bridge_rss = per_role(stats, "bridge")
+    other = {role: per_role(stats, role) for role in ("mocap", "record")}
     return {
-        "n": n, "rc": rc, "wall_s": time.monotonic() - t0, "frames": frames,
-        "expected_frames": round(seconds * rate),
-        "missed_max_pct": 100 * max(missed.values()) if missed else None,
-        "agent_cpu_pct_peak": float(np.mean([a[1] for a in agents])) if agents else None,
-        "agent_rss_mb": float(np.mean([a[2] for a in agents]) / 2**20) if agents else None,
-        "bridge_cpu_pct_peak": float(np.mean([b[1] for b in bridges])) if bridges else None,
+        "n": n, "processes": 2 * n, "rc": rc, "wall_s": round(time.monotonic() - t0, 1),
+        "frames": span, "expected_frames": round(seconds * rate),
+        "missed_max_pct": 100 * max(missed.values()),
+        "mocap_overflow_total": overflow,
+        "recorder_missing_max_pct": 100 * max(rec_missing.values()),
+        "agent_cpu_pct": agent_cpu, "agent_rss_mb": agent_rss,
+        "bridge_cpu_pct": bridge_cpu, "bridge_rss_mb": bridge_rss,
+        "mocap_cpu_pct": other["mocap"][0], "recorder_cpu_pct": other["record"][0],
+        "machine_cpu_pct": machine_cpu,
+        "holds": rc == 0 and 100 * max(missed.values()) < 1.0,
     }
 
 
@@ -94,7 +135,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--robots", type=int, nargs="+", default=[6, 10, 20])
     ap.add_argument("--rate", type=float, default=100.0)
-    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--seconds", type=float, default=15.0)
     args = ap.parse_args()
     for n in args.robots:
         r = run_one(n, args.rate, args.seconds)

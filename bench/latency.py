@@ -3,8 +3,10 @@
 Starts N real `fiedler agent` processes (real-time clock) on loopback Zenoh, plays the mocap
 role itself at `--rate` Hz (robots held at their start poses), and plays every bridge: for each
 frame it records publication time and the arrival time of each agent's command for that frame
-(the Command carries the frame number). Beside it, the raw Zenoh round trip between this
-process and an echo process, measured with the same sessions/config and the same payload size.
+(the Command carries the frame number), time-stamped on Zenoh's receive thread. It splits the
+total into mocap t_pub → the agent's command t_pub (Unix time, same host) and the rest (the
+command's way back). Beside it, the raw Zenoh round trip between this process and an echo
+process (callbacks on the receive threads too), same config, same payload size.
 
     .venv/bin/python bench/latency.py --robots 6 --rate 100 --seconds 20
 
@@ -22,6 +24,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -72,11 +75,18 @@ c.insert_json5("connect/endpoints", json.dumps([connect]))
 c.insert_json5("scouting/multicast/enabled", "false")
 s = zenoh.open(c)
 pub = s.declare_publisher(key_out, express=True, priority=zenoh.Priority.REAL_TIME)
-sub = s.declare_subscriber(key_in, lambda smp: pub.put(smp.payload.to_bytes()))
+sub = s.declare_subscriber(key_in, zenoh.handlers.Callback(
+    lambda smp: pub.put(smp.payload.to_bytes()), indirect=False))
 print("ready", flush=True)
 sys.stdin.read()
 sub.undeclare(); s.close()
 """
+
+
+def direct(cb: Callable[[zenoh.Sample], object]) -> zenoh.handlers.Callback:
+    """Run the callback on Zenoh's receive thread: time stamps when the message arrives in
+    this process, not after the hand-over to zenoh-python's helper thread."""
+    return zenoh.handlers.Callback(cb, indirect=False)
 
 
 def zenoh_rtt(session: zenoh.Session, my_ep: str, samples: int, period: float) -> dict:
@@ -88,7 +98,7 @@ def zenoh_rtt(session: zenoh.Session, my_ep: str, samples: int, period: float) -
     echo.stdout.readline()
     got = threading.Event()
     rtts: list[float] = []
-    sub = session.declare_subscriber("bench/pong", lambda s: got.set())
+    sub = session.declare_subscriber("bench/pong", direct(lambda s: got.set()))
     pub = session.declare_publisher("bench/ping", express=True, priority=zenoh.Priority.REAL_TIME)
     payload = bytes(wire.HEADER.size + 60)
     deadline = time.monotonic() + 10
@@ -132,6 +142,7 @@ def main() -> None:
     lock = threading.Lock()
     sent: dict[int, float] = {}
     lat: list[float] = []
+    agent_side: list[float] = []  # mocap t_pub → command t_pub (both Unix time, same host)
     got_first = threading.Event()
 
     def on_cmd(sample: zenoh.Sample) -> None:
@@ -143,8 +154,9 @@ def main() -> None:
                 t0 = sent.get(rec.frame)
                 if t0 is not None:
                     lat.append(t - t0)
+                    agent_side.append(rec.t_pub - rec.t_capture)
 
-    sub = session.declare_subscriber(f"{keys.ns}/cmd/*", on_cmd)
+    sub = session.declare_subscriber(f"{keys.ns}/cmd/*", direct(on_cmd))
     rt = zenoh.Priority.REAL_TIME
     pubs = {i: session.declare_publisher(keys.mocap(i), express=True, priority=rt)
             for i in range(1, n + 1)}
@@ -183,8 +195,10 @@ def main() -> None:
         time.sleep(0.2)
         with lock:
             e2e = pct(lat)
+            inside = pct(agent_side)
             expected = counted * n
         result = {"robots": n, "rate_hz": args.rate, "frame_to_command": e2e,
+                  "frame_pub_to_command_pub": inside,
                   "commands_expected": expected, "commands_received": e2e.get("n", 0),
                   "zenoh_rtt_same_payload": zenoh_rtt(session, me, 2000, period)}
     finally:
@@ -202,6 +216,9 @@ def main() -> None:
               f"(of {result['commands_expected']} expected)")
         print(f"  mocap frame → command at bridge: p50 {f['p50_ms']:.3f} ms  p90 "
               f"{f['p90_ms']:.3f}  p99 {f['p99_ms']:.3f}  max {f['max_ms']:.3f}")
+        a = result["frame_pub_to_command_pub"]
+        print(f"  of which mocap t_pub → agent's command t_pub: p50 {a['p50_ms']:.3f} ms  p90 "
+              f"{a['p90_ms']:.3f}  p99 {a['p99_ms']:.3f}  max {a['max_ms']:.3f}")
         print(f"  raw Zenoh round trip ({period * 1e3:.0f} ms apart): p50 {r['p50_ms']:.3f} ms  "
               f"p90 {r['p90_ms']:.3f}  p99 {r['p99_ms']:.3f}  max {r['max_ms']:.3f}")
 
