@@ -65,7 +65,7 @@ VITAL_ROLES = ("mocap", "recorder", "emulator")  # the run cannot go on without 
 # stop order; roles in one tuple are stopped together
 STOP_ORDER: tuple[tuple[str, ...], ...] = (
     ("agent",), ("bridge",), ("vcreate", "mocap", "emulator"), ("recorder",))
-LINK_TIMEOUT_S = 15.0  # [s] for a virtual Create's pty link to appear
+LINK_TIMEOUT_S = 30.0  # [s] for a virtual Create's pty link to appear (imports + session)
 
 
 class StartError(RuntimeError):
@@ -282,7 +282,8 @@ class Fleet:
 
     def stop_role(self, role: str | tuple[str, ...], timeout: float) -> None:
         roles = (role,) if isinstance(role, str) else role
-        group = [c for c in self.children if c.role in roles and c.rc is None]
+        group = [c for c in self.children
+                 if c.role in roles and c.proc is not None and c.rc is None]
         for c in group:
             c.stopped_by_us = True
             try:

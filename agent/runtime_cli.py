@@ -533,6 +533,10 @@ def register(app: typer.Typer) -> None:
         = None,
         duration: Annotated[float | None, typer.Option(
             help="Stop after this many seconds (default: until SIGINT/SIGTERM).")] = None,
+        truth_max_age_ms: Annotated[float, typer.Option(
+            "--truth-max-age-ms", min=0.0, help="Leave a subject out of the frame (occluded) "
+            "when its latest true pose is older than this many ms (a stalled world process "
+            "would otherwise look like a jump to the gate); 0: never.")] = 100.0,
         wait_mocap: Annotated[bool, typer.Option(
             "--wait-mocap", help="Send nothing until the fleet's mocap adapter runs, so "
             "that T0/T1 are experiment time (fiedler run).")] = False,
@@ -568,7 +572,8 @@ def register(app: typer.Typer) -> None:
                  stop: threading.Event) -> None:
             try:
                 run_emulator(c, host, port, session=s, stop=stop, duration_s=duration, keys=k,
-                             wait_for_mocap=wait_mocap, **opts)
+                             wait_for_mocap=wait_mocap,
+                             truth_max_age_s=truth_max_age_ms / 1000.0 or None, **opts)
             except ValueError as err:  # ViconEmulator's parameter checks
                 raise ConfigError(f"vicon-emulator: {err}") from None
             except OSError as err:

@@ -200,25 +200,46 @@ def emulate_udp(
 
 class TruePoseCache:
     """Latest true pose per subject from TruePose records. on_sample may run on a Zenoh thread:
-    it only decodes and stores under a lock (no work in callbacks)."""
+    it only decodes and stores under a lock (no work in callbacks).
 
-    def __init__(self, config: ExperimentConfig, keys: KeySpace | None = None) -> None:
+    max_age_s: `poses()` leaves out a subject whose latest record arrived longer ago than this
+    (on `clock`), counted in `stale`. A real Tracker never reports a pose it has not measured
+    this frame; a cached one, sent as fresh while the world's process or its link stalls, then
+    followed by the real one, would look like a jump (v · stall in 10 ms) to the sanity gate,
+    which quarantines the body. Left out, it is an occlusion and the gate re-acquires it.
+    None: keep every subject's last pose forever.
+    """
+
+    def __init__(self, config: ExperimentConfig, keys: KeySpace | None = None, *,
+                 max_age_s: float | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if max_age_s is not None and not (math.isfinite(max_age_s) and max_age_s > 0):
+            raise ValueError(f"max_age_s must be finite and > 0, got {max_age_s}")
         self.keys = keys or KeySpace(config.runtime.fleet or config.name)
         self._subject = {r.id: r.subject for r in config.robots}
         self._known = frozenset(self._subject)
         self._lock = threading.Lock()
-        self._poses: dict[str, Pose2D] = {}
+        self._poses: dict[str, tuple[Pose2D, float]] = {}
+        self._max_age = max_age_s
+        self._clock = clock
         self.rejects = RejectCounter()
+        self.stale = 0  # subject-frames left out because their truth was too old
 
     def on_sample(self, key: str, payload: bytes) -> None:
         with self._lock:
             rec = decode_sample(self.keys, key, payload, self._known, self.rejects)
             if isinstance(rec, TruePose):
-                self._poses[self._subject[rec.robot_id]] = Pose2D(rec.x, rec.y, rec.theta)
+                self._poses[self._subject[rec.robot_id]] = (
+                    Pose2D(rec.x, rec.y, rec.theta), self._clock())
 
     def poses(self) -> dict[str, Pose2D]:
         with self._lock:
-            return dict(self._poses)
+            if self._max_age is None:
+                return {k: p for k, (p, _) in self._poses.items()}
+            now = self._clock()
+            fresh = {k: p for k, (p, t) in self._poses.items() if now - t <= self._max_age}
+            self.stale += len(self._poses) - len(fresh)
+            return fresh
 
 
 def parse_window(text: str, *, names: int) -> tuple[list[str], float, float]:
@@ -312,6 +333,7 @@ def run_emulator(
     duration_s: float | None = None,
     keys: KeySpace | None = None,
     wait_for_mocap: bool = False,
+    truth_max_age_s: float | None = 0.1,
     **emulator_options: object,
 ) -> int:
     """Process shell: emulate Tracker for the loopback world of `config` until `stop`.
@@ -322,9 +344,10 @@ def run_emulator(
     (occlusion and swap windows) is the experiment's t = 0 to within one status period.
     emulator_options go to ViconEmulator (noise_m, noise_rad, latency_s, dropout_p,
     occlusions, swaps, seed, ...); rate_hz defaults to config.mocap.rate_hz or
-    config.rate_hz. Returns datagrams sent.
+    config.rate_hz. truth_max_age_s: a subject whose true pose is older than this is left out
+    of the frame (see TruePoseCache; None: never). Returns datagrams sent.
     """
-    cache = TruePoseCache(config, keys)
+    cache = TruePoseCache(config, keys, max_age_s=truth_max_age_s)
     options = {"rate_hz": config.mocap.rate_hz or config.rate_hz, "seed": config.seed,
                **emulator_options}
     emulator = ViconEmulator([r.subject for r in config.robots], **options)  # type: ignore[arg-type]
@@ -352,3 +375,6 @@ def run_emulator(
     finally:
         for sub in subs:
             sub.undeclare()
+        (log.warning if cache.stale else log.info)(
+            "vicon emulator: %d subject-frames left out for stale truth (> %s s), %d rejects",
+            cache.stale, truth_max_age_s, cache.rejects.total)
