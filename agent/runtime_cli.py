@@ -281,13 +281,16 @@ def register(app: typer.Typer) -> None:
         config: ConfigArg,
         robot_id: Annotated[int, typer.Option("--id", help="Robot id (as in the config).")],
         backend: Annotated[str | None, typer.Option(
-            help="loopback (simulated Create, publishes its true pose), create (serial) or "
-            "virtual-create; default bridge.backend.")] = None,
-        port: Annotated[str | None, typer.Option(help="Serial device (create backend).")] = None,
+            help="loopback (simulated Create, publishes its true pose) or create (an iRobot "
+            "Create on --port: a real serial device, or the pty of `fiedler virtual-create`); "
+            "default bridge.backend.")] = None,
+        port: Annotated[str | None, typer.Option(
+            help="Serial device for --backend create, e.g. /dev/ttyUSB0 or a stable "
+            "/dev/serial/by-id/... path.")] = None,
         model: Annotated[str | None, typer.Option(help="create1 | create2 (default: the "
                                                   "robot's model in the config).")] = None,
         deadman: Annotated[float | None, typer.Option(
-            "--deadman", help="[s] zero the wheels after this long without a command; "
+            "--deadman", help="Seconds without a command after which the wheels are zeroed; "
             "default bridge.deadman_s (0.2).")] = None,
         fleet: FleetOpt = None,
         listen: ListenOpt = None,
@@ -334,7 +337,7 @@ def register(app: typer.Typer) -> None:
             min=1, max=65535, help="vicon-udp: UDP port Tracker sends to (default "
             "mocap.vicon_udp.port, else 51001).")] = None,
         duration: Annotated[float | None, typer.Option(
-            help="[s] publish this long, then report done (default: duration_s for sim, "
+            help="Seconds to publish, then report done (default: duration_s for sim, "
             "forever otherwise).")] = None,
         wait_recorder: Annotated[bool, typer.Option(
             "--wait-recorder", help="Do not start before a recorder is up (fiedler run).")]
@@ -587,7 +590,7 @@ def register(app: typer.Typer) -> None:
     def run_cmd(
         config: ConfigArg,
         duration: Annotated[float | None, typer.Option(
-            help="[s] experiment time (default duration_s of the config).")] = None,
+            help="Experiment time in seconds (default duration_s of the config).")] = None,
         out: Annotated[Path | None, typer.Option(
             help="MCAP file (default runs/<name>-<time>.mcap).", dir_okay=False)] = None,
         clock: ClockOpt = None,
