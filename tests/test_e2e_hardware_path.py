@@ -106,6 +106,22 @@ def report(out: Path) -> dict[str, Any]:
     return json.loads((out.with_name(out.stem + "_report") / "run.json").read_text())
 
 
+def load_note(out: Path) -> str:
+    """The agents' missed-frame counters, to tell a controller failure from a starved machine
+    (2 shared cores; 21 processes here)."""
+    try:
+        final = report(out)["final_status"]
+    except (OSError, ValueError, KeyError):
+        return "(no run.json)"
+    parts = []
+    for name, st in sorted(final.items()):
+        if name.startswith("agent-"):
+            c = st.get("counters", {})
+            parts.append(f"{name}: ticks {c.get('ticks')}, mocap_overflow "
+                         f"{c.get('mocap_overflow')}, stale_dropped {c.get('stale_dropped')}")
+    return "; ".join(parts)
+
+
 def vcreate_exit_line(out: Path, rid: int) -> str:
     log = (out.with_name(out.stem + "_report") / "logs" / f"vcreate-{rid}.log").read_text()
     lines = [ln for ln in log.splitlines() if ln.startswith("virtual create stopped:")]
@@ -128,7 +144,7 @@ def test_formation_over_serial_and_vicon_udp_meets_the_loopback_checks(tmp_path:
     config, cfg = write_config(FORMATION, tmp_path, name="formation_hw", robots=robots,
                                release={"hold_s": 2.0}, duration_s=14.0)
     rc, output, out, _ = run_fleet(tmp_path, config, timeout=110)
-    assert rc == 0, output
+    assert rc == 0, output + load_note(out)
 
     log = read_log(out)
     assert not log.truncated and log.source == "run"
@@ -142,7 +158,7 @@ def test_formation_over_serial_and_vicon_udp_meets_the_loopback_checks(tmp_path:
         p = log.robots[r.id].pose
         assert r.goal is not None
         err = math.hypot(p.x[-1] - r.goal[0], p.y[-1] - r.goal[1])
-        assert err < 0.05, f"robot {r.id} ends {err:.3f} m from its goal"
+        assert err < 0.05, f"robot {r.id} ends {err:.3f} m from its goal; {load_note(out)}"
         moved = math.hypot(p.x[-1] - r.start.x, p.y[-1] - r.start.y)
         assert moved > 0.2, f"robot {r.id} barely moved ({moved:.3f} m)"
 
