@@ -13,7 +13,6 @@ import typer
 from agent.config import ConfigError, config_json_schema, load_config
 from agent.estimator import EstimatorGainError
 from agent.runtime_cli import register as register_runtime
-from bridge.cli import register as register_bridge_hw
 
 app = typer.Typer(
     name="fiedler",
@@ -172,8 +171,7 @@ def report(
 # --- command registration -------------------------------------------------------------------
 # Each area defines its commands in its own module with `register(app)`; this is the only place
 # that joins agent, bridge and mocap. One call per module, sorted.
-register_runtime(app)  # agent, bridge, mocap, record, run, router
-register_bridge_hw(app)  # virtual-create
+register_runtime(app)  # agent, bridge, mocap, record, run, router, virtual-create, vicon-emulator
 # --- end of command registration ------------------------------------------------------------
 
 

@@ -193,7 +193,7 @@ def _serve_virtual_robot(
     """
     import dataclasses
 
-    from bridge.cli import describe_final, mode_name, serve_virtual_create
+    from bridge.pty_server import describe_final, mode_name, serve_virtual_create
     from bridge.virtual_create import TruePosePublisher, VirtualCreate, VirtualCreateShell
 
     assert isinstance(core, VirtualCreate)
@@ -219,7 +219,7 @@ def _serve_virtual_robot(
         pub_status = session.declare_publisher(keys.status(name))
         # the "vcreate" role is outside wire.ROLES (agents, bridges and mocap never wait for
         # it); the recorder logs its join/leave events and the orchestrator sees it go.
-        token = session.liveliness().declare_token(f"{keys.ns}/alive/vcreate/{robot_id}")
+        token = session.liveliness().declare_token(keys.alive("vcreate", robot_id))
         publisher = TruePosePublisher(pub.put, robot_id, core, 1.0 / rate_hz, every=every)
 
         def put_status(shell: VirtualCreateShell) -> None:
@@ -469,7 +469,11 @@ def register(app: typer.Typer) -> None:
         """
         import math
 
-        from bridge.cli import VirtualCreateArgError, build_virtual_create, serve_virtual_create
+        from bridge.pty_server import (
+            VirtualCreateArgError,
+            build_virtual_create,
+            serve_virtual_create,
+        )
 
         _setup_logging(log_level)
         if (config is None) != (robot_id is None):

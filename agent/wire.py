@@ -41,7 +41,7 @@ VERSION = 1
 HEADER = struct.Struct("<2sBB")
 MAX_JSON_BYTES = 8192  # [B] bound on Status and Diag bodies
 MAX_PAYLOAD_BYTES = HEADER.size + MAX_JSON_BYTES + 16
-ROLES = ("agent", "bridge", "mocap", "recorder")
+ROLES = ("agent", "bridge", "mocap", "recorder", "vcreate")
 
 
 class MsgType(IntEnum):

@@ -42,12 +42,6 @@ from bridge import open_interface as oi
 
 log = logging.getLogger(__name__)
 
-_MODE_NAMES = {
-    oi.OIMode.OFF: "off",
-    oi.OIMode.PASSIVE: "passive",
-    oi.OIMode.SAFE: "safe",
-    oi.OIMode.FULL: "full",
-}
 _READ_MAX = 4096  # [bytes] per poll(); 2.6 s of stream at 115200, never a long block
 
 
@@ -376,14 +370,14 @@ class CreateBackend:
             return self._link_reason or "no fresh sensor frame"
         mode = self.sensors.oi_mode if self.sensors else None
         if mode in (oi.OIMode.OFF, oi.OIMode.PASSIVE):
-            return f"robot is in {_MODE_NAMES[mode]} mode"
+            return f"robot is in {oi.mode_label(mode)} mode"
         return None
 
     def _status(self, now: float) -> BackendStatus:
         s = self.sensors
         mode = "unknown"
         if self._ser is not None and s is not None and s.oi_mode is not None:
-            mode = _MODE_NAMES[s.oi_mode]
+            mode = oi.mode_label(s.oi_mode)
         reason = self._fault or self._link_reason
         if not reason and mode in ("off", "passive"):
             reason = (

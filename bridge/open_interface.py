@@ -131,6 +131,14 @@ class OIMode(IntEnum):
     FULL = 3
 
 
+def mode_label(mode: int) -> str:
+    """"off" | "passive" | "safe" | "full" for an OI mode value, else its number as text."""
+    try:
+        return OIMode(mode).name.lower()
+    except ValueError:
+        return str(int(mode))
+
+
 class ChargingState(IntEnum):
     """Packet 21, Charging State."""
 

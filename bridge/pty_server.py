@@ -24,14 +24,6 @@ from bridge.virtual_create import VirtualCreate, VirtualCreateShell
 
 log = logging.getLogger(__name__)
 
-_MODE_NAMES = {
-    oi.OIMode.OFF: "off",
-    oi.OIMode.PASSIVE: "passive",
-    oi.OIMode.SAFE: "safe",
-    oi.OIMode.FULL: "full",
-}
-
-
 class VirtualCreateArgError(ValueError):
     """A bad `fiedler virtual-create` argument; the message says which and why."""
 
@@ -63,7 +55,7 @@ def build_virtual_create(
 
 
 def mode_name(core: VirtualCreate) -> str:
-    return _MODE_NAMES.get(core.mode, str(int(core.mode)))
+    return oi.mode_label(core.mode)
 
 
 def describe_final(core: VirtualCreate, n_commands: int = 4) -> str:
@@ -105,9 +97,3 @@ def serve_virtual_create(
             shell.close()  # stops the loop, drains the host's last bytes, removes the link
     typer.echo(f"virtual create stopped: {describe_final(core)}")
     typer.get_text_stream("stdout").flush()
-
-
-def register(app: typer.Typer) -> None:
-    """Kept for agent/cli.py's registration list: `virtual-create` is registered by
-    agent.runtime_cli.register (it needs the composition root's Zenoh session)."""
-    del app
