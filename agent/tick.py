@@ -256,16 +256,68 @@ def fleet_tick(
     params: TickParams,
     state: AgentState,
     lambda2_override: FloatArray | None = None,
+    obstacle_xy: FloatArray | None = None,
 ) -> FleetOutput:
     """One tick of B agents (IV.3, IV.14–IV.16, IV.18–IV.20 and the Yang et al. estimator).
 
     own_pose (B, 3) [m, m, rad]; peer_xy (B, M, 2) [m]; peer_est (B, M, 5); peer_valid (B, M)
     marks which peer slots hold data. Non-finite own poses stop the robot and freeze its
     estimator; non-finite peer data is ignored. lambda2_override (B,) replaces λ̂2 (oracle).
+    obstacle_xy (B, K, 2): positions that only repel (IV.15), e.g. the last known place of a
+    robot whose agent died; NaN rows are ignored.
     """
     p = params
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _fleet_tick(own_pose, peer_xy, peer_est, peer_valid, p, state, lambda2_override)
+        out = _fleet_tick(own_pose, peer_xy, peer_est, peer_valid, p, state, lambda2_override)
+        if obstacle_xy is not None and obstacle_xy.shape[1] > 0:
+            out = _with_obstacles(out, own_pose, obstacle_xy, p)
+        return out
+
+
+def _with_obstacles(
+    out: FleetOutput, own_pose: FloatArray, obstacle_xy: FloatArray, p: TickParams
+) -> FleetOutput:
+    """Add the avoidance push (IV.15) of static obstacles and redo the unicycle mapping."""
+    rel = own_pose[:, None, :2] - obstacle_xy
+    d2 = (rel * rel).sum(-1)
+    coef = -p.k_a * avoidance_coefficients(d2, np.isfinite(d2), p.r, p.R)
+    push = (np.where(np.isfinite(rel), rel, 0.0) * coef[..., None]).sum(-2)
+    if not np.any(push):
+        return out
+    diag = out.diag
+    tau_a, tau = diag.tau_a + push, diag.tau + push
+    move = diag.released & diag.pose_ok & p.movable
+    v, omega, e_theta, tau_sat = _unicycle(p, tau, own_pose, move)
+    diag = replace(diag, tau_a=tau_a, tau=tau, v=v, omega=omega, e_theta=e_theta)
+    return replace(out, v=v, omega=omega, tau=tau_sat, diag=diag)
+
+
+def _unicycle(
+    p: TickParams, tau: FloatArray, own: FloatArray, move: BoolArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """IV.18–IV.20 per moving agent; zero for the others. Also τ saturated to v_max."""
+    n_b = tau.shape[0]
+    v = np.zeros(n_b)
+    omega = np.zeros(n_b)
+    e_theta = np.zeros(n_b)
+    tau_sat = np.zeros((n_b, 2))
+    for b in np.flatnonzero(move):
+        tx, ty = float(tau[b, 0]), float(tau[b, 1])
+        v[b], omega[b], e_theta[b] = unicycle_command(
+            tx,
+            ty,
+            float(own[b, 2]),
+            k_p=p.k_p,
+            K_theta=p.K_theta,
+            v_max=p.v_max,
+            omega_max=p.omega_max,
+            v_sign=p.v_sign,
+        )
+        norm = math.hypot(tx, ty)
+        scale = p.v_max / norm if norm > p.v_max else 1.0
+        if math.isfinite(norm):
+            tau_sat[b] = (tx * scale, ty * scale)
+    return v, omega, e_theta, tau_sat
 
 
 def _fleet_tick(
@@ -356,26 +408,7 @@ def _fleet_tick(
     tau = tau_c + tau_f + tau_a
 
     move = released & own_ok & p.movable
-    v = np.zeros(n_b)
-    omega = np.zeros(n_b)
-    e_theta = np.zeros(n_b)
-    tau_sat = np.zeros((n_b, 2))
-    for b in np.flatnonzero(move):
-        tx, ty = float(tau[b, 0]), float(tau[b, 1])
-        v[b], omega[b], e_theta[b] = unicycle_command(
-            tx,
-            ty,
-            float(own[b, 2]),
-            k_p=p.k_p,
-            K_theta=p.K_theta,
-            v_max=p.v_max,
-            omega_max=p.omega_max,
-            v_sign=p.v_sign,
-        )
-        norm = math.hypot(tx, ty)
-        scale = p.v_max / norm if norm > p.v_max else 1.0
-        if math.isfinite(norm):
-            tau_sat[b] = (tx * scale, ty * scale)
+    v, omega, e_theta, tau_sat = _unicycle(p, tau, own, move)
 
     new_state = AgentState(est=est, released=released, hist=hist, ticks=ticks)
     diag = FleetDiagnostics(
@@ -495,12 +528,14 @@ def agent_tick(
     params: TickParams,
     state: AgentState,
     lambda2_override: float | None = None,
+    obstacle_xy: npt.ArrayLike | None = None,
 ) -> TickOutput:
     """One tick of one agent (B = 1): what `fiedler agent` calls on every mocap frame.
 
     own_pose (3,) [m, m, rad]; peer_ids (m,) ascending; peer_xy (m, 2); peer_est (m, 5): each
     peer's last published position and estimator state. Returns (v, ω), the estimator state to
-    publish, the new AgentState and Diagnostics.
+    publish, the new AgentState and Diagnostics. obstacle_xy (K, 2): last known positions of
+    robots whose data is gone (left or stale); they only repel.
     """
     ids = np.asarray(peer_ids)
     xy = np.asarray(peer_xy, dtype=float).reshape(1, -1, 2)
@@ -518,6 +553,7 @@ def agent_tick(
         params,
         state,
         override,
+        None if obstacle_xy is None else np.asarray(obstacle_xy, dtype=float).reshape(1, -1, 2),
     )
     return TickOutput(
         v=float(out.v[0]),

@@ -397,3 +397,37 @@ def test_table_v1_columns_map_to_the_shipped_experiments(name, column, gains):
         assert len(cfg.robots) == 6
         assert cfg.robot(4).goal is None
         assert all(cfg.robot(r).goal is not None for r in (1, 2, 3, 5, 6))
+
+
+def test_obstacles_repel_but_nan_obstacles_change_nothing():
+    """The last known place of a robot whose agent died only repels (avoidance, IV.15)."""
+    from agent.unicycle import integrate_unicycle, limit_wheel_speeds
+
+    cfg = parse_config(
+        {
+            "name": "obstacle",
+            "robots": [
+                {"id": 1, "start": {"x": 0.0, "y": 0.0}, "goal": [2.0, 0.05]},
+                {"id": 2, "start": {"x": 0.0, "y": 3.0}},
+            ],
+            "release": {"hold_s": 0.0},
+        }
+    )
+    params = TickParams.from_config(cfg, 1)
+    state = dataclasses.replace(initial_agent_state(params, 0), released=np.ones(1, bool))
+    obstacle = np.array([[1.0, 0.0]])
+    none = np.zeros((0,), int), np.zeros((0, 2)), np.zeros((0, 5))
+    nan_out = agent_tick([0.0, 0.0, 0.0], *none, params, state, obstacle_xy=[[np.nan, np.nan]])
+    plain = agent_tick([0.0, 0.0, 0.0], *none, params, state)
+    assert (nan_out.v, nan_out.omega) == (plain.v, plain.omega)
+
+    pose = np.array([0.0, 0.0, 0.0])
+    closest = np.inf
+    for _ in range(3000):
+        out = agent_tick(pose, *none, params, state, obstacle_xy=obstacle)
+        state = out.state
+        v, w = limit_wheel_speeds(out.v, out.omega, 0.258, 0.5)
+        pose = np.array(integrate_unicycle(*pose, v, w, cfg.dt))
+        closest = min(closest, float(np.hypot(*(pose[:2] - obstacle[0]))))
+    assert closest > cfg.control.r
+    assert np.hypot(*(pose[:2] - [2.0, 0.05])) < 0.05  # it still gets round to its goal
