@@ -37,8 +37,13 @@ def ring(n: int, rate: float, seconds: float) -> dict:
         a = 2 * np.pi * i / n
         x, y = float(radius * np.cos(a)), float(radius * np.sin(a))
         robots.append({"id": i + 1, "start": {"x": x, "y": y, "theta_deg": 0.0}, "goal": [x, y]})
+    # The default estimator gains are validated against λ2 ≤ N and reject N > 7. On this ring
+    # (spacing ≥ 1 m, ρ2 = 2.3 m) a robot has at most 4 neighbours, weights ≤ 1, so
+    # λ2 ≤ N/(N−1)·min degree ≤ 4·N/(N−1) ≤ 6 for N ≥ 3 and λ_max ≤ 2·max degree ≤ 8:
+    # declare those bounds instead.
+    est = {"lambda2_max": 6.5, "lambda_max": 8.0} if n > 6 else {}
     return {"name": f"capacity{n}", "robots": robots, "rate_hz": rate, "duration_s": seconds,
-            "control": {"rho1": 0.7, "rho2": 2.3}}
+            "control": {"rho1": 0.7, "rho2": 2.3}, "estimator": est}
 
 
 def sample(proc: psutil.Process, stop: threading.Event, out: dict[int, dict]) -> None:
