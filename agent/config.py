@@ -163,7 +163,10 @@ class RuntimeConfig(_Model):
         0.1, description="[s] without a fresh own mocap pose the agent commands zero."
     )
     lockstep_timeout_s: PositiveFloat = Field(
-        10.0, description="[s] wall time a lockstep participant waits for a live peer."
+        60.0,
+        description="[s] wall time a lockstep participant waits for a peer that is still alive "
+        "(a dead one is dropped at once by liveliness); past it the run is no longer "
+        "deterministic and says so.",
     )
     start_timeout_s: PositiveFloat = Field(
         30.0, description="[s] wall time to wait for every process to come up."

@@ -141,6 +141,9 @@ class PeerBook:
 
     alive: set[int] = field(default_factory=set)
     states: dict[int, deque[wire.AgentState]] = field(default_factory=dict)
+    # Last known position of every peer ever heard from. A robot whose agent died is stopped
+    # by its bridge's deadman and stays where it was: its neighbours keep avoiding it there.
+    last_xy: dict[int, tuple[float, float]] = field(default_factory=dict)
 
     def add(self, st: wire.AgentState) -> None:
         slot = self.states.setdefault(st.robot_id, deque(maxlen=PEER_HISTORY))
@@ -149,6 +152,7 @@ class PeerBook:
         if slot and any(s.frame == st.frame for s in slot):
             return  # a re-publication (lockstep stall recovery)
         slot.append(st)
+        self.last_xy[st.robot_id] = (st.x, st.y)
 
     def forget(self, rid: int) -> None:
         self.states.pop(rid, None)
@@ -319,10 +323,11 @@ class AgentLoop:
         self.last_pose_mono = t_recv
         if self.lockstep:
             self._wait_for_peers(n - 1)
-        ids, xy, est, age = self._peer_arrays(n)
+        ids, xy, est, age, obstacles = self._peer_arrays(n)
         t0 = time.perf_counter()
         out = agent_tick(
-            np.array([rec.x, rec.y, rec.theta]), ids, xy, est, self.params, self.state
+            np.array([rec.x, rec.y, rec.theta]), ids, xy, est, self.params, self.state,
+            obstacle_xy=obstacles if obstacles.shape[0] else None,
         )
         self.counters.tick_ms_max = max(self.counters.tick_ms_max, 1e3 * (time.perf_counter() - t0))
         self.state = out.state
@@ -362,6 +367,7 @@ class AgentLoop:
             "frame": n, "lambda2_hat": l2, "pose": [rec.x, rec.y, rec.theta], "v": v,
             "omega": om, "n_neighbors": int(diag.n_neighbors),
             "peers_used": [int(i) for i in ids], "msg_age_frames": age,
+            "obstacles": int(obstacles.shape[0]),
         }
 
     def _wait_for_peers(self, frame: int) -> None:
@@ -375,14 +381,19 @@ class AgentLoop:
             if not missing:
                 return
             if time.monotonic() > deadline:
+                # Determinism is lost from here on: say so loudly (status counter and log).
                 self.counters.lockstep_timeouts += 1
-                log.warning("agent %d: no state of frame %d from %s", self.rid, frame, missing)
+                log.error("agent %d: lockstep gave up waiting for frame %d of live peers %s",
+                          self.rid, frame, missing)
                 return
             gen = self.inbox.wait(gen, IDLE_WAIT_S)
             _, peers, live = self.inbox.take()
             self._absorb(peers, live)
 
-    def _peer_arrays(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    def _peer_arrays(
+        self, n: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, np.ndarray]:
+        """Peers usable at frame n (id order) and the obstacles: last known places of the rest."""
         ids: list[int] = []
         xy: list[tuple[float, float]] = []
         est: list[tuple[float, ...]] = []
@@ -401,11 +412,14 @@ class AgentLoop:
             xy.append((st.x, st.y))
             est.append(st.est)
             age = max(age, n - st.frame)
+        used = set(ids)
+        ghosts = [p for r, p in sorted(self.peers.last_xy.items()) if r not in used]
         return (
             np.array(ids, dtype=int),
             np.array(xy, dtype=float).reshape(-1, 2),
             np.array(est, dtype=float).reshape(-1, 5),
             age,
+            np.array(ghosts, dtype=float).reshape(-1, 2),
         )
 
     def _check_pose_age(self) -> None:

@@ -213,7 +213,9 @@ def test_estop_stops_every_robot_and_the_run_survives(tmp_path: Path) -> None:
     from then on; releasing it lets them drive again; no process dies and `run` exits 0."""
     cfg = load_config(FORMATION)
     deadman = cfg.bridge.deadman_s
-    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "9", "--no-report")
+    # 14 s: under load the release can come late; the robots must still have 1 s to drive
+    # again after the estop is lifted.
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "14", "--no-report")
     try:
         mon, run = next(gen)
         watch = FrameWatch()
@@ -252,7 +254,8 @@ def test_estop_stops_every_robot_and_the_run_survives(tmp_path: Path) -> None:
         xy = np.column_stack([tp.x, tp.y])
         moving = xy[(tp.t > t_on - 0.3) & (tp.t < t_on)]
         assert np.ptp(moving, axis=0).max() > 0.01, f"robot {rid} was not moving before estop"
-        held = xy[(tp.t >= t_on + deadman) & (tp.t <= t_off)]
+        # Events are stamped when the recorder handles them, a few frames late under load.
+        held = xy[(tp.t >= t_on + deadman) & (tp.t <= t_off - 0.1)]
         assert len(held) > 40, len(held)
         assert np.ptp(held, axis=0).max() < 1e-9, f"robot {rid} moved under estop"
         after = xy[(tp.t > t_off) & (tp.t < t_off + 1.0)]
