@@ -75,12 +75,14 @@ def test_sigkill_of_an_agent_is_survived_and_reported(tmp_path: Path) -> None:
         os.kill(pids["agent-3"], signal.SIGKILL)
         wait_for(lambda: mon.status("bridge-3").get("state") == "deadman", 5, "bridge-3 deadman")
         t_deadman = time.monotonic() - t_kill
-        wait_for(lambda: 3 not in mon.status("agent-1").get("peers_alive", [3])
-                 and 3 not in mon.status("agent-2").get("peers_alive", [3]), 5,
-                 "agents 1 and 2 to see agent 3 leave")
+        # peers_alive changes when the leave is seen, peers_used at the next tick after it.
+        wait_for(lambda: all(3 not in mon.status(a).get("peers_alive", [3])
+                             and 3 not in mon.status(a).get("peers_used", [3])
+                             for a in ("agent-1", "agent-2")), 5,
+                 "agents 1 and 2 to see agent 3 leave and stop using it")
         for a in ("agent-1", "agent-2"):
-            assert 3 not in mon.status(a).get("peers_used", [3])
             assert mon.status(a)["counters"]["peers_left"] >= 1
+            assert mon.status(a)["obstacles"] >= 1  # still avoided where it stopped
         alive = fleet_pids(run.fleet)
         assert "agent-3" not in alive
         assert {"agent-1", "agent-2", "bridge-1", "bridge-2", "bridge-3", "mocap",
