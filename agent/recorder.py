@@ -239,6 +239,8 @@ class Recorder:
             return
         self.last_pose.update(self.frame_poses)
         self.frame_poses = {}
+        if len(self.last_pose) < len(self.cfg.robots):
+            return  # λ2 of a subset of the fleet would be a wrong number, not a partial one
         c = self.cfg.control
         lam2, det_m, d_min, pair = fleet_connectivity(self.last_pose, c.rho1, c.rho2)
         w.fleet(self.t_of(self.cur_frame), lam2, det_m, d_min, pair)
