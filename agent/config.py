@@ -172,6 +172,9 @@ class RuntimeConfig(_Model):
         30.0, description="[s] wall time to wait for every process to come up."
     )
     status_hz: PositiveFloat = Field(4.0, description="[Hz] status publication rate.")
+    diag_hz: PositiveFloat = Field(
+        10.0, description="[Hz] rate of each agent's diagnostics messages (≤ rate_hz)."
+    )
     zenoh_mode: Literal["peer", "client", "router"] = "peer"
     listen: list[str] = Field(default_factory=list, description="Zenoh listen endpoints.")
     connect: list[str] = Field(default_factory=list, description="Zenoh connect endpoints.")

@@ -204,6 +204,7 @@ class AgentLoop:
         self.last_out: tuple[bytes, bytes, bytes | None] | None = None  # state, cmd, diag
         self.last_status = -math.inf
         self.status_period = 1.0 / cfg.runtime.status_hz
+        self.diag_every = max(1, round(cfg.rate_hz / cfg.runtime.diag_hz))
         self.phase = "starting"
         self.view: dict[str, Any] = {}
         self._declared: list[Any] = []
@@ -259,7 +260,9 @@ class AgentLoop:
                 self._maybe_status()
         finally:
             self.phase = "stopped"
-            self._publish_zero(self.last_frame, math.nan)
+            # Stamped with the next frame: it is the command from now on, and it must sort
+            # after the last real command in every log (same frame = same log time).
+            self._publish_zero(self.last_frame + 1, math.nan)
             self._maybe_status(force=True)
             self.token.undeclare()
             self.undeclare()
@@ -356,11 +359,15 @@ class AgentLoop:
                 est_out, l2 if math.isfinite(l2) else 0.0, released,  # type: ignore[arg-type]
             ))
             self.pub_state.put(state_msg)
-            body = json_safe(diag)  # a dataclass: its fields, JSON-safe (as asdict + json_safe)
-            diag_msg = self._encode_diag(
-                wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
-            if diag_msg is not None:
-                self.pub_diag.put(diag_msg)
+            diag_msg = None
+            # Diagnostics (JSON) at diag_hz, not every frame: they are for people and logs, and
+            # encoding them was a large share of an agent's CPU per frame.
+            if n % self.diag_every == 0 or diag.estimator_reset:
+                body = json_safe(diag)  # a dataclass: its fields, JSON-safe
+                diag_msg = self._encode_diag(
+                    wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
+                if diag_msg is not None:
+                    self.pub_diag.put(diag_msg)
             self.last_out = (state_msg, cmd, diag_msg)
         self.phase = "released" if released else "warm-up"
         self.view = {
@@ -429,7 +436,7 @@ class AgentLoop:
         if age > self.cfg.runtime.own_pose_max_age_s and self.phase != "no-pose":
             self.counters.no_pose += 1
             self.phase = "no-pose"
-            self._publish_zero(self.last_frame, math.nan)
+            self._publish_zero(self.last_frame + 1, math.nan)
 
     def _publish_encoded(self, state: bytes, cmd: bytes, diag: bytes | None) -> None:
         self.pub_cmd.put(cmd)

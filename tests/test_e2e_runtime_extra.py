@@ -141,7 +141,7 @@ def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_pat
     for rid in cfg.robot_ids:
         diag = log.robots[rid].diagnostics  # before release the robot holds still anyway
         moving = np.asarray(diag["released"], dtype=bool)
-        assert moving.sum() > 100
+        assert moving.sum() >= 2 * cfg.runtime.diag_hz  # released for at least 2 s
         assert np.all(np.asarray(diag["beta2"])[moving] == 0.0), f"robot {rid}: β2 ≠ 0"
     assert np.nanmin(log.fleet.d_min) > cfg.control.R
     assert np.all(sim.lambda2 > cfg.control.alpha_bar)
