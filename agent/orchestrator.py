@@ -219,13 +219,14 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
             backend = ["--backend", opts.backend]
         children.append(Child(
             f"bridge-{rid}", "bridge",
-            [*base, "bridge", cfg_path, "--id", str(rid), *backend, *common, *zargs(i)],
+            [*base, "bridge", cfg_path, "--id", str(rid), "--wait-recorder", *backend, *common,
+             *zargs(i)],
             log_dir / f"bridge-{rid}.log", needs=links.get(rid)))
         i += 1
     for rid in cfg.robot_ids:
         children.append(Child(
             f"agent-{rid}", "agent",
-            [*base, "agent", cfg_path, "--id", str(rid), *common, *zargs(i)],
+            [*base, "agent", cfg_path, "--id", str(rid), "--wait-recorder", *common, *zargs(i)],
             log_dir / f"agent-{rid}.log"))
         i += 1
     return children, rendezvous

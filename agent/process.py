@@ -181,9 +181,14 @@ class AgentLoop:
         clock: str = "realtime",
         stop: threading.Event,
         wall: Callable[[], float] = time.time,
+        wait_recorder: bool = False,
     ) -> None:
         self.session = session
         self.cfg = cfg
+        # With a recorder in the run, nothing is published before its token is seen here: the
+        # token proves the recorder's subscription reached this session, so no frame is lost.
+        self.wait_recorder = wait_recorder
+        self._recorder_up = threading.Event()
         self.rid = robot_id
         self.keys = keys
         self.lockstep = clock == "lockstep"
@@ -231,6 +236,9 @@ class AgentLoop:
                 k.alive_all("agent"), self.inbox.on_liveliness, history=True
             )
         )
+        if self.wait_recorder:
+            self._declared.append(s.liveliness().declare_subscriber(
+                k.alive_all("recorder"), self._on_recorder, history=True))
         self.token = s.liveliness().declare_token(k.alive("agent", self.rid))
 
     def undeclare(self) -> None:
@@ -246,6 +254,8 @@ class AgentLoop:
         """Tick on every own mocap frame until `stop` is set; then command zero."""
         self.declare()
         try:
+            if self.wait_recorder:
+                self._wait_for_recorder()
             if self.lockstep:
                 self._wait_for_fleet()
             gen = 0
@@ -266,6 +276,18 @@ class AgentLoop:
             self._maybe_status(force=True)
             self.token.undeclare()
             self.undeclare()
+
+    def _on_recorder(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._recorder_up.set()
+
+    def _wait_for_recorder(self) -> None:
+        deadline = time.monotonic() + self.cfg.runtime.start_timeout_s
+        while not self.stop.is_set() and time.monotonic() < deadline:
+            if self._recorder_up.wait(IDLE_WAIT_S):
+                return
+        if not self.stop.is_set():
+            log.warning("agent %d: no recorder seen before start", self.rid)
 
     def _wait_for_fleet(self) -> None:
         """Lockstep start: wait until every configured peer's token is visible."""

@@ -254,6 +254,9 @@ def register(app: typer.Typer) -> None:
     def agent_cmd(
         config: ConfigArg,
         robot_id: Annotated[int, typer.Option("--id", help="Robot id (as in the config).")],
+        wait_recorder: Annotated[bool, typer.Option(
+            "--wait-recorder", help="Publish nothing before a recorder is seen, so the log "
+            "misses no frame (fiedler run).")] = False,
         fleet: FleetOpt = None,
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
@@ -272,7 +275,8 @@ def register(app: typer.Typer) -> None:
 
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
-            AgentLoop(s, cfg, robot_id, k, clock=_clock(cfg, clock), stop=stop).run()
+            AgentLoop(s, cfg, robot_id, k, clock=_clock(cfg, clock), stop=stop,
+                      wait_recorder=wait_recorder).run()
 
         _serve(config, fleet, listen, connect, zenoh_cfg, body)
 
@@ -292,6 +296,9 @@ def register(app: typer.Typer) -> None:
         deadman: Annotated[float | None, typer.Option(
             "--deadman", help="Seconds without a command after which the wheels are zeroed; "
             "default bridge.deadman_s (0.2).")] = None,
+        wait_recorder: Annotated[bool, typer.Option(
+            "--wait-recorder", help="Lockstep: take no step before a recorder is seen, so "
+            "the log has every step (fiedler run).")] = False,
         fleet: FleetOpt = None,
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
@@ -317,7 +324,7 @@ def register(app: typer.Typer) -> None:
                 deadman_s=deadman or cfg.bridge.deadman_s, rate_hz=cfg.rate_hz,
                 poll_hz=cfg.bridge.integration_hz, truth_hz=cfg.bridge.truth_hz,
                 lockstep=lockstep, lockstep_timeout_s=cfg.runtime.lockstep_timeout_s,
-                status_hz=cfg.runtime.status_hz, stop=stop,
+                status_hz=cfg.runtime.status_hz, stop=stop, wait_recorder=wait_recorder,
             ).run()
 
         _serve(config, fleet, listen, connect, zenoh_cfg, body)

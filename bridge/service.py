@@ -74,6 +74,7 @@ class BridgeService:
         truth_hz: float = 100.0,
         lockstep: bool = False,
         lockstep_timeout_s: float = 10.0,
+        wait_recorder: bool = False,
         status_hz: float = 4.0,
         stop: threading.Event,
     ) -> None:
@@ -108,6 +109,11 @@ class BridgeService:
         self.state = "idle"
         self.backend_status = BackendStatus(ok=True)
         self._seen = (-1, 0.0)  # lockstep: (frame, when its mocap pose was first seen)
+        # Lockstep with a recorder: no step before its token is seen here, then the current
+        # truth once more, so the recorder has every step from 0 (its link may come up late).
+        self.wait_recorder = wait_recorder
+        self._recorder_up = threading.Event()
+        self._recorder_truth_sent = False
 
     # -- Zenoh callbacks: hand over only ------------------------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -120,6 +126,12 @@ class BridgeService:
         with self.cond:
             self._agent_alive = sample.kind == zenoh.SampleKind.PUT
             self.cond.notify_all()
+
+    def _on_recorder(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._recorder_up.set()
+            with self.cond:
+                self.cond.notify_all()
 
     def declare(self) -> None:
         s, k = self.session, self.keys
@@ -134,6 +146,9 @@ class BridgeService:
             s.liveliness().declare_subscriber(k.alive("agent", self.rid), self._on_alive,
                                               history=True)
         )
+        if self.wait_recorder:
+            self._declared.append(s.liveliness().declare_subscriber(
+                k.alive_all("recorder"), self._on_recorder, history=True))
         self._declared.append(s.liveliness().declare_token(k.alive("bridge", self.rid)))
 
     def undeclare(self) -> None:
@@ -160,7 +175,13 @@ class BridgeService:
                 for key, data, t_recv in items:
                     self._handle(key, data, t_recv)
                 if self.lockstep:
-                    self._lockstep_advance(now)
+                    recorder_now_up = self.wait_recorder and self._recorder_up.is_set()
+                    if recorder_now_up and not self._recorder_truth_sent:
+                        self._publish_truth()
+                        last_truth = now
+                        self._recorder_truth_sent = True
+                    if self._recorder_truth_sent or not self.wait_recorder:
+                        self._lockstep_advance(now)
                     if now - last_truth >= REPUBLISH_S:
                         self._publish_truth()
                         last_truth = now

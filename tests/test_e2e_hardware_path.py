@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from e2e_support import fleet_pids
 
 from agent.config import ExperimentConfig, load_config, parse_config
 from agent.recording import read_log
@@ -51,29 +52,6 @@ def write_config(base: Path, tmp: Path, **changes: Any) -> tuple[Path, Experimen
     path = tmp / f"{cfg.name}.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path, cfg
-
-
-def fleet_pids(fleet: str) -> dict[str, int]:
-    """Live (non-zombie) `python -m agent.cli` processes of this fleet, but not `run`."""
-    out: dict[str, int] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                args = [a.decode(errors="replace") for a in f.read().split(b"\0")]
-            with open(f"/proc/{entry}/stat") as f:
-                if f.read().rsplit(")", 1)[1].split()[0] == "Z":
-                    continue
-        except OSError:
-            continue
-        if "agent.cli" not in args or fleet not in args:
-            continue
-        role = args[args.index("agent.cli") + 1]
-        if role != "run":
-            rid = args[args.index("--id") + 1] if "--id" in args else ""
-            out[f"{role}-{rid}" if rid else role] = int(entry)
-    return out
 
 
 def run_fleet(tmp: Path, config: Path, *args: str, timeout: float) -> tuple[int, str, Path, str]:
