@@ -197,8 +197,3 @@ def gains_from_config(cfg: object) -> EstimatorGains:
         K_P=cfg.K_P,
         K_I=cfg.K_I,  # type: ignore[attr-defined]
     )
-
-
-def default_lambda_bounds(n_robots: int) -> tuple[float, float]:
-    """(λ2,max, λ_N,max) for n robots with weights ≤ 1: both ≤ N (complete graph K_N)."""
-    return float(n_robots), float(n_robots)

@@ -24,6 +24,7 @@ import numpy.typing as npt
 
 from agent.config import ExperimentConfig
 from agent.connectivity import (
+    connectivity_gain,
     det_gain,
     global_logdet_gradient,
     gradient_coefficients,
@@ -397,7 +398,7 @@ def _fleet_tick(
             local_graph=p.local_graph,
             weight_floor=p.weight_floor,
         )
-        beta2 = np.minimum(1.0 - p.alpha_bar**2 / np.maximum(lam_used, p.lambda_floor) ** 2, 0.0)
+        beta2 = connectivity_gain(lam_used, p.alpha_bar, p.lambda_floor)
         coef_c = (-p.k_c * beta2)[:, None] * gradient_coefficients(lev, log_slope, d)
         tau_c = (coef_c[..., None] * rel).sum(-2)
     else:
