@@ -223,6 +223,10 @@ def test_estop_stops_every_robot_and_the_run_survives(tmp_path: Path) -> None:
         wait_for(lambda: all(mon.status(f"agent-{i}").get("state") == "released"
                              and abs(mon.status(f"agent-{i}").get("v", 0.0)) > 0.05
                              for i in (1, 2, 3)), 40, "all three robots driving")
+        # Releases differ by up to a second or so (message timing): give the last one 0.5 s of
+        # driving before the estop, so "moving before" is a fact and not a race.
+        f_driving = watch.now()
+        wait_for(lambda: watch.now() > f_driving + 50, 10, "0.5 s of driving")
         bridges = [f"bridge-{i}" for i in cfg.robot_ids]
         t0 = time.monotonic()
         mon.session.put(mon.keys.estop, wire.encode(wire.Estop(True, time.time())))
@@ -252,7 +256,9 @@ def test_estop_stops_every_robot_and_the_run_survives(tmp_path: Path) -> None:
     for rid in cfg.robot_ids:
         tp = log.robots[rid].true_pose
         xy = np.column_stack([tp.x, tp.y])
-        moving = xy[(tp.t > t_on - 0.3) & (tp.t < t_on)]
+        # The event stamp can trail the real estop by a few frames (see below): look at the
+        # second before it, not at its last 0.1 s.
+        moving = xy[(tp.t > t_on - 1.0) & (tp.t < t_on - 0.1)]
         assert np.ptp(moving, axis=0).max() > 0.01, f"robot {rid} was not moving before estop"
         # Events are stamped when the recorder handles them, a few frames late under load.
         held = xy[(tp.t >= t_on + deadman) & (tp.t <= t_off - 0.1)]
