@@ -119,8 +119,12 @@ def test_formation_over_serial_and_vicon_udp_meets_the_loopback_checks(tmp_path:
     base = load_config(FORMATION)
     robots = [{**r.model_dump(mode="json"), "model": "create2" if r.id >= 4 else "create1"}
               for r in base.robots]
+    # 6 robots through 21 processes (agents, bridges, virtual Creates, emulator, mocap,
+    # recorder) need about 1.9 of CI's 2 cores at 100 Hz, so frames are sometimes skipped and
+    # the release comes later than in the simulator (2.6 s; all within 5 cm at 8.9 s): 20 s
+    # leaves room for that without weakening any check.
     config, cfg = write_config(FORMATION, tmp_path, name="formation_hw", robots=robots,
-                               release={"hold_s": 2.0}, duration_s=14.0)
+                               release={"hold_s": 2.0}, duration_s=20.0)
     rc, output, out, _ = run_fleet(tmp_path, config, timeout=110)
     assert rc == 0, output + load_note(out)
 
