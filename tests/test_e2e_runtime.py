@@ -40,7 +40,10 @@ def test_lockstep_run_reaches_the_formation_and_equals_the_simulator(tmp_path: P
     cfg = load_config(FORMATION)
     log = read_log(run.out)
     assert not log.truncated and log.source == "run"
-    assert len(log.fleet) == cfg.n_ticks
+    # The recorder is a best-effort observer (Zenoh drops to a slow subscriber rather than
+    # stall the robots): compare every record it has at its own frame, and require that it
+    # has nearly all of them.
+    assert len(log.fleet) >= 0.98 * cfg.n_ticks
     assert np.all(log.fleet.lambda2 > 0.0)
     assert np.nanmin(log.fleet.d_min) > cfg.control.r
     for r in cfg.robots:
@@ -48,15 +51,23 @@ def test_lockstep_run_reaches_the_formation_and_equals_the_simulator(tmp_path: P
         assert math.hypot(p.x[-1] - r.goal[0], p.y[-1] - r.goal[1]) < 0.05
 
     sim = simulate(cfg, engine="per-agent")
+    sim_pose = np.concatenate([sim.pose, sim.final_pose[None]], axis=0)  # steps 0..n
+    dt = 1.0 / cfg.rate_hz
     worst = 0.0
     for k, rid in enumerate(sim.ids):
-        t, xy = true_xy(log, rid)
-        assert len(t) == cfg.n_ticks + 1  # steps 0..n: start pose and the pose after each tick
-        theta = log.robots[rid].true_pose.theta
-        worst = max(worst, float(np.abs(xy[:-1] - sim.pose[:, k, :2]).max()),
-                    float(np.abs(np.angle(np.exp(1j * (theta[:-1] - sim.pose[:, k, 2])))).max()))
+        tp = log.robots[rid].true_pose
+        step = np.rint(tp.t / dt).astype(int)
+        assert len(np.unique(step)) >= 0.98 * (cfg.n_ticks + 1)
+        assert step.max() <= cfg.n_ticks
+        xy = np.column_stack([tp.x, tp.y])
+        worst = max(worst, float(np.abs(xy - sim_pose[step, k, :2]).max()),
+                    float(np.abs(np.angle(np.exp(1j * (tp.theta - sim_pose[step, k, 2])))).max()))
         cmd = log.robots[rid].command
-        worst = max(worst, float(np.abs(cmd.v[: cfg.n_ticks] - sim.command[:, k, 0]).max()))
+        frame = np.rint(cmd.t / dt).astype(int)
+        real = frame < cfg.n_ticks  # the exit zero is stamped with the frame after the last
+        assert len(np.unique(frame[real])) >= 0.98 * cfg.n_ticks
+        worst = max(worst, float(np.abs(cmd.v[real] - sim.command[frame[real], k, 0]).max()),
+                    float(np.abs(cmd.omega[real] - sim.command[frame[real], k, 1]).max()))
     assert worst < 1e-9, f"lockstep run differs from the simulator by {worst:.3g}"
     assert (run.report_dir / "metrics.json").exists()
 

@@ -53,7 +53,8 @@ def test_dragged_robot_waits_for_lambda2_below_alpha_bar(tmp_path: Path) -> None
     alpha_bar = log.config.control.alpha_bar
     assert alpha_bar == 1.0
     fl = log.fleet
-    assert len(fl) == round(DRAGGED_S * log.config.rate_hz)
+    # the recorder is a best-effort observer (Zenoh drops to a slow subscriber): nearly all
+    assert len(fl) >= 0.98 * round(DRAGGED_S * log.config.rate_hz)
     below = np.flatnonzero(fl.lambda2 < alpha_bar)
     assert below.size, f"λ2 never dropped below ᾱ (min {fl.lambda2.min():.3f})"
     t_drop = fl.t[below[0]]
