@@ -267,30 +267,18 @@ def fleet_tick(
     obstacle_xy (B, K, 2): positions that only repel (IV.15), e.g. the last known place of a
     robot whose agent died; NaN rows are ignored.
     """
-    p = params
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        out = _fleet_tick(own_pose, peer_xy, peer_est, peer_valid, p, state, lambda2_override)
-        if obstacle_xy is not None and obstacle_xy.shape[1] > 0:
-            out = _with_obstacles(out, own_pose, obstacle_xy, p)
-        return out
+        return _fleet_tick(
+            own_pose, peer_xy, peer_est, peer_valid, params, state, lambda2_override, obstacle_xy
+        )
 
 
-def _with_obstacles(
-    out: FleetOutput, own_pose: FloatArray, obstacle_xy: FloatArray, p: TickParams
-) -> FleetOutput:
-    """Add the avoidance push (IV.15) of static obstacles and redo the unicycle mapping."""
-    rel = own_pose[:, None, :2] - obstacle_xy
+def _obstacle_push(own: FloatArray, obstacle_xy: FloatArray, p: TickParams) -> FloatArray:
+    """−k_a ∇V_a (IV.15) of static obstacles (B, K, 2) on every agent; NaN rows ignored."""
+    rel = own[:, None, :2] - obstacle_xy
     d2 = (rel * rel).sum(-1)
     coef = -p.k_a * avoidance_coefficients(d2, np.isfinite(d2), p.r, p.R)
-    push = (np.where(np.isfinite(rel), rel, 0.0) * coef[..., None]).sum(-2)
-    if not np.any(push):
-        return out
-    diag = out.diag
-    tau_a, tau = diag.tau_a + push, diag.tau + push
-    move = diag.released & diag.pose_ok & p.movable
-    v, omega, e_theta, tau_sat = _unicycle(p, tau, own_pose, move)
-    diag = replace(diag, tau_a=tau_a, tau=tau, v=v, omega=omega, e_theta=e_theta)
-    return replace(out, v=v, omega=omega, tau=tau_sat, diag=diag)
+    return (np.where(np.isfinite(rel), rel, 0.0) * coef[..., None]).sum(-2)
 
 
 def _unicycle(
@@ -329,6 +317,7 @@ def _fleet_tick(
     p: TickParams,
     state: AgentState,
     lambda2_override: FloatArray | None,
+    obstacle_xy: FloatArray | None,
 ) -> FleetOutput:
     if np.isfinite(own_pose.sum() + peer_xy.sum() + peer_est.sum()):  # the usual case
         own_ok = np.ones(own_pose.shape[0], dtype=bool)
@@ -405,6 +394,8 @@ def _fleet_tick(
         beta2, tau_c = _centralized_terms(p, nodes, valid)
     coef_a = -p.k_a * avoidance_coefficients(d * d, valid, p.r, p.R)
     tau_a = (coef_a[..., None] * rel).sum(-2)
+    if obstacle_xy is not None and obstacle_xy.shape[1] > 0:
+        tau_a = tau_a + _obstacle_push(own, obstacle_xy, p)
     tau_f = p.formation_gain * (own[:, :2] - p.goals)
     tau = tau_c + tau_f + tau_a
 
