@@ -9,10 +9,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-
-from agent.config import ConfigError, config_json_schema, load_config
-from agent.estimator import EstimatorGainError
-from agent.runtime_cli import register as register_runtime
+from fiedler.agent.config import ConfigError, config_json_schema, load_config
+from fiedler.agent.core.estimator import EstimatorGainError
+from fiedler.agent.runtime_cli import register as register_runtime
 
 app = typer.Typer(
     name="fiedler",
@@ -59,11 +58,10 @@ def simulate(
     and the messages its peers published one tick earlier. Writes an MCAP log (open it in
     Foxglove) and, unless --no-report, a report directory next to it.
     """
+    from fiedler.agent.recording import LogWriter
+    from fiedler.agent.simulator import simulate as run_simulation
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-    from agent.recording import LogWriter
-    from agent.simulator import simulate as run_simulation
 
     cfg = load_config(config)
     sim_over: dict[str, object] = {}
@@ -106,7 +104,7 @@ def simulate(
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s")
     _print_sim_summary(console, result, wall)
     if report:
-        from agent.report import write_report
+        from fiedler.agent.report import write_report
 
         report_dir = out.with_name(out.stem + "_report")
         write_report(out, report_dir)
@@ -152,8 +150,8 @@ def report(
     ] = None,
 ) -> None:
     """Write PNG plots and metrics.json from an MCAP log (reads nothing but the MCAP file)."""
-    from agent.recording import LogFormatError
-    from agent.report import write_report
+    from fiedler.agent.recording import LogFormatError
+    from fiedler.agent.report import write_report
 
     if not log.is_file():
         raise ConfigError(f"{log}: no such file")

@@ -1,7 +1,7 @@
 """`fiedler run`: the whole fleet as separate OS processes on a peer-to-peer Zenoh mesh.
 
 Processes: the recorder, the mocap adapter, N bridges, N agents (started in that order),
-each `python -m agent.cli <role> CONFIG ...`, all in one new process group so that nothing
+each `python -m fiedler.agent.cli <role> CONFIG ...`, all in one new process group so that nothing
 outlives the run (a final `killpg(SIGKILL)` catches stragglers). Zenoh: every process listens
 on its own tcp/127.0.0.1 port and connects to two rendezvous endpoints (the recorder's and the
 mocap's); multicast scouting is off and gossip on, so peers learn of each other and connect
@@ -45,13 +45,12 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+from fiedler.agent import wire
+from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.status_view import status_table
+from fiedler.agent.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 from rich.console import Console
 from rich.live import Live
-
-from agent import wire
-from agent.config import ExperimentConfig
-from agent.status_view import status_table
-from agent.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -161,7 +160,7 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
     link_dir: where the virtual Creates' pty links go (--backend virtual-create);
     udp_port: where the Vicon emulator sends and the mocap adapter listens (--mocap vicon-udp).
     """
-    base = [opts.python, "-m", "agent.cli"]
+    base = [opts.python, "-m", "fiedler.agent.cli"]
     common = ["--fleet", opts.fleet, "--clock", opts.clock, "--log-level", opts.log_level]
     no_clock = ["--fleet", opts.fleet, "--log-level", opts.log_level]
     rendezvous = [tcp_endpoint(ports[0]), tcp_endpoint(ports[1])]
@@ -391,7 +390,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     metrics = None
     if opts.report and out.exists():
         try:
-            from agent.report import write_report
+            from fiedler.agent.report import write_report
 
             metrics = write_report(out, report_dir)
         except Exception as err:  # a broken report must not hide the run's outcome

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from agent.state import Pose2D
+from fiedler.agent.core.state import Pose2D
 
 
 @dataclass(frozen=True, slots=True)

@@ -28,11 +28,10 @@ from typing import Any
 
 import numpy as np
 import zenoh
-
-from agent import wire
-from agent.config import ExperimentConfig
-from agent.recording import json_safe
-from agent.tick import TickParams, agent_tick, initial_agent_state
+from fiedler.agent import wire
+from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
+from fiedler.agent.recording import json_safe
 
 log = logging.getLogger(__name__)
 

@@ -27,11 +27,15 @@ from typing import Any
 
 import numpy as np
 import zenoh
-
-from agent import wire
-from agent.config import ExperimentConfig
-from agent.graph import algebraic_connectivity, det_reduced_laplacian, laplacian, weight_matrix
-from agent.recording import LogWriter
+from fiedler.agent import wire
+from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core.graph import (
+    algebraic_connectivity,
+    det_reduced_laplacian,
+    laplacian,
+    weight_matrix,
+)
+from fiedler.agent.recording import LogWriter
 
 log = logging.getLogger(__name__)
 

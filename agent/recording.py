@@ -30,14 +30,13 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+from fiedler.agent.config import ExperimentConfig, parse_config
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Footer, Message, Metadata
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
-
-from agent.config import ExperimentConfig, parse_config
 
 logger = logging.getLogger(__name__)
 

@@ -24,11 +24,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from fiedler.agent.recording import LogData, RobotLog, json_safe, read_log
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-
-from agent.recording import LogData, RobotLog, json_safe, read_log
 
 logger = logging.getLogger(__name__)
 

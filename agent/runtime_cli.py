@@ -21,12 +21,11 @@ from typing import Annotated
 
 import typer
 import zenoh
-
-from agent import wire
-from agent.config import ConfigError, ExperimentConfig, load_config
-from agent.ports import DriveBackend, PoseSource
-from agent.state import Pose2D
-from agent.transport import open_session, zenoh_config
+from fiedler.agent import wire
+from fiedler.agent.config import ConfigError, ExperimentConfig, load_config
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.ports import DriveBackend, PoseSource
+from fiedler.agent.transport import open_session, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +128,7 @@ def make_backend(
     """A drive backend by name: loopback (simulated Create) or create / virtual-create."""
     robot = cfg.robot(robot_id)
     if name == "loopback":
-        from bridge.loopback import LoopbackCreate
+        from fiedler.bridge.loopback import LoopbackCreate
 
         b = cfg.bridge
         return LoopbackCreate(
@@ -139,7 +138,7 @@ def make_backend(
             dead_zone_m_s=b.dead_zone_m_s,
         )
     if name == "create":
-        from bridge.create_backend import CreateBackend, CreateBackendError
+        from fiedler.bridge.create_backend import CreateBackend, CreateBackendError
 
         if not port:
             raise ConfigError("--backend create needs --port DEV (e.g. /dev/ttyUSB0)")
@@ -166,8 +165,8 @@ def make_source(name: str, cfg: ExperimentConfig, path: Path | None, *,
         if host is not None or port is not None:
             raise ConfigError("--host/--port are for --source vicon-udp, not sim")
         return None
-    from mocap.errors import MocapError
-    from mocap.sources import open_source
+    from fiedler.mocap.errors import MocapError
+    from fiedler.mocap.sources import open_source
 
     opts: dict[str, object] = {"path": str(path)} if path else {}
     if host is not None or port is not None:
@@ -193,8 +192,8 @@ def _serve_virtual_robot(
     """
     import dataclasses
 
-    from bridge.pty_server import describe_final, mode_name, serve_virtual_create
-    from bridge.virtual_create import TruePosePublisher, VirtualCreate, VirtualCreateShell
+    from fiedler.bridge.pty_server import describe_final, mode_name, serve_virtual_create
+    from fiedler.bridge.virtual_create import TruePosePublisher, VirtualCreate, VirtualCreateShell
 
     assert isinstance(core, VirtualCreate)
     hz = truth_hz or cfg.bridge.truth_hz
@@ -269,7 +268,7 @@ def register(app: typer.Typer) -> None:
         Ticks on every own mocap frame; warms up until the release test passes; Ctrl-C or
         SIGTERM publishes a zero command, closes the session and exits 0.
         """
-        from agent.process import AgentLoop
+        from fiedler.agent.process import AgentLoop
 
         _setup_logging(log_level)
 
@@ -307,7 +306,7 @@ def register(app: typer.Typer) -> None:
         log_level: LogLevelOpt = "warning",
     ) -> None:
         """Run one robot's bridge: commands from Zenoh to the wheels, with a deadman and estop."""
-        from bridge.service import BridgeService
+        from fiedler.bridge.service import BridgeService
 
         _setup_logging(log_level)
 
@@ -357,7 +356,7 @@ def register(app: typer.Typer) -> None:
         log_level: LogLevelOpt = "warning",
     ) -> None:
         """Run the mocap adapter: a pose source through the sanity gate onto the fleet keys."""
-        from mocap.service import MocapService
+        from fiedler.mocap.service import MocapService
 
         _setup_logging(log_level)
 
@@ -392,7 +391,7 @@ def register(app: typer.Typer) -> None:
 
         Finalized on SIGINT/SIGTERM; a killed recorder leaves a file readable to its last chunk.
         """
-        from agent.recorder import Recorder
+        from fiedler.agent.recorder import Recorder
 
         _setup_logging(log_level)
 
@@ -414,7 +413,7 @@ def register(app: typer.Typer) -> None:
 
         Point every process at it with --connect tcp/<router-host>:7447.
         """
-        from agent.config import RuntimeConfig
+        from fiedler.agent.config import RuntimeConfig
 
         _setup_logging(log_level)
         eps = listen or ["tcp/0.0.0.0:7447"]
@@ -476,7 +475,7 @@ def register(app: typer.Typer) -> None:
         """
         import math
 
-        from bridge.pty_server import (
+        from fiedler.bridge.pty_server import (
             VirtualCreateArgError,
             build_virtual_create,
             serve_virtual_create,
@@ -566,7 +565,7 @@ def register(app: typer.Typer) -> None:
         """
         import math
 
-        from mocap.vicon_emulator import ViconEmulator, emulator_options, run_emulator
+        from fiedler.mocap.vicon_emulator import ViconEmulator, emulator_options, run_emulator
 
         _setup_logging(log_level)
         cfg = load_config(config)
@@ -630,7 +629,7 @@ def register(app: typer.Typer) -> None:
         (agents first, so the robots get zero commands); exits non-zero when a process died
         or a safety check (true λ2 > 0, d_min > r) failed.
         """
-        from agent.orchestrator import RunOptions, run_fleet
+        from fiedler.agent.orchestrator import RunOptions, run_fleet
 
         _setup_logging(log_level)
         cfg = load_config(config)

@@ -20,10 +20,9 @@ from typing import Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
-
-from agent.config import ExperimentConfig
-from agent.graph import bump, det_reduced_laplacian, laplacian, pairwise_distances
-from agent.tick import (
+from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core.graph import bump, det_reduced_laplacian, laplacian, pairwise_distances
+from fiedler.agent.core.tick import (
     AgentState,
     FleetOutput,
     TickParams,
@@ -32,7 +31,7 @@ from agent.tick import (
     fleet_tick,
     initial_agent_state,
 )
-from agent.unicycle import integrate_unicycle, limit_wheel_speeds
+from fiedler.agent.core.unicycle import integrate_unicycle, limit_wheel_speeds
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -19,8 +19,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import zenoh
-
-from agent.config import ConfigError, RuntimeConfig
+from fiedler.agent.config import ConfigError, RuntimeConfig
 
 log = logging.getLogger(__name__)
 

@@ -24,8 +24,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import yaml
-
-from agent.recording import read_log
+from fiedler.agent.recording import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -91,8 +90,8 @@ def run_one(n: int, rate: float, seconds: float) -> dict:
     out = tmp / "run.mcap"
     t0 = time.monotonic()
     psutil.cpu_percent(None)
-    p = subprocess.Popen([sys.executable, "-m", "agent.cli", "run", str(cfg), "--out", str(out),
-                          "--no-status", "--no-report"], cwd=ROOT,
+    p = subprocess.Popen([sys.executable, "-m", "fiedler.agent.cli", "run", str(cfg),
+                          "--out", str(out), "--no-status", "--no-report"], cwd=ROOT,
                          stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     stop = threading.Event()
     stats: dict[int, dict] = {}

@@ -16,10 +16,9 @@ import statistics
 import time
 
 import numpy as np
-
-from agent.config import load_config, parse_config
-from agent.simulator import simulate
-from agent.tick import TickParams, agent_tick, initial_agent_state
+from fiedler.agent.config import load_config, parse_config
+from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
+from fiedler.agent.simulator import simulate
 
 
 def _fleet_config(n: int, seed: int, spacing: float, duration: float) -> dict:

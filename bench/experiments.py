@@ -10,9 +10,8 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-
-from agent.config import load_config
-from agent.simulator import simulate
+from fiedler.agent.config import load_config
+from fiedler.agent.simulator import simulate
 
 
 def main() -> None:

@@ -30,9 +30,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 import zenoh
-
-from agent import wire
-from agent.transport import free_tcp_ports
+from fiedler.agent import wire
+from fiedler.agent.transport import free_tcp_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -161,7 +160,7 @@ def main() -> None:
     pubs = {i: session.declare_publisher(keys.mocap(i), express=True, priority=rt)
             for i in range(1, n + 1)}
     procs = [subprocess.Popen(
-        [sys.executable, "-m", "agent.cli", "agent", str(cfg_path), "--id", str(i),
+        [sys.executable, "-m", "fiedler.agent.cli", "agent", str(cfg_path), "--id", str(i),
          "--fleet", fleet, "--listen", f"tcp/127.0.0.1:{ports[i]}", "--connect", me],
         cwd=ROOT, start_new_session=True) for i in range(1, n + 1)]
     cfg = fleet_config(n, args.rate)

@@ -34,11 +34,10 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import serial
-
-from agent.config import WHEEL_BASE_M
-from agent.ports import BackendStatus
-from agent.unicycle import limit_wheel_speeds
-from bridge import open_interface as oi
+from fiedler.agent.config import WHEEL_BASE_M
+from fiedler.agent.core.unicycle import limit_wheel_speeds
+from fiedler.agent.ports import BackendStatus
+from fiedler.bridge import open_interface as oi
 
 log = logging.getLogger(__name__)
 

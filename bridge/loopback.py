@@ -1,9 +1,9 @@
 """Loopback backend: a simulated iRobot Create behind the `DriveBackend` port.
 
-The robot is a unicycle (IV.17) integrated exactly (`agent.unicycle.integrate_unicycle`) in
+The robot is a unicycle (IV.17) integrated exactly (`core.unicycle.integrate_unicycle`) in
 fixed steps of 1/integration_hz (≥ 100 Hz) on the real clock, or one step of dt per mocap
 frame in lockstep (`step`). Every command first goes through
-`agent.unicycle.limit_wheel_speeds` on the model's wheel base (±wheel_speed_max, 0.5 m/s on a
+`core.unicycle.limit_wheel_speeds` on the model's wheel base (±wheel_speed_max, 0.5 m/s on a
 Create), then an optional dead zone (a wheel commanded below dead_zone_m_s does not turn) and
 an optional actuation delay (the wheels follow the command actuation_delay_s later).
 
@@ -17,9 +17,14 @@ import time
 from collections import deque
 from collections.abc import Callable
 
-from agent.ports import BackendStatus
-from agent.state import Pose2D
-from agent.unicycle import body_twist, integrate_unicycle, limit_wheel_speeds, wheel_speeds
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.core.unicycle import (
+    body_twist,
+    integrate_unicycle,
+    limit_wheel_speeds,
+    wheel_speeds,
+)
+from fiedler.agent.ports import BackendStatus
 
 
 class LoopbackCreate:

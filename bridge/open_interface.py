@@ -6,8 +6,8 @@ Sources (see /work/shared/reference/protocols.md §2):
   - *iRobot Create Open Interface v2* (original Create), cited as "Create OI spec";
   - AutonomyLab/libcreate for the model parameters and the stream-parser behaviour.
 
-No I/O, no clock, no globals that change: the serial shell (`bridge.create_backend`) and the
-emulator (`bridge.virtual_create`) both build on these functions.
+No I/O, no clock, no globals that change: the serial shell (`fiedler.bridge.create_backend`) and the
+emulator (`fiedler.bridge.virtual_create`) both build on these functions.
 
 Units: velocities on the wire are integer mm/s, radii integer mm, the host side is SI (m/s,
 rad/s, m). Multi-byte values are two's complement, high byte first (Create 2 OI spec,

@@ -17,10 +17,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 import typer
-
-from agent.state import Pose2D
-from bridge import open_interface as oi
-from bridge.virtual_create import VirtualCreate, VirtualCreateShell
+from fiedler.agent.core.state import Pose2D
+from fiedler.bridge import open_interface as oi
+from fiedler.bridge.virtual_create import VirtualCreate, VirtualCreateShell
 
 log = logging.getLogger(__name__)
 

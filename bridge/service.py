@@ -26,10 +26,9 @@ from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 import zenoh
-
-from agent import wire
-from agent.ports import BackendStatus, DriveBackend
-from agent.state import Pose2D
+from fiedler.agent import wire
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.ports import BackendStatus, DriveBackend
 
 log = logging.getLogger(__name__)
 

@@ -36,10 +36,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from agent.ports import BodySample, MocapFrame
-from agent.state import Pose2D
-from mocap.errors import DegenerateHeading, ReplayFormatError
-from mocap.vicon_datagram import yaw_from_euler_xyz
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.mocap.errors import DegenerateHeading, ReplayFormatError
+from fiedler.mocap.vicon_datagram import yaw_from_euler_xyz
 
 log = logging.getLogger(__name__)
 

@@ -23,9 +23,9 @@ from collections.abc import Callable, Iterable
 from types import ModuleType
 from typing import Any
 
-from agent.ports import BodySample, MocapFrame
-from agent.state import Pose2D
-from mocap.errors import MocapConnectError
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.mocap.errors import MocapConnectError
 
 log = logging.getLogger(__name__)
 

@@ -40,8 +40,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from agent.ports import MocapFrame
-from agent.state import Pose2D
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.ports import MocapFrame
 
 
 @dataclass(frozen=True, slots=True)

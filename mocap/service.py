@@ -26,12 +26,11 @@ from typing import Any
 
 import numpy as np
 import zenoh
-
-from agent import wire
-from agent.config import ExperimentConfig
-from agent.ports import BodySample, MocapFrame, PoseSource
-from agent.state import Pose2D
-from mocap.sanity import GateConfig, SanityGate
+from fiedler.agent import wire
+from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.ports import BodySample, MocapFrame, PoseSource
+from fiedler.mocap.sanity import GateConfig, SanityGate
 
 log = logging.getLogger(__name__)
 

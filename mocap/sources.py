@@ -9,28 +9,28 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from agent.config import ExperimentConfig
-from agent.ports import PoseSource
-from mocap.errors import MocapSourceError
+from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.ports import PoseSource
+from fiedler.mocap.errors import MocapSourceError
 
 KINDS = ("vicon-udp", "replay", "datastream")
 _SECTION = {"vicon-udp": "vicon_udp", "replay": "replay", "datastream": "datastream"}
 
 
 def _vicon_udp(names: list[str], opts: dict[str, Any]) -> PoseSource:
-    from mocap.udp_source import ViconUdpSource
+    from fiedler.mocap.udp_source import ViconUdpSource
     return ViconUdpSource(names=names, **opts)
 
 
 def _replay(names: list[str], opts: dict[str, Any]) -> PoseSource:
-    from mocap.csv_replay import CsvReplaySource
+    from fiedler.mocap.csv_replay import CsvReplaySource
     if "path" not in opts:
         raise MocapSourceError("the 'replay' source needs path=<Nexus/Tracker CSV export>")
     return CsvReplaySource(names=names, **opts)
 
 
 def _datastream(names: list[str], opts: dict[str, Any]) -> PoseSource:
-    from mocap.datastream_source import DataStreamSource
+    from fiedler.mocap.datastream_source import DataStreamSource
     if "hostname" not in opts:
         raise MocapSourceError("the 'datastream' source needs hostname=<Vicon host>")
     return DataStreamSource(names=names, **opts)

@@ -28,9 +28,9 @@ import socket
 import time
 from collections.abc import Callable, Iterable
 
-from agent.ports import BodySample, MocapFrame
-from mocap.errors import DegenerateHeading, MocapParseError
-from mocap.vicon_datagram import ViconFrame, ViconItem, item_pose2d, parse_datagram
+from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.mocap.errors import DegenerateHeading, MocapParseError
+from fiedler.mocap.vicon_datagram import ViconFrame, ViconItem, item_pose2d, parse_datagram
 
 log = logging.getLogger(__name__)
 

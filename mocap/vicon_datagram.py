@@ -25,8 +25,8 @@ import struct
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from agent.state import Pose2D
-from mocap.errors import (
+from fiedler.agent.core.state import Pose2D
+from fiedler.mocap.errors import (
     BadItemName,
     BadItemSize,
     DegenerateHeading,

@@ -26,11 +26,18 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-
-from agent.config import ExperimentConfig
-from agent.state import Pose2D
-from agent.wire import KeySpace, MsgType, RejectCounter, Status, TruePose, decode, decode_sample
-from mocap.vicon_datagram import MM_PER_M, ViconItem, pack_datagram
+from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.wire import (
+    KeySpace,
+    MsgType,
+    RejectCounter,
+    Status,
+    TruePose,
+    decode,
+    decode_sample,
+)
+from fiedler.mocap.vicon_datagram import MM_PER_M, ViconItem, pack_datagram
 
 log = logging.getLogger(__name__)
 

@@ -19,9 +19,8 @@ from typing import Any
 
 import numpy as np
 import zenoh
-
-from agent import wire
-from agent.transport import free_tcp_ports
+from fiedler.agent import wire
+from fiedler.agent.transport import free_tcp_ports
 
 CONFIGS = Path(__file__).parent / "configs"
 REPO = Path(__file__).resolve().parents[1]
@@ -51,9 +50,9 @@ def fleet_pids(fleet: str) -> dict[str, int]:
         except OSError:
             continue
         args = [a.decode(errors="replace") for a in argv]
-        if "agent.cli" not in args or fleet not in args:
+        if "fiedler.agent.cli" not in args or fleet not in args:
             continue
-        role = args[args.index("agent.cli") + 1]
+        role = args[args.index("fiedler.agent.cli") + 1]
         if role == "run":
             continue  # the orchestrator itself, not one of its children
         rid = args[args.index("--id") + 1] if "--id" in args else ""
@@ -104,7 +103,7 @@ class Run:
 def start_run(tmp: Path, config: Path, *args: str, connect: str | None = None) -> Run:
     fleet = f"t{uuid.uuid4().hex[:10]}"
     out = tmp / "run.mcap"
-    argv = [sys.executable, "-m", "agent.cli", "run", str(config), "--out", str(out),
+    argv = [sys.executable, "-m", "fiedler.agent.cli", "run", str(config), "--out", str(out),
             "--fleet", fleet, "--no-status", *args]
     if connect:
         argv += ["--connect", connect]

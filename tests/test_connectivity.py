@@ -9,22 +9,21 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
-
-from agent.connectivity import (
+from fiedler.agent.core.connectivity import (
     connectivity_gain,
     connectivity_gradient,
     det_gain,
     global_logdet_gradient,
 )
-from agent.graph import (
+from fiedler.agent.core.graph import (
     bump,
     bump_derivative,
     bump_log_derivative,
     lambda2_of_positions,
     orthonormal_complement,
 )
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 RHO1, RHO2 = 0.7, 2.3
 

@@ -16,12 +16,11 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-
-from agent.ports import BackendStatus, DriveBackend
-from agent.unicycle import limit_wheel_speeds, wheel_speeds
-from bridge import open_interface as oi
-from bridge.create_backend import CreateBackend, CreatePortError, describe_open_error
-from bridge.virtual_create import VirtualCreate, VirtualCreateShell
+from fiedler.agent.core.unicycle import limit_wheel_speeds, wheel_speeds
+from fiedler.agent.ports import BackendStatus, DriveBackend
+from fiedler.bridge import open_interface as oi
+from fiedler.bridge.create_backend import CreateBackend, CreatePortError, describe_open_error
+from fiedler.bridge.virtual_create import VirtualCreate, VirtualCreateShell
 
 REPO = Path(__file__).resolve().parents[1]
 DEADLINE_S = 5.0
@@ -181,7 +180,7 @@ def test_close_sends_zero_passive_then_stop_and_is_idempotent(
 
 _SUBPROCESS = """
 import signal, sys, time
-from bridge.create_backend import CreateBackend
+from fiedler.bridge.create_backend import CreateBackend
 signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # SIGTERM -> SystemExit -> close()
 with CreateBackend(sys.argv[1], sys.argv[2], no_data_timeout_s=0.3) as b:
     announced = False

@@ -7,9 +7,8 @@ import os
 from pathlib import Path
 
 import pytest
-
-from mocap.csv_replay import CsvReplaySource, load_export, parse_export, yaw_from_helical
-from mocap.errors import ReplayFormatError
+from fiedler.mocap.csv_replay import CsvReplaySource, load_export, parse_export, yaw_from_helical
+from fiedler.mocap.errors import ReplayFormatError
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -25,9 +25,8 @@ import numpy as np
 import pytest
 import yaml
 from e2e_support import fleet_pids
-
-from agent.config import ExperimentConfig, load_config, parse_config
-from agent.recording import read_log
+from fiedler.agent.config import ExperimentConfig, load_config, parse_config
+from fiedler.agent.recording import read_log
 
 pytestmark = pytest.mark.e2e
 
@@ -62,7 +61,7 @@ def run_fleet(tmp: Path, config: Path, *args: str, timeout: float) -> tuple[int,
     """
     fleet = f"hw{uuid.uuid4().hex[:10]}"
     out = tmp / "run.mcap"
-    argv = [sys.executable, "-m", "agent.cli", "run", str(config), *HW, "--out", str(out),
+    argv = [sys.executable, "-m", "fiedler.agent.cli", "run", str(config), *HW, "--out", str(out),
             "--fleet", fleet, "--no-status", *args]
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
@@ -231,9 +230,9 @@ def test_occluded_body_gets_no_pose_and_its_robot_stops(tmp_path: Path) -> None:
 def test_emulator_leaves_out_a_body_whose_truth_is_stale() -> None:
     """A stalled world must look like an occlusion, not like a fresh pose followed by a jump
     (which the gate would quarantine): the cache drops truths older than max_age_s."""
-    from agent.state import Pose2D
-    from agent.wire import TruePose, encode
-    from mocap.vicon_emulator import TruePoseCache
+    from fiedler.agent.core.state import Pose2D
+    from fiedler.agent.wire import TruePose, encode
+    from fiedler.mocap.vicon_emulator import TruePoseCache
 
     now = [100.0]
     cfg = load_config(THREE)
@@ -249,7 +248,7 @@ def test_emulator_leaves_out_a_body_whose_truth_is_stale() -> None:
 
 def test_lockstep_with_hardware_backends_is_refused_clearly() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "agent.cli", "run", str(THREE), *HW, "--clock", "lockstep",
+        [sys.executable, "-m", "fiedler.agent.cli", "run", str(THREE), *HW, "--clock", "lockstep",
          "--no-status", "--fleet", f"hw{uuid.uuid4().hex[:10]}"],
         cwd=REPO, capture_output=True, text=True, timeout=30)
     text = re.sub(r"\s+", " ", proc.stdout + proc.stderr)
@@ -260,7 +259,7 @@ def test_lockstep_with_hardware_backends_is_refused_clearly() -> None:
 
 def test_virtual_create_config_without_id_is_a_clear_error(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "agent.cli", "virtual-create", "--config", str(THREE),
+        [sys.executable, "-m", "fiedler.agent.cli", "virtual-create", "--config", str(THREE),
          "--link", str(tmp_path / "vc")],
         cwd=REPO, capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2

@@ -15,10 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from e2e_support import CONFIGS, finish, fleet_pids, monitor_for_run, start_run, true_xy, wait_for
-
-from agent import wire
-from agent.config import load_config
-from agent.recording import read_log
+from fiedler.agent import wire
+from fiedler.agent.config import load_config
+from fiedler.agent.recording import read_log
 
 pytestmark = pytest.mark.e2e
 
@@ -31,8 +30,8 @@ HOLD = CONFIGS / "runtime_hold.yaml"
 
 def test_lockstep_run_reaches_the_formation_and_equals_the_simulator(tmp_path: Path) -> None:
     """From the MCAP alone: λ2 > 0 always, d_min > r, goals within 5 cm; and the distributed
-    lockstep run reproduces `agent.simulator.simulate` (same config, seed; mocap noise 0)."""
-    from agent.simulator import simulate
+    lockstep run reproduces `simulator.simulate` (same config, seed; mocap noise 0)."""
+    from fiedler.agent.simulator import simulate
 
     run = start_run(tmp_path, FORMATION, "--clock", "lockstep")
     rc = finish(run, 120)

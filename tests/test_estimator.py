@@ -6,8 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
-from agent.estimator import (
+from fiedler.agent.core.estimator import (
     EstimatorGainError,
     EstimatorGains,
     centralized_power_iteration_limit,
@@ -18,7 +17,13 @@ from agent.estimator import (
     lambda2_estimate,
     validate_gains,
 )
-from agent.graph import bump, lambda2_of_positions, laplacian, pairwise_distances, weight_matrix
+from fiedler.agent.core.graph import (
+    bump,
+    lambda2_of_positions,
+    laplacian,
+    pairwise_distances,
+    weight_matrix,
+)
 
 RHO1, RHO2 = 0.7, 2.3
 RECOMMENDED = EstimatorGains()  # (14, 2, 14 | 20, 25, 15), algorithm.md §1.3

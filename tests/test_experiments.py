@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from agent.config import load_config, parse_config
-from agent.graph import lambda2_of_positions
-from agent.simulator import SimResult, simulate
-from agent.tick import TickParams
+from fiedler.agent.config import load_config, parse_config
+from fiedler.agent.core.graph import lambda2_of_positions
+from fiedler.agent.core.tick import TickParams
+from fiedler.agent.simulator import SimResult, simulate
 
 pytestmark = pytest.mark.slow
 

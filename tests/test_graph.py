@@ -7,10 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from agent.graph import (
+from fiedler.agent.core.graph import (
     algebraic_connectivity,
     bump,
     bump_derivative,
@@ -23,6 +20,8 @@ from agent.graph import (
     reduced_laplacian,
     weight_matrix,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 RHO1, RHO2 = 0.7, 2.3  # Table V.1
 

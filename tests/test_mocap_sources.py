@@ -7,12 +7,11 @@ import types
 from pathlib import Path
 
 import pytest
-
-from agent.config import parse_config
-from mocap.datastream_source import DataStreamSource, yaw_from_quaternion
-from mocap.errors import MocapConnectError, MocapSourceError
-from mocap.sources import open_source
-from mocap.udp_source import ViconUdpSource
+from fiedler.agent.config import parse_config
+from fiedler.mocap.datastream_source import DataStreamSource, yaw_from_quaternion
+from fiedler.mocap.errors import MocapConnectError, MocapSourceError
+from fiedler.mocap.sources import open_source
+from fiedler.mocap.udp_source import ViconUdpSource
 
 CFG = parse_config({"name": "t", "robots": [{"id": 1, "start": {"x": 0, "y": 0}},
                                             {"id": 2, "start": {"x": 1, "y": 0}}],

@@ -8,10 +8,9 @@ import struct
 from pathlib import Path
 
 import pytest
+from fiedler.bridge import open_interface as oi
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from bridge import open_interface as oi
 
 # The shared fixtures live next to the repository: <repo>/../shared/fixtures/oi_vectors.json.
 _REPO = Path(__file__).resolve().parents[1]

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from agent.potentials import (
+from fiedler.agent.core.potentials import (
     avoidance_coefficients,
     avoidance_gradient,
     avoidance_potential,
     formation_gradient,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 R_IN, R_OUT = 0.4, 0.7  # Table V.1 r, R
 

@@ -1,4 +1,4 @@
-"""agent.recording: the MCAP layout (checked with mcap's own reader) and read_log."""
+"""fiedler.agent.recording: the MCAP layout (checked with mcap's own reader) and read_log."""
 
 from __future__ import annotations
 
@@ -10,10 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fiedler.agent.config import ExperimentConfig, parse_config
+from fiedler.agent.recording import SCHEMA_NAMES, LogWriter, read_log
 from mcap.reader import make_reader
-
-from agent.config import ExperimentConfig, parse_config
-from agent.recording import SCHEMA_NAMES, LogWriter, read_log
 
 RATE_HZ = 20.0
 
@@ -286,7 +285,7 @@ def test_lifecycle_and_argument_checks(tmp_path: Path) -> None:
 
 
 def test_diagnostics_accepts_a_dataclass_with_numpy_fields(tmp_path: Path) -> None:
-    """agent.tick.Diagnostics is a dataclass; the simulator may pass it without converting."""
+    """core.tick.Diagnostics is a dataclass; the simulator may pass it without converting."""
 
     @dataclasses.dataclass(frozen=True)
     class Diag:

@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 
 import pytest
-
-from agent.ports import BodySample, MocapFrame
-from agent.state import Pose2D
-from mocap.sanity import GateConfig, SanityGate
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.mocap.sanity import GateConfig, SanityGate
 
 IDS = {"create1": 1, "create2": 2}
 DT = 0.01

@@ -9,10 +9,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from agent.config import ConfigError, load_config, parse_config
-from agent.estimator import EstimatorGainError
-from agent.tick import AgentState, TickParams, agent_tick, fleet_tick, initial_agent_state
+from fiedler.agent.config import ConfigError, load_config, parse_config
+from fiedler.agent.core.estimator import EstimatorGainError
+from fiedler.agent.core.tick import (
+    AgentState,
+    TickParams,
+    agent_tick,
+    fleet_tick,
+    initial_agent_state,
+)
 
 BASE = {
     "name": "tick-test",
@@ -175,7 +180,7 @@ def test_estimator_mode_waits_for_the_settling_window_and_neighbour_agreement():
     assert set(first) == set(cfg.robot_ids), first  # everyone is released eventually
     assert min(first.values()) >= 99  # not before the window is full, however short the hold
     # at release the estimate is within a few per cent of the true λ2
-    from agent.graph import lambda2_of_positions
+    from fiedler.agent.core.graph import lambda2_of_positions
 
     xy = np.array([start_pose(cfg, r)[:2] for r in cfg.robot_ids])
     lam2 = lambda2_of_positions(xy, cfg.control.rho1, cfg.control.rho2)
@@ -401,7 +406,7 @@ def test_table_v1_columns_map_to_the_shipped_experiments(name, column, gains):
 
 def test_obstacles_repel_but_nan_obstacles_change_nothing():
     """The last known place of a robot whose agent died only repels (avoidance, IV.15)."""
-    from agent.unicycle import integrate_unicycle, limit_wheel_speeds
+    from fiedler.agent.core.unicycle import integrate_unicycle, limit_wheel_speeds
 
     cfg = parse_config(
         {

@@ -8,12 +8,11 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from fiedler.agent.ports import MocapFrame
+from fiedler.mocap.sanity import SanityGate
+from fiedler.mocap.udp_source import ViconUdpSource
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from agent.ports import MocapFrame
-from mocap.sanity import SanityGate
-from mocap.udp_source import ViconUdpSource
 
 DEADLINE_S = 5.0  # generous on a loaded machine; tests return as soon as the condition holds
 

@@ -6,10 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from agent.unicycle import (
+from fiedler.agent.core.unicycle import (
     body_twist,
     integrate_unicycle,
     limit_wheel_speeds,
@@ -17,6 +14,8 @@ from agent.unicycle import (
     wheel_speeds,
     wrap_angle,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 LIMITS = {"k_p": 1.0, "K_theta": 5.0, "v_max": 0.3, "omega_max": 3.0}  # decisions.md
 DT = 0.01

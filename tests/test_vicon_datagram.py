@@ -7,10 +7,7 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from mocap.errors import (
+from fiedler.mocap.errors import (
     BadItemName,
     BadItemSize,
     DegenerateHeading,
@@ -20,13 +17,15 @@ from mocap.errors import (
     TruncatedHeader,
     UnknownItemId,
 )
-from mocap.vicon_datagram import (
+from fiedler.mocap.vicon_datagram import (
     ViconItem,
     item_pose2d,
     pack_datagram,
     parse_datagram,
     yaw_from_euler_xyz,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 
 def independent_pack(frame: int, objects: list[tuple[str, tuple[float, ...]]],

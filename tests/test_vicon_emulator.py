@@ -7,15 +7,14 @@ import threading
 import time
 
 import pytest
-
-from agent.config import parse_config
-from agent.ports import BodySample, MocapFrame
-from agent.state import Pose2D
-from agent.wire import TruePose, encode
-from mocap.sanity import SanityGate
-from mocap.udp_source import ViconUdpSource
-from mocap.vicon_datagram import item_pose2d, parse_datagram
-from mocap.vicon_emulator import (
+from fiedler.agent.config import parse_config
+from fiedler.agent.core.state import Pose2D
+from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.agent.wire import TruePose, encode
+from fiedler.mocap.sanity import SanityGate
+from fiedler.mocap.udp_source import ViconUdpSource
+from fiedler.mocap.vicon_datagram import item_pose2d, parse_datagram
+from fiedler.mocap.vicon_emulator import (
     Occlusion,
     Swap,
     TruePoseCache,

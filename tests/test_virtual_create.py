@@ -12,11 +12,10 @@ import time
 from pathlib import Path
 
 import pytest
-
-from agent import wire
-from agent.state import Pose2D
-from bridge import open_interface as oi
-from bridge.virtual_create import TruePosePublisher, VirtualCreate, VirtualCreateShell
+from fiedler.agent import wire
+from fiedler.agent.core.state import Pose2D
+from fiedler.bridge import open_interface as oi
+from fiedler.bridge.virtual_create import TruePosePublisher, VirtualCreate, VirtualCreateShell
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -251,7 +250,7 @@ def test_shell_streams_on_the_pty_slave_and_follows_the_link(tmp_path: Path) -> 
 def test_cli_prints_the_pty_path_and_exits_cleanly_on_sigterm(tmp_path: Path) -> None:
     link = tmp_path / "vc"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "agent.cli", "virtual-create", "--model", "create1",
+        [sys.executable, "-m", "fiedler.agent.cli", "virtual-create", "--model", "create1",
          "--link", str(link), "--start-x", "1.5", "--inject-corrupt-every", "4"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip

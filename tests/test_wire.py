@@ -6,10 +6,9 @@ import math
 import struct
 
 import pytest
+from fiedler.agent import wire
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from agent import wire
 
 KNOWN = frozenset({1, 2, 3})
 KEYS = wire.KeySpace("testfleet")

@@ -21,8 +21,7 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-
-from agent.graph import bump
+from fiedler.agent.core.graph import bump
 
 FloatArray = npt.NDArray[np.float64]
 

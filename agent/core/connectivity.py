@@ -21,8 +21,7 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-
-from agent.graph import bump, bump_log_derivative, bump_terms
+from fiedler.agent.core.graph import bump, bump_log_derivative, bump_terms
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

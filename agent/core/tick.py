@@ -21,16 +21,15 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-
-from agent.config import ExperimentConfig
-from agent.connectivity import (
+from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core.connectivity import (
     connectivity_gain,
     det_gain,
     global_logdet_gradient,
     gradient_coefficients,
     local_leverage,
 )
-from agent.estimator import (
+from fiedler.agent.core.estimator import (
     EstimatorGains,
     consensus_weights,
     estimator_matrices,
@@ -40,9 +39,9 @@ from agent.estimator import (
     lambda2_estimate,
     validate_gains,
 )
-from agent.graph import bump_terms, bump_value
-from agent.potentials import avoidance_coefficients
-from agent.unicycle import unicycle_command
+from fiedler.agent.core.graph import bump_terms, bump_value
+from fiedler.agent.core.potentials import avoidance_coefficients
+from fiedler.agent.core.unicycle import unicycle_command
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

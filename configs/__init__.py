@@ -1,0 +1,1 @@
+"""The example experiments shipped with fiedler (`fiedler config list`)."""
