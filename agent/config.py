@@ -101,8 +101,40 @@ class LimitsConfig(_Model):
 
 
 class EstimatorConfig(_Model):
-    """Yang et al. λ2 estimator (algorithm.md §1); defaults are the 100 Hz recommended set."""
+    """How each agent estimates λ2 (docs/estimators.md compares the kinds).
 
+    kind linkstate: every agent floods the freshest position of every robot and computes λ2
+    of the graph it knows exactly. kind yang: the paper's Yang et al. estimator (algorithm.md
+    §1; gains below are the 100 Hz recommended set), in numbered rounds: round r + 1 of an
+    agent uses its neighbours' round-r states, so delay stretches time but changes nothing.
+    """
+
+    kind: Literal["linkstate", "yang"] = Field(
+        "linkstate", description="linkstate (exact λ2 from flooded positions) or yang (paper)."
+    )
+    linkstate_max_age_s: PositiveFloat = Field(
+        0.5, description="[s] a view entry older than this (in mocap frames) leaves the graph."
+    )
+    round_timeout_s: PositiveFloat = Field(
+        0.5,
+        description="[s] yang: how long a round waits for a silent neighbour before it goes "
+        "on without it (the estimate is then flagged stale).",
+    )
+    candidate_margin_m: NonNegFloat = Field(
+        0.5,
+        description="[m] yang: a peer last seen within rho2 + this is waited for in a round.",
+    )
+    health_tolerance: PositiveFloat = Field(
+        0.2, description="yang: relative gap to a neighbour's λ̂2 that makes it untrusted."
+    )
+    audit: bool = Field(
+        True,
+        description="yang: also keep the link-state view and flag an estimate far from its "
+        "λ2 (e.g. locked on λ3 after an eigenvalue crossing) as untrusted.",
+    )
+    audit_tolerance: PositiveFloat = Field(
+        0.3, description="yang: relative gap to the view's λ2 that makes it untrusted."
+    )
     k1: PositiveFloat = 14.0
     k2: PositiveFloat = 2.0
     k3: PositiveFloat = 14.0
@@ -141,8 +173,28 @@ class SimConfig(_Model):
     pose_noise_m: NonNegFloat = 0.0
     pose_noise_rad: NonNegFloat = 0.0
     delay_ticks: Annotated[int, Field(ge=0, le=1000)] = 0
+    jitter_ticks: Annotated[int, Field(ge=0, le=1000)] = Field(
+        0, description="Extra delay of each message, uniform in 0..jitter_ticks ticks."
+    )
     loss_probability: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
     log_every: Annotated[int, Field(ge=1)] = Field(1, description="Log every n-th tick.")
+
+
+class FaultConfig(_Model):
+    """Network faults injected on receipt of peer messages (tc netem in the application)."""
+
+    delay_s: NonNegFloat = Field(0.0, description="[s] mean extra delay of each peer message.")
+    jitter_s: NonNegFloat = Field(
+        0.0, description="[s] the delay is uniform in delay_s ± jitter_s (never below 0)."
+    )
+    loss: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
+        0.0, description="Probability that a peer message is dropped on receipt."
+    )
+    seed: Annotated[int, Field(ge=0)] = Field(0, description="Seed of the fault draws.")
+
+    @property
+    def active(self) -> bool:
+        return self.delay_s > 0.0 or self.jitter_s > 0.0 or self.loss > 0.0
 
 
 class RuntimeConfig(_Model):
@@ -191,6 +243,9 @@ class RuntimeConfig(_Model):
     )
     zenoh_config: str | None = Field(
         None, description="Path to a Zenoh json5 config used as the base (passed through)."
+    )
+    faults: FaultConfig = Field(
+        default_factory=FaultConfig, description="Injected delay, jitter and loss (testing)."
     )
 
 

@@ -17,8 +17,10 @@ Per mocap frame n (docs/runtime.md, "Agent"):
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import logging
 import math
+import random
 import threading
 import time
 from collections import deque
@@ -30,7 +32,8 @@ import numpy as np
 import zenoh
 from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
-from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
+from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, StageSettings
+from fiedler.agent.core.tick import TickParams, agent_tick, health_names, initial_agent_state
 from fiedler.agent.recording import json_safe
 
 log = logging.getLogger(__name__)
@@ -47,8 +50,15 @@ class Inbox:
     """Thread-safe handover from Zenoh callback threads to the agent thread."""
 
     def __init__(self, own_id: int, known_ids: frozenset[int], *,
-                 wake_on_peers: bool = True) -> None:
+                 wake_on_peers: bool = True, faults: Any = None) -> None:
         self.own_id = own_id
+        # Injected network faults (runtime.faults): each peer message is dropped, or held
+        # until its delivery time, on receipt; seeded per robot so a run can be repeated.
+        self.faults = faults if faults is not None and faults.active else None
+        self.fault_rng = random.Random((faults.seed if faults else 0) * 1000 + own_id)
+        self.delayed: list[tuple[float, int, int, bytes]] = []  # (due, order, rid, payload)
+        self.fault_drops = 0
+        self.fault_delayed = 0
         self.known_ids = known_ids
         # Real time: peer states are only read at the next own mocap frame, so they need not
         # wake the agent thread (5 peers × 100 Hz of wake-ups, each a GIL hand-over, were the
@@ -82,13 +92,27 @@ class Inbox:
             if rid is None or rid == self.own_id:
                 self.key_rejects += 1
                 return
-            slot = self.peers.get(rid)
-            if slot is None:
-                slot = self.peers[rid] = deque(maxlen=PEER_HISTORY)
-            slot.append(data)
+            if self.faults is not None:
+                f = self.faults
+                if self.fault_rng.random() < f.loss:
+                    self.fault_drops += 1
+                    return
+                delay = max(0.0, f.delay_s + self.fault_rng.uniform(-f.jitter_s, f.jitter_s))
+                if delay > 0.0:
+                    self.fault_delayed += 1
+                    heapq.heappush(self.delayed, (time.monotonic() + delay, self.fault_delayed,
+                                                  rid, data))
+                    return
+            self._deliver(rid, data)
             if self.wake_on_peers:
                 self.generation += 1
                 self.cond.notify_all()
+
+    def _deliver(self, rid: int, data: bytes) -> None:
+        slot = self.peers.get(rid)
+        if slot is None:
+            slot = self.peers[rid] = deque(maxlen=PEER_HISTORY)
+        slot.append(data)
 
     def on_liveliness(self, sample: zenoh.Sample) -> None:
         rid = wire.parse_id(str(sample.key_expr).rsplit("/", 1)[-1], self.known_ids)
@@ -102,6 +126,10 @@ class Inbox:
     # -- called on the agent thread -------------------------------------------------------
     def take(self) -> tuple[list[tuple[bytes, float]], dict[int, list[bytes]], list[Liveness]]:
         with self.cond:
+            now = time.monotonic()
+            while self.delayed and self.delayed[0][0] <= now:
+                _, _, rid, data = heapq.heappop(self.delayed)
+                self._deliver(rid, data)
             mocap = list(self.mocap)
             self.mocap.clear()
             peers = {k: list(v) for k, v in self.peers.items() if v}
@@ -131,6 +159,8 @@ class AgentCounters:
     lockstep_timeouts: int = 0
     duplicate_frames: int = 0
     late_frames: int = 0
+    untrusted_ticks: int = 0
+    late_rounds: int = 0
     tick_ms_max: float = 0.0
 
 
@@ -164,7 +194,7 @@ class PeerBook:
 
     def latest(self, rid: int) -> wire.AgentState | None:
         slot = self.states.get(rid)
-        return slot[-1] if slot else None
+        return max(slot, key=lambda s: s.frame) if slot else None
 
 
 class AgentLoop:
@@ -197,7 +227,12 @@ class AgentLoop:
         cfg.robot(robot_id)  # raises ConfigError for an unknown id
         self.params = TickParams.from_config(cfg, robot_id)
         self.state = initial_agent_state(self.params, seed=cfg.seed)
-        self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep)
+        self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep,
+                           faults=cfg.runtime.faults)
+        self.stage = AgentEstimator(self.params, cfg.robot_ids, StageSettings.from_config(cfg),
+                                    self.state.est)
+        self.pending: list[wire.AgentState] = []  # decoded, not yet handed to the stage
+        self.health = 0
         self.rejects = wire.RejectCounter()
         self.counters = AgentCounters()
         self.peers = PeerBook()
@@ -313,6 +348,7 @@ class AgentLoop:
             elif not up and rid in self.peers.alive:
                 self.peers.alive.discard(rid)
                 self.peers.forget(rid)
+                self.stage.forget(rid)
                 self.counters.peers_left += 1
                 log.info("agent %d: peer %d left", self.rid, rid)
         for rid, payloads in peers.items():
@@ -322,6 +358,7 @@ class AgentLoop:
                     self.rejects.add("agent_state", reason or "unknown")
                 elif rid in self.peers.alive:
                     self.peers.add(rec)  # type: ignore[arg-type]
+                    self.pending.append(rec)  # type: ignore[arg-type]
 
     def _on_frame(self, data: bytes, t_recv: float) -> None:
         rec, reason = wire.decode(data, wire.MsgType.MOCAP_POSE, self.rid, self.known)
@@ -349,10 +386,15 @@ class AgentLoop:
             self._wait_for_peers(n - 1)
         ids, xy, est, age, obstacles = self._peer_arrays(n)
         t0 = time.perf_counter()
+        own_xy = (rec.x, rec.y)
+        self._feed_stage(n, own_xy)
+        estimate = self.stage.step(n, own_xy, frozenset(self.peers.alive),
+                                   bool(self.state.released[0]))
         out = agent_tick(
             np.array([rec.x, rec.y, rec.theta]), ids, xy, est, self.params, self.state,
-            obstacle_xy=obstacles if obstacles.shape[0] else None,
+            obstacle_xy=obstacles if obstacles.shape[0] else None, estimate=estimate,
         )
+        self.stage.adopt(out.est)
         self.counters.tick_ms_max = max(self.counters.tick_ms_max, 1e3 * (time.perf_counter() - t0))
         self.state = out.state
         self.counters.ticks += 1
@@ -363,6 +405,10 @@ class AgentLoop:
         released = bool(diag.released)
         l2 = float(diag.lambda2_hat)
         est_out = tuple(float(v) for v in np.asarray(out.est, dtype=float).reshape(5))
+        self.health = int(diag.health)
+        if not diag.trusted:
+            self.counters.untrusted_ticks += 1
+        self.counters.late_rounds = self.stage.late_rounds
         v, om = float(out.v), float(out.omega)
         if not (math.isfinite(v) and math.isfinite(om)):
             log.error("agent %d: non-finite command from the tick at frame %d", self.rid, n)
@@ -375,9 +421,13 @@ class AgentLoop:
             # only at their next frame), then the diagnostics (JSON, the slowest to encode).
             cmd = wire.encode(wire.Command(self.rid, self.seq, n, rec.t_capture, now, v, om))
             self.pub_cmd.put(cmd)
+            m = self.stage.message(n, own_xy, l2 if math.isfinite(l2) else 0.0, released)
             state_msg = wire.encode(wire.AgentState(
                 self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
-                est_out, l2 if math.isfinite(l2) else 0.0, released,  # type: ignore[arg-type]
+                est_out, m.lambda2_hat, released, m.round, m.round_xy,  # type: ignore[arg-type]
+                m.round_est, m.prev_xy, m.prev_est,
+                tuple(zip(m.view_ids, m.view_stamp, *zip(*m.view_xy, strict=True),
+                          strict=True)) if m.view_ids else (),
             ))
             self.pub_state.put(state_msg)
             diag_msg = None
@@ -390,9 +440,14 @@ class AgentLoop:
                 if diag_msg is not None:
                     self.pub_diag.put(diag_msg)
             self.last_out = (state_msg, cmd, diag_msg)
-        self.phase = "released" if released else "warm-up"
+        if released and not diag.trusted:
+            self.phase = "holding"
+        else:
+            self.phase = "released" if released else "warm-up"
         self.view = {
-            "frame": n, "lambda2_hat": l2, "pose": [rec.x, rec.y, rec.theta], "v": v,
+            "frame": n, "lambda2_hat": l2, "trusted": bool(diag.trusted),
+            "health": health_names(int(diag.health)), "round": self.stage.round,
+            "pose": [rec.x, rec.y, rec.theta], "v": v,
             "omega": om, "n_neighbors": int(diag.n_neighbors),
             "peers_used": [int(i) for i in ids], "msg_age_frames": age,
             "obstacles": int(obstacles.shape[0]),
@@ -450,6 +505,20 @@ class AgentLoop:
             np.array(ghosts, dtype=float).reshape(-1, 2),
         )
 
+    def _feed_stage(self, n: int, own_xy: tuple[float, float]) -> None:
+        """Hand the estimator stage the peer states it may use at frame n.
+
+        Lockstep: only states of frames before n, which is what the simulator's agents have
+        (a fast peer's frame-n state waits for our frame n + 1). Real time: all of them.
+        """
+        keep: list[wire.AgentState] = []
+        for st in self.pending:
+            if self.lockstep and st.frame >= n:
+                keep.append(st)
+                continue
+            self.stage.receive(_peer_message(st), own_xy)
+        self.pending = keep
+
     def _check_pose_age(self) -> None:
         if self.last_frame < 0 and self.last_out is None:
             return
@@ -484,8 +553,11 @@ class AgentLoop:
     def status_body(self) -> dict[str, Any]:
         with self.inbox.cond:
             overflow, key_rejects = self.inbox.mocap_overflow, self.inbox.key_rejects
+        with self.inbox.cond:
+            faults = {"dropped": self.inbox.fault_drops, "delayed": self.inbox.fault_delayed}
         return json_safe({
             "role": "agent", "robot_id": self.rid, "state": self.phase,
+            "estimator": self.params.kind, "faults": faults,
             "peers_alive": sorted(self.peers.alive), **self.view,
             "counters": {**dataclasses.asdict(self.counters), "mocap_overflow": overflow},
             "rejects": {**self.rejects.as_dict(), "key.peer": key_rejects},
@@ -501,3 +573,14 @@ class AgentLoop:
             self.pub_status.put(wire.encode(wire.Status(f"agent-{self.rid}", self.status_body())))
         except ValueError as err:
             log.warning("status not published: %s", err)
+
+
+def _peer_message(st: wire.AgentState) -> PeerMessage:
+    """The estimator stage's view of a decoded AgentState record."""
+    return PeerMessage(
+        robot_id=st.robot_id, frame=st.frame, x=st.x, y=st.y, lambda2_hat=st.lambda2_hat,
+        released=st.released, round=st.round, round_xy=st.round_xy, round_est=st.round_est,
+        prev_xy=st.prev_xy, prev_est=st.prev_est,
+        view_ids=tuple(e[0] for e in st.view), view_xy=tuple((e[2], e[3]) for e in st.view),
+        view_stamp=tuple(e[1] for e in st.view),
+    )

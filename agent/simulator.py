@@ -13,7 +13,6 @@ exactly what `fiedler agent` does, so the distributed lockstep run can be compar
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Literal, Protocol
@@ -21,9 +20,22 @@ from typing import Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core.exchange import LAMBDA2_SPLIT, AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.graph import bump, det_reduced_laplacian, laplacian, pairwise_distances
+from fiedler.agent.core.linkstate import (
+    UNKNOWN,
+    LinkView,
+    empty_views,
+    fresh_entries,
+    merge_views,
+    view_lambda2,
+    with_own_pose,
+)
 from fiedler.agent.core.tick import (
+    HEALTH_DISCONNECTED,
+    HEALTH_INCOMPLETE,
     AgentState,
+    EstimateInput,
     FleetOutput,
     TickParams,
     agent_diagnostics,
@@ -145,27 +157,41 @@ def simulate(
     n = len(ids)
     p = params if params is not None else TickParams.for_fleet(cfg)
     state: AgentState = initial_agent_state(p, cfg.seed)
-    agent_params: list[TickParams] = []
-    if engine == "per-agent":
-        agent_params = [TickParams.from_config(cfg, rid) for rid in ids]
-        if p.v_sign != 1.0:
-            agent_params = [ap.with_printed_iv20_sign() for ap in agent_params]
+    settings = StageSettings.from_config(cfg)
+    agent_params = [p.agent(k) for k in range(n)]
     agent_states = [initial_agent_state(ap, cfg.seed) for ap in agent_params]
+    # The estimator stage: per agent (the agent process's class), or the fleet's link-state
+    # views at once, which is the same arithmetic (tests/test_exchange.py compares them).
+    vectorized = engine == "batched" and p.kind == "linkstate"
+    stages = [] if vectorized else [
+        AgentEstimator(agent_params[k], ids, settings, agent_states[k].est) for k in range(n)
+    ]
     steps = cfg.n_ticks if n_ticks is None else n_ticks
     dt = cfg.dt
     wheel_base = np.array([cfg.robot(rid).wheel_base for rid in ids])
     wheel_max = cfg.limits.wheel_speed_max
     rho1, rho2 = cfg.control.rho1, cfg.control.rho2
+    reach = max(p.rho2, p.R) + settings.margin
 
     rng_mocap = np.random.default_rng([cfg.seed, MOCAP_STREAM])
     rng_loss = np.random.default_rng([cfg.seed, LOSS_STREAM])
     x = np.array([[r.start.x, r.start.y, r.start.theta] for r in cfg.robots], dtype=float)
     others = _peer_tables(n)
     rows = np.arange(n)[:, None]
+    # What each agent last received from each peer (for the control law): position, frame.
     rx_xy = np.zeros((n, n, 2))
-    rx_est = np.zeros((n, n, 5))
-    rx_valid = np.zeros((n, n), dtype=bool)
-    published: deque[tuple[FloatArray, FloatArray]] = deque(maxlen=sim.delay_ticks + 1)
+    rx_frame = np.full((n, n), -1, dtype=np.int64)
+    views = empty_views(n, n)
+    own_idx = np.arange(n)
+    # Messages in flight: a ring of what was published at each of the last `depth` ticks, and
+    # the tick at which each (receiver, sender) copy arrives (−1: lost or not sent).
+    depth = 2 + sim.delay_ticks + sim.jitter_ticks
+    ring_pos = np.zeros((depth, n, 2))
+    ring_pos_tick = np.full(depth, -1, dtype=np.int64)
+    ring_view = [views] * depth
+    ring_msgs: list[list[PeerMessage]] = [[] for _ in range(depth)]
+    arrive = np.full((depth, n, n), -1, dtype=np.int64)
+    max_age = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
 
     t_arr = np.arange(steps) * dt
     pose_hist = np.empty((steps, n, 3))
@@ -175,6 +201,7 @@ def simulate(
     rel_hist = np.empty((steps, n), dtype=bool)
     cmd_hist = np.empty((steps, n, 2))
     metrics = fleet_metrics(x[:, :2], ids, rho1, rho2)
+    alive = [frozenset(ids) - {rid} for rid in ids]
 
     for step in range(steps):
         t = step * dt
@@ -189,12 +216,43 @@ def simulate(
             measured[:, 2] += rng_mocap.normal(0.0, sim.pose_noise_rad, n)
         override = np.full(n, metrics.lambda2) if sim.oracle else None
 
+        # Deliver what arrives now, oldest publication first. A copy is used only from a
+        # sender within reach (its own position in the message): the same rule as receive().
+        for slot in sorted(range(depth), key=lambda sl: int(ring_pos_tick[sl])):
+            mask = arrive[slot] == step
+            if not mask.any():
+                continue
+            sender_xy = ring_pos[slot]
+            gap = sender_xy[None, :, :] - measured[:, None, :2]
+            mask &= (gap * gap).sum(-1) < reach * reach
+            newer = mask & (int(ring_pos_tick[slot]) > rx_frame)
+            rx_xy[newer] = np.broadcast_to(sender_xy, (n, n, 2))[newer]
+            rx_frame[newer] = int(ring_pos_tick[slot])
+            if vectorized:
+                views = _merge_delivered(views, ring_view[slot], mask)
+            else:
+                for i, j in zip(*np.nonzero(mask), strict=True):
+                    stages[i].receive(ring_msgs[slot][j], None)
+
+        fresh = (rx_frame >= 0) & (step - 1 - rx_frame < max_age)
+        peer_xy = rx_xy[rows, others]
+        peer_valid = fresh[rows, others]
+        if vectorized:
+            views = with_own_pose(views, own_idx, measured[:, :2], step)
+            estimate = _linkstate_estimates(views, step, settings, p, state.released)
+        else:
+            parts = [
+                stages[k].step(step, (float(measured[k, 0]), float(measured[k, 1])), alive[k],
+                               bool(state.released[k] if engine == "batched"
+                                    else agent_states[k].released[0]))
+                for k in range(n)
+            ]
+            estimate = _stack_estimates(parts)
+
         if engine == "batched":
-            peer_xy = rx_xy[rows, others]
-            peer_est = rx_est[rows, others]
-            peer_valid = rx_valid[rows, others]
             out: FleetOutput = fleet_tick(
-                measured, peer_xy, peer_est, peer_valid, p, state, override
+                measured, peer_xy, np.zeros((*peer_xy.shape[:2], 5)), peer_valid, p, state,
+                override, estimate=estimate,
             )
             state = out.state
             v, omega, tau, est = out.v, out.omega, out.tau, out.state.est
@@ -206,37 +264,50 @@ def simulate(
             lam_hat, released = np.zeros(n), np.zeros(n, dtype=bool)
             diags = []
             for k in range(n):
-                peers = others[k][rx_valid[k, others[k]]]
+                peers = others[k][fresh[k, others[k]]]
                 o = agent_tick(
                     measured[k],
                     np.asarray([ids[j] for j in peers]),
                     rx_xy[k, peers],
-                    rx_est[k, peers],
+                    np.zeros((len(peers), 5)),
                     agent_params[k],
                     agent_states[k],
                     None if override is None else float(override[k]),
+                    estimate=_row(estimate, k),
                 )
                 agent_states[k] = o.state
                 v[k], omega[k], est[k] = o.v, o.omega, o.est
                 lam_hat[k], released[k] = o.diag.lambda2_hat, o.diag.released
-                tau[k] = o.diag.tau if o.diag.released else (0.0, 0.0)
+                tau[k] = o.diag.tau if o.diag.released and o.diag.trusted else (0.0, 0.0)
                 diags.append(o.diag)
+        for k, stage in enumerate(stages):
+            stage.adopt(est[k])
 
         lam_hat_hist[step], rel_hist[step] = lam_hat, released
         cmd_hist[step, :, 0], cmd_hist[step, :, 1] = v, omega
         if log is not None and step % sim.log_every == 0:
             _log_tick(log, t, ids, x, measured, est, lam_hat, released, v, omega, diags, metrics)
 
-        # Messages published after this tick reach peers at the next one (plus the delay).
-        published.append((measured[:, :2].copy(), est.copy()))
-        if len(published) == published.maxlen:
-            msg_xy, msg_est = published[0]
-            deliver = ~np.eye(n, dtype=bool)
-            if sim.loss_probability > 0.0:
-                deliver &= rng_loss.random((n, n)) >= sim.loss_probability
-            rx_xy[deliver] = np.broadcast_to(msg_xy, (n, n, 2))[deliver]
-            rx_est[deliver] = np.broadcast_to(msg_est, (n, n, 5))[deliver]
-            rx_valid |= deliver
+        # Publish: each copy to each peer arrives 1 + delay (+ jitter) ticks later, or is lost.
+        slot = step % depth
+        ring_pos[slot] = measured[:, :2]
+        ring_pos_tick[slot] = step
+        if vectorized:
+            ring_view[slot] = views
+        else:
+            ring_msgs[slot] = [
+                stages[k].message(step, (float(measured[k, 0]), float(measured[k, 1])),
+                                  float(lam_hat[k]), bool(released[k]))
+                for k in range(n)
+            ]
+        lat = 1 + sim.delay_ticks
+        lat_arr = np.full((n, n), lat, dtype=np.int64)
+        if sim.jitter_ticks > 0:
+            lat_arr += rng_loss.integers(0, sim.jitter_ticks + 1, (n, n))
+        sent = ~np.eye(n, dtype=bool)
+        if sim.loss_probability > 0.0:
+            sent &= rng_loss.random((n, n)) >= sim.loss_probability
+        arrive[slot] = np.where(sent, step + lat_arr, -1)
 
         x = _step_world(cfg, x, v, omega, tau, wheel_base, wheel_max, dt)
         if progress is not None:
@@ -254,6 +325,44 @@ def simulate(
         command=cmd_hist,
         final_pose=x,
     )
+
+
+def _merge_delivered(views: LinkView, sent: LinkView, mask: npt.NDArray[np.bool_]) -> LinkView:
+    """Receiver i merges the views of every sender j with mask[i, j] (newest stamp wins)."""
+    stamp = np.where(mask[:, :, None], sent.stamp[None, :, :], UNKNOWN)  # (recv, send, robot)
+    best = np.argmax(stamp, axis=1)  # (recv, robot): the sender with the newest entry
+    best_stamp = np.take_along_axis(stamp, best[:, None, :], axis=1)[:, 0, :]
+    best_xy = sent.xy[best, np.arange(sent.xy.shape[1])[None, :]]
+    return merge_views(views, best_xy, best_stamp)
+
+
+def _linkstate_estimates(views: LinkView, frame: int, settings: StageSettings, p: TickParams,
+                         released: npt.NDArray[np.bool_]) -> EstimateInput:
+    """`AgentEstimator.step` of kind linkstate for the whole fleet at once."""
+    fresh = fresh_entries(views, frame, settings.max_age_frames)
+    complete = fresh.all(-1)
+    lam = view_lambda2(views.xy, fresh, p.rho1, p.rho2)
+    health = np.where(~complete & ~released, HEALTH_INCOMPLETE, 0)
+    health |= np.where(lam <= LAMBDA2_SPLIT, HEALTH_DISCONNECTED, 0)
+    n = lam.shape[0]
+    return EstimateInput(est=np.zeros((n, 5)), lam_hat=lam, advanced=np.ones(n, bool),
+                         agree=complete, health=health.astype(np.int64), settle=False)
+
+
+def _stack_estimates(parts: list[EstimateInput]) -> EstimateInput:
+    return EstimateInput(
+        est=np.concatenate([e.est for e in parts]),
+        lam_hat=np.concatenate([e.lam_hat for e in parts]),
+        advanced=np.concatenate([e.advanced for e in parts]),
+        agree=np.concatenate([e.agree for e in parts]),
+        health=np.concatenate([e.health for e in parts]),
+        settle=parts[0].settle,
+    )
+
+
+def _row(e: EstimateInput, k: int) -> EstimateInput:
+    return EstimateInput(e.est[k:k + 1], e.lam_hat[k:k + 1], e.advanced[k:k + 1],
+                         e.agree[k:k + 1], e.health[k:k + 1], e.settle)
 
 
 def _step_world(

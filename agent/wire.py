@@ -40,7 +40,7 @@ MAGIC = b"FD"
 VERSION = 1
 HEADER = struct.Struct("<2sBB")
 MAX_JSON_BYTES = 8192  # [B] bound on Status and Diag bodies
-MAX_PAYLOAD_BYTES = HEADER.size + MAX_JSON_BYTES + 16
+MAX_PAYLOAD_BYTES = HEADER.size + 64 + 26 * 999 + 256  # a full link-state view fits
 ROLES = ("agent", "bridge", "mocap", "recorder", "vcreate")
 
 
@@ -94,6 +94,12 @@ class AgentState:
     est: tuple[float, float, float, float, float]
     lambda2_hat: float
     released: bool
+    round: int = 0  # Yang rounds done, r (agent.core.rounds)
+    round_xy: tuple[float, float] = (0.0, 0.0)  # x(r) [m]
+    round_est: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)  # s(r)
+    prev_xy: tuple[float, float] = (0.0, 0.0)  # x(r − 1)
+    prev_est: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    view: tuple[tuple[int, int, float, float], ...] = ()  # link state: (id, stamp, x, y)
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,6 +163,9 @@ Record = MocapPose | AgentState | Command | TruePose | Estop | Status | Diag
 
 _MOCAP = struct.Struct("<HBQdd3d")
 _STATE = struct.Struct("<HBQQdd3d5dd")
+_ROUND = struct.Struct("<Q2d5d2d5dH")  # round, x(r), s(r), x(r−1), s(r−1), view entries
+_VIEW = struct.Struct("<Hqdd")  # robot id, stamp (mocap frame), x, y
+MAX_VIEW = 999
 _CMD = struct.Struct("<HBQQdddd")
 _TRUTH = struct.Struct("<HQd3ddd")
 _ESTOP = struct.Struct("<Bd")
@@ -210,10 +219,17 @@ def encode(rec: Record) -> bytes:
         vals = (rec.x, rec.y, rec.theta, *rec.est, rec.lambda2_hat)
         if not _finite(*vals):
             raise ValueError(f"non-finite agent state for robot {rec.robot_id}: {vals}")
+        rnd = (*rec.round_xy, *rec.round_est, *rec.prev_xy, *rec.prev_est)
+        view_vals = [v for entry in rec.view for v in entry[2:]]
+        if not _finite(*rnd, *view_vals):
+            raise ValueError(f"non-finite round or view data for robot {rec.robot_id}")
+        if len(rec.view) > MAX_VIEW:
+            raise ValueError(f"view of robot {rec.robot_id} has {len(rec.view)} > {MAX_VIEW}")
         body = _STATE.pack(
             rec.robot_id, _F_RELEASED if rec.released else 0, rec.seq, rec.frame,
             rec.t_capture, rec.t_pub, *vals,
-        )
+        ) + _ROUND.pack(rec.round, *rnd, len(rec.view))
+        body += b"".join(_VIEW.pack(*entry) for entry in rec.view)
         return _head(MsgType.AGENT_STATE) + body
     if isinstance(rec, Command):
         if not _finite(rec.v, rec.omega):
@@ -335,7 +351,6 @@ def parse_id(chunk: str | None, known_ids: frozenset[int] | None) -> int | None:
 
 _FIXED_SIZE = {
     MsgType.MOCAP_POSE: _MOCAP.size,
-    MsgType.AGENT_STATE: _STATE.size,
     MsgType.COMMAND: _CMD.size,
     MsgType.TRUE_POSE: _TRUTH.size,
     MsgType.ESTOP: _ESTOP.size,
@@ -403,17 +418,33 @@ def decode(
             x = y = th = math.nan
         return MocapPose(rid, frame, t_cap, t_pub, x, y, th, occluded), None
     if expected is MsgType.AGENT_STATE:
-        vals = _STATE.unpack(body)
+        head = _STATE.size + _ROUND.size
+        if len(body) < head:
+            return None, "size"
+        rnd = _ROUND.unpack_from(body, _STATE.size)
+        count = rnd[-1]
+        if count > MAX_VIEW or len(body) != head + count * _VIEW.size:
+            return None, "size"
+        vals = _STATE.unpack_from(body)
         rid, flags, seq, frame, t_cap, t_pub = vals[:6]
         if (bad := id_ok(rid)) is not None:
             return None, bad
         floats = vals[4:]
         if not _finite(*floats):
             return None, "nonfinite"
+        if not _finite(*rnd[1:-1]):
+            return None, "nonfinite"
+        view = tuple(_VIEW.unpack_from(body, head + i * _VIEW.size) for i in range(count))
+        if not all(_finite(e[2], e[3]) for e in view):
+            return None, "nonfinite"
+        if known_ids is not None and any(e[0] not in known_ids for e in view):
+            return None, "unknown_id"
         x, y, th = vals[6:9]
         est = tuple(vals[9:14])
         return AgentState(
-            rid, seq, frame, t_cap, t_pub, x, y, th, est, vals[14], bool(flags & _F_RELEASED)  # type: ignore[arg-type]
+            rid, seq, frame, t_cap, t_pub, x, y, th, est, vals[14],  # type: ignore[arg-type]
+            bool(flags & _F_RELEASED), rnd[0], rnd[1:3], rnd[3:8], rnd[8:10],  # type: ignore[arg-type]
+            rnd[10:15], view,  # type: ignore[arg-type]
         ), None
     if expected is MsgType.COMMAND:
         rid, _flags, seq, frame, t_cap, t_pub, v, om = _CMD.unpack(body)

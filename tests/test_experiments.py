@@ -16,6 +16,7 @@ import pytest
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.core.graph import lambda2_of_positions
 from fiedler.agent.core.tick import TickParams
+from fiedler.agent.scenarios import random_case
 from fiedler.agent.simulator import SimResult, simulate
 
 pytestmark = pytest.mark.slow
@@ -132,45 +133,6 @@ def test_printed_iv20_sign_makes_the_formation_experiment_fail():
 # random feasible and infeasible formations
 
 
-def random_case(seed: int, feasible: bool) -> dict:
-    rng = np.random.default_rng(seed)
-    grid = np.array([[x, y] for y in (0.4, -0.4) for x in (-0.8, 0.0, 0.8)])
-    starts = grid + rng.uniform(-0.02, 0.02, grid.shape)  # ≥ 0.76 m apart
-    if feasible:
-        while True:
-            radius = rng.uniform(0.85, 1.3)
-            ang = rng.uniform(0, 2 * np.pi) + np.arange(6) * np.pi / 3
-            goals = radius * np.column_stack([np.cos(ang), np.sin(ang)])
-            goals += rng.uniform(-0.05, 0.05, goals.shape)
-            d = np.linalg.norm(goals[:, None] - goals[None], axis=-1) + 9 * np.eye(6)
-            if d.min() >= 0.8 and lambda2_of_positions(goals, 0.7, 2.3) >= 1.2:
-                break
-        goals = goals[rng.permutation(6)]
-    else:
-        ang = rng.uniform(0, 2 * np.pi) + np.arange(6) * np.pi / 3 + rng.uniform(-0.2, 0.2, 6)
-        goals = rng.uniform(3.0, 4.0, (6, 1)) * np.column_stack([np.cos(ang), np.sin(ang)])
-    robots = [
-        {
-            "id": i + 1,
-            "start": {
-                "x": float(starts[i, 0]),
-                "y": float(starts[i, 1]),
-                "theta_deg": float(rng.uniform(-180, 180)),
-            },
-            "goal": [float(goals[i, 0]), float(goals[i, 1])],
-        }
-        for i in range(6)
-    ]
-    return {
-        "name": f"random-{'feasible' if feasible else 'infeasible'}-{seed}",
-        "robots": robots,
-        "control": {"k_c": 1.0, "k_f": 1.0, "k_a": 0.1, "alpha_bar": 1.0, "R": 0.7, "r": 0.4},
-        "release": {"hold_s": 3.0},
-        "duration_s": 30.0,
-        "seed": seed,
-    }
-
-
 @pytest.mark.parametrize(
     ("seed", "feasible"), [(s, True) for s in range(10)] + [(s, False) for s in range(10, 20)]
 )
@@ -232,23 +194,6 @@ def test_simulator_options_run_and_stay_safe(option):
         # oracle robots release on the hold time alone and never look at λ̂
         hold = int(round(cfg.release.hold_s * cfg.rate_hz))
         assert not res.released[hold - 2].any() and res.released[hold].all()
-
-
-@pytest.mark.parametrize(
-    "option",
-    [{"delay_ticks": 2}, {"delay_ticks": 3}, {"delay_ticks": 1, "loss_probability": 0.1}],
-    ids=["delay 2", "delay 3", "delay 1 + loss 10 %"],
-)
-def test_excess_latency_fails_safe_by_never_releasing(option):
-    # algorithm.md §1.5: with the recommended gains keep latency ≲ 20 ms. Beyond it the PI
-    # consensus oscillates (delay 2) or diverges (delay 3, λ̂ → NaN); the release test must
-    # then keep every robot still rather than drive on a wrong λ̂.
-    cfg = load_config(CONFIGS / "formation.yaml").with_overrides(sim=option)
-    res = simulate(cfg, n_ticks=2000)
-    assert not res.released.any()
-    assert np.all(res.command == 0.0)
-    assert np.all(np.isfinite(res.pose))
-    np.testing.assert_array_equal(res.final_pose, res.pose[0])
 
 
 class _DiagLog:

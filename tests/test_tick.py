@@ -269,13 +269,15 @@ def test_fleet_tick_equals_agent_tick_for_every_agent(seed):
     released = rng.random(n) > 0.3
     est0 = rng.uniform(-1.0, 1.0, (n, 5))
     hist0 = rng.uniform(0.5, 0.6, (n, fleet.window_ticks))
-    state = AgentState(est=est0, released=released, hist=hist0, ticks=500)
+    state = AgentState(est=est0, released=released, hist=hist0, ticks=500,
+                       n_new=np.full(n, 500))
     override = None if seed % 2 == 0 else rng.uniform(0.1, 3.0, n)
     out = fleet_tick(pose, peer_xy, peer_est, valid, fleet, state, override)
     for k, rid in enumerate(ids):
         params_k = TickParams.from_config(cfg, rid)
         st_k = AgentState(
-            est=est0[k : k + 1], released=released[k : k + 1], hist=hist0[k : k + 1], ticks=500
+            est=est0[k : k + 1], released=released[k : k + 1], hist=hist0[k : k + 1], ticks=500,
+            n_new=np.full(1, 500),
         )
         peer_ids = np.array([j for j in ids if j != rid])[valid[k]]
         o = agent_tick(

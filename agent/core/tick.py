@@ -89,6 +89,10 @@ class TickParams:
     window_ticks: int
     tolerance: float
     neighbor_tolerance: float
+    kind: Literal["linkstate", "yang"] = "linkstate"
+    health_tolerance: float = 0.2
+    audit: bool = True
+    audit_tolerance: float = 0.3
     v_sign: float = 1.0  # −1 reproduces the printed (wrong) sign of IV.20: negative tests only
     formation_gain: FloatArray = field(init=False)  # (B, 1): −k_f where a goal exists, else 0
     movable: BoolArray = field(init=False)  # (B,): not pinned
@@ -149,6 +153,10 @@ class TickParams:
             window_ticks=max(1, int(round(cfg.release.window_s * cfg.rate_hz))),
             tolerance=cfg.release.tolerance,
             neighbor_tolerance=cfg.release.neighbor_tolerance,
+            kind=est.kind,
+            health_tolerance=est.health_tolerance,
+            audit=est.audit,
+            audit_tolerance=est.audit_tolerance,
         )
 
     @classmethod
@@ -161,6 +169,16 @@ class TickParams:
         """Parameters of every robot in config order (B = N), as the simulator uses them."""
         return cls.for_robots(cfg, cfg.robot_ids)
 
+    def agent(self, k: int) -> TickParams:
+        """The parameters of batch row k alone (B = 1)."""
+        return replace(
+            self,
+            robot_ids=(self.robot_ids[k],),
+            goals=self.goals[k : k + 1],
+            has_goal=self.has_goal[k : k + 1],
+            pinned=self.pinned[k : k + 1],
+        )
+
     def with_printed_iv20_sign(self) -> TickParams:
         """The same parameters with the paper's printed IV.20 sign (v = −k_p cos e ‖τ‖)."""
         return replace(self, v_sign=-1.0)
@@ -172,8 +190,9 @@ class AgentState:
 
     est: FloatArray  # (B, 5) estimator state (y, z1, z2, w1, w2)
     released: BoolArray  # (B,) latched once the release test passes
-    hist: FloatArray  # (B, W) ring buffer of λ̂2 over the release window
+    hist: FloatArray  # (B, W) ring buffer of the last W new λ̂2 (the release window)
     ticks: int  # ticks done so far
+    n_new: npt.NDArray[np.int64]  # (B,) new estimates so far (ticks, or Yang rounds)
 
 
 def initial_agent_state(params: TickParams, seed: int) -> AgentState:
@@ -187,6 +206,7 @@ def initial_agent_state(params: TickParams, seed: int) -> AgentState:
         released=np.zeros(b, dtype=bool),
         hist=np.full((b, params.window_ticks), np.nan),
         ticks=0,
+        n_new=np.zeros(b, dtype=np.int64),
     )
 
 
@@ -208,6 +228,43 @@ class FleetDiagnostics:
     v: FloatArray
     omega: FloatArray
     estimator_reset: BoolArray  # (B,) the estimator diverged this tick and was restarted
+    trusted: BoolArray  # (B,) the estimate may be acted on (else the robot holds)
+    health: npt.NDArray[np.int64]  # (B,) bit set of HEALTH_* reasons (0: healthy)
+
+
+HEALTH_STALE = 1  # no new estimate for too long (round stalled, or the view went stale)
+HEALTH_DISAGREE = 2  # neighbours' estimates differ by more than health_tolerance
+HEALTH_AUDIT = 4  # the estimate is far from λ2 of the link-state view (e.g. locked on λ3)
+HEALTH_RESET = 8  # the estimator diverged and restarted
+HEALTH_INCOMPLETE = 16  # the view lacks robots (before the first release only)
+HEALTH_DISCONNECTED = 32  # the estimate says the graph is split (λ̂2 ≤ 0)
+HEALTH_NAMES = {
+    HEALTH_STALE: "stale", HEALTH_DISAGREE: "disagree", HEALTH_AUDIT: "audit",
+    HEALTH_RESET: "reset", HEALTH_INCOMPLETE: "incomplete", HEALTH_DISCONNECTED: "disconnected",
+}
+
+
+def health_names(bits: int) -> list[str]:
+    """The reasons in a health bit set, e.g. 6 → ["disagree", "audit"]."""
+    return [name for bit, name in HEALTH_NAMES.items() if bits & bit]
+
+
+@dataclass(frozen=True, slots=True)
+class EstimateInput:
+    """What an estimator stage (Yang rounds or link state) hands the control step, batched.
+
+    est: (B, 5) Yang state after this tick's round (held when no round ran; zeros for link
+    state); lam_hat (B,); advanced (B,): a new estimate this tick (enters the settling window);
+    agree (B,): the release test's neighbour condition; health (B,): HEALTH_* bits, where
+    any bit makes the estimate untrusted and a released robot holds still.
+    """
+
+    est: FloatArray
+    lam_hat: FloatArray
+    advanced: BoolArray
+    agree: BoolArray
+    health: npt.NDArray[np.int64]
+    settle: bool = True  # False: exact estimate (link state), no settling window needed
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,6 +294,8 @@ class Diagnostics:
     v: float
     omega: float
     estimator_reset: bool
+    trusted: bool = True
+    health: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -257,6 +316,7 @@ def fleet_tick(
     state: AgentState,
     lambda2_override: FloatArray | None = None,
     obstacle_xy: FloatArray | None = None,
+    estimate: EstimateInput | None = None,
 ) -> FleetOutput:
     """One tick of B agents (IV.3, IV.14–IV.16, IV.18–IV.20 and the Yang et al. estimator).
 
@@ -264,12 +324,42 @@ def fleet_tick(
     marks which peer slots hold data. Non-finite own poses stop the robot and freeze its
     estimator; non-finite peer data is ignored. lambda2_override (B,) replaces λ̂2 (oracle).
     obstacle_xy (B, K, 2): positions that only repel (IV.15), e.g. the last known place of a
-    robot whose agent died; NaN rows are ignored.
+    robot whose agent died; NaN rows are ignored. estimate: the output of an estimator stage
+    (`yang_round` behind the round synchronizer, or the link-state view); without it the tick
+    runs one Yang step on peer_est itself (the synchronous iteration).
     """
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         return _fleet_tick(
-            own_pose, peer_xy, peer_est, peer_valid, params, state, lambda2_override, obstacle_xy
+            own_pose, peer_xy, peer_est, peer_valid, params, state, lambda2_override, obstacle_xy,
+            estimate,
         )
+
+
+def yang_round(
+    est: FloatArray,
+    own_xy: FloatArray,
+    peer_xy: FloatArray,
+    peer_est: FloatArray,
+    peer_ok: BoolArray,
+    params: TickParams,
+) -> FloatArray:
+    """One round of the Yang et al. estimator for B agents (algorithm.md §1.1), (B, 5).
+
+    own_xy (B, 2) and peer_xy (B, M, 2) are the positions sent with the round's states, so two
+    neighbours weigh their edge with the same ψ(d_ij) and the PI consensus keeps its sums.
+    """
+    p = params
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        rel = own_xy[:, None, :] - peer_xy
+        d = np.sqrt((rel * rel).sum(-1))
+        nb = peer_ok & (d < p.rho2)
+        a = bump_value(d, p.rho1, p.rho2) * nb
+        if p.consensus == "smooth":
+            c = bump_value(d, p.consensus_rho1, p.rho2) * nb
+        else:
+            c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
+        pest = np.where(nb[..., None], peer_est, 0.0)
+        return estimator_step(est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
 
 
 def _obstacle_push(own: FloatArray, obstacle_xy: FloatArray, p: TickParams) -> FloatArray:
@@ -317,6 +407,7 @@ def _fleet_tick(
     state: AgentState,
     lambda2_override: FloatArray | None,
     obstacle_xy: FloatArray | None,
+    estimate: EstimateInput | None,
 ) -> FleetOutput:
     if np.isfinite(own_pose.sum() + peer_xy.sum() + peer_est.sum()):  # the usual case
         own_ok = np.ones(own_pose.shape[0], dtype=bool)
@@ -348,34 +439,46 @@ def _fleet_tick(
     nb = valid & (d < p.rho2)
     pest = peer_est if all_valid else np.where(valid[..., None], peer_est, 0.0)
 
-    # λ2 estimator (Yang et al.) on the bump-weighted graph, consensus on c_ij (§1.6).
-    a = psi[:, 0, 1:] * nb
-    if p.consensus == "smooth":
-        c = bump_value(d, p.consensus_rho1, p.rho2) * nb
+    # λ2 estimate: from an estimator stage, or one synchronous Yang step on peer_est here.
+    if estimate is None:
+        a = psi[:, 0, 1:] * nb
+        if p.consensus == "smooth":
+            c = bump_value(d, p.consensus_rho1, p.rho2) * nb
+        else:
+            c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
+        est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
+        if not own_ok.all():
+            est = np.where(own_ok[:, None], est, state.est)
+        advanced = own_ok
+        health = np.zeros(n_b, dtype=np.int64)
     else:
-        c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
-    est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
-    if not own_ok.all():
-        est = np.where(own_ok[:, None], est, state.est)
+        est, advanced, health = estimate.est, estimate.advanced & own_ok, estimate.health.copy()
     est_reset = np.zeros(n_b, dtype=bool)
     if not np.isfinite(est.sum()):
         # A diverged estimator (e.g. far too much message delay, algorithm.md §1.5) must not
         # leave the robot stuck: restart it from a non-zero state and hold until it re-settles.
         est_reset = ~np.all(np.isfinite(est), axis=-1)
         est = np.where(est_reset[:, None], p.est_restart, est)
+        health |= np.where(est_reset, HEALTH_RESET, 0)
         state = replace(
             state,
             released=state.released & ~est_reset,
             hist=np.where(est_reset[:, None], np.nan, state.hist),
         )
-    lam_hat = lambda2_estimate(est, p.gains)
+    if estimate is None or p.kind == "yang":
+        lam_hat = lambda2_estimate(est, p.gains)
+    else:
+        lam_hat = estimate.lam_hat
     lam_used = lam_hat if lambda2_override is None else np.asarray(lambda2_override, float)
 
     ticks = state.ticks + 1
     if state.released.all():
         released, hist = state.released, state.hist
     else:
-        released, hist = _release_test(p, state, ticks, lam_hat, pest, nb, own_ok, lambda2_override)
+        released, hist = _release_test(
+            p, state, ticks, lam_hat, pest, nb, own_ok, lambda2_override, estimate, advanced
+        )
+    trusted = (health == 0) | (lambda2_override is not None)
 
     # Connectivity (IV.3a/b or IV.2 / Section III) and avoidance (IV.15) as weights on x_k − x_j.
     if p.mode == "decentralized":
@@ -398,10 +501,12 @@ def _fleet_tick(
     tau_f = p.formation_gain * (own[:, :2] - p.goals)
     tau = tau_c + tau_f + tau_a
 
-    move = released & own_ok & p.movable
+    move = released & own_ok & p.movable & trusted
     v, omega, e_theta, tau_sat = _unicycle(p, tau, own, move)
 
-    new_state = AgentState(est=est, released=released, hist=hist, ticks=ticks)
+    new_state = AgentState(
+        est=est, released=released, hist=hist, ticks=ticks, n_new=state.n_new + advanced
+    )
     diag = FleetDiagnostics(
         lambda2_hat=lam_hat,
         lambda2_used=lam_used,
@@ -417,6 +522,8 @@ def _fleet_tick(
         v=v,
         omega=omega,
         estimator_reset=est_reset,
+        trusted=trusted,
+        health=health,
     )
     return FleetOutput(v=v, omega=omega, tau=tau_sat, state=new_state, diag=diag)
 
@@ -454,19 +561,35 @@ def _release_test(
     nb: BoolArray,
     own_ok: BoolArray,
     lambda2_override: FloatArray | None,
+    estimate: EstimateInput | None,
+    advanced: BoolArray,
 ) -> tuple[BoolArray, FloatArray]:
-    """Release once λ̂2 varied < tolerance over the window and agrees with the neighbours'."""
+    """Release once λ̂2 varied < tolerance over the window and agrees with the neighbours'.
+
+    The window holds the last estimates that were new (one per Yang round), so a round
+    stretched by message delay cannot pass for a settled one. An exact estimate (link state)
+    needs no window: the hold time, a complete view and λ2 > 0 suffice.
+    """
     hist = state.hist.copy()
-    hist[:, state.ticks % p.window_ticks] = lam_hat
+    rows = np.arange(hist.shape[0])
+    slot = state.n_new % p.window_ticks
+    hist[rows, slot] = np.where(advanced, lam_hat, hist[rows, slot])
     if lambda2_override is not None or p.mode != "decentralized":
         # The law does not use λ̂2 (oracle, IV.2, Section III): only the hold time applies.
         ready = np.full(lam_hat.shape, ticks >= p.hold_ticks)
     else:
-        spread = np.max(hist, axis=-1) - np.min(hist, axis=-1)  # NaN until the window is full
-        settled = spread <= p.tolerance * np.abs(lam_hat)
-        nb_lam = lambda2_estimate(pest, p.gains)
-        gap = np.abs(nb_lam - lam_hat[:, None]) <= p.neighbor_tolerance * np.abs(lam_hat)[:, None]
-        agree = np.all(gap | ~nb, axis=-1)
+        if estimate is not None and not estimate.settle:
+            settled = np.ones(lam_hat.shape, dtype=bool)
+        else:
+            spread = np.max(hist, axis=-1) - np.min(hist, axis=-1)  # NaN until window is full
+            settled = spread <= p.tolerance * np.abs(lam_hat)
+        if estimate is None:
+            nb_lam = lambda2_estimate(pest, p.gains)
+            tol = p.neighbor_tolerance * np.abs(lam_hat)[:, None]
+            gap = np.abs(nb_lam - lam_hat[:, None]) <= tol
+            agree = np.all(gap | ~nb, axis=-1)
+        else:
+            agree = estimate.agree
         ready = (ticks >= p.hold_ticks) & settled & agree & (lam_hat > 0.0)
     return state.released | (ready & own_ok), hist
 
@@ -508,6 +631,8 @@ def agent_diagnostics(diag: FleetDiagnostics, b: int) -> Diagnostics:
         v=float(diag.v[b]),
         omega=float(diag.omega[b]),
         estimator_reset=bool(diag.estimator_reset[b]),
+        trusted=bool(diag.trusted[b]),
+        health=int(diag.health[b]),
     )
 
 
@@ -520,6 +645,7 @@ def agent_tick(
     state: AgentState,
     lambda2_override: float | None = None,
     obstacle_xy: npt.ArrayLike | None = None,
+    estimate: EstimateInput | None = None,
 ) -> TickOutput:
     """One tick of one agent (B = 1): what `fiedler agent` calls on every mocap frame.
 
@@ -545,6 +671,7 @@ def agent_tick(
         state,
         override,
         None if obstacle_xy is None else np.asarray(obstacle_xy, dtype=float).reshape(1, -1, 2),
+        estimate,
     )
     return TickOutput(
         v=float(out.v[0]),

@@ -1,0 +1,234 @@
+"""One agent's estimator stage: what it hears of its peers → the λ̂2 its control step uses.
+
+`AgentEstimator` turns the peer messages an agent received into an `EstimateInput` for the
+tick, and says what the agent sends next (`PeerMessage`). Two kinds (estimator.kind):
+
+- linkstate: merge the peers' views of the fleet (agent.core.linkstate), compute λ2 of the
+  fresh part exactly. Untrusted while the view is incomplete before the first release, or
+  when it shows a split graph.
+- yang: the Yang et al. estimator in numbered rounds (agent.core.rounds). Untrusted when a
+  round is late, when neighbours' λ̂2 disagree by more than health_tolerance, or (audit on)
+  when λ̂2 is far from λ2 of the link-state view, which the agent keeps as well.
+
+Messages are used only from peers that may matter: whose own position is within
+max(ρ2, R) + candidate_margin_m of ours. Pure and deterministic (ticks, no clock, no I/O):
+the simulator's per-agent engine and the agent process run this very class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from fiedler.agent.core.linkstate import UNKNOWN, LinkView, fresh_entries, view_lambda2
+from fiedler.agent.core.rounds import RoundBook, RoundData
+from fiedler.agent.core.tick import (
+    HEALTH_AUDIT,
+    HEALTH_DISAGREE,
+    HEALTH_DISCONNECTED,
+    HEALTH_INCOMPLETE,
+    HEALTH_STALE,
+    EstimateInput,
+    TickParams,
+    yang_round,
+)
+
+FloatArray = npt.NDArray[np.float64]
+Est = tuple[float, float, float, float, float]
+
+STALE_ROUNDS = 10  # rounds after a late one during which the estimate stays flagged stale
+LAMBDA2_SPLIT = 1e-6  # λ2 at or below this: the graph is split (a meaningful tolerance)
+
+
+@dataclass(frozen=True, slots=True)
+class PeerMessage:
+    """What an agent sends with its state after a tick (the wire schema encodes it)."""
+
+    robot_id: int
+    frame: int  # mocap frame of the tick
+    x: float  # measured position at that frame [m]
+    y: float
+    lambda2_hat: float
+    released: bool
+    round: int  # rounds done (yang), r
+    round_xy: tuple[float, float]  # x(r)
+    round_est: Est  # s(r)
+    prev_xy: tuple[float, float]  # x(r − 1)
+    prev_est: Est  # s(r − 1)
+    view_ids: tuple[int, ...]  # the link-state view: robots with a known entry
+    view_xy: tuple[tuple[float, float], ...]
+    view_stamp: tuple[int, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class StageSettings:
+    """Timing of the estimator stage in ticks, derived from the config."""
+
+    max_age_frames: int  # link-state entries older than this leave the graph
+    timeout_ticks: int  # yang: longest wait for a silent candidate
+    margin: float  # [m] candidate margin beyond ρ2 / R
+
+    @classmethod
+    def from_config(cls, cfg: object) -> StageSettings:
+        est, rate = cfg.estimator, cfg.rate_hz  # type: ignore[attr-defined]
+        return cls(
+            max_age_frames=max(1, round(est.linkstate_max_age_s * rate)),
+            timeout_ticks=max(1, round(est.round_timeout_s * rate)),
+            margin=est.candidate_margin_m,
+        )
+
+
+class AgentEstimator:
+    """The estimator stage of one agent (B = 1)."""
+
+    def __init__(self, params: TickParams, fleet_ids: list[int], settings: StageSettings,
+                 est0: FloatArray) -> None:
+        if len(params.robot_ids) != 1:
+            raise ValueError("AgentEstimator is one agent's: params must have B = 1")
+        self.p = params
+        self.rid = params.robot_ids[0]
+        self.ids = list(fleet_ids)
+        self.index = {rid: k for k, rid in enumerate(self.ids)}
+        self.s = settings
+        self.reach = max(params.rho2, params.R) + settings.margin
+        n = len(self.ids)
+        self.view = LinkView(np.zeros((1, n, 2)), np.full((1, n), UNKNOWN, dtype=np.int64))
+        self.book = RoundBook()
+        self.round = 0
+        self.est = np.asarray(est0, dtype=float).reshape(1, 5)
+        self.prev_est = self.est.copy()
+        self.round_xy: tuple[float, float] | None = None
+        self.prev_xy: tuple[float, float] | None = None
+        self.peer_lam: dict[int, tuple[int, float]] = {}  # peer → (round, λ̂2 at that round)
+        self.late_rounds = 0  # rounds that went on without a silent candidate
+        self.last_late = -(10**9)  # round number of the last late round
+        self.lam_view = 0.0
+        self.complete = False
+        self.stale_ticks = 0
+
+    # -- receiving --------------------------------------------------------------------------
+    def receive(self, msg: PeerMessage, own_xy: tuple[float, float] | None) -> bool:
+        """Take one peer message; False when it was ignored (sender out of reach)."""
+        if msg.robot_id == self.rid or msg.robot_id not in self.index:
+            return False
+        if own_xy is not None and np.hypot(msg.x - own_xy[0], msg.y - own_xy[1]) >= self.reach:
+            return False
+        if msg.view_ids:
+            idx = np.array([self.index.get(i, -1) for i in msg.view_ids])
+            ok = idx >= 0
+            stamp = np.asarray(msg.view_stamp, dtype=np.int64)[ok]
+            xy = np.asarray(msg.view_xy, dtype=float).reshape(-1, 2)[ok]
+            idx = idx[ok]
+            newer = stamp > self.view.stamp[0, idx]
+            if newer.any():
+                self.view.stamp[0, idx[newer]] = stamp[newer]
+                self.view.xy[0, idx[newer]] = xy[newer]
+        if self.p.kind == "yang":
+            r = msg.round
+            self.book.add(msg.robot_id, r, RoundData(*msg.round_xy, msg.round_est))
+            if r > 0:
+                self.book.add(msg.robot_id, r - 1, RoundData(*msg.prev_xy, msg.prev_est))
+            lam = (self.p.gains.k3 / self.p.gains.k2) * (1.0 - msg.round_est[2])
+            if r >= self.peer_lam.get(msg.robot_id, (-1, 0.0))[0]:
+                self.peer_lam[msg.robot_id] = (r, lam)
+        return True
+
+    def forget(self, peer: int) -> None:
+        """A peer left (liveliness): its rounds go; its view entry ages out by itself."""
+        self.book.forget(peer)
+        self.peer_lam.pop(peer, None)
+
+    # -- one tick ---------------------------------------------------------------------------
+    def step(self, frame: int, own_xy: tuple[float, float], alive: set[int] | frozenset[int],
+             released: bool) -> EstimateInput:
+        """The estimate for this tick's control step; advances a Yang round when it can."""
+        k = self.index[self.rid]
+        self.view.xy[0, k] = own_xy
+        self.view.stamp[0, k] = frame
+        fresh = fresh_entries(self.view, frame, self.s.max_age_frames)
+        self.complete = bool(fresh.all())
+        self.lam_view = float(view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2)[0])
+        health = 0
+        if self.p.kind == "linkstate":
+            if not self.complete and not released:
+                health |= HEALTH_INCOMPLETE
+            if self.lam_view <= LAMBDA2_SPLIT:
+                health |= HEALTH_DISCONNECTED
+            return EstimateInput(
+                est=self.est, lam_hat=np.array([self.lam_view]), advanced=np.ones(1, bool),
+                agree=np.array([self.complete]), health=np.array([health], dtype=np.int64),
+                settle=False,
+            )
+        return self._yang_step(own_xy, alive)
+
+    def _yang_step(self, own_xy: tuple[float, float], alive: set[int] | frozenset[int]
+                   ) -> EstimateInput:
+        if self.round_xy is None:  # round 0 is where we stand at the first tick
+            self.round_xy = self.prev_xy = own_xy
+        advanced = False
+        inputs = self.book.inputs(self.round, self.round_xy, alive, self.reach,
+                                  self.s.timeout_ticks)
+        if inputs is not None:
+            new = yang_round(
+                self.est, np.array([self.round_xy]), inputs.xy[None], inputs.est[None],
+                np.ones((1, len(inputs.ids)), bool), self.p,
+            )
+            self.prev_est, self.est = self.est, new
+            self.prev_xy, self.round_xy = self.round_xy, own_xy
+            self.round += 1
+            advanced = True
+            self.stale_ticks = 0
+            if inputs.late:
+                self.late_rounds += 1
+                self.last_late = self.round
+        else:
+            self.stale_ticks += 1
+        lam = float((self.p.gains.k3 / self.p.gains.k2) * (1.0 - self.est[0, 2]))
+        health = 0
+        if self.round - self.last_late < STALE_ROUNDS or self.stale_ticks > self.s.timeout_ticks:
+            health |= HEALTH_STALE
+        near = [pl for peer, (r, pl) in self.peer_lam.items()
+                if peer in alive and r >= self.round - 1 and self._is_neighbour(peer)]
+        agree = all(abs(pl - lam) <= self.p.neighbor_tolerance * abs(lam) for pl in near)
+        if any(abs(pl - lam) > self.p.health_tolerance * abs(lam) for pl in near):
+            health |= HEALTH_DISAGREE
+        if self.p.audit and self.complete and \
+                abs(lam - self.lam_view) > self.p.audit_tolerance * max(self.lam_view, 1e-9):
+            health |= HEALTH_AUDIT
+        if lam <= LAMBDA2_SPLIT:
+            health |= HEALTH_DISCONNECTED
+        return EstimateInput(
+            est=self.est, lam_hat=np.array([lam]), advanced=np.array([advanced]),
+            agree=np.array([agree]), health=np.array([health], dtype=np.int64),
+        )
+
+    def _is_neighbour(self, peer: int) -> bool:
+        last = self.book.last_xy(peer)
+        if last is None or self.round_xy is None:
+            return False
+        return bool(np.hypot(last[0] - self.round_xy[0], last[1] - self.round_xy[1]) < self.p.rho2)
+
+    def adopt(self, est: FloatArray) -> None:
+        """Take the tick's estimator state back (it restarts a diverged one)."""
+        if self.p.kind == "yang":
+            self.est = np.asarray(est, dtype=float).reshape(1, 5)
+
+    # -- sending ----------------------------------------------------------------------------
+    def message(self, frame: int, own_xy: tuple[float, float], lam_hat: float,
+                released: bool) -> PeerMessage:
+        """What to send after this tick."""
+        known = np.flatnonzero(self.view.stamp[0] != UNKNOWN)
+        rxy = self.round_xy if self.round_xy is not None else own_xy
+        pxy = self.prev_xy if self.prev_xy is not None else rxy
+        return PeerMessage(
+            robot_id=self.rid, frame=frame, x=own_xy[0], y=own_xy[1],
+            lambda2_hat=lam_hat, released=released, round=self.round,
+            round_xy=(float(rxy[0]), float(rxy[1])),
+            round_est=tuple(float(v) for v in self.est[0]),  # type: ignore[arg-type]
+            prev_xy=(float(pxy[0]), float(pxy[1])),
+            prev_est=tuple(float(v) for v in self.prev_est[0]),  # type: ignore[arg-type]
+            view_ids=tuple(self.ids[i] for i in known),
+            view_xy=tuple((float(a), float(b)) for a, b in self.view.xy[0, known]),
+            view_stamp=tuple(int(s) for s in self.view.stamp[0, known]),
+        )
