@@ -29,6 +29,7 @@ and the safety checks passed.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import os
@@ -44,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
 import zenoh
 from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
@@ -86,6 +88,7 @@ class RunOptions:
     log_level: str = "warning"
     python: str = sys.executable
     connect: tuple[str, ...] = ()  # extra endpoints every process connects to (tools, tests)
+    faults: dict[str, float] | None = None  # runtime.faults overrides (--net-delay, ...)
 
 
 @dataclass
@@ -335,6 +338,15 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     report_dir = opts.report_dir or out.with_name(out.stem + "_report")
     log_dir = report_dir / "logs"
+    if opts.faults:
+        # Every child must see the same injected faults, and the recorder writes them into
+        # the MCAP metadata: the run's children read one effective config, kept with the logs.
+        cfg = cfg.with_overrides(runtime={"faults": {**cfg.runtime.faults.model_dump(),
+                                                     **opts.faults}})
+        log_dir.mkdir(parents=True, exist_ok=True)
+        effective = log_dir / "config.yaml"
+        effective.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+        opts = dataclasses.replace(opts, config_path=effective)
     ports = free_tcp_ports(n_zenoh_ports(cfg, opts))
     link_dir = Path(tempfile.mkdtemp(prefix="fiedler-run-")) \
         if opts.backend == "virtual-create" else None
@@ -431,7 +443,9 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
     rate = cfg.mocap.rate_hz or cfg.rate_hz
     frames = round((opts.duration_s or cfg.duration_s) * rate)
     start_deadline = time.monotonic() + rt.start_timeout_s + 30.0
-    stall_s = rt.lockstep_timeout_s * 2 if opts.clock == "lockstep" else 5.0
+    # Lockstep: an agent gives up on a live peer after lockstep_timeout_s; past that and a
+    # margin without progress the run cannot complete and says so (exit non-zero).
+    stall_s = rt.lockstep_timeout_s + 10.0 if opts.clock == "lockstep" else 5.0
     last_frame, last_progress = -1, time.monotonic()
     live = None
     if opts.status and console.is_terminal:

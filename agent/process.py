@@ -241,6 +241,7 @@ class AgentLoop:
         self.last_frame = -1
         self.last_pose_mono = -math.inf
         self.last_out: tuple[bytes, bytes, bytes | None] | None = None  # state, cmd, diag
+        self.prev_state: bytes | None = None  # the state before last_out's
         self.last_status = -math.inf
         self.status_period = 1.0 / cfg.runtime.status_hz
         self.diag_every = max(1, round(cfg.rate_hz / cfg.runtime.diag_hz))
@@ -368,8 +369,12 @@ class AgentLoop:
         assert isinstance(rec, wire.MocapPose)
         n = rec.frame
         if n == self.last_frame and self.last_out is not None:
-            # Lockstep stall recovery: the mocap re-sent a frame; re-send our answer.
+            # Lockstep stall recovery: the mocap re-sent a frame; re-send our answer, and the
+            # state before it: a peer still at this frame waits for that one (frame n − 1),
+            # and a lost copy of it would otherwise hold the whole run (issue 7).
             self.counters.duplicate_frames += 1
+            if self.prev_state is not None:
+                self.pub_state.put(self.prev_state)
             self._publish_encoded(*self.last_out)
             return
         if n < self.last_frame and self.last_frame - n < 100:
@@ -439,6 +444,7 @@ class AgentLoop:
                     wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
                 if diag_msg is not None:
                     self.pub_diag.put(diag_msg)
+            self.prev_state = self.last_out[0] if self.last_out is not None else None
             self.last_out = (state_msg, cmd, diag_msg)
         if released and not diag.trusted:
             self.phase = "holding"

@@ -621,6 +621,15 @@ def register(app: typer.Typer) -> None:
         no_report: Annotated[bool, typer.Option("--no-report", help="Skip the report.")] = False,
         status: Annotated[bool, typer.Option(
             help="Live status table (default on a terminal).")] = True,
+        net_delay: Annotated[float | None, typer.Option(
+            help="Injected mean delay of every peer message, seconds (runtime.faults.delay_s)."
+        )] = None,
+        net_jitter: Annotated[float | None, typer.Option(
+            help="Injected delay spread: uniform in delay ± jitter, seconds "
+            "(runtime.faults.jitter_s).")] = None,
+        net_loss: Annotated[float | None, typer.Option(
+            help="Injected probability that a peer message is lost (runtime.faults.loss).")]
+        = None,
         log_level: LogLevelOpt = "warning",
     ) -> None:
         """Run the whole fleet as separate processes on peer-to-peer Zenoh, record, report.
@@ -633,7 +642,13 @@ def register(app: typer.Typer) -> None:
 
         _setup_logging(log_level)
         cfg = load_config(config)
+        faults = {k: v for k, v in (("delay_s", net_delay), ("jitter_s", net_jitter),
+                                    ("loss", net_loss)) if v is not None}
+        if faults:  # validated like the YAML section, before anything starts
+            cfg = cfg.with_overrides(runtime={"faults": {**cfg.runtime.faults.model_dump(),
+                                                         **faults}})
         opts = RunOptions(
+            faults=faults or None,
             config_path=config, duration_s=duration, out=out, clock=_clock(cfg, clock),
             backend=backend, mocap=mocap, fleet=fleet_name(cfg, fleet),
             report_dir=report_dir, report=not no_report, status=status, log_level=log_level,

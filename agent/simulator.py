@@ -111,6 +111,7 @@ class SimResult:
     lambda2_hat: FloatArray  # (T, N) each robot's estimate after its tick
     released: npt.NDArray[np.bool_]  # (T, N)
     command: FloatArray  # (T, N, 2) (v, ω) sent
+    health: npt.NDArray[np.int64]  # (T, N) estimate health bits (agent.core.tick.HEALTH_*)
     final_pose: FloatArray  # (N, 3) after the last step
 
     def index(self, robot_id: int) -> int:
@@ -200,6 +201,7 @@ def simulate(
     lam_hat_hist = np.empty((steps, n))
     rel_hist = np.empty((steps, n), dtype=bool)
     cmd_hist = np.empty((steps, n, 2))
+    health_hist = np.zeros((steps, n), dtype=np.int64)
     metrics = fleet_metrics(x[:, :2], ids, rho1, rho2)
     alive = [frozenset(ids) - {rid} for rid in ids]
 
@@ -257,6 +259,7 @@ def simulate(
             state = out.state
             v, omega, tau, est = out.v, out.omega, out.tau, out.state.est
             lam_hat, released = out.diag.lambda2_hat, out.diag.released
+            health_hist[step] = out.diag.health
             diags = [agent_diagnostics(out.diag, k) for k in range(n)] if log is not None else []
         else:
             v, omega = np.zeros(n), np.zeros(n)
@@ -278,6 +281,7 @@ def simulate(
                 agent_states[k] = o.state
                 v[k], omega[k], est[k] = o.v, o.omega, o.est
                 lam_hat[k], released[k] = o.diag.lambda2_hat, o.diag.released
+                health_hist[step, k] = o.diag.health
                 tau[k] = o.diag.tau if o.diag.released and o.diag.trusted else (0.0, 0.0)
                 diags.append(o.diag)
         for k, stage in enumerate(stages):
@@ -323,6 +327,7 @@ def simulate(
         lambda2_hat=lam_hat_hist,
         released=rel_hist,
         command=cmd_hist,
+        health=health_hist,
         final_pose=x,
     )
 

@@ -31,7 +31,7 @@ def status_table(
     """
     dead = dead or set()
     t = Table(title=title, expand=False)
-    for col in ("robot", "state", "λ̂2", "x", "y", "θ", "v", "ω", "nbrs", "age [fr]",
+    for col in ("robot", "state", "λ̂2", "estimate", "x", "y", "θ", "v", "ω", "nbrs", "age [fr]",
                 "bridge", "rejects"):
         t.add_column(col, justify="right")
     for rid in robot_ids:
@@ -45,16 +45,39 @@ def status_table(
         if age is not None and age > 2.0 and state != "DEAD":
             state = f"{state} (silent {age:.0f}s)"
         t.add_row(
-            str(rid), str(state), _f(a.get("lambda2_hat")), _f(pose[0]), _f(pose[1]),
+            str(rid), str(state), _f(a.get("lambda2_hat")), _health(a), _f(pose[0]), _f(pose[1]),
             _f(pose[2], "{:.2f}"), _f(a.get("v")), _f(a.get("omega")),
             _f(a.get("n_neighbors"), "{:d}"), _f(a.get("msg_age_frames"), "{:d}"),
             str(bstate), str(rej),
         )
     m = statuses.get("mocap", {})
     r = statuses.get("recorder", {})
+    faults = _faults(robot_ids, statuses)
     t.caption = (
         f"mocap: {m.get('state', '…')} frame {m.get('frame', '–')}"
         f"{'/' + str(m['max_frames']) if m.get('max_frames') else ''}   "
         f"recorder: {r.get('state', '…')} ({sum((r.get('counts') or {}).values())} records)"
+        f"{faults}"
     )
     return t
+
+
+def _health(agent: dict[str, Any]) -> str:
+    """"ok" or the reasons the estimate is not trusted (agent.core.tick.HEALTH_NAMES)."""
+    if "trusted" not in agent:
+        return "…"
+    if agent["trusted"]:
+        return "ok"
+    return ",".join(agent.get("health") or ["untrusted"])
+
+
+def _faults(robot_ids: list[int], statuses: Mapping[str, dict[str, Any]]) -> str:
+    """Caption part for injected network faults: peer messages dropped / delayed so far."""
+    dropped = delayed = 0
+    for rid in robot_ids:
+        f = statuses.get(f"agent-{rid}", {}).get("faults") or {}
+        dropped += int(f.get("dropped") or 0)
+        delayed += int(f.get("delayed") or 0)
+    if not dropped and not delayed:
+        return ""
+    return f"   injected faults: {dropped} peer messages dropped, {delayed} delayed"

@@ -24,7 +24,6 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
 UNKNOWN = -1  # stamp of a robot never heard of
-ISOLATE = 1.0e9  # diagonal given to left-out nodes: their eigenvalues sit far above λ2
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,8 +69,9 @@ def fresh_entries(view: LinkView, frame: int, max_age_frames: int) -> BoolArray:
 def view_lambda2(xy: FloatArray, include: BoolArray, rho1: float, rho2: float) -> FloatArray:
     """λ2 of the bump-weighted Laplacian (II.1–II.2) of each agent's included nodes, (B,).
 
-    Left-out nodes get no edges and a huge diagonal, so their eigenvalues sit above every
-    eigenvalue of the included subgraph and the second smallest is that subgraph's λ2.
+    Left-out nodes get no edges and the diagonal 2N + 1, above every eigenvalue of the
+    included subgraph (≤ 2·max degree ≤ 2(N − 1) for weights ≤ 1), so the second smallest is
+    that subgraph's λ2; a small bound keeps eigvalsh's absolute error at ~N·1e-16.
     Fewer than two included nodes: λ2 = 0 (no graph to speak of).
     """
     diff = xy[:, :, None, :] - xy[:, None, :, :]
@@ -83,7 +83,7 @@ def view_lambda2(xy: FloatArray, include: BoolArray, rho1: float, rho2: float) -
     diag = np.arange(n)
     w[:, diag, diag] = 0.0
     lap = -w
-    lap[:, diag, diag] = np.where(include, w.sum(-1), ISOLATE)
+    lap[:, diag, diag] = np.where(include, w.sum(-1), 2.0 * n + 1.0)
     eig = np.linalg.eigvalsh(lap)
     lam2 = eig[:, 1] if n > 1 else np.zeros(xy.shape[0])
     return np.where(include.sum(-1) >= 2, lam2, 0.0)

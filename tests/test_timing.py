@@ -1,0 +1,227 @@
+"""λ2 estimation that no delay, jitter, loss or pose noise can break (issue 7).
+
+The simulator models the network per link (sim.delay_ticks, jitter_ticks, loss_probability)
+and runs the very estimator stage the agent process runs (agent.core.exchange). The grid here
+is a representative subset; `bench/robustness.py` runs the whole grid of the issue.
+Each run must: release every robot, keep the true λ2 > 0 and d_min > r, bring feasible goals
+within 5 cm, and track λ2 once released (p95 |λ̂2 − λ2|/λ2 ≤ 0.3 per run, median ≤ 0.1).
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fiedler.agent.config import ExperimentConfig, load_config, parse_config
+from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, StageSettings
+from fiedler.agent.core.graph import lambda2_of_positions
+from fiedler.agent.core.linkstate import empty_views, merge_views, view_lambda2
+from fiedler.agent.core.rounds import RoundBook, RoundData
+from fiedler.agent.core.tick import HEALTH_AUDIT, TickParams, initial_agent_state
+from fiedler.agent.scenarios import grid_case, random_case
+from fiedler.agent.simulator import SimResult, simulate
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def with_network(cfg: ExperimentConfig, kind: str, delay: int, loss: float, noise: float,
+                 **extra: object) -> ExperimentConfig:
+    data = cfg.model_dump()
+    data["estimator"]["kind"] = kind
+    data["sim"].update(delay_ticks=delay, loss_probability=loss, pose_noise_m=noise)
+    for section, values in extra.items():
+        data[section].update(values)  # type: ignore[arg-type]
+    return parse_config(data)
+
+
+def p95_tracking(res: SimResult) -> float:
+    """p95 over released ticks of |λ̂2 − λ2|/λ2 (every robot's estimate)."""
+    rel = np.abs(res.lambda2_hat - res.lambda2[:, None]) / res.lambda2[:, None]
+    return float(np.nanpercentile(rel[res.released], 95))
+
+
+def assert_paper_claims(res: SimResult, feasible: bool) -> None:
+    cfg = res.config
+    assert res.released[-1].all(), f"never released: {np.flatnonzero(~res.released[-1])}"
+    assert res.lambda2.min() > 0.0, res.lambda2.min()
+    assert res.d_min.min() > cfg.control.r, res.d_min.min()
+    if feasible:
+        errors = res.formation_errors()
+        assert max(errors.values()) < 0.05, errors
+
+
+TRACKING: dict[str, float] = {}
+
+GRID = [
+    # (config, kind, delay_ticks, loss, pose noise [m], duration [s])
+    ("formation", "linkstate", 5, 0.3, 0.01, 40.0),
+    ("formation", "linkstate", 3, 0.2, 0.002, 40.0),
+    ("dragged", "linkstate", 5, 0.3, 0.01, 40.0),
+    ("dragged", "linkstate", 2, 0.0, 0.0, 40.0),
+    ("formation", "yang", 3, 0.2, 0.0, 40.0),
+    ("formation", "yang", 1, 0.3, 0.002, 40.0),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "kind", "delay", "loss", "noise", "duration"), GRID)
+def test_shipped_experiment_holds_under_delay_loss_and_noise(name, kind, delay, loss, noise,
+                                                             duration):
+    base = load_config(CONFIGS / f"{name}.yaml").with_overrides(duration_s=duration)
+    cfg = with_network(base, kind, delay, loss, noise)
+    res = simulate(cfg)
+    assert_paper_claims(res, feasible=name == "formation")
+    if name == "dragged":
+        # robot 4 has no goal: it holds until λ2 < ᾱ, then is dragged (the paper's claim)
+        assert res.displacement(4).max() > 1.0
+    p95 = p95_tracking(res)
+    TRACKING[f"{name}-{kind}-{delay}-{loss}-{noise}"] = p95
+    assert p95 <= 0.3, p95
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("seed", "feasible"), [(0, True), (3, True), (7, True), (12, False)])
+def test_random_formations_hold_under_the_worst_network(seed, feasible):
+    cfg = with_network(parse_config(random_case(seed, feasible)), "linkstate", 5, 0.3, 0.01)
+    res = simulate(cfg)
+    assert_paper_claims(res, feasible)
+    if not feasible:
+        assert max(res.formation_errors().values()) > 1.0  # the goals really are out of reach
+    p95 = p95_tracking(res)
+    TRACKING[f"random-{seed}"] = p95
+    assert p95 <= 0.3, p95
+
+
+@pytest.mark.slow
+def test_twenty_five_robots_release_and_hold_under_delay_and_loss():
+    cfg = with_network(parse_config(grid_case(5, 5, duration=15.0)), "linkstate", 3, 0.2, 0.002)
+    res = simulate(cfg)
+    assert_paper_claims(res, feasible=False)  # 15 s is too short to arrive; safety holds
+    assert max(res.formation_errors().values()) < 0.45  # every robot made way to its goal
+    TRACKING["grid25"] = p95_tracking(res)
+    assert TRACKING["grid25"] <= 0.3
+
+
+@pytest.mark.slow
+def test_median_tracking_error_over_the_grid_is_within_ten_percent():
+    if len(TRACKING) < 6:
+        pytest.skip("runs after the grid tests in the same session")
+    assert float(np.median(list(TRACKING.values()))) <= 0.1, TRACKING
+
+
+# ---------------------------------------------------------------------------------------------
+# the estimator stage's rules
+
+
+def test_a_view_keeps_the_newest_entry_robot_by_robot():
+    view = empty_views(1, 3)
+    view = merge_views(view, np.array([[[1.0, 0.0], [2.0, 0.0], [0.0, 0.0]]]),
+                       np.array([[5, 2, -1]]))
+    view = merge_views(view, np.array([[[9.0, 9.0], [3.0, 0.0], [4.0, 0.0]]]),
+                       np.array([[4, 6, 1]]))
+    np.testing.assert_array_equal(view.stamp, [[5, 6, 1]])
+    np.testing.assert_array_equal(view.xy[0], [[1.0, 0.0], [3.0, 0.0], [4.0, 0.0]])
+
+
+def test_view_lambda2_is_lambda2_of_the_included_subgraph():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        n = int(rng.integers(3, 9))
+        xy = rng.uniform(-1.5, 1.5, (1, n, 2))
+        keep = rng.random(n) > 0.3
+        keep[:2] = True
+        got = view_lambda2(xy, keep[None], 0.7, 2.3)[0]
+        assert got == pytest.approx(lambda2_of_positions(xy[0][keep], 0.7, 2.3), abs=1e-9)
+
+
+def test_a_round_waits_for_a_candidate_then_gives_up_after_the_timeout():
+    book = RoundBook()
+    book.add(2, 0, RoundData(1.0, 0.0, (0.1, 0.1, 0.01, 0.0, 0.0)))
+    book.add(3, 1, RoundData(9.0, 0.0, (0.2, 0.2, 0.04, 0.0, 0.0)))  # far away: not waited for
+    assert book.inputs(1, (0.0, 0.0), {2, 3}, 2.8, timeout_ticks=2) is None  # 2 is at round 0
+    assert book.inputs(1, (0.0, 0.0), {2, 3}, 2.8, timeout_ticks=2) is None
+    late = book.inputs(1, (0.0, 0.0), {2, 3}, 2.8, timeout_ticks=2)
+    assert late is not None and late.ids == [] and late.late == [2]
+    book.add(2, 1, RoundData(1.0, 0.0, (0.3, 0.3, 0.09, 0.0, 0.0)))
+    on_time = book.inputs(1, (0.0, 0.0), {2, 3}, 2.8, timeout_ticks=2)
+    assert on_time is not None and on_time.ids == [2] and on_time.late == []
+    np.testing.assert_array_equal(on_time.est[0], (0.3, 0.3, 0.09, 0.0, 0.0))
+
+
+def test_a_peer_two_rounds_ahead_without_our_round_is_not_waited_for():
+    book = RoundBook()
+    book.add(2, 7, RoundData(1.0, 0.0, (0.1,) * 5))
+    got = book.inputs(4, (0.0, 0.0), {2}, 2.8, timeout_ticks=50)
+    assert got is not None and got.ids == [] and got.late == []
+
+
+def _message(stage: AgentEstimator, frame: int, xy: tuple[float, float]) -> PeerMessage:
+    return stage.message(frame, xy, 0.0, False)
+
+
+def test_rounds_make_the_yang_iteration_independent_of_delay():
+    """Two agents 1 m apart: with 0 and with 7 ticks of one-way delay, round r of each holds
+    the same state to the last bit; delay only changes when round r is reached."""
+    cfg = load_config(CONFIGS / "formation.yaml").with_overrides(estimator={"kind": "yang"})
+    cfg = cfg.model_copy(update={"robots": cfg.robots[:2]})
+    settings = StageSettings.from_config(cfg)
+    fleet = TickParams.for_robots(cfg, [1, 2])
+    pos = {1: (0.0, 0.0), 2: (1.0, 0.0)}
+
+    def run(delay: int, ticks: int) -> dict[int, list[np.ndarray]]:
+        stages = {k: AgentEstimator(fleet.agent(k), [1, 2], settings,
+                                    initial_agent_state(fleet.agent(k), cfg.seed).est)
+                  for k in range(2)}
+        inflight: list[tuple[int, int, PeerMessage]] = []
+        by_round: dict[int, list[np.ndarray]] = {1: [], 2: []}
+        for t in range(ticks):
+            for _, to, msg in [m for m in inflight if m[0] == t]:
+                stages[to].receive(msg, pos[to + 1])
+            inflight = [m for m in inflight if m[0] > t]
+            for k, st in stages.items():
+                before = st.round
+                st.step(t, pos[k + 1], frozenset({2 - k}), False)
+                if st.round > before:
+                    by_round[k + 1].append(st.est.copy())
+            for k, st in stages.items():
+                inflight.append((t + 1 + delay, 1 - k, _message(st, t, pos[k + 1])))
+        return by_round
+
+    fast, slow = run(0, 60), run(7, 60 * 8)
+    r = min(len(slow[1]), len(fast[1]))
+    assert r >= 40
+    for k in (1, 2):
+        np.testing.assert_array_equal(np.array(slow[k][:r]), np.array(fast[k][:r]))
+
+
+# ---------------------------------------------------------------------------------------------
+# health: an estimate that cannot be trusted is never acted on
+
+
+@pytest.mark.slow
+def test_eigenvalue_crossing_raises_the_audit_flag_and_the_robot_holds():
+    """Experiment 2 (dragged) with the Yang estimator: λ2 and λ3 cross while the robots move
+    (algorithm.md §1.7), the power iteration stays on the old eigenvalue (now λ3). The audit
+    against the link-state view flags it; a flagged robot commands zero."""
+    base = load_config(CONFIGS / "dragged.yaml").with_overrides(duration_s=30.0)
+    off = simulate(with_network(base, "yang", 0, 0.0, 0.0, estimator={"audit": False}))
+    over = (off.lambda2_hat - off.lambda2[:, None]) / off.lambda2[:, None]
+    assert (over[off.released] > 0.3).any()  # the failure the flag is for does happen
+    on = simulate(with_network(base, "yang", 0, 0.0, 0.0))
+    flagged = (on.health & HEALTH_AUDIT) != 0
+    assert flagged[on.released].any()
+    held = flagged & on.released
+    assert np.all(on.command[held] == 0.0)  # the safe reaction: hold
+    assert on.lambda2.min() > 0.0 and on.d_min.min() > base.control.r
+
+
+@cache
+def _formation_release() -> float:
+    res = simulate(load_config(CONFIGS / "formation.yaml").with_overrides(duration_s=12.0))
+    return float(res.released.argmax(0).max() * res.config.dt)
+
+
+def test_linkstate_releases_the_formation_on_the_hold_time_alone():
+    assert _formation_release() == pytest.approx(9.0, abs=0.02)
