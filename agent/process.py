@@ -526,7 +526,9 @@ class AgentLoop:
         self.pending = keep
 
     def _check_pose_age(self) -> None:
-        if self.last_frame < 0 and self.last_out is None:
+        # Lockstep: the world moves only with mocap frames, so a pause is no stale pose; a zero
+        # command stamped with the next frame would be stepped instead of that frame's command.
+        if self.lockstep or (self.last_frame < 0 and self.last_out is None):
             return
         age = time.monotonic() - self.last_pose_mono
         if age > self.cfg.runtime.own_pose_max_age_s and self.phase != "no-pose":

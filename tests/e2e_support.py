@@ -150,3 +150,30 @@ def monitor_for_run(tmp: Path, config: Path, *args: str) -> Iterator[tuple[Monit
             fleet_run.proc.kill()
             for pid in fleet_pids(fleet_run.fleet).values():
                 os.kill(pid, signal.SIGKILL)
+
+
+def lockstep_deviation(log: Any, cfg: Any) -> float:
+    """Largest difference between a lockstep run's MCAP and `simulate(cfg, "per-agent")`:
+    true poses at every integration step and commands at every frame (≥ 98 % of each must be
+    in the log; the recorder's copies are compared at their own frame)."""
+    from fiedler.agent.simulator import simulate
+
+    sim = simulate(cfg, engine="per-agent")
+    sim_pose = np.concatenate([sim.pose, sim.final_pose[None]], axis=0)  # steps 0..n
+    dt = 1.0 / cfg.rate_hz
+    worst = 0.0
+    for k, rid in enumerate(sim.ids):
+        tp = log.robots[rid].true_pose
+        step = np.rint(tp.t / dt).astype(int)
+        assert len(np.unique(step)) >= 0.98 * (cfg.n_ticks + 1)
+        assert step.max() <= cfg.n_ticks
+        xy = np.column_stack([tp.x, tp.y])
+        worst = max(worst, float(np.abs(xy - sim_pose[step, k, :2]).max()),
+                    float(np.abs(np.angle(np.exp(1j * (tp.theta - sim_pose[step, k, 2])))).max()))
+        cmd = log.robots[rid].command
+        frame = np.rint(cmd.t / dt).astype(int)
+        real = frame < cfg.n_ticks  # the exit zero is stamped with the frame after the last
+        assert len(np.unique(frame[real])) >= 0.98 * cfg.n_ticks
+        worst = max(worst, float(np.abs(cmd.v[real] - sim.command[frame[real], k, 0]).max()),
+                    float(np.abs(cmd.omega[real] - sim.command[frame[real], k, 1]).max()))
+    return worst

@@ -14,7 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from e2e_support import CONFIGS, finish, fleet_pids, monitor_for_run, start_run, true_xy, wait_for
+from e2e_support import (
+    CONFIGS,
+    finish,
+    fleet_pids,
+    lockstep_deviation,
+    monitor_for_run,
+    start_run,
+    true_xy,
+    wait_for,
+)
 from fiedler.agent import wire
 from fiedler.agent.config import load_config
 from fiedler.agent.recording import read_log
@@ -31,8 +40,6 @@ HOLD = CONFIGS / "runtime_hold.yaml"
 def test_lockstep_run_reaches_the_formation_and_equals_the_simulator(tmp_path: Path) -> None:
     """From the MCAP alone: λ2 > 0 always, d_min > r, goals within 5 cm; and the distributed
     lockstep run reproduces `simulator.simulate` (same config, seed; mocap noise 0)."""
-    from fiedler.agent.simulator import simulate
-
     run = start_run(tmp_path, FORMATION, "--clock", "lockstep")
     rc = finish(run, 120)
     assert rc == 0, run.output()
@@ -49,25 +56,7 @@ def test_lockstep_run_reaches_the_formation_and_equals_the_simulator(tmp_path: P
         p = log.robots[r.id].pose
         assert math.hypot(p.x[-1] - r.goal[0], p.y[-1] - r.goal[1]) < 0.05
 
-    sim = simulate(cfg, engine="per-agent")
-    sim_pose = np.concatenate([sim.pose, sim.final_pose[None]], axis=0)  # steps 0..n
-    dt = 1.0 / cfg.rate_hz
-    worst = 0.0
-    for k, rid in enumerate(sim.ids):
-        tp = log.robots[rid].true_pose
-        step = np.rint(tp.t / dt).astype(int)
-        assert len(np.unique(step)) >= 0.98 * (cfg.n_ticks + 1)
-        assert step.max() <= cfg.n_ticks
-        xy = np.column_stack([tp.x, tp.y])
-        worst = max(worst, float(np.abs(xy - sim_pose[step, k, :2]).max()),
-                    float(np.abs(np.angle(np.exp(1j * (tp.theta - sim_pose[step, k, 2])))).max()))
-        cmd = log.robots[rid].command
-        frame = np.rint(cmd.t / dt).astype(int)
-        real = frame < cfg.n_ticks  # the exit zero is stamped with the frame after the last
-        assert len(np.unique(frame[real])) >= 0.98 * cfg.n_ticks
-        worst = max(worst, float(np.abs(cmd.v[real] - sim.command[frame[real], k, 0]).max()),
-                    float(np.abs(cmd.omega[real] - sim.command[frame[real], k, 1]).max()))
-    assert worst < 1e-9, f"lockstep run differs from the simulator by {worst:.3g}"
+    assert lockstep_deviation(log, cfg) < 1e-9
     assert (run.report_dir / "metrics.json").exists()
 
 

@@ -60,7 +60,7 @@ GRID = [
     ("formation", "linkstate", 3, 0.2, 0.002, 40.0),
     ("dragged", "linkstate", 5, 0.3, 0.01, 40.0),
     ("dragged", "linkstate", 2, 0.0, 0.0, 40.0),
-    ("formation", "yang", 3, 0.2, 0.0, 40.0),
+    ("formation", "yang", 2, 0.2, 0.0, 60.0),
     ("formation", "yang", 1, 0.3, 0.002, 40.0),
 ]
 

@@ -1,0 +1,103 @@
+"""The robustness grid of issue 7: every estimator kind under delay × loss × pose noise.
+
+    .venv/bin/python bench/robustness.py [--kind linkstate|yang] [--quick] [--jobs 2]
+
+Scenarios: formation, dragged, 20 random six-robot formations (10 feasible, 10 infeasible;
+agent.scenarios.random_case) and a 5 × 5 grid (N = 25); network: sim.delay_ticks ∈ {0, 1, 2,
+3, 5} × loss_probability ∈ {0, 0.2, 0.3} × pose_noise_m ∈ {0, 0.002, 0.01}. A run passes when
+every robot is released, the true λ2 stays > 0, d_min > r and feasible goals end within 5 cm.
+Prints one row per network cell and writes every run to bench/results/robustness-<kind>.json.
+--quick: 4 random seeds and no N = 25.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from fiedler.agent.config import load_config, parse_config
+from fiedler.agent.scenarios import grid_case, random_case
+from fiedler.agent.simulator import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+DELAYS = (0, 1, 2, 3, 5)
+LOSSES = (0.0, 0.2, 0.3)
+NOISES = (0.0, 0.002, 0.01)
+
+
+def scenarios(quick: bool) -> list[tuple[str, dict, bool]]:
+    out = []
+    for name, feasible in (("formation", True), ("dragged", False)):
+        data = load_config(ROOT / "configs" / f"{name}.yaml").model_dump()
+        data["duration_s"] = 40.0
+        out.append((name, data, feasible))
+    seeds = [(0, True), (1, True), (10, False), (11, False)] if quick else \
+        [(s, True) for s in range(10)] + [(s, False) for s in range(10, 20)]
+    for seed, feasible in seeds:
+        out.append((f"random-{seed}", random_case(seed, feasible), feasible))
+    if not quick:
+        out.append(("grid25", grid_case(5, 5, duration=30.0), False))
+    return out
+
+
+def run_one(job: tuple[str, dict, bool, str, int, float, float]) -> dict:
+    name, data, feasible, kind, delay, loss, noise = job
+    data = json.loads(json.dumps(data))
+    data.setdefault("estimator", {})["kind"] = kind
+    data.setdefault("sim", {}).update(delay_ticks=delay, loss_probability=loss,
+                                      pose_noise_m=noise)
+    cfg = parse_config(data)
+    t0 = time.perf_counter()
+    res = simulate(cfg)
+    wall = time.perf_counter() - t0
+    rel_any = res.released.any(0)
+    release = np.where(rel_any, res.released.argmax(0) * cfg.dt, np.inf)
+    err = np.abs(res.lambda2_hat - res.lambda2[:, None]) / res.lambda2[:, None]
+    p95 = float(np.nanpercentile(err[res.released], 95)) if res.released.any() else float("nan")
+    errors = res.formation_errors()
+    ok = bool(res.released[-1].all() and res.lambda2.min() > 0.0
+              and res.d_min.min() > cfg.control.r
+              and (not feasible or max(errors.values()) < 0.05))
+    return {"scenario": name, "kind": kind, "delay_ticks": delay, "loss": loss, "noise_m": noise,
+            "ok": ok, "release_max_s": float(release.max()),
+            "lambda2_min": float(res.lambda2.min()),
+            "d_min": float(res.d_min.min()), "p95_rel_error": p95,
+            "formation_error_max": max(errors.values()) if errors else 0.0, "wall_s": wall}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--kind", default="linkstate", choices=("linkstate", "yang"))
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args()
+    jobs = [(n, d, f, args.kind, dl, lo, no) for (n, d, f), dl, lo, no in
+            itertools.product(scenarios(args.quick), DELAYS, LOSSES, NOISES)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.jobs) as pool:
+        results = list(pool.map(run_one, jobs, chunksize=1))
+    tag = f"{args.kind}{'-quick' if args.quick else ''}"
+    out = ROOT / "bench" / "results" / f"robustness-{tag}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1) + "\n")
+    print(f"{len(results)} runs of kind {args.kind} in {time.perf_counter() - t0:.0f} s -> {out}")
+    print("| delay | loss | noise [m] | pass | worst release [s] | median p95 | max p95 |")
+    print("|---|---|---|---|---|---|---|")
+    for dl, lo, no in itertools.product(DELAYS, LOSSES, NOISES):
+        cell = [r for r in results if (r["delay_ticks"], r["loss"], r["noise_m"]) == (dl, lo, no)]
+        p95 = [r["p95_rel_error"] for r in cell]
+        print(f"| {dl} | {lo} | {no} | {sum(r['ok'] for r in cell)}/{len(cell)} | "
+              f"{max(r['release_max_s'] for r in cell):.2f} | {np.nanmedian(p95):.3f} | "
+              f"{np.nanmax(p95):.3f} |")
+    allp = [r["p95_rel_error"] for r in results]
+    print(f"all: {sum(r['ok'] for r in results)}/{len(results)} pass; median of p95 "
+          f"{np.nanmedian(allp):.3f}, max {np.nanmax(allp):.3f}")
+
+
+if __name__ == "__main__":
+    main()
