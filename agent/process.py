@@ -410,6 +410,7 @@ class AgentLoop:
         released = bool(diag.released)
         l2 = float(diag.lambda2_hat)
         est_out = tuple(float(v) for v in np.asarray(out.est, dtype=float).reshape(5))
+        health_changed = int(diag.health) != self.health
         self.health = int(diag.health)
         if not diag.trusted:
             self.counters.untrusted_ticks += 1
@@ -438,7 +439,8 @@ class AgentLoop:
             diag_msg = None
             # Diagnostics (JSON) at diag_hz, not every frame: they are for people and logs, and
             # encoding them was a large share of an agent's CPU per frame.
-            if n % self.diag_every == 0 or diag.estimator_reset:
+            # ...and at once when the estimate's health changes (an /events entry in the log).
+            if n % self.diag_every == 0 or diag.estimator_reset or health_changed:
                 body = json_safe(diag)  # a dataclass: its fields, JSON-safe
                 diag_msg = self._encode_diag(
                     wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))

@@ -35,6 +35,7 @@ from fiedler.agent.core.graph import (
     laplacian,
     weight_matrix,
 )
+from fiedler.agent.core.tick import health_event
 from fiedler.agent.recording import LogWriter
 
 log = logging.getLogger(__name__)
@@ -89,6 +90,7 @@ class Recorder:
         self.last_pose: dict[int, tuple[float, float]] = {}
         self.counts: dict[str, int] = {}
         self.last_status = -math.inf
+        self.health: dict[int, int] = {}  # last estimate-health bits per robot (events)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         item = (str(sample.key_expr), sample.payload.to_bytes(), False,
@@ -191,6 +193,12 @@ class Recorder:
             w.command(self.t_of(rec.frame), rec.robot_id, rec.v, rec.omega)
         elif isinstance(rec, wire.Diag):
             w.diagnostics(self.t_of(rec.frame), rec.robot_id, rec.body)
+            bits = rec.body.get("health")
+            if isinstance(bits, int):
+                msg = health_event(self.health.get(rec.robot_id, 0), bits)
+                self.health[rec.robot_id] = bits
+                if msg is not None:
+                    w.event(self.t_of(rec.frame), "estimate", msg, rec.robot_id)
         elif isinstance(rec, wire.TruePose):
             w.pose(self.t_now, rec.robot_id, rec.x, rec.y, rec.theta, truth=True)
         elif isinstance(rec, wire.Status):

@@ -41,6 +41,7 @@ from fiedler.agent.core.tick import (
     agent_diagnostics,
     agent_tick,
     fleet_tick,
+    health_event,
     initial_agent_state,
 )
 from fiedler.agent.core.unicycle import integrate_unicycle, limit_wheel_speeds
@@ -65,6 +66,7 @@ class SimLog(Protocol):
     def fleet(
         self, t: float, lambda2: float, det_m: float, d_min: float, d_min_pair: tuple[int, int]
     ) -> None: ...
+    def event(self, t: float, kind: str, message: str, robot_id: int | None = None) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -291,6 +293,12 @@ def simulate(
         cmd_hist[step, :, 0], cmd_hist[step, :, 1] = v, omega
         if log is not None and step % sim.log_every == 0:
             _log_tick(log, t, ids, x, measured, est, lam_hat, released, v, omega, diags, metrics)
+        if log is not None:
+            prev = health_hist[step - 1] if step > 0 else np.zeros(n, dtype=np.int64)
+            for k in np.flatnonzero(health_hist[step] != prev):
+                msg = health_event(int(prev[k]), int(health_hist[step, k]))
+                if msg is not None:
+                    log.event(t, "estimate", msg, ids[k])
 
         # Publish: each copy to each peer arrives 1 + delay (+ jitter) ticks later, or is lost.
         slot = step % depth

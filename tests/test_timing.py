@@ -225,3 +225,19 @@ def _formation_release() -> float:
 
 def test_linkstate_releases_the_formation_on_the_hold_time_alone():
     assert _formation_release() == pytest.approx(9.0, abs=0.02)
+
+
+def test_health_changes_are_events_in_the_log(tmp_path):
+    """At the first tick no agent knows the fleet yet (incomplete view): untrusted, then
+    trusted once the first messages are in; both land on /events, per robot."""
+    from fiedler.agent.recording import LogWriter, read_log
+
+    cfg = load_config(CONFIGS / "formation.yaml")
+    with LogWriter(tmp_path / "h.mcap", cfg, source="simulate") as log:
+        res = simulate(cfg, log=log, n_ticks=20)
+    assert res.health[0].all() and not res.health[-1].any()
+    events = [e for e in read_log(tmp_path / "h.mcap").events if e.kind == "estimate"]
+    for rid in cfg.robot_ids:
+        mine = [e.message for e in events if e.robot_id == rid]
+        assert mine[0].startswith("estimate untrusted (incomplete"), mine
+        assert mine[-1] == "estimate trusted again", mine

@@ -249,6 +249,15 @@ def health_names(bits: int) -> list[str]:
     return [name for bit, name in HEALTH_NAMES.items() if bits & bit]
 
 
+def health_event(previous: int, bits: int) -> str | None:
+    """The `/events` message when an estimate's health changes, else None."""
+    if bits == previous:
+        return None
+    if bits == 0:
+        return "estimate trusted again"
+    return "estimate untrusted (" + ", ".join(health_names(bits)) + "): a released robot holds"
+
+
 @dataclass(frozen=True, slots=True)
 class EstimateInput:
     """What an estimator stage (Yang rounds or link state) hands the control step, batched.
