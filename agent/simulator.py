@@ -227,6 +227,9 @@ def simulate(
             if not mask.any():
                 continue
             sender_xy = ring_pos[slot]
+            if not vectorized:  # receive() applies the reach rule (and notes who is far)
+                for i, j in zip(*np.nonzero(mask), strict=True):
+                    stages[i].receive(ring_msgs[slot][j], (measured[i, 0], measured[i, 1]))
             gap = sender_xy[None, :, :] - measured[:, None, :2]
             mask &= (gap * gap).sum(-1) < reach * reach
             newer = mask & (int(ring_pos_tick[slot]) > rx_frame)
@@ -234,9 +237,6 @@ def simulate(
             rx_frame[newer] = int(ring_pos_tick[slot])
             if vectorized:
                 views = _merge_delivered(views, ring_view[slot], mask)
-            else:
-                for i, j in zip(*np.nonzero(mask), strict=True):
-                    stages[i].receive(ring_msgs[slot][j], None)
 
         fresh = (rx_frame >= 0) & (step - 1 - rx_frame < max_age)
         peer_xy = rx_xy[rows, others]

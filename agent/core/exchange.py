@@ -113,6 +113,7 @@ class AgentEstimator:
         if msg.robot_id == self.rid or msg.robot_id not in self.index:
             return False
         if own_xy is not None and np.hypot(msg.x - own_xy[0], msg.y - own_xy[1]) >= self.reach:
+            self.book.saw(msg.robot_id, msg.x, msg.y)  # known, and not a neighbour to wait for
             return False
         if msg.view_ids:
             idx = np.array([self.index.get(i, -1) for i in msg.view_ids])

@@ -56,10 +56,12 @@ class RoundBook:
 
     rounds: dict[int, dict[int, RoundData]] = field(default_factory=dict)
     newest: dict[int, int] = field(default_factory=dict)
+    seen: dict[int, tuple[float, float]] = field(default_factory=dict)  # peers out of reach
     waited: int = 0  # ticks spent waiting for the current round
 
     def add(self, peer: int, r: int, data: RoundData) -> None:
         """Keep peer's round r (the last HISTORY rounds only)."""
+        self.seen.pop(peer, None)
         book = self.rounds.setdefault(peer, {})
         book[r] = data
         if r > self.newest.get(peer, -1):
@@ -71,11 +73,16 @@ class RoundBook:
     def forget(self, peer: int) -> None:
         self.rounds.pop(peer, None)
         self.newest.pop(peer, None)
+        self.seen.pop(peer, None)
+
+    def saw(self, peer: int, x: float, y: float) -> None:
+        """A peer heard of but out of reach (its rounds are not kept): where it was."""
+        self.seen[peer] = (x, y)
 
     def last_xy(self, peer: int) -> tuple[float, float] | None:
         r = self.newest.get(peer)
-        if r is None:
-            return None
+        if r is None or peer in self.seen:
+            return self.seen.get(peer)
         d = self.rounds[peer][r]
         return d.x, d.y
 
@@ -101,11 +108,11 @@ class RoundBook:
                 continue
             if np.hypot(last[0] - own_xy[0], last[1] - own_xy[1]) >= reach:
                 continue
-            data = self.rounds[peer].get(r)
+            data = self.rounds.get(peer, {}).get(r)
             if data is not None:
                 ids.append(peer)
                 rows.append(data)
-            elif self.newest[peer] < r + 2:
+            elif self.newest.get(peer, -1) < r + 2:
                 missing.append(peer)
         if missing and self.waited < timeout_ticks:
             self.waited += 1

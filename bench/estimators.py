@@ -1,0 +1,100 @@
+"""The two λ2 estimators side by side: message size, per-tick cost against N, release times.
+
+    .venv/bin/python bench/estimators.py [--reps 300]
+
+Per-tick cost: one agent's estimator stage (AgentEstimator.step, i.e. merge of what arrived,
+λ2 of the view or one Yang round and its audit) plus the control tick, in thread CPU time,
+for an agent with 5 neighbours in a fleet of N (every robot in the view). Message: the
+encoded AgentState record (agent.wire) with a full view. Release: `simulate` of every shipped
+config, each kind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+from fiedler.agent import wire
+from fiedler.agent.config import load_config, parse_config
+from fiedler.agent.core.exchange import AgentEstimator, StageSettings
+from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
+from fiedler.agent.scenarios import grid_case
+from fiedler.agent.simulator import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tick_cost(n: int, kind: str, reps: int) -> tuple[float, int]:
+    """Median µs per tick of one agent (stage + tick) in an N-robot grid, and message bytes."""
+    side = int(np.ceil(np.sqrt(n)))
+    data = grid_case(side, side)
+    data["robots"] = data["robots"][:n]
+    data["estimator"]["kind"] = kind
+    cfg = parse_config(data)
+    rid = cfg.robot_ids[min(n - 1, side + 1)]  # an inner robot: several neighbours
+    params = TickParams.from_config(cfg, rid)
+    state = initial_agent_state(params, cfg.seed)
+    stage = AgentEstimator(params, cfg.robot_ids, StageSettings.from_config(cfg), state.est)
+    xy = {r.id: (r.start.x, r.start.y) for r in cfg.robots}
+    own = xy[rid]
+    peers = [r for r in cfg.robot_ids if r != rid]
+    # every peer's message once, so the view is full and the round has its inputs
+    msgs = {}
+    for p in peers:
+        ps = AgentEstimator(TickParams.from_config(cfg, p), cfg.robot_ids,
+                            StageSettings.from_config(cfg), state.est)
+        for q, pos in xy.items():  # a full view
+            ps.view.xy[0, ps.index[q]] = pos
+            ps.view.stamp[0, ps.index[q]] = 0
+        ps.step(0, xy[p], frozenset(), False)
+        msgs[p] = ps.message(0, xy[p], 1.0, False)
+    near = [p for p in peers if np.hypot(xy[p][0] - own[0], xy[p][1] - own[1]) < 2.3]
+    samples = []
+    for k in range(reps):
+        for p in near:
+            stage.receive(msgs[p], own)
+        t0 = time.thread_time_ns()
+        est = stage.step(k, own, frozenset(near), True)
+        agent_tick(np.array([*own, 0.0]), np.array(near), np.array([xy[p] for p in near]),
+                   np.zeros((len(near), 5)), params, state, estimate=est)
+        samples.append((time.thread_time_ns() - t0) / 1e3)
+    m = stage.message(0, own, 1.0, True)
+    rec = wire.AgentState(rid, 1, 0, 0.0, 0.0, own[0], own[1], 0.0, (0.0,) * 5, 1.0, True,
+                          m.round, m.round_xy, m.round_est, m.prev_xy, m.prev_est,
+                          tuple(zip(m.view_ids, m.view_stamp, *zip(*m.view_xy, strict=True),
+                                    strict=True)))
+    return statistics.median(samples), len(wire.encode(rec))
+
+
+def release_time(name: str, kind: str) -> float:
+    cfg = load_config(ROOT / "configs" / f"{name}.yaml").with_overrides(
+        estimator={"kind": kind})
+    res = simulate(cfg)
+    return float(res.released.argmax(0).max() * cfg.dt) if res.released[-1].all() \
+        else float("inf")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--reps", type=int, default=300)
+    args = ap.parse_args()
+    print("| N | kind | tick + stage [µs] | message [B] |")
+    print("|---|---|---|---|")
+    for n in (6, 25, 100):
+        for kind in ("linkstate", "yang"):
+            us, size = tick_cost(n, kind, args.reps)
+            print(f"| {n} | {kind} | {us:.0f} | {size} |")
+    print()
+    print("| config | linkstate release [s] | yang release [s] |")
+    print("|---|---|---|")
+    for name in ("formation", "dragged", "table_v1_exp1", "table_v1_exp3", "section3_logdet",
+                 "remark2_disconnected"):
+        print(f"| {name} | {release_time(name, 'linkstate'):.2f} | "
+              f"{release_time(name, 'yang'):.2f} |")
+
+
+if __name__ == "__main__":
+    main()
