@@ -7,7 +7,8 @@ agent.scenarios.random_case) and a 5 × 5 grid (N = 25); network: sim.delay_tick
 3, 5} × loss_probability ∈ {0, 0.2, 0.3} × pose_noise_m ∈ {0, 0.002, 0.01}. A run passes when
 every robot is released, the true λ2 stays > 0, d_min > r and feasible goals end within 5 cm.
 Prints one row per network cell and writes every run to bench/results/robustness-<kind>.json.
---quick: 4 random seeds and no N = 25.
+--quick: 4 random seeds and no N = 25. --only formation,dragged: those scenarios;
+--duration S: every run that long; --rows: print every run as well.
 """
 
 from __future__ import annotations
@@ -30,11 +31,11 @@ LOSSES = (0.0, 0.2, 0.3)
 NOISES = (0.0, 0.002, 0.01)
 
 
-def scenarios(quick: bool) -> list[tuple[str, dict, bool]]:
+def scenarios(quick: bool, duration: float | None) -> list[tuple[str, dict, bool]]:
     out = []
     for name, feasible in (("formation", True), ("dragged", False)):
         data = load_config(ROOT / "configs" / f"{name}.yaml").model_dump()
-        data["duration_s"] = 40.0
+        data["duration_s"] = duration or 40.0
         out.append((name, data, feasible))
     seeds = [(0, True), (1, True), (10, False), (11, False)] if quick else \
         [(s, True) for s in range(10)] + [(s, False) for s in range(10, 20)]
@@ -42,6 +43,9 @@ def scenarios(quick: bool) -> list[tuple[str, dict, bool]]:
         out.append((f"random-{seed}", random_case(seed, feasible), feasible))
     if not quick:
         out.append(("grid25", grid_case(5, 5, duration=30.0), False))
+    if duration is not None:
+        for _, data, _ in out:
+            data["duration_s"] = duration
     return out
 
 
@@ -57,6 +61,7 @@ def run_one(job: tuple[str, dict, bool, str, int, float, float]) -> dict:
     wall = time.perf_counter() - t0
     rel_any = res.released.any(0)
     release = np.where(rel_any, res.released.argmax(0) * cfg.dt, np.inf)
+    released_all = bool(res.released[-1].all())
     err = np.abs(res.lambda2_hat - res.lambda2[:, None]) / res.lambda2[:, None]
     p95 = float(np.nanpercentile(err[res.released], 95)) if res.released.any() else float("nan")
     errors = res.formation_errors()
@@ -64,7 +69,8 @@ def run_one(job: tuple[str, dict, bool, str, int, float, float]) -> dict:
               and res.d_min.min() > cfg.control.r
               and (not feasible or max(errors.values()) < 0.05))
     return {"scenario": name, "kind": kind, "delay_ticks": delay, "loss": loss, "noise_m": noise,
-            "ok": ok, "release_max_s": float(release.max()),
+            "ok": ok, "release_min_s": float(release.min()), "release_max_s": float(release.max()),
+            "released_all": released_all,
             "lambda2_min": float(res.lambda2.min()),
             "d_min": float(res.d_min.min()), "p95_rel_error": p95,
             "formation_error_max": max(errors.values()) if errors else 0.0, "wall_s": wall}
@@ -75,9 +81,14 @@ def main() -> None:
     ap.add_argument("--kind", default="linkstate", choices=("linkstate", "yang"))
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--only", default="", help="comma-separated scenario names")
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--rows", action="store_true")
     args = ap.parse_args()
+    only = set(filter(None, args.only.split(",")))
+    chosen = [sc for sc in scenarios(args.quick, args.duration) if not only or sc[0] in only]
     jobs = [(n, d, f, args.kind, dl, lo, no) for (n, d, f), dl, lo, no in
-            itertools.product(scenarios(args.quick), DELAYS, LOSSES, NOISES)]
+            itertools.product(chosen, DELAYS, LOSSES, NOISES)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(run_one, jobs, chunksize=1))
@@ -86,6 +97,15 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1) + "\n")
     print(f"{len(results)} runs of kind {args.kind} in {time.perf_counter() - t0:.0f} s -> {out}")
+    if args.rows:
+        print("| scenario | delay | loss | noise [m] | release [s] | min λ2 | d_min [m] | "
+              "max error [m] | p95 | pass |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for r in results:
+            print(f"| {r['scenario']} | {r['delay_ticks']} | {r['loss']} | {r['noise_m']} | "
+                  f"{r['release_min_s']:.2f}–{r['release_max_s']:.2f} | {r['lambda2_min']:.3f} | "
+                  f"{r['d_min']:.3f} | {r['formation_error_max']:.3f} | "
+                  f"{r['p95_rel_error']:.3f} | {r['ok']} |")
     print("| delay | loss | noise [m] | pass | worst release [s] | median p95 | max p95 |")
     print("|---|---|---|---|---|---|---|")
     for dl, lo, no in itertools.product(DELAYS, LOSSES, NOISES):
