@@ -6,13 +6,16 @@ Per-tick cost: one agent's estimator stage (AgentEstimator.step, i.e. merge of w
 λ2 of the view or one Yang round and its audit) plus the control tick, in thread CPU time,
 for an agent with 5 neighbours in a fleet of N (every robot in the view). Message: the
 encoded AgentState record (agent.wire) with a full view. Release: `simulate` of every shipped
-config, each kind.
+config, each kind; with --run also a real-time `fiedler run` of each (from its MCAP).
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -77,9 +80,35 @@ def release_time(name: str, kind: str) -> float:
         else float("inf")
 
 
+def run_release_time(name: str, kind: str) -> float:
+    """Latest robot release [s] of a real-time `fiedler run` of a shipped config."""
+    from fiedler.agent.recording import read_log
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg_path = Path(tmp) / f"{name}.yaml"
+        cfg = load_config(ROOT / "configs" / f"{name}.yaml").with_overrides(
+            estimator={"kind": kind})
+        import yaml
+
+        cfg_path.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+        out = Path(tmp) / "run.mcap"
+        subprocess.run([sys.executable, "-m", "fiedler.agent.cli", "run", str(cfg_path),
+                        "--out", str(out), "--no-status", "--no-report",
+                        "--duration", str(min(cfg.duration_s, 45.0))],
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+        log = read_log(out)
+        times = []
+        for rid in cfg.robot_ids:
+            est = log.robots[rid].estimator
+            times.append(float(est.t[np.argmax(est.released)]) if est.released.any()
+                         else float("inf"))
+        return max(times)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=300)
+    ap.add_argument("--run", action="store_true", help="also real-time fiedler run releases")
     args = ap.parse_args()
     print("| N | kind | tick + stage [µs] | message [B] |")
     print("|---|---|---|---|")
@@ -88,12 +117,17 @@ def main() -> None:
             us, size = tick_cost(n, kind, args.reps)
             print(f"| {n} | {kind} | {us:.0f} | {size} |")
     print()
-    print("| config | linkstate release [s] | yang release [s] |")
-    print("|---|---|---|")
+    head = "| config | linkstate release [s] | yang release [s] |"
+    print(head + (" run linkstate [s] | run yang [s] |" if args.run else ""))
+    print("|---|---|---|" + ("---|---|" if args.run else ""))
     for name in ("formation", "dragged", "table_v1_exp1", "table_v1_exp3", "section3_logdet",
                  "remark2_disconnected"):
-        print(f"| {name} | {release_time(name, 'linkstate'):.2f} | "
-              f"{release_time(name, 'yang'):.2f} |")
+        row = f"| {name} | {release_time(name, 'linkstate'):.2f} | " \
+              f"{release_time(name, 'yang'):.2f} |"
+        if args.run:
+            row += f" {run_release_time(name, 'linkstate'):.2f} | " \
+                   f"{run_release_time(name, 'yang'):.2f} |"
+        print(row, flush=True)
 
 
 if __name__ == "__main__":
