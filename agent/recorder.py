@@ -247,4 +247,4 @@ class Recorder:
             return  # λ2 of a subset of the fleet would be a wrong number, not a partial one
         c = self.cfg.control
         lam2, det_m, d_min, pair = fleet_connectivity(self.last_pose, c.rho1, c.rho2)
-        w.fleet(self.t_of(self.cur_frame), lam2, det_m, d_min, pair)
+        w.fleet(self.t_of(self.cur_frame), lam2, det_m, d_min, pair, positions=self.last_pose)

@@ -16,21 +16,29 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import io
 import json
 import logging
 import math
+import platform
 import re
+import socket
 import struct
+import subprocess
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from importlib import metadata as importlib_metadata
+from importlib import resources
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import numpy as np
 from fiedler.agent.config import ExperimentConfig, parse_config
+from fiedler.agent.core.graph import weight_matrix
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, Footer, Message, Metadata
@@ -48,7 +56,19 @@ DEFAULT_CHUNK_SIZE = 256 * 1024
 bounds what a killed writer loses."""
 
 METADATA_NAME = "experiment"
+END_METADATA_NAME = "experiment_end"
+"""Metadata record written by `close()`: wall-clock time the log was finished."""
 WORLD_FRAME = "world"
+
+GRAPH_PERIOD_S = 0.1
+"""[s of experiment time] the communication graph on `/scene/graph` is drawn at most this often
+(10 Hz is smooth in Foxglove and keeps it a small share of the file)."""
+_GRAPH_PERIOD_NS = round(GRAPH_PERIOD_S * 1e9)
+
+LOG_LEVEL_INFO = 2
+LOG_LEVELS = {"debug": 1, "warning": 3, "estop": 3, "leave": 3, "error": 4, "collision": 4}
+"""foxglove.Log level per event kind (1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL); any other
+kind is INFO."""
 
 _NS_PER_S = 1_000_000_000
 _SCENE_CIRCLE_POINTS = 32  # per circle: smooth enough on screen, small enough for the file
@@ -119,6 +139,62 @@ def _fiedler_version() -> str:
         return "unknown"
 
 
+def _wall_clock(prefix: str) -> dict[str, str]:
+    now_ns = time.time_ns()
+    stamp = datetime.fromtimestamp(now_ns / 1e9, tz=UTC).isoformat(timespec="microseconds")
+    return {
+        f"{prefix}_time_utc": stamp.replace("+00:00", "Z"),
+        f"{prefix}_time_unix_ns": str(now_ns),
+    }
+
+
+@functools.cache
+def _git_revision() -> tuple[str, str]:
+    """(commit, dirty) of the git checkout this module runs from, or ("unknown", "unknown").
+
+    Only a checkout whose `agent/recording.py` is this very file counts (an installed copy
+    inside some other repository must not report that repository). Never raises.
+    """
+    here = Path(__file__).resolve()
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(
+                ["git", "-C", str(here.parent), *args],
+                capture_output=True,
+                text=True,
+                timeout=5.0,
+                check=False,
+            )
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    top = git("rev-parse", "--show-toplevel")
+    if not top or Path(top, "agent", "recording.py").resolve() != here:
+        return "unknown", "unknown"
+    rev = git("rev-parse", "HEAD")
+    if not rev:
+        return "unknown", "unknown"
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return rev, "unknown" if status is None else ("true" if status else "false")
+
+
+def provenance() -> dict[str, str]:
+    """Where and when a log is written, for lining it up with video or a VICON capture:
+    wall-clock start (UTC ISO 8601 and Unix ns), host, fiedler version, git revision and
+    whether the checkout had uncommitted changes ("unknown" without git), Python version."""
+    rev, dirty = _git_revision()
+    return {
+        **_wall_clock("start"),
+        "host": socket.gethostname(),
+        "fiedler_version": _fiedler_version(),
+        "git_revision": rev,
+        "git_dirty": dirty,
+        "python_version": platform.python_version(),
+    }
+
+
 def seconds_to_ns(t: float) -> int:
     """Experiment time [s, t = 0 at frame 0] to MCAP log_time [integer ns]; rejects t < 0."""
     tf = float(t)
@@ -147,99 +223,33 @@ def _quaternion_yaw(q: Mapping[str, Any]) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# JSON Schemas. Foxglove recognises its types by name only; these minimal schemas document the
-# fields we write. The fiedler.* schemas use "null" alongside "number" because NaN/inf are null.
+# JSON Schemas. The foxglove.* schemas are Foxglove's official ones, vendored unmodified from
+# @foxglove/schemas (agent/foxglove_schemas/PROVENANCE.md) and registered as they are, so what
+# we write can be checked against what Foxglove defines. The fiedler.* schemas are our own; they
+# use "null" alongside "number" because NaN/inf are written as null.
+
+FOXGLOVE_SCHEMAS = ("PoseInFrame", "FrameTransforms", "SceneUpdate", "Log")
+"""Foxglove well-known types this log uses; `foxglove.<name>` is the schema name Foxglove
+recognises (schema encoding jsonschema, message encoding json)."""
+
+
+@functools.cache
+def _foxglove_schema_text(name: str) -> str:
+    if name not in FOXGLOVE_SCHEMAS:
+        raise KeyError(f"no vendored Foxglove schema {name!r}; have {FOXGLOVE_SCHEMAS}")
+    path = resources.files("fiedler.agent").joinpath(f"foxglove_schemas/{name}.json")
+    return path.read_text(encoding="utf-8")
+
+
+def foxglove_schema(name: str) -> dict[str, Any]:
+    """Foxglove's official JSON Schema of `foxglove.<name>` (vendored @foxglove/schemas 2.1.0),
+    a fresh dict on every call."""
+    schema: dict[str, Any] = json.loads(_foxglove_schema_text(name))
+    return schema
 
 
 def _schemas() -> dict[str, dict[str, Any]]:
-    num = {"type": "number"}
     nnum = {"type": ["number", "null"]}
-    time = {
-        "type": "object",
-        "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-    }
-    vec3 = {"type": "object", "properties": {"x": nnum, "y": nnum, "z": nnum}}
-    quat = {"type": "object", "properties": {"x": nnum, "y": nnum, "z": nnum, "w": nnum}}
-    pose = {
-        "type": "object",
-        "properties": {
-            "position": {"$ref": "#/$defs/Vector3"},
-            "orientation": {"$ref": "#/$defs/Quaternion"},
-        },
-    }
-    color = {"type": "object", "properties": {"r": num, "g": num, "b": num, "a": num}}
-    defs = {"Time": time, "Vector3": vec3, "Quaternion": quat, "Pose": pose, "Color": color}
-
-    def obj(title: str, props: dict[str, Any], **extra: Any) -> dict[str, Any]:
-        return {"title": title, "type": "object", "properties": props, "$defs": defs, **extra}
-
-    ref = {k: {"$ref": f"#/$defs/{k}"} for k in defs}
-    pose_in_frame = obj(
-        "foxglove.PoseInFrame",
-        {"timestamp": ref["Time"], "frame_id": {"type": "string"}, "pose": ref["Pose"]},
-    )
-    frame_transform = {
-        "type": "object",
-        "properties": {
-            "timestamp": ref["Time"],
-            "parent_frame_id": {"type": "string"},
-            "child_frame_id": {"type": "string"},
-            "translation": ref["Vector3"],
-            "rotation": ref["Quaternion"],
-        },
-    }
-    frame_transforms = obj(
-        "foxglove.FrameTransforms", {"transforms": {"type": "array", "items": frame_transform}}
-    )
-    sphere = {
-        "type": "object",
-        "properties": {"pose": ref["Pose"], "size": ref["Vector3"], "color": ref["Color"]},
-    }
-    line = {
-        "type": "object",
-        "properties": {
-            "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
-            "pose": ref["Pose"],
-            "thickness": num,
-            "scale_invariant": {"type": "boolean"},
-            "points": {"type": "array", "items": ref["Vector3"]},
-            "color": ref["Color"],
-            "colors": {"type": "array", "items": ref["Color"]},
-            "indices": {"type": "array", "items": {"type": "integer"}},
-        },
-    }
-    text = {
-        "type": "object",
-        "properties": {
-            "pose": ref["Pose"],
-            "billboard": {"type": "boolean"},
-            "font_size": num,
-            "scale_invariant": {"type": "boolean"},
-            "color": ref["Color"],
-            "text": {"type": "string"},
-        },
-    }
-    entity = {
-        "type": "object",
-        "properties": {
-            "timestamp": ref["Time"],
-            "frame_id": {"type": "string"},
-            "id": {"type": "string"},
-            "lifetime": {"type": "object", "properties": time["properties"]},
-            "frame_locked": {"type": "boolean"},
-            "metadata": {"type": "array", "items": {"type": "object"}},
-            "spheres": {"type": "array", "items": sphere},
-            "lines": {"type": "array", "items": line},
-            "texts": {"type": "array", "items": text},
-        },
-    }
-    scene_update = obj(
-        "foxglove.SceneUpdate",
-        {
-            "deletions": {"type": "array", "items": {"type": "object"}},
-            "entities": {"type": "array", "items": entity},
-        },
-    )
 
     def own(title: str, description: str, props: dict[str, Any], **extra: Any) -> dict[str, Any]:
         return {
@@ -305,41 +315,29 @@ def _schemas() -> dict[str, dict[str, Any]]:
         {"process": {"type": "string"}},
         additionalProperties=True,
     )
-    event = own(
-        "fiedler.Event",
-        "Something that happened: kind (e.g. release, stop, error), message, robot id or null.",
-        {
-            "kind": {"type": "string"},
-            "message": {"type": "string"},
-            "robot_id": {"type": ["integer", "null"]},
-        },
-    )
-    return {
+    own_schemas = {
         s["title"]: s
         for s in (
-            pose_in_frame,
-            frame_transforms,
-            scene_update,
             estimator,
             command,
             diagnostics,
             fleet,
             status,
-            event,
         )
     }
+    return {**{f"foxglove.{n}": foxglove_schema(n) for n in FOXGLOVE_SCHEMAS}, **own_schemas}
 
 
 SCHEMA_NAMES = (
     "foxglove.PoseInFrame",
     "foxglove.FrameTransforms",
     "foxglove.SceneUpdate",
+    "foxglove.Log",
     "fiedler.EstimatorState",
     "fiedler.Command",
     "fiedler.Diagnostics",
     "fiedler.FleetConnectivity",
     "fiedler.ProcessStatus",
-    "fiedler.Event",
 )
 
 
@@ -384,6 +382,7 @@ class LogWriter:
         self._closed = False
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
+        self._next_graph_ns = 0  # log time [ns] from which the next /scene/graph is due
         self._file = self.path.open("wb")
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=ctype)
@@ -396,6 +395,7 @@ class LogWriter:
                     "source": source,
                     "fiedler_version": version,
                     "log_format_version": LOG_FORMAT_VERSION,
+                    **provenance(),
                 },
             )
             self._schema_ids = {
@@ -440,6 +440,7 @@ class LogWriter:
             return
         self._closed = True
         try:
+            self._writer.add_metadata(END_METADATA_NAME, _wall_clock("end"))
             self._writer.finish()
         finally:
             self._file.close()
@@ -531,8 +532,16 @@ class LogWriter:
         det_m: float,
         d_min: float,
         d_min_pair: Sequence[int] | None,
+        *,
+        positions: Mapping[int, Sequence[float]] | None = None,
     ) -> None:
-        """Ground truth over all robots: λ2 [-], det M [-], min distance d_min [m], its id pair."""
+        """Ground truth over all robots: λ2 [-], det M [-], min distance d_min [m], its id pair.
+
+        With `positions` ({robot id: (x, y) [m]}, the poses λ2 was computed from) the
+        communication graph is also drawn on `/scene/graph`, at most every GRAPH_PERIOD_S of
+        experiment time.
+        """
+        ns = seconds_to_ns(t)
         pair = None if d_min_pair is None else [int(i) for i in d_min_pair]
         msg = {
             "lambda2": float(lambda2),
@@ -540,16 +549,30 @@ class LogWriter:
             "d_min": float(d_min),
             "d_min_pair": pair,
         }
-        self._write("/fleet/connectivity", "fiedler.FleetConnectivity", seconds_to_ns(t), msg)
+        self._write("/fleet/connectivity", "fiedler.FleetConnectivity", ns, msg)
+        if positions is not None and ns >= self._next_graph_ns:
+            self._next_graph_ns = ns + _GRAPH_PERIOD_NS
+            self._write_graph(ns, positions, float(lambda2))
 
     def event(self, t: float, kind: str, message: str, robot_id: int | None = None) -> None:
-        """A discrete event on `/events` (kind e.g. "release", "stop", "error")."""
+        """A discrete event on `/events` as a `foxglove.Log` (Foxglove's Log panel shows it).
+
+        kind (e.g. "release", "stop", "error") sets the level (LOG_LEVELS) and is kept in the
+        extra field `kind`; `name` is "robot_<id>" or "fleet", `robot_id` is kept as well.
+        """
+        ns = seconds_to_ns(t)
+        rid = None if robot_id is None else int(robot_id)
         msg = {
-            "kind": str(kind),
+            "timestamp": _stamp(ns),
+            "level": LOG_LEVELS.get(str(kind), LOG_LEVEL_INFO),
             "message": str(message),
-            "robot_id": None if robot_id is None else int(robot_id),
+            "name": "fleet" if rid is None else f"robot_{rid}",
+            "file": "",
+            "line": 0,
+            "kind": str(kind),
+            "robot_id": rid,
         }
-        self._write("/events", "fiedler.Event", seconds_to_ns(t), msg)
+        self._write("/events", "foxglove.Log", ns, msg)
 
     def status(self, t: float, process: str, mapping: Mapping[str, Any]) -> None:
         """Status of a runtime process on `/processes/<process>/status` (free-form fields)."""
@@ -593,45 +616,102 @@ class LogWriter:
         )
 
     def _write_scene(self) -> None:
+        """`/scene` at t = 0, lifetime 0 (stays): goal spheres in `world`; per robot the r and R
+        circles and its id, frame-locked to `robot_<id>` so they move with the robot's /tf frame."""
         cfg = self.config
         stamp = _stamp(0)
-        identity = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": _yaw_quaternion(0.0)}
         entities: list[dict[str, Any]] = []
-        goals = [r for r in cfg.robots if r.goal is not None]
+        goals = [r.goal for r in cfg.robots if r.goal is not None]
         if goals:
             spheres = [
                 {
-                    "pose": {
-                        "position": {"x": r.goal[0], "y": r.goal[1], "z": 0.0},
-                        "orientation": _yaw_quaternion(0.0),
-                    },
+                    "pose": _pose(g[0], g[1]),
                     "size": {"x": 0.1, "y": 0.1, "z": 0.1},
                     "color": {"r": 0.1, "g": 0.7, "b": 0.2, "a": 0.9},
                 }
-                for r in goals
-                if r.goal is not None
+                for g in goals
             ]
-            entities.append(_entity("goals", stamp, spheres=spheres))
+            entities.append(_entity("goals", WORLD_FRAME, stamp, spheres=spheres))
         for robot in cfg.robots:
-            cx, cy = robot.start.x, robot.start.y
             lines = [
-                {
-                    "type": 1,  # LINE_LOOP
-                    "pose": identity,
-                    "thickness": 0.01,
-                    "scale_invariant": False,
-                    "points": _circle(cx, cy, radius),
-                    "color": color,
-                    "colors": [],
-                    "indices": [],
-                }
+                _line(1, _circle(0.0, 0.0, radius), 0.01, color)  # 1: LINE_LOOP
                 for radius, color in (
                     (cfg.control.r, {"r": 0.9, "g": 0.1, "b": 0.1, "a": 0.8}),
                     (cfg.control.R, {"r": 0.9, "g": 0.6, "b": 0.1, "a": 0.6}),
                 )
             ]
-            entities.append(_entity(f"robot_{robot.id}_start", stamp, lines=lines))
+            label = {
+                "pose": _pose(0.0, 0.0, 0.3),
+                "billboard": True,
+                "font_size": 0.15,
+                "scale_invariant": False,
+                "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+                "text": str(robot.id),
+            }
+            entities.append(
+                _entity(
+                    f"robot_{robot.id}",
+                    f"robot_{robot.id}",
+                    stamp,
+                    frame_locked=True,
+                    lines=lines,
+                    texts=[label],
+                )
+            )
         self._write("/scene", "foxglove.SceneUpdate", 0, {"deletions": [], "entities": entities})
+
+    def _write_graph(
+        self, ns: int, positions: Mapping[int, Sequence[float]], lambda2: float
+    ) -> None:
+        """`/scene/graph`: one line per edge of the communication graph, thickness and opacity
+        growing with its weight ψ(d_ij) (II.1); replaces the previous graph (same entity id)."""
+        c = self.config.control
+        ids = sorted(positions)
+        xy = np.array([[float(positions[i][0]), float(positions[i][1])] for i in ids])
+        if len(ids) >= 2 and np.isfinite(xy).all():
+            w = weight_matrix(xy, c.rho1, c.rho2)
+        else:
+            w = np.zeros((len(ids), len(ids)))
+        lines = []
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                psi = float(w[a, b])
+                if psi <= 0.0:
+                    continue
+                pts = [{"x": xy[k, 0], "y": xy[k, 1], "z": 0.02} for k in (a, b)]
+                color = {"r": 0.2, "g": 0.5, "b": 1.0, "a": 0.25 + 0.75 * min(psi, 1.0)}
+                lines.append(_line(0, pts, 0.005 + 0.03 * min(psi, 1.0), color))  # LINE_STRIP
+        meta = [
+            {"key": "lambda2", "value": f"{lambda2:.6g}"},
+            {"key": "edges", "value": str(len(lines))},
+        ]
+        entity = _entity("graph", WORLD_FRAME, _stamp(ns), lines=lines, metadata=meta)
+        self._write(
+            "/scene/graph", "foxglove.SceneUpdate", ns, {"deletions": [], "entities": [entity]}
+        )
+
+
+def _pose(x: float, y: float, z: float = 0.0) -> dict[str, Any]:
+    return {
+        "position": {"x": float(x), "y": float(y), "z": float(z)},
+        "orientation": _yaw_quaternion(0.0),
+    }
+
+
+def _line(
+    kind: int, points: list[dict[str, float]], thickness: float, color: dict[str, float]
+) -> dict[str, Any]:
+    """A foxglove.LinePrimitive (kind 0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST) in metres."""
+    return {
+        "type": kind,
+        "pose": _pose(0.0, 0.0),
+        "thickness": thickness,
+        "scale_invariant": False,
+        "points": points,
+        "color": color,
+        "colors": [],
+        "indices": [],
+    }
 
 
 def _circle(cx: float, cy: float, radius: float) -> list[dict[str, float]]:
@@ -641,15 +721,30 @@ def _circle(cx: float, cy: float, radius: float) -> list[dict[str, float]]:
     ]
 
 
-def _entity(eid: str, stamp: dict[str, int], **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+_PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
+
+
+def _entity(
+    eid: str,
+    frame_id: str,
+    stamp: dict[str, int],
+    *,
+    frame_locked: bool = False,
+    metadata: list[dict[str, str]] | None = None,
+    **primitives: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """A foxglove.SceneEntity with every primitive array the schema requires (empty if unused)."""
+    unknown = set(primitives) - set(_PRIMITIVES)
+    if unknown:
+        raise ValueError(f"unknown scene primitives {sorted(unknown)}")
     return {
         "timestamp": stamp,
-        "frame_id": WORLD_FRAME,
+        "frame_id": frame_id,
         "id": eid,
         "lifetime": {"sec": 0, "nsec": 0},  # zero: stays until replaced
-        "frame_locked": False,
-        "metadata": [],
-        **primitives,
+        "frame_locked": frame_locked,
+        "metadata": metadata or [],
+        **{k: primitives.get(k, []) for k in _PRIMITIVES},
     }
 
 
@@ -895,7 +990,7 @@ def _assemble(
 
     for topic, ns, payload in raw:
         counts[topic] = counts.get(topic, 0) + 1
-        if topic in ("/tf", "/scene"):
+        if topic in ("/tf", "/scene", "/scene/graph"):
             continue
         t = ns / _NS_PER_S
         try:
@@ -930,13 +1025,14 @@ def _assemble(
                 (t, msg.get("lambda2"), msg.get("det_m"), msg.get("d_min"), msg.get("d_min_pair"))
             )
         elif topic == "/events":
+            # foxglove.Log with the extra fields kind and robot_id (fiedler.Event before).
             rid = msg.get("robot_id")
             events.append(
                 Event(
                     t,
-                    str(msg.get("kind", "")),
+                    str(msg.get("kind", msg.get("name", ""))),
                     str(msg.get("message", "")),
-                    None if rid is None else int(rid),
+                    rid if isinstance(rid, int) and not isinstance(rid, bool) else None,
                 )
             )
         else:

@@ -51,7 +51,14 @@ class SimLog(Protocol):
     def command(self, t: float, robot_id: int, v: float, omega: float) -> None: ...
     def diagnostics(self, t: float, robot_id: int, diag: dict) -> None: ...
     def fleet(
-        self, t: float, lambda2: float, det_m: float, d_min: float, d_min_pair: tuple[int, int]
+        self,
+        t: float,
+        lambda2: float,
+        det_m: float,
+        d_min: float,
+        d_min_pair: tuple[int, int],
+        *,
+        positions: dict[int, tuple[float, float]] | None = None,
     ) -> None: ...
 
 
@@ -301,4 +308,7 @@ def _log_tick(
         log.command(t, rid, float(v[k]), float(omega[k]))
         if diags:
             log.diagnostics(t, rid, asdict(diags[k]))
-    log.fleet(t, metrics.lambda2, metrics.det_m, metrics.d_min, metrics.d_min_pair)
+    positions = {rid: (float(x[k, 0]), float(x[k, 1])) for k, rid in enumerate(ids)}
+    log.fleet(
+        t, metrics.lambda2, metrics.det_m, metrics.d_min, metrics.d_min_pair, positions=positions
+    )

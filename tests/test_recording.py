@@ -97,7 +97,7 @@ def test_schemas_channels_and_encodings(log_path: Path) -> None:
         "/fleet/connectivity": "fiedler.FleetConnectivity",
         "/tf": "foxglove.FrameTransforms",
         "/scene": "foxglove.SceneUpdate",
-        "/events": "fiedler.Event",
+        "/events": "foxglove.Log",
         "/processes/agent_1/status": "fiedler.ProcessStatus",
     }
     for topic, schema in expected.items():
@@ -131,7 +131,7 @@ def test_log_time_order_and_units(log_path: Path) -> None:
     scene = [json.loads(m.data) for _, c, m in msgs if c.topic == "/scene"]
     assert len(scene) == 1
     ids = [e["id"] for e in scene[0]["entities"]]
-    assert ids == ["goals", "robot_1_start", "robot_2_start", "robot_4_start"]
+    assert ids == ["goals", "robot_1", "robot_2", "robot_4"]
     assert len(scene[0]["entities"][0]["spheres"]) == 2  # robots 1 and 2 have goals
     loops = scene[0]["entities"][1]["lines"]
     assert [ln["type"] for ln in loops] == [1, 1]

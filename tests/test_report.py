@@ -179,7 +179,8 @@ def test_collision_and_truncated_flags(tmp_path: Path) -> None:
     path = tmp_path / "crash.mcap"
     write_log(path, d_dip=0.3)
     data = path.read_bytes()
-    (tmp_path / "cut.mcap").write_bytes(data[: int(len(data) * 0.7)])
+    # Cut inside the data (the summary repeats the ~25 kB of official schemas at the end).
+    (tmp_path / "cut.mcap").write_bytes(data[: int(len(data) * 0.5)])
     log = read_log(tmp_path / "cut.mcap")
     assert log.truncated
     m = write_report(log, tmp_path / "out")
