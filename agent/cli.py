@@ -20,6 +20,8 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Plain help: rich markup would eat every bracketed unit and default ("[s]", "[default: …]").
+    rich_markup_mode=None,
 )
 config_app = typer.Typer(help="Inspect experiment configuration files.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
@@ -46,7 +48,11 @@ def simulate(
         float | None, typer.Option(help="Override the duration [s].", min=0.01)
     ] = None,
     report: Annotated[
-        bool, typer.Option("--report/--no-report", help="Write PNG plots and metrics.json.")
+        bool,
+        typer.Option(
+            "--report/--no-report",
+            help="Write the report (index.html, PNG plots, animation.gif, metrics.json).",
+        ),
     ] = True,
     log_every: Annotated[
         int | None, typer.Option(help="Log every n-th tick (default: sim.log_every).", min=1)
@@ -99,47 +105,24 @@ def simulate(
             if done % 50 == 0 or done == total:
                 bar.update(task, completed=done, sim_t=done * cfg.dt)
 
-        result = run_simulation(cfg, log=log, progress=progress)
+        run_simulation(cfg, log=log, progress=progress)
     wall = time.perf_counter() - t0
-    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s")
-    _print_sim_summary(console, result, wall)
+    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s", markup=False)
+    # The summary is computed from the log just written, by the same code as `fiedler report`.
+    from fiedler.agent.recording import read_log
+    from fiedler.agent.report import compute_metrics, print_summary, write_report
+
+    data = read_log(out)
     if report:
-        from fiedler.agent.report import write_report
-
         report_dir = out.with_name(out.stem + "_report")
-        write_report(out, report_dir)
-        console.print(f"report: {report_dir}/ (PNG plots, metrics.json)")
-
-
-def _print_sim_summary(console: object, result: object, wall: float) -> None:
-    """The closing table of `fiedler simulate`: per robot, then the paper's fleet checks."""
-    import numpy as np
-    from rich.table import Table
-
-    cfg = result.config  # type: ignore[attr-defined]
-    errors = result.formation_errors()  # type: ignore[attr-defined]
-    table = Table(title=f"{cfg.name}: {cfg.duration_s:.0f} s simulated in {wall:.1f} s")
-    for col in ("robot", "released at [s]", "final λ̂2", "goal error [m]", "path [m]"):
-        table.add_column(col, justify="right")
-    for k, rid in enumerate(result.ids):  # type: ignore[attr-defined]
-        rel = result.released[:, k]  # type: ignore[attr-defined]
-        rel_t = f"{result.t[np.argmax(rel)]:.2f}" if rel.any() else "never"  # type: ignore[attr-defined]
-        xy = result.pose[:, k, :2]  # type: ignore[attr-defined]
-        path = float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
-        err = f"{errors[rid]:.3f}" if rid in errors else "-"
-        lam = f"{result.lambda2_hat[-1, k]:.3f}"  # type: ignore[attr-defined]
-        table.add_row(str(rid), rel_t, lam, err, f"{path:.2f}")
-    console.print(table)  # type: ignore[attr-defined]
-    lam2 = result.lambda2  # type: ignore[attr-defined]
-    d_min = float(np.nanmin(result.d_min))  # type: ignore[attr-defined]
-    ok_conn = bool(np.nanmin(lam2) > 0)
-    ok_coll = d_min > cfg.control.r
-    console.print(  # type: ignore[attr-defined]
-        f"true λ2: min {np.nanmin(lam2):.3f}, final {lam2[-1]:.3f} "
-        f"({'connected throughout' if ok_conn else 'DISCONNECTED'}); "
-        f"closest pair {d_min:.3f} m vs r = {cfg.control.r} m "
-        f"({'no collision' if ok_coll else 'COLLISION'})"
-    )
+        metrics = write_report(data, report_dir)
+    else:
+        metrics = compute_metrics(data)
+    print_summary(console, metrics, f"{cfg.name}: {cfg.duration_s:g} s simulated in {wall:.1f} s")
+    if report:
+        console.print(
+            f"report: {report_dir}/index.html (plots, animation.gif, metrics.json)", markup=False
+        )
 
 
 @app.command()
@@ -149,7 +132,8 @@ def report(
         Path | None, typer.Option("--out", "-o", help="Directory [default: <log>_report/].")
     ] = None,
 ) -> None:
-    """Write PNG plots and metrics.json from an MCAP log (reads nothing but the MCAP file)."""
+    """Write the report (index.html, PNG plots, animation.gif, metrics.json) from an MCAP log
+    and print the same summary table as `simulate` (reads nothing but the MCAP file)."""
     from fiedler.agent.recording import LogFormatError
     from fiedler.agent.report import write_report
 
@@ -160,9 +144,14 @@ def report(
         metrics = write_report(log, out_dir)
     except LogFormatError as err:
         raise ConfigError(f"{log}: not a fiedler MCAP log ({err})") from None
-    checks = metrics.get("checks", {})
-    typer.echo(f"report: {out_dir}/")
-    for name, value in checks.items():
+    from fiedler.agent.report import print_summary
+    from rich.console import Console
+
+    console = Console()
+    title = f"{metrics['experiment']}: {metrics['t_end_s']:.1f} s logged ({metrics['source']})"
+    print_summary(console, metrics, title)
+    typer.echo(f"report: {out_dir}/index.html")
+    for name, value in metrics.get("checks", {}).items():
         typer.echo(f"  {name}: {value}")
 
 

@@ -51,6 +51,7 @@ from fiedler.agent.status_view import status_table
 from fiedler.agent.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 from rich.console import Console
 from rich.live import Live
+from rich.markup import escape
 
 log = logging.getLogger(__name__)
 
@@ -329,7 +330,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     console = Console(stderr=True)
     problem = check_options(opts)
     if problem:
-        console.print(f"[red]error:[/] {problem}")
+        console.print(f"[red]error:[/] {escape(problem)}")
         return 2
     out = opts.out or _default_out(cfg)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -364,7 +365,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         try:
             fleet.start(interrupted)
         except StartError as err:
-            console.print(f"[red]the fleet did not start: {err}[/]")
+            console.print(f"[red]the fleet did not start: {escape(str(err))}[/]")
             outcome = "start-failed"
         else:
             outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console)
@@ -442,7 +443,7 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
             for c in fleet.check():
                 deaths.append({"process": c.name, "rc": c.rc, "mocap_frame": last_frame})
                 console.print(f"[red]process {c.name} died (exit code {c.rc}); "
-                              f"log: {c.log_path}[/]")
+                              f"log: {escape(str(c.log_path))}[/]")
                 if c.role in VITAL_ROLES:
                     return "vital-process-died"
             statuses, ages = watch.snapshot()
@@ -473,7 +474,7 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
 
 def _print_summary(console: Console, summary: dict[str, Any], report_dir: Path) -> None:
     console.print(f"run {summary['outcome']} in {summary['wall_s']:.1f} s; "
-                  f"log {summary['mcap']}; report {report_dir}")
+                  f"log {summary['mcap']}; report {report_dir}", markup=False)
     for d in summary["died"]:
         console.print(f"[red]  died: {d['process']} (exit code {d['rc']})[/]")
     for name in summary["unclean_stop"]:
@@ -482,4 +483,5 @@ def _print_summary(console: Console, summary: dict[str, Any], report_dir: Path) 
         console.print(f"[red]  safety check failed: {k}[/]")
     checks = summary.get("checks") or {}
     if checks:
-        console.print("  checks: " + ", ".join(f"{k}={v}" for k, v in checks.items()))
+        console.print("  checks: " + ", ".join(f"{k}={v}" for k, v in checks.items()),
+                      markup=False)

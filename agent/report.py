@@ -17,6 +17,7 @@ C5 the dragged robot, C7 estimator tracking).
 
 from __future__ import annotations
 
+import html
 import json
 import logging
 import math
@@ -44,6 +45,8 @@ OVERESTIMATE_FLAG_S = 2.0
 
 LOG_ERROR_FLOOR_M = 1e-5
 """[m] lower limit of the log-scale formation-error panel."""
+LOG_LAMBDA_ERROR_FLOOR = 1e-6
+"""[-] lower limit of the log-scale |λ̂2 − λ2| plot (an exact match is drawn there)."""
 
 _DPI = 110
 
@@ -242,6 +245,8 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
         robot = log.robots[robot_cfg.id]
         no_goal[str(robot_cfg.id)] = _no_goal_metrics(robot, t_cross, alpha_bar)
 
+    robots = {str(rid): _robot_summary(log, rid, releases[str(rid)]) for rid in log.robots}
+
     checks = {
         "lambda2_positive": None if lam["min"] is None else lam["min"] > 0.0,
         "no_collision": None if dmin["min_m"] is None else dmin["min_m"] > ctl.r,
@@ -274,9 +279,182 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
             "release_s": releases,
             "estimator": estimator,
             "no_goal_robots": no_goal,
+            "robots": robots,
+            "health": _health(log),
+            "provenance": {k: log.metadata.get(k) for k in PROVENANCE_KEYS},
             "checks": checks,
         }
     )
+
+
+PROVENANCE_KEYS = (
+    "start_time_utc",
+    "host",
+    "fiedler_version",
+    "git_revision",
+    "git_dirty",
+    "python_version",
+)
+"""Metadata keys of the log (agent.recording.provenance) the report repeats; None if absent."""
+
+
+def _robot_summary(log: LogData, rid: int, t_release: float | None) -> dict[str, Any]:
+    """Per robot: the row of the summary table and its command use against the limits."""
+    lim = log.config.limits
+    robot = log.robots[rid]
+    p = robot.best_pose
+    goal = log.config.robot(rid).goal if rid in log.config.robot_ids else None
+    est, cmd = robot.estimator, robot.command
+    finite_v = np.abs(cmd.v[np.isfinite(cmd.v)])
+    finite_w = np.abs(cmd.omega[np.isfinite(cmd.omega)])
+    dur = _durations(cmd.t, log.config.dt)
+    return {
+        "released_at_s": t_release,
+        "final_lambda2_hat": _nan_to_none(float(est.lambda2_hat[-1])) if len(est) else None,
+        "goal_error_m": _nan_to_none(float(np.hypot(p.x[-1] - goal[0], p.y[-1] - goal[1])))
+        if goal is not None and len(p)
+        else None,
+        "path_length_m": float(np.nansum(np.hypot(np.diff(p.x), np.diff(p.y)))) if len(p) else None,
+        "v_abs_max_mps": float(finite_v.max()) if finite_v.size else None,
+        "omega_abs_max_radps": float(finite_w.max()) if finite_w.size else None,
+        # Time spent at the saturation limit (IV.20): ≥ 99.9 % of v_max / ω_max.
+        "time_at_v_limit_s": float(np.sum(dur[np.abs(cmd.v) >= 0.999 * lim.v_max])),
+        "time_at_omega_limit_s": float(np.sum(dur[np.abs(cmd.omega) >= 0.999 * lim.omega_max])),
+        "v_max_mps": lim.v_max,
+        "omega_max_radps": lim.omega_max,
+    }
+
+
+_HEALTH_CHANNELS = ("pose", "true_pose", "estimator", "command")
+
+
+def _health(log: LogData) -> dict[str, Any]:
+    """Runtime health from the log alone.
+
+    frames: per robot and channel, how many of the expected logged frames hold a record
+    (expected: every frame between the first and the last logged one, at rate_hz / log_every
+    for `simulate`, rate_hz for runs); missing = expected − recorded. latency: from the
+    agents' status records, the largest age of the peer messages they used [frames] and the
+    largest tick compute time [ms]. completeness: whatever the recorder reported (metrics of
+    the recorder's own accounting, if the log has it), else None.
+    """
+    cfg = log.config
+    step = cfg.dt * (cfg.sim.log_every if log.source == "simulate" else 1)
+    firsts, lasts = [], []
+    for r in log.robots.values():
+        for name in _HEALTH_CHANNELS:
+            s = getattr(r, name)
+            if len(s):
+                firsts.append(float(s.t[0]))
+                lasts.append(float(s.t[-1]))
+    if len(log.fleet):
+        firsts.append(float(log.fleet.t[0]))
+        lasts.append(float(log.fleet.t[-1]))
+    expected = int(round((max(lasts) - min(firsts)) / step)) + 1 if firsts else 0
+    per_robot: dict[str, Any] = {}
+    for rid, r in log.robots.items():
+        row = {}
+        for name in _HEALTH_CHANNELS:
+            s = getattr(r, name)
+            if name == "true_pose" and not len(s):
+                continue  # absent on hardware by design, not missing
+            # Messages, not distinct frame stamps: the recorder stamps some records with its
+            # own clock (true poses in real time), which need not fall on frame boundaries.
+            n = len(s)
+            row[name] = {"recorded": n, "missing": max(expected - n, 0)}
+        per_robot[str(rid)] = row
+    fleet_n = len(log.fleet)
+    ages: list[float] = []
+    ticks: list[float] = []
+    for st in log.statuses:
+        if not st.process.startswith("agent"):
+            continue
+        age = st.fields.get("msg_age_frames")
+        if isinstance(age, (int, float)) and not isinstance(age, bool):
+            ages.append(float(age))
+        counters = st.fields.get("counters")
+        tick = counters.get("tick_ms_max") if isinstance(counters, dict) else None
+        if isinstance(tick, (int, float)) and not isinstance(tick, bool):
+            ticks.append(float(tick))
+    return {
+        "frame_period_s": step,
+        "expected_frames": expected,
+        "per_robot": per_robot,
+        "fleet": {"recorded": fleet_n, "missing": max(expected - fleet_n, 0)},
+        "min_frame_fraction": min(
+            [min(v["recorded"] / expected, 1.0) for row in per_robot.values() for v in row.values()]
+            + [min(fleet_n / expected, 1.0)],
+            default=None,
+        )
+        if expected
+        else None,
+        "status_records": len(log.statuses),
+        "msg_age_frames_max": max(ages) if ages else None,
+        "tick_ms_max": max(ticks) if ticks else None,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# the summary table (one function for `simulate` and `report`)
+
+SUMMARY_COLUMNS = ("robot", "released at [s]", "final λ̂2", "goal error [m]", "path [m]")
+
+
+def summary_rows(metrics: dict[str, Any]) -> list[tuple[str, ...]]:
+    """The summary table's rows, from the metrics (compute_metrics) alone."""
+
+    def fmt(v: Any, spec: str, none: str = "-") -> str:
+        return none if v is None else format(v, spec)
+
+    rows = []
+    for rid, r in sorted(metrics.get("robots", {}).items(), key=lambda kv: int(kv[0])):
+        rows.append(
+            (
+                rid,
+                fmt(r.get("released_at_s"), ".2f", "never"),
+                fmt(r.get("final_lambda2_hat"), ".3f"),
+                fmt(r.get("goal_error_m"), ".3f"),
+                fmt(r.get("path_length_m"), ".2f"),
+            )
+        )
+    return rows
+
+
+def summary_lines(metrics: dict[str, Any]) -> list[str]:
+    """The fleet lines under the table: connectivity, closest pair, log completeness."""
+    lam, d = metrics.get("lambda2", {}), metrics.get("d_min", {})
+    checks = metrics.get("checks", {})
+    lines = []
+    if lam.get("min") is not None:
+        conn = "connected throughout" if checks.get("lambda2_positive") else "DISCONNECTED"
+        lines.append(f"true λ2: min {lam['min']:.3f}, final {lam['final']:.3f} ({conn})")
+    if d.get("min_m") is not None:
+        coll = "no collision" if checks.get("no_collision") else "COLLISION"
+        pair = f" (robots {d['pair'][0]}–{d['pair'][1]})" if d.get("pair") else ""
+        lines.append(f"closest pair {d['min_m']:.3f} m{pair} vs r = {d['r_m']:g} m ({coll})")
+    h = metrics.get("health") or {}
+    if h.get("expected_frames"):
+        worst = h.get("min_frame_fraction")
+        lines.append(
+            f"log: {h['expected_frames']} frames expected; worst channel holds "
+            f"{100 * worst:.1f} %" + (" (truncated)" if metrics.get("truncated") else "")
+        )
+    return lines
+
+
+def print_summary(console: Any, metrics: dict[str, Any], title: str) -> None:
+    """Print the summary table and fleet lines on a rich Console (units kept: no markup)."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title=escape(title))
+    for col in SUMMARY_COLUMNS:
+        table.add_column(escape(col), justify="right")
+    for row in summary_rows(metrics):
+        table.add_row(*(escape(c) for c in row))
+    console.print(table)
+    for line in summary_lines(metrics):
+        console.print(line, markup=False, highlight=False)
 
 
 def _pose_source(log: LogData) -> str:
@@ -350,65 +528,7 @@ def _save(fig: Figure, path: Path, log: LogData) -> str:
     return path.name
 
 
-def _plot_trajectories(log: LogData, path: Path) -> str:
-    cfg = log.config
-    ctl = cfg.control
-    colors = _colors(log)
-    fig = Figure(figsize=(8.0, 7.5), layout="constrained")
-    ax = fig.add_subplot()
-    circle_styles = (
-        ("r", ctl.r, "-"),
-        ("R", ctl.R, "--"),
-        ("ρ1", ctl.rho1, ":"),
-        ("ρ2", ctl.rho2, "-."),
-    )
-    angles = np.linspace(0.0, 2.0 * math.pi, 181)
-    any_data = False
-    for rid, robot in log.robots.items():
-        c = colors[rid]
-        p = robot.best_pose
-        goal = cfg.robot(rid).goal if rid in cfg.robot_ids else None
-        if len(p):
-            any_data = True
-            ax.plot(p.x, p.y, color=c, lw=1.6, label=f"robot {rid}")
-            ax.plot(p.x[0], p.y[0], "o", color=c, ms=7)
-            ax.plot(p.x[-1], p.y[-1], "s", color=c, ms=6)
-            ax.annotate(
-                str(rid), (p.x[0], p.y[0]), textcoords="offset points", xytext=(6, 6), color=c
-            )
-            for _, radius, ls in circle_styles:
-                ax.plot(
-                    p.x[-1] + radius * np.cos(angles),
-                    p.y[-1] + radius * np.sin(angles),
-                    ls=ls,
-                    color=c,
-                    lw=0.7,
-                    alpha=0.45,
-                )
-        if goal is not None:
-            ax.plot(goal[0], goal[1], "*", color=c, ms=13, mec="black", mew=0.6)
-    if not any_data:
-        _no_data(ax, "poses")
-    handles, _ = ax.get_legend_handles_labels()
-    handles += [
-        Line2D([], [], marker="o", ls="", color="gray", label="start"),
-        Line2D([], [], marker="s", ls="", color="gray", label="final"),
-        Line2D([], [], marker="*", ls="", color="gray", mec="black", ms=11, label="goal"),
-    ]
-    handles += [
-        Line2D([], [], ls=ls, color="gray", label=f"{name} = {radius:g} m at final")
-        for name, radius, ls in circle_styles
-    ]
-    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    ax.set_title(f"Trajectories — {cfg.name} ({_pose_source(log).replace('_', ' ')})")
-    return _save(fig, path, log)
-
-
-def _plot_lambda2(log: LogData, path: Path, metrics: dict[str, Any]) -> str:
+def _fig_lambda2(log: LogData, metrics: dict[str, Any]) -> Figure:
     alpha_bar = log.config.control.alpha_bar
     colors = _colors(log)
     fig = Figure(figsize=(9.0, 5.0), layout="constrained")
@@ -448,10 +568,10 @@ def _plot_lambda2(log: LogData, path: Path, metrics: dict[str, Any]) -> str:
     ax.set_ylabel("λ2 [-]")
     ax.set_title("Algebraic connectivity: true λ2 and each robot's estimate λ̂2")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
-    return _save(fig, path, log)
+    return fig
 
 
-def _plot_min_distance(log: LogData, path: Path, metrics: dict[str, Any]) -> str:
+def _fig_min_distance(log: LogData, metrics: dict[str, Any]) -> Figure:
     ctl = log.config.control
     fig = Figure(figsize=(9.0, 4.5), layout="constrained")
     ax = fig.add_subplot()
@@ -478,10 +598,10 @@ def _plot_min_distance(log: LogData, path: Path, metrics: dict[str, Any]) -> str
     ax.set_ylabel("distance [m]")
     ax.set_title("Minimum distance between any two robots")
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path, log)
+    return fig
 
 
-def _plot_formation_error(log: LogData, path: Path) -> str:
+def _fig_formation_error(log: LogData) -> Figure:
     cfg = log.config
     colors = _colors(log)
     fig = Figure(figsize=(9.0, 6.5), layout="constrained")
@@ -510,7 +630,7 @@ def _plot_formation_error(log: LogData, path: Path) -> str:
     ax_lin.set_title("Formation error per robot (distance to its goal)")
     ax_log.set_title(f"same, log scale (floor {LOG_ERROR_FLOOR_M:g} m)", fontsize=9)
     ax_log.set_xlabel("time [s]")
-    return _save(fig, path, log)
+    return fig
 
 
 def _plot_no_goal_robot(log: LogData, rid: int, path: Path, metrics: dict[str, Any]) -> str:
@@ -553,33 +673,691 @@ def _plot_no_goal_robot(log: LogData, rid: int, path: Path, metrics: dict[str, A
     return _save(fig, path, log)
 
 
+def _position_at(robot: RobotLog, t: float) -> tuple[float, float] | None:
+    """[m] the robot's (best) position at the sample nearest to t, None without poses."""
+    p = robot.best_pose
+    if not len(p):
+        return None
+    k = int(np.clip(np.searchsorted(p.t, t), 0, len(p) - 1))
+    if k > 0 and abs(p.t[k - 1] - t) < abs(p.t[k] - t):
+        k -= 1
+    return float(p.x[k]), float(p.y[k])
+
+
+def _edges(log: LogData, xy: dict[int, tuple[float, float]]) -> list[tuple[int, int, float]]:
+    """(i, j, ψ(d_ij)) for every pair with ψ > 0 at these positions (II.1)."""
+    from fiedler.agent.core.graph import weight_matrix
+
+    ids = sorted(xy)
+    if len(ids) < 2:
+        return []
+    c = log.config.control
+    w = weight_matrix(np.array([xy[i] for i in ids]), c.rho1, c.rho2)
+    return [
+        (ids[a], ids[b], float(w[a, b]))
+        for a in range(len(ids))
+        for b in range(a + 1, len(ids))
+        if w[a, b] > 0.0
+    ]
+
+
+def _arena_limits(log: LogData) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """x and y limits [m] around every pose and goal, padded by 2 r (or 10 % of the span)."""
+    pts = [r.best_pose.xy for r in log.robots.values() if len(r.best_pose)]
+    pts += [np.array([r.goal]) for r in log.config.robots if r.goal is not None]
+    allpts = np.concatenate(pts) if pts else np.zeros((0, 2))
+    allpts = allpts[np.isfinite(allpts).all(axis=1)]
+    if not len(allpts):
+        return None
+    lo, hi = allpts.min(axis=0), allpts.max(axis=0)
+    pad = max(2.0 * log.config.control.r, 0.1 * float(np.max(hi - lo)))
+    return (float(lo[0] - pad), float(hi[0] + pad)), (float(lo[1] - pad), float(hi[1] + pad))
+
+
+def _set_arena(ax: Axes, log: LogData) -> None:
+    lims = _arena_limits(log)
+    if lims is not None:
+        ax.set_xlim(*lims[0])
+        ax.set_ylim(*lims[1])
+    ax.set_aspect("equal", adjustable="box")
+    ax.grid(True, alpha=0.3)
+
+
+def _edge_width(psi: float) -> float:
+    return 0.4 + 3.0 * min(psi, 1.0)
+
+
+def _fig_trajectories(log: LogData) -> Figure:
+    """Paths, start/final/goal markers, the r circle at the final poses and the final graph
+    (edges ψ > 0, width ∝ ψ); ρ1/ρ2 are stated in the legend instead of drawn six times."""
+    cfg = log.config
+    ctl = cfg.control
+    colors = _colors(log)
+    fig = Figure(figsize=(9.5, 6.0), layout="constrained")
+    ax = fig.add_subplot()
+    angles = np.linspace(0.0, 2.0 * math.pi, 91)
+    finals = {rid: xy for rid, r in log.robots.items() if (xy := _position_at(r, math.inf))}
+    for i, j, psi in _edges(log, finals):
+        (x0, y0), (x1, y1) = finals[i], finals[j]
+        ax.plot(
+            [x0, x1],
+            [y0, y1],
+            color="0.6",
+            lw=_edge_width(psi),
+            alpha=0.5,
+            zorder=1,
+            gid="final-edge",
+        )
+    any_data = False
+    for rid, robot in log.robots.items():
+        c = colors[rid]
+        p = robot.best_pose
+        goal = cfg.robot(rid).goal if rid in cfg.robot_ids else None
+        if goal is not None:
+            ax.plot(goal[0], goal[1], "*", color=c, ms=14, mec="black", mew=0.6, zorder=4)
+        if not len(p):
+            continue
+        any_data = True
+        ax.plot(p.x, p.y, color=c, lw=1.6, label=f"robot {rid}", zorder=3)
+        ax.plot(p.x[0], p.y[0], "o", color=c, ms=7, zorder=4)
+        ax.plot(p.x[-1], p.y[-1], "s", color=c, ms=6, zorder=4)
+        ax.plot(
+            p.x[-1] + ctl.r * np.cos(angles),
+            p.y[-1] + ctl.r * np.sin(angles),
+            color=c,
+            lw=0.7,
+            alpha=0.5,
+            zorder=2,
+        )
+        # Put the id label on the far side of the start from where the robot went, so it does
+        # not sit on the path or on the markers.
+        away = np.array([p.x[0] - p.x[-1], p.y[0] - p.y[-1]])
+        if np.hypot(*away) < 1e-6:
+            away = np.array([1.0, 1.0])
+        away = 14.0 * away / np.hypot(*away)
+        ax.annotate(
+            str(rid),
+            (p.x[0], p.y[0]),
+            textcoords="offset points",
+            xytext=(float(away[0]), float(away[1])),
+            color=c,
+            fontsize=10,
+            fontweight="bold",
+            ha="center",
+            va="center",
+            zorder=5,
+            bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
+        )
+    if not any_data:
+        _no_data(ax, "poses")
+    handles, _ = ax.get_legend_handles_labels()
+    handles += [
+        Line2D([], [], marker="o", ls="", color="gray", label="start"),
+        Line2D([], [], marker="s", ls="", color="gray", label="final"),
+        Line2D([], [], marker="*", ls="", color="gray", mec="black", ms=11, label="goal"),
+        Line2D([], [], color="gray", lw=0.7, label=f"r = {ctl.r:g} m at final"),
+        Line2D(
+            [],
+            [],
+            color="0.6",
+            lw=2.0,
+            alpha=0.5,
+            label=f"final graph (ψ > 0: d < ρ2 = {ctl.rho2:g} m;\n width ∝ ψ, ψ = 1 below "
+            f"ρ1 = {ctl.rho1:g} m)",
+        ),
+    ]
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    _set_arena(ax, log)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"Trajectories — {cfg.name} ({_pose_source(log).replace('_', ' ')})")
+    return fig
+
+
+def _fig_commands(log: LogData) -> Figure:
+    """v [m/s] and ω [rad/s] of every robot against ±v_max and ±ω_max (IV.20)."""
+    ctl = log.config.limits
+    colors = _colors(log)
+    fig = Figure(figsize=(9.0, 6.0), layout="constrained")
+    ax_v, ax_w = fig.subplots(2, 1, sharex=True)
+    plotted = False
+    for rid, robot in log.robots.items():
+        c = robot.command
+        if not len(c):
+            continue
+        plotted = True
+        ax_v.plot(c.t, c.v, color=colors[rid], lw=1.0, label=f"robot {rid}")
+        ax_w.plot(c.t, c.omega, color=colors[rid], lw=1.0)
+    for ax, lim, name, unit in (
+        (ax_v, ctl.v_max, "v_max", "m/s"),
+        (ax_w, ctl.omega_max, "ω_max", "rad/s"),
+    ):
+        ax.axhline(lim, color="red", ls="--", lw=1.0, label=f"±{name} = {lim:g} {unit}")
+        ax.axhline(-lim, color="red", ls="--", lw=1.0)
+        ax.set_ylim(-1.15 * lim, 1.15 * lim)
+        ax.grid(True, alpha=0.3)
+    if not plotted:
+        _no_data(ax_v, "commands")
+    ax_v.set_ylabel("v [m/s]")
+    ax_w.set_ylabel("ω [rad/s]")
+    ax_w.set_xlabel("time [s]")
+    ax_v.legend(loc="upper right", fontsize=8, ncol=4)
+    ax_w.legend(loc="upper right", fontsize=8)
+    ax_v.set_title("Commands per robot against the saturation limits (IV.20)")
+    return fig
+
+
+def _fig_estimator_error(log: LogData, metrics: dict[str, Any]) -> Figure:
+    """|λ̂2 − λ2| per robot on a log axis, with release times."""
+    colors = _colors(log)
+    fig = Figure(figsize=(9.0, 4.8), layout="constrained")
+    ax = fig.add_subplot()
+    plotted = False
+    fleet = log.fleet
+    for rid, robot in log.robots.items():
+        est = robot.estimator
+        if not len(est) or not len(fleet):
+            continue
+        err = np.abs(est.lambda2_hat - np.interp(est.t, fleet.t, fleet.lambda2))
+        ax.plot(
+            est.t,
+            np.maximum(err, LOG_LAMBDA_ERROR_FLOOR),
+            color=colors[rid],
+            lw=1.0,
+            label=f"robot {rid}",
+        )
+        plotted = True
+        t_rel = metrics["release_s"].get(str(rid))
+        if t_rel is not None:
+            ax.axvline(t_rel, color=colors[rid], ls=":", lw=1.0)
+    if plotted:
+        ax.set_yscale("log")
+        ax.legend(loc="upper right", fontsize=8, ncol=3)
+    else:
+        _no_data(ax, "estimates or true λ2")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("|λ̂2 − λ2| [-]")
+    ax.set_title(
+        f"Estimator error per robot (log scale, floor {LOG_LAMBDA_ERROR_FLOOR:g}; dotted: release)"
+    )
+    return fig
+
+
+def _fig_beta2_neighbors(log: LogData) -> Figure:
+    """β2 (IV.3b) and the number of neighbours within ρ2, per robot, from the diagnostics."""
+    colors = _colors(log)
+    fig = Figure(figsize=(9.0, 6.0), layout="constrained")
+    ax_b, ax_n = fig.subplots(2, 1, sharex=True)
+    plotted = False
+    for rid, robot in log.robots.items():
+        t = robot.diagnostics_t
+        beta = robot.diagnostics.get("beta2")
+        nbr = robot.diagnostics.get("n_neighbors")
+        if beta is not None and beta.dtype.kind == "f":
+            ax_b.plot(t, beta, color=colors[rid], lw=1.0, label=f"robot {rid}")
+            plotted = True
+        if nbr is not None and nbr.dtype.kind == "f":
+            ax_n.step(t, nbr, where="post", color=colors[rid], lw=1.0)
+            plotted = True
+    if not plotted:
+        _no_data(ax_b, "diagnostics")
+    else:
+        ax_b.legend(loc="lower right", fontsize=8, ncol=3)
+    n = len(log.config.robots)
+    ax_n.set_ylim(-0.3, max(n - 1, 1) + 0.3)
+    ax_n.yaxis.get_major_locator().set_params(integer=True)
+    ax_b.set_ylabel("β2 [-]")
+    ax_n.set_ylabel(f"neighbours within ρ2 = {log.config.control.rho2:g} m")
+    ax_n.set_xlabel("time [s]")
+    for ax in (ax_b, ax_n):
+        ax.grid(True, alpha=0.3)
+    ax_b.set_title("Connectivity gain β2 (IV.3b) and neighbour count per robot")
+    return fig
+
+
+def key_moments(log: LogData, metrics: dict[str, Any]) -> list[tuple[str, float]]:
+    """(label, t [s]) of the snapshots, in time order: start, min λ2, release (first robot),
+    end."""
+    t0 = min(
+        (float(r.best_pose.t[0]) for r in log.robots.values() if len(r.best_pose)), default=0.0
+    )
+    moments = [("start", t0)]
+    if metrics["lambda2"]["t_min"] is not None:
+        moments.append(("min λ2", float(metrics["lambda2"]["t_min"])))
+    releases = [v for v in metrics["release_s"].values() if v is not None]
+    if releases:
+        moments.append(("release", float(min(releases))))
+    moments.append(("end", log.t_end))
+    return sorted(moments, key=lambda m: m[1])
+
+
+def _draw_graph(ax: Axes, log: LogData, t: float, colors: dict[int, Any]) -> int:
+    xy = {rid: p for rid, r in log.robots.items() if (p := _position_at(r, t)) is not None}
+    edges = _edges(log, xy)
+    for i, j, psi in edges:
+        (x0, y0), (x1, y1) = xy[i], xy[j]
+        ax.plot([x0, x1], [y0, y1], color="tab:blue", lw=_edge_width(psi), alpha=0.6, gid="edge")
+    for rid, (x, y) in xy.items():
+        ax.plot(x, y, "o", color=colors[rid], ms=9, mec="black", mew=0.5, gid="robot")
+        ax.annotate(
+            str(rid),
+            (x, y),
+            textcoords="offset points",
+            xytext=(0, 9),
+            ha="center",
+            fontsize=8,
+            color=colors[rid],
+            fontweight="bold",
+        )
+    return len(edges)
+
+
+def _fig_graph_snapshots(log: LogData, metrics: dict[str, Any]) -> Figure:
+    """The communication graph (edges ψ > 0, width ∝ ψ) at start, min λ2, release and end."""
+    colors = _colors(log)
+    moments = key_moments(log, metrics)
+    fig = Figure(figsize=(3.2 * len(moments), 3.9), layout="constrained")
+    axes = fig.subplots(1, len(moments), squeeze=False)[0]
+    fleet = log.fleet
+    for ax, (label, t) in zip(axes, moments, strict=True):
+        n_edges = _draw_graph(ax, log, t, colors)
+        lam = ""
+        if len(fleet):
+            k = int(np.clip(np.searchsorted(fleet.t, t), 0, len(fleet) - 1))
+            lam = f", λ2 = {fleet.lambda2[k]:.3f}"
+        ax.set_title(f"{label}: t = {t:.2f} s{lam}\n{n_edges} edges", fontsize=9)
+        _set_arena(ax, log)
+        ax.set_xlabel("x [m]")
+    axes[0].set_ylabel("y [m]")
+    fig.suptitle(
+        f"Communication graph at key moments (edge width ∝ ψ(d), ρ2 = "
+        f"{log.config.control.rho2:g} m)",
+        fontsize=10,
+    )
+    return fig
+
+
+def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
+    """Log completeness per robot and channel, and the agents' latency figures over time."""
+    h = metrics["health"]
+    fig = Figure(figsize=(9.0, 7.0), layout="constrained")
+    ax_c, ax_a, ax_t = fig.subplots(3, 1)
+    expected = h["expected_frames"]
+    if expected:
+        names = list(_HEALTH_CHANNELS)
+        rids = list(h["per_robot"])
+        width = 0.8 / len(names)
+        for k, name in enumerate(names):
+            vals = [
+                100.0 * h["per_robot"][r][name]["recorded"] / expected
+                if name in h["per_robot"][r]
+                else np.nan
+                for r in rids
+            ]
+            ax_c.bar(
+                np.arange(len(rids)) + (k - (len(names) - 1) / 2) * width, vals, width, label=name
+            )
+        ax_c.axhline(
+            100.0 * h["fleet"]["recorded"] / expected,
+            color="black",
+            ls="--",
+            lw=1.0,
+            label="fleet λ2 frames",
+        )
+        ax_c.set_xticks(np.arange(len(rids)), [f"robot {r}" for r in rids])
+        lo = min(99.0, 100.0 * (h["min_frame_fraction"] or 1.0) - 1.0)
+        ax_c.set_ylim(max(lo, 0.0), 100.5)
+        ax_c.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=7)
+    else:
+        _no_data(ax_c, "frames")
+    ax_c.set_ylabel("frames recorded [%]")
+    ax_c.set_title(
+        f"Log completeness: frames with a record, of {expected} expected "
+        f"(every {h['frame_period_s']:g} s)",
+        fontsize=10,
+    )
+    colors = _colors(log)
+    any_status = False
+    for st_name, field in (("age", "msg_age_frames"), ("tick", "tick_ms_max")):
+        ax = ax_a if st_name == "age" else ax_t
+        plotted = False
+        for rid in log.robots:
+            rows = [
+                (
+                    s.t,
+                    s.fields.get(field)
+                    if field == "msg_age_frames"
+                    else (s.fields.get("counters") or {}).get(field),
+                )
+                for s in log.statuses
+                if s.process == f"agent-{rid}"
+            ]
+            rows = [
+                (t, v) for t, v in rows if isinstance(v, (int, float)) and not isinstance(v, bool)
+            ]
+            if rows:
+                t, v = zip(*rows, strict=True)
+                ax.plot(t, v, ".-", color=colors[rid], lw=1.0, ms=3, label=f"agent {rid}")
+                plotted = True
+        ax.grid(True, alpha=0.3)
+        any_status |= plotted
+        if not plotted:
+            ax.text(
+                0.5,
+                0.5,
+                "no agent status records in the log (a simulated log has none)",
+                transform=ax.transAxes,
+                ha="center",
+                va="center",
+            )
+    ax_a.set_ylabel("peer message age [frames]")
+    ax_t.set_ylabel("slowest tick so far [ms]")
+    ax_t.set_xlabel("time [s]")
+    ax_a.set_title(
+        "Latency: age of the peer messages each agent used; its slowest tick", fontsize=10
+    )
+    if any_status:
+        ax_a.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=7)
+    return fig
+
+
+ANIMATION_MAX_FRAMES = 150
+"""Cap on the GIF's frames (subsampled evenly over the run) so the report stays fast."""
+ANIMATION_SECONDS = 12.0
+"""[s] playing time of the GIF at most (a 40 s run plays faster than real time)."""
+
+
+def _write_animation(log: LogData, path: Path) -> dict[str, Any]:
+    """An animated GIF of the run: robots, trails, the ψ-weighted graph, goals, time and λ2.
+
+    Frames are evenly subsampled (≤ ANIMATION_MAX_FRAMES). The static part (axes, grid,
+    goals) is rendered once; each frame restores it and draws only the moving artists (Agg
+    blitting), and Pillow (matplotlib's own image dependency) writes the GIF. matplotlib's
+    PillowWriter re-renders the whole figure through savefig per frame, ~80 ms a frame here,
+    which would make the animation the slowest part of the report. Returns the GIF's file name,
+    frame count and fps.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.collections import LineCollection
+    from PIL import Image
+
+    cfg = log.config
+    colors = _colors(log)
+    robots = {rid: r.best_pose for rid, r in log.robots.items() if len(r.best_pose)}
+    t0 = min((float(p.t[0]) for p in robots.values()), default=0.0)
+    t1 = max((float(p.t[-1]) for p in robots.values()), default=0.0)
+    n = int(min(ANIMATION_MAX_FRAMES, max(2, round((t1 - t0) * cfg.rate_hz) + 1)))
+    times = np.linspace(t0, t1, n)
+    fps = max(1, round(n / min(ANIMATION_SECONDS, max(t1 - t0, 1e-9))))
+    fig = Figure(figsize=(4.8, 4.8), dpi=64)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_axes((0.13, 0.1, 0.84, 0.84))
+    goals = [r.goal for r in cfg.robots if r.goal is not None]
+    if goals:
+        g = np.array(goals)
+        ax.plot(g[:, 0], g[:, 1], "*", color="0.4", ms=10)
+    _set_arena(ax, log)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    edges = LineCollection([], colors="tab:blue", alpha=0.6, animated=True)
+    ax.add_collection(edges)
+    trails = {rid: ax.plot([], [], color=colors[rid], lw=1.2, animated=True)[0] for rid in robots}
+    dots = {
+        rid: ax.plot([], [], "o", color=colors[rid], ms=8, mec="black", mew=0.5, animated=True)[0]
+        for rid in robots
+    }
+    label = ax.text(
+        0.02,
+        0.98,
+        "",
+        transform=ax.transAxes,
+        va="top",
+        fontsize=9,
+        animated=True,
+        bbox={"fc": "white", "ec": "none", "alpha": 0.8},
+    )
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    idx = {rid: np.clip(np.searchsorted(p.t, times), 0, len(p) - 1) for rid, p in robots.items()}
+    lam_t = log.fleet.t
+    frames = []
+    for f, t in enumerate(times):
+        canvas.restore_region(background)
+        xy = {}
+        for rid, p in robots.items():
+            k = int(idx[rid][f])
+            trails[rid].set_data(p.x[: k + 1], p.y[: k + 1])
+            dots[rid].set_data([p.x[k]], [p.y[k]])
+            xy[rid] = (float(p.x[k]), float(p.y[k]))
+        segs = _edges(log, xy)
+        edges.set_segments([[xy[i], xy[j]] for i, j, _ in segs])
+        edges.set_linewidths([_edge_width(psi) for _, _, psi in segs])
+        lam = ""
+        if len(lam_t):
+            k = int(np.clip(np.searchsorted(lam_t, t), 0, len(lam_t) - 1))
+            lam = f"   λ2 = {log.fleet.lambda2[k]:.3f}"
+        label.set_text(f"{cfg.name}   t = {t:5.2f} s{lam}")
+        for artist in (edges, *trails.values(), *dots.values(), label):
+            ax.draw_artist(artist)
+        image = Image.fromarray(np.asarray(canvas.buffer_rgba())[..., :3])
+        # One palette for every frame (from the first, which has every colour but the
+        # trails'): smaller than a palette per frame, and no colour flicker.
+        palette = (
+            frames[0] if frames else image.quantize(colors=64, method=Image.Quantize.MEDIANCUT)
+        )
+        frames.append(image.quantize(palette=palette, dither=Image.Dither.NONE))
+    frames[0].save(
+        path,
+        save_all=True,
+        append_images=frames[1:],
+        duration=round(1000 / fps),
+        loop=0,
+        optimize=False,
+    )
+    return {"file": path.name, "frames": n, "fps": fps}
+
+
 # --------------------------------------------------------------------------------------------
 # entry point
 
 
+FIGURES = {
+    "trajectories.png": "Paths in the arena: start ●, final ■, goal ★, the collision radius r "
+    "at the final poses and the final communication graph.",
+    "lambda2.png": "True algebraic connectivity λ2 of the whole fleet against every robot's "
+    "estimate λ̂2, the threshold ᾱ and the release times.",
+    "estimator_error.png": "How far each robot's estimate is from the truth, |λ̂2 − λ2|, on a "
+    "log scale.",
+    "min_distance.png": "Smallest distance between any two robots against r (collision) and R "
+    "(where avoidance starts).",
+    "formation_error.png": "Distance of every robot to its goal.",
+    "commands.png": "Commanded v and ω per robot against the saturation limits v_max, ω_max.",
+    "beta2_neighbors.png": "The connectivity gain β2 and the number of neighbours within ρ2.",
+    "graph_snapshots.png": "The communication graph at start, at minimum λ2, at the first "
+    "release and at the end.",
+    "health.png": "Runtime health: frames the log holds per robot and channel, and the agents' "
+    "latency figures (runs only).",
+}
+"""Plot file → caption (index.html); the no-goal-robot plots come after these."""
+
+
 def write_report(log: LogData | str | Path, out_dir: str | Path) -> dict[str, Any]:
-    """Write the PNGs and metrics.json for one log into out_dir (created); return the metrics.
+    """Write the PNGs, animation.gif, index.html and metrics.json for one log into out_dir
+    (created); return the metrics.
 
     `log` is a LogData or the path of an MCAP file. The returned dict is what metrics.json holds
-    (JSON types, None for undefined values), with `plots` listing the PNG file names.
+    (JSON types, None for undefined values), with `plots` listing the PNG file names and
+    `animation` the GIF's file, frame count and fps.
     """
     data = log if isinstance(log, LogData) else read_log(log)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     metrics = compute_metrics(data)
-    plots = [
-        _plot_trajectories(data, out / "trajectories.png"),
-        _plot_lambda2(data, out / "lambda2.png", metrics),
-        _plot_min_distance(data, out / "min_distance.png", metrics),
-        _plot_formation_error(data, out / "formation_error.png"),
-    ]
+    plots = []
+    for name, fig in build_figures(data, metrics).items():
+        plots.append(_save(fig, out / name, data))
     plots += [
         _plot_no_goal_robot(data, int(rid), out / f"no_goal_robot_{rid}.png", metrics)
         for rid in metrics["no_goal_robots"]
     ]
     metrics["plots"] = plots
+    metrics["animation"] = _write_animation(data, out / "animation.gif")
     (out / "metrics.json").write_text(
         json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8"
     )
+    (out / "index.html").write_text(render_html(metrics, data), encoding="utf-8")
     logger.info("report for %s written to %s", data.path, out)
     return metrics
+
+
+def build_figures(log: LogData, metrics: dict[str, Any]) -> dict[str, Figure]:
+    """Every figure of the report but the per-robot no-goal plots, by file name (FIGURES)."""
+    return {
+        "trajectories.png": _fig_trajectories(log),
+        "lambda2.png": _fig_lambda2(log, metrics),
+        "estimator_error.png": _fig_estimator_error(log, metrics),
+        "min_distance.png": _fig_min_distance(log, metrics),
+        "formation_error.png": _fig_formation_error(log),
+        "commands.png": _fig_commands(log),
+        "beta2_neighbors.png": _fig_beta2_neighbors(log),
+        "graph_snapshots.png": _fig_graph_snapshots(log, metrics),
+        "health.png": _fig_health(log, metrics),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# index.html
+
+_CSS = """
+body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 1.5em auto; padding: 0 1em;
+       color: #222; }
+h1 { margin-bottom: 0.2em; } h2 { border-bottom: 1px solid #ddd; padding-bottom: 0.2em; }
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; }
+th, td { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: right; }
+th { background: #f3f3f3; } td.k { text-align: left; font-family: monospace; }
+.ok { color: #176117; font-weight: bold; } .bad { color: #b00020; font-weight: bold; }
+.na { color: #777; } figure { margin: 1em 0 2em 0; } img { max-width: 100%; }
+figcaption { color: #555; font-size: 0.92em; } .lines { font-family: monospace; }
+"""
+
+
+def _h(v: Any) -> str:
+    return html.escape("—" if v is None else str(v))
+
+
+def _check_cell(v: Any, good: bool) -> str:
+    if v is None:
+        return '<td class="na">n/a</td>'
+    return f'<td class="{"ok" if good else "bad"}">{_h(v)}</td>'
+
+
+def _nested_table(value: Any) -> str:
+    """A dict of scalars or of dicts as an HTML table (anything else as JSON text)."""
+    if isinstance(value, dict) and value and all(isinstance(v, dict) for v in value.values()):
+        cols: dict[str, None] = {}
+        for v in value.values():
+            cols.update(dict.fromkeys(v))
+        head = "".join(f"<th>{_h(c)}</th>" for c in cols)
+        rows = "".join(
+            f'<tr><td class="k">{_h(k)}</td>'
+            + "".join(f"<td>{_h(_short(v.get(c)))}</td>" for c in cols)
+            + "</tr>"
+            for k, v in value.items()
+        )
+        return f"<table><tr><th></th>{head}</tr>{rows}</table>"
+    if isinstance(value, dict):
+        rows = "".join(
+            f'<tr><td class="k">{_h(k)}</td><td>{_h(_short(v))}</td></tr>' for k, v in value.items()
+        )
+        return f"<table>{rows}</table>"
+    return f"<pre>{_h(json.dumps(value, indent=1))}</pre>"
+
+
+def _short(v: Any) -> Any:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, (dict, list)):
+        return json.dumps(v, separators=(",", ":"))
+    return v
+
+
+def render_html(metrics: dict[str, Any], log: LogData | None = None) -> str:
+    """index.html: identification, checks, the summary table, the animation, every plot with
+    a caption, completeness and health, and the events (when `log` is given)."""
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>fiedler report — {_h(metrics.get('experiment'))}</title>",
+        f"<style>{_CSS}</style></head><body>",
+        f"<h1>{_h(metrics.get('experiment'))}</h1>",
+        f"<p>log <code>{_h(metrics.get('log'))}</code> ({_h(metrics.get('source'))}), "
+        f"{_h(metrics.get('message_count'))} messages, t_end {metrics.get('t_end_s', 0):.2f} s"
+        f"{' — <span class=bad>TRUNCATED</span>' if metrics.get('truncated') else ''}. "
+        "Numbers: <a href='metrics.json'>metrics.json</a>.</p>",
+        "<h2>Provenance</h2>",
+        _nested_table(metrics.get("provenance") or {}),
+        "<h2>Checks</h2><table><tr><th>check</th><th>value</th></tr>",
+    ]
+    for k, v in (metrics.get("checks") or {}).items():
+        # `truncated` is the one check where True is bad.
+        cell = _check_cell(v, v is False if k == "truncated" else v is True)
+        parts.append(f'<tr><td class="k">{_h(k)}</td>{cell}</tr>')
+    parts.append("</table>")
+    parts.append("<h2>Summary</h2><table><tr>")
+    parts += [f"<th>{_h(c)}</th>" for c in SUMMARY_COLUMNS]
+    parts.append("</tr>")
+    for row in summary_rows(metrics):
+        parts.append("<tr>" + "".join(f"<td>{_h(c)}</td>" for c in row) + "</tr>")
+    parts.append("</table><p class='lines'>")
+    parts.append("<br>".join(_h(line) for line in summary_lines(metrics)))
+    parts.append("</p>")
+    anim = metrics.get("animation")
+    if anim:
+        parts.append(
+            f"<h2>The run</h2><figure><img src='{_h(anim['file'])}' alt='animation'>"
+            f"<figcaption>{anim['frames']} frames at {anim['fps']} fps, evenly spaced over "
+            "the run: robots, their trails and the communication graph (edge width ∝ ψ)."
+            "</figcaption></figure>"
+        )
+    for name in metrics.get("plots", []):
+        caption = FIGURES.get(name)
+        if caption is None and name.startswith("no_goal_robot_"):
+            caption = "A robot without a goal: how far it moved and when λ2 fell below ᾱ."
+        parts.append(
+            f"<h2>{_h(name.removesuffix('.png').replace('_', ' '))}</h2><figure>"
+            f"<img src='{_h(name)}' alt='{_h(name)}'><figcaption>{_h(caption)}</figcaption>"
+            "</figure>"
+        )
+    parts.append("<h2>Log completeness and runtime health</h2>")
+    if metrics.get("completeness") is not None:
+        parts.append("<h3>Recorder's accounting</h3>")
+        parts.append(_nested_table(metrics["completeness"]))
+    health = metrics.get("health") or {}
+    parts.append(
+        f"<p>{_h(health.get('expected_frames'))} frames expected (one every "
+        f"{_h(health.get('frame_period_s'))} s); largest peer message age "
+        f"{_h(health.get('msg_age_frames_max'))} frames; slowest agent tick "
+        f"{_h(health.get('tick_ms_max'))} ms; {_h(health.get('status_records'))} status "
+        "records.</p>"
+    )
+    per_robot = {
+        f"robot {rid}": {f"{ch} missing": v["missing"] for ch, v in row.items()}
+        for rid, row in (health.get("per_robot") or {}).items()
+    }
+    if per_robot:
+        parts.append(_nested_table(per_robot))
+    if log is not None and log.events:
+        parts.append(
+            "<h2>Events</h2><table><tr><th>t [s]</th><th>kind</th><th>robot</th>"
+            "<th>message</th></tr>"
+        )
+        for e in log.events[:500]:
+            parts.append(
+                f"<tr><td>{e.t:.2f}</td><td class='k'>{_h(e.kind)}</td>"
+                f"<td>{_h(e.robot_id)}</td><td class='k'>{_h(e.message)}</td></tr>"
+            )
+        parts.append("</table>")
+        if len(log.events) > 500:
+            parts.append(f"<p>… and {len(log.events) - 500} more.</p>")
+    parts.append("</body></html>\n")
+    return "\n".join(parts)

@@ -6,6 +6,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from rich.markup import escape
 from rich.table import Table
 
 
@@ -33,7 +34,7 @@ def status_table(
     t = Table(title=title, expand=False)
     for col in ("robot", "state", "λ̂2", "x", "y", "θ", "v", "ω", "nbrs", "age [fr]",
                 "bridge", "rejects"):
-        t.add_column(col, justify="right")
+        t.add_column(escape(col), justify="right")  # keep "[fr]": no markup
     for rid in robot_ids:
         a = statuses.get(f"agent-{rid}", {})
         b = statuses.get(f"bridge-{rid}", {})

@@ -65,7 +65,16 @@ def write_log(path: Path, d_dip: float = 0.6, n_frames: int = 101) -> None:
                 w.pose(t, rid, x + 0.01, y, 0.0)
                 w.estimator(t, rid, [0.0, 0.0, 0.0, 0.0, 0.0], hat[rid], released)
                 w.command(t, rid, v[rid], 0.0)
-                w.diagnostics(t, rid, {"lambda2_hat": hat[rid], "released": released})
+                w.diagnostics(
+                    t,
+                    rid,
+                    {
+                        "lambda2_hat": hat[rid],
+                        "released": released,
+                        "beta2": -0.1 * rid * lam,
+                        "n_neighbors": 2 if n < 50 else 1,
+                    },
+                )
             w.fleet(t, lam, 5.0, d_dip if n == 30 else 1.0, (1, 2))
 
 
@@ -161,8 +170,13 @@ def test_pngs_and_metrics_json(report: tuple[Path, dict[str, Any]]) -> None:
     expected = [
         "trajectories.png",
         "lambda2.png",
+        "estimator_error.png",
         "min_distance.png",
         "formation_error.png",
+        "commands.png",
+        "beta2_neighbors.png",
+        "graph_snapshots.png",
+        "health.png",
         "no_goal_robot_3.png",
     ]
     assert m["plots"] == expected

@@ -1,0 +1,62 @@
+"""Units stay visible: --help keeps bracketed units and defaults, the summary table keeps its
+column units, and `report` prints the same table as `simulate` (one function for both)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+CONFIGS = Path(__file__).resolve().parent / "configs"
+
+
+def fiedler(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "COLUMNS": "100", "NO_COLOR": "1"}
+    return subprocess.run(
+        [sys.executable, "-m", "fiedler.agent.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+        check=False,
+    )
+
+
+def flat(text: str) -> str:
+    return re.sub(r"\s+", " ", text)
+
+
+def test_help_shows_units_and_defaults() -> None:
+    sim = fiedler("simulate", "--help")
+    assert sim.returncode == 0, sim.stderr
+    text = flat(sim.stdout)
+    assert "MCAP log to write [default: out/<name>.mcap]." in text
+    assert "Override the duration [s]." in text
+    run = flat(fiedler("run", "--help").stdout)
+    assert "[default: loopback]" in run
+    rep = flat(fiedler("report", "--help").stdout)
+    assert "[default: <log>_report/]" in rep
+
+
+def _table_rows(text: str) -> list[str]:
+    return [ln for ln in text.splitlines() if ln.startswith(("│", "┃"))]  # header, rows
+
+
+def test_report_prints_the_same_summary_table_as_simulate(tmp_path: Path) -> None:
+    out = tmp_path / "three.mcap"
+    sim = fiedler("simulate", str(CONFIGS / "runtime_three.yaml"), "--duration", "3",
+                  "--out", str(out), "--no-report")
+    assert sim.returncode == 0, sim.stderr
+    rep = fiedler("report", str(out))
+    assert rep.returncode == 0, rep.stderr
+    for text in (sim.stderr, rep.stdout):
+        header = flat(text)
+        for col in ("released at [s]", "goal error [m]", "path [m]"):
+            assert col in header, text
+    sim_rows, rep_rows = _table_rows(sim.stderr), _table_rows(rep.stdout)
+    assert len(sim_rows) == 1 + 3  # header + one row per robot
+    assert sim_rows == rep_rows
+    assert "connected throughout" in sim.stderr and "connected throughout" in rep.stdout
+    assert (tmp_path / "three_report" / "index.html").is_file()
