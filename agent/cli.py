@@ -105,7 +105,11 @@ def simulate(
             if done % 50 == 0 or done == total:
                 bar.update(task, completed=done, sim_t=done * cfg.dt)
 
-        run_simulation(cfg, log=log, progress=progress)
+        log.event(
+            0.0, "start", f"simulate {cfg.name}: {len(cfg.robots)} robots, {cfg.duration_s:g} s"
+        )
+        result = run_simulation(cfg, log=log, progress=progress)
+        _log_sim_events(log, result)
     wall = time.perf_counter() - t0
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s", markup=False)
     # The summary is computed from the log just written, by the same code as `fiedler report`.
@@ -123,6 +127,20 @@ def simulate(
         console.print(
             f"report: {report_dir}/index.html (plots, animation.gif, metrics.json)", markup=False
         )
+
+
+def _log_sim_events(log: object, result: object) -> None:
+    """`/events` of a simulated run (Foxglove's Log panel): each robot's release, the end."""
+    import numpy as np
+
+    t = result.t  # type: ignore[attr-defined]
+    for k, rid in enumerate(result.ids):  # type: ignore[attr-defined]
+        rel = result.released[:, k]  # type: ignore[attr-defined]
+        if rel.any():
+            t_rel = float(t[int(np.argmax(rel))])
+            log.event(t_rel, "release", f"robot {rid} released", robot_id=rid)  # type: ignore[attr-defined]
+    if len(t):
+        log.event(float(t[-1]), "stop", "simulation finished")  # type: ignore[attr-defined]
 
 
 @app.command()

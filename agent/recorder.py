@@ -223,6 +223,11 @@ class Recorder:
         if self.frame0 is None:
             self.frame0 = rec.frame
             self.cur_frame = rec.frame
+            # t = 0 in wall-clock time: real time stamps capture in Unix time, lockstep in
+            # experiment time (then its publication time is the wall clock).
+            real = rec.t_capture > 1e9
+            w.time_zero(rec.t_capture if real else rec.t_pub,
+                        "capture time of frame 0" if real else "publication time of frame 0")
         assert self.cur_frame is not None
         if rec.frame < self.frame0:
             return

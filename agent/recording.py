@@ -58,6 +58,8 @@ bounds what a killed writer loses."""
 METADATA_NAME = "experiment"
 END_METADATA_NAME = "experiment_end"
 """Metadata record written by `close()`: wall-clock time the log was finished."""
+TIME_ZERO_METADATA_NAME = "time_zero"
+"""Metadata record `LogWriter.time_zero` writes: the wall clock of t = 0 (runs)."""
 WORLD_FRAME = "world"
 
 GRAPH_PERIOD_S = 0.1
@@ -444,6 +446,24 @@ class LogWriter:
             self._writer.finish()
         finally:
             self._file.close()
+
+    def time_zero(self, wall_time_s: float, how: str) -> None:
+        """Metadata record `time_zero`: the wall clock [Unix s] at experiment time t = 0, for
+        lining the log up with video or a VICON capture (`how` says where it came from)."""
+        self._check_open()
+        if not math.isfinite(float(wall_time_s)) or float(wall_time_s) <= 0.0:
+            logger.warning("time_zero: no usable wall-clock time (%r); not written", wall_time_s)
+            return
+        ns = round(float(wall_time_s) * 1e9)
+        stamp = datetime.fromtimestamp(ns / 1e9, tz=UTC).isoformat(timespec="microseconds")
+        self._writer.add_metadata(
+            TIME_ZERO_METADATA_NAME,
+            {
+                "t0_time_utc": stamp.replace("+00:00", "Z"),
+                "t0_time_unix_ns": str(ns),
+                "how": str(how),
+            },
+        )
 
     # -- channels -------------------------------------------------------------------------
 

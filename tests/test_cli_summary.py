@@ -60,3 +60,12 @@ def test_report_prints_the_same_summary_table_as_simulate(tmp_path: Path) -> Non
     assert sim_rows == rep_rows
     assert "connected throughout" in sim.stderr and "connected throughout" in rep.stdout
     assert (tmp_path / "three_report" / "index.html").is_file()
+    # The CLI's log: events for Foxglove's Log panel, and every Foxglove message conformant.
+    from fiedler.agent.recording import read_log
+    from test_foxglove_conformance import foxglove_messages
+
+    kinds = [(e.kind, e.robot_id) for e in read_log(out).events]
+    assert kinds[0] == ("start", None) and kinds[-1] == ("stop", None)
+    assert sorted(k for k in kinds if k[0] == "release") == [("release", i) for i in (1, 2, 3)]
+    checked, errors, _ = foxglove_messages(out)
+    assert errors == [] and checked["foxglove.Log"] == 5

@@ -210,3 +210,9 @@ def test_every_foxglove_message_of_a_recorded_log_validates(tmp_path: Path) -> N
     assert checked["foxglove.SceneUpdate"] >= 1 + 15
     assert checked["foxglove.Log"] >= 1  # at least the recorder's "stop"
     assert any(m["kind"] == "stop" for t, _, m in messages if t == "/events")
+    # The recorder says when t = 0 was in wall-clock time: between opening and closing.
+    with out.open("rb") as f:
+        meta = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    t0 = int(meta["time_zero"]["t0_time_unix_ns"])
+    assert int(meta["experiment"]["start_time_unix_ns"]) <= t0
+    assert t0 <= int(meta["experiment_end"]["end_time_unix_ns"])
