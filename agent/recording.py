@@ -461,7 +461,7 @@ class LogWriter:
             {
                 "t0_time_utc": stamp.replace("+00:00", "Z"),
                 "t0_time_unix_ns": str(ns),
-                "how": str(how),
+                "t0_how": str(how),
             },
         )
 
@@ -1089,7 +1089,12 @@ def _assemble(
         config=config,
         source=exp.get("source", ""),
         fiedler_version=exp.get("fiedler_version", "unknown"),
-        metadata=dict(exp),
+        # The experiment record, plus the wall-clock records written later (distinct keys).
+        metadata={
+            **metadata.get(TIME_ZERO_METADATA_NAME, {}),
+            **metadata.get(END_METADATA_NAME, {}),
+            **exp,
+        },
         robots=robots,
         fleet=FleetSeries(
             t=_f(r[0] for r in fleet),

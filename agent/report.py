@@ -289,6 +289,8 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
 
 PROVENANCE_KEYS = (
     "start_time_utc",
+    "t0_time_utc",
+    "end_time_utc",
     "host",
     "fiedler_version",
     "git_revision",

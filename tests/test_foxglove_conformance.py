@@ -216,3 +216,23 @@ def test_every_foxglove_message_of_a_recorded_log_validates(tmp_path: Path) -> N
     t0 = int(meta["time_zero"]["t0_time_unix_ns"])
     assert int(meta["experiment"]["start_time_unix_ns"]) <= t0
     assert t0 <= int(meta["experiment_end"]["end_time_unix_ns"])
+    assert meta["time_zero"]["t0_how"] == "publication time of frame 0"  # lockstep
+    assert read_log(out).metadata["t0_time_utc"] == meta["time_zero"]["t0_time_utc"]
+
+
+def test_fiedler_messages_validate_against_the_schemas_the_file_registers(tmp_path: Path) -> None:
+    """Our own channels keep their promise too: each message matches its registered schema."""
+    path = _simulated_log(tmp_path)
+    checked: Counter[str] = Counter()
+    errors: list[str] = []
+    with path.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if schema is None or not schema.name.startswith("fiedler."):
+                continue
+            validator = jsonschema.Draft202012Validator(json.loads(schema.data))
+            checked[schema.name] += 1
+            errors += [f"{channel.topic}: {e.message}"
+                       for e in validator.iter_errors(json.loads(message.data))][:3]
+    assert errors == []
+    assert {"fiedler.EstimatorState", "fiedler.Command", "fiedler.Diagnostics",
+            "fiedler.FleetConnectivity"} <= set(checked)
