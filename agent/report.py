@@ -1091,7 +1091,9 @@ def _write_animation(log: LogData, path: Path) -> dict[str, Any]:
     t1 = max((float(p.t[-1]) for p in robots.values()), default=0.0)
     n = int(min(ANIMATION_MAX_FRAMES, max(2, round((t1 - t0) * cfg.rate_hz) + 1)))
     times = np.linspace(t0, t1, n)
-    fps = max(1, round(n / min(ANIMATION_SECONDS, max(t1 - t0, 1e-9))))
+    # Play in at most ANIMATION_SECONDS (faster than real time for long runs), never above
+    # 30 fps (browsers slow down GIF frames shorter than 20 ms).
+    fps = int(np.clip(round(n / min(ANIMATION_SECONDS, max(t1 - t0, 1.0))), 1, 30))
     fig = Figure(figsize=(4.8, 4.8), dpi=64)
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_axes((0.13, 0.1, 0.84, 0.84))

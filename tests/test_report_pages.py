@@ -214,3 +214,17 @@ def test_health_counts_missing_frames(tmp_path: Path) -> None:
     ax = build_figures(log, m)["health.png"].axes[0]
     heights = {round(p.get_height(), 6) for p in ax.patches}
     assert round(100.0 * 91 / 101, 6) in heights
+
+
+def test_a_log_without_data_still_gets_a_whole_report(tmp_path: Path) -> None:
+    """A recorder that stopped before the first frame: every page part is there and says so."""
+    with LogWriter(tmp_path / "empty.mcap", config(), source="run"):
+        pass
+    m = write_report(tmp_path / "empty.mcap", tmp_path / "rep")
+    assert (tmp_path / "rep" / "index.html").is_file()
+    assert all((tmp_path / "rep" / name).is_file() for name in m["plots"])
+    assert 1 <= m["animation"]["fps"] <= 30 and m["animation"]["frames"] == 2
+    assert m["health"]["expected_frames"] == 0 and m["health"]["min_frame_fraction"] is None
+    figs = build_figures(read_log(tmp_path / "empty.mcap"), m)
+    said = [t.get_text() for t in figs["commands.png"].axes[0].texts]
+    assert said == ["no commands in the log"]
