@@ -9,7 +9,20 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from fiedler.agent.config import ConfigError, config_json_schema, load_config
+from fiedler.agent.cli_support import (
+    LogLevelOpt,
+    QuietOpt,
+    VerboseOpt,
+    load_experiment,
+    out_dir,
+    out_file,
+    overrides,
+    preflight,
+    setup_logging,
+    shipped_configs,
+)
+from fiedler.agent.cli_support import log_level as effective_level
+from fiedler.agent.config import ConfigError, config_json_schema
 from fiedler.agent.core.estimator import EstimatorGainError
 from fiedler.agent.runtime_cli import register as register_runtime
 
@@ -21,8 +34,33 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-config_app = typer.Typer(help="Inspect experiment configuration files.", no_args_is_help=True)
+config_app = typer.Typer(help="List, show, check and describe experiment configuration files.",
+                         no_args_is_help=True)
 app.add_typer(config_app, name="config")
+ConfigArg = Annotated[str, typer.Argument(
+    help="Experiment YAML file, or the name of a shipped config (`fiedler config list`).",
+    show_default=False)]
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"fiedler {version('fiedler')}")
+        except PackageNotFoundError:  # pragma: no cover - run from a tree without metadata
+            typer.echo("fiedler (not installed)")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option(
+        "--version", callback=_version, is_eager=True, help="Print the version and exit.")]
+    = False,
+) -> None:
+    """Decentralized connectivity-preserving formation control for iRobot Creates
+    (Poonawala, Satici, Eckert, Spong) over Zenoh peer-to-peer."""
 
 
 @config_app.command("schema")
@@ -31,19 +69,51 @@ def config_schema() -> None:
     typer.echo(json.dumps(config_json_schema(), indent=2))
 
 
+@config_app.command("list")
+def config_list() -> None:
+    """List the example experiments that ship with fiedler (usable by name everywhere)."""
+    for name, path in shipped_configs().items():
+        _, cfg = load_experiment(path)
+        what = cfg.description.strip().splitlines()[0] if cfg.description.strip() else ""
+        typer.echo(f"{name:<22} {len(cfg.robots)} robots, {cfg.duration_s:g} s  {what}")
+
+
+@config_app.command("show")
+def config_show(name: ConfigArg) -> None:
+    """Print a config file (a shipped one by name) as it is; copy it to start your own."""
+    path, _cfg = load_experiment(name)
+    typer.echo(path.read_text(encoding="utf-8"), nl=False)
+
+
+@config_app.command("validate")
+def config_validate(
+    config: Annotated[list[str], typer.Argument(help="Experiment YAML files or shipped names.",
+                                                show_default=False)],
+) -> None:
+    """Check config files as every command would (fields, bounds, relations, estimator gains);
+    exit 0 when all are fine, 2 at the first that is not."""
+    for arg in config:
+        path, cfg = load_experiment(arg)
+        preflight(cfg, path)
+        typer.echo(f"{path}: ok ({cfg.name}: {len(cfg.robots)} robots, {cfg.duration_s:g} s at "
+                   f"{cfg.rate_hz:g} Hz, {cfg.n_ticks} ticks)")
+
+
 @app.command()
 def simulate(
-    config: Annotated[Path, typer.Argument(help="Experiment YAML file (see configs/).")],
+    config: ConfigArg,
     out: Annotated[
         Path | None,
-        typer.Option("--out", "-o", help="MCAP log to write [default: out/<name>.mcap]."),
+        typer.Option("--out", "-o", help="MCAP log to write [default: out/<name>.mcap; its "
+                     "folder is created]."),
     ] = None,
     oracle: Annotated[
         bool, typer.Option("--oracle", help="Feed the true λ2 to every robot instead of λ̂2.")
     ] = False,
-    seed: Annotated[int | None, typer.Option(help="Override the config's random seed.")] = None,
+    seed: Annotated[int | None, typer.Option(
+        help="Override the config's random seed (>= 0).")] = None,
     duration: Annotated[
-        float | None, typer.Option(help="Override the duration [s].", min=0.01)
+        float | None, typer.Option(help="Override the duration [s], in (0, 86400].")
     ] = None,
     report: Annotated[
         bool, typer.Option("--report/--no-report", help="Write PNG plots and metrics.json.")
@@ -51,6 +121,9 @@ def simulate(
     log_every: Annotated[
         int | None, typer.Option(help="Log every n-th tick (default: sim.log_every).", min=1)
     ] = None,
+    log_level: LogLevelOpt = None,
+    verbose: VerboseOpt = 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Run an experiment in the in-process reference simulator (no network, deterministic).
 
@@ -63,7 +136,8 @@ def simulate(
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    cfg = load_config(config)
+    setup_logging(effective_level(log_level, verbose, quiet), quiet)
+    path, cfg = load_experiment(config)
     sim_over: dict[str, object] = {}
     if oracle:
         sim_over["oracle"] = True
@@ -76,11 +150,13 @@ def simulate(
         over["seed"] = seed
     if duration is not None:
         over["duration_s"] = duration
-    if over:
-        cfg = cfg.with_overrides(**over)
-    out = out or Path("out") / f"{cfg.name}.mcap"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    console = Console(stderr=True)
+    flags = {"--seed": seed, "--duration": duration, "--log-every": log_every}
+    cfg = overrides(cfg, path, flags, **over)
+    preflight(cfg, path)
+    out = out_file(out or Path("out") / f"{cfg.name}.mcap", "--out")
+    if report:
+        out_dir(out.with_name(out.stem + "_report"), "--out (its report folder)")
+    console = Console(stderr=True, quiet=quiet)
     t0 = time.perf_counter()
     with (
         LogWriter(out, cfg, source="simulate") as log,
@@ -145,23 +221,32 @@ def _print_sim_summary(console: object, result: object, wall: float) -> None:
 @app.command()
 def report(
     log: Annotated[Path, typer.Argument(help="MCAP file written by simulate, run or record.")],
-    out_dir: Annotated[
-        Path | None, typer.Option("--out", "-o", help="Directory [default: <log>_report/].")
+    report_dir: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Directory [default: <log>_report/; "
+                                  "created].")
     ] = None,
+    log_level: LogLevelOpt = None,
+    verbose: VerboseOpt = 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Write PNG plots and metrics.json from an MCAP log (reads nothing but the MCAP file)."""
     from fiedler.agent.recording import LogFormatError
     from fiedler.agent.report import write_report
 
+    setup_logging(effective_level(log_level, verbose, quiet), quiet)
+    if log.is_dir():
+        raise ConfigError(f"{log}: is a directory, not an MCAP file")
     if not log.is_file():
         raise ConfigError(f"{log}: no such file")
-    out_dir = out_dir or log.with_name(log.stem + "_report")
+    dest = out_dir(report_dir or log.with_name(log.stem + "_report"), "--out")
     try:
-        metrics = write_report(log, out_dir)
+        metrics = write_report(log, dest)
     except LogFormatError as err:
         raise ConfigError(f"{log}: not a fiedler MCAP log ({err})") from None
     checks = metrics.get("checks", {})
-    typer.echo(f"report: {out_dir}/")
+    if quiet:
+        return
+    typer.echo(f"report: {dest}/")
     for name, value in checks.items():
         typer.echo(f"  {name}: {value}")
 
@@ -174,15 +259,40 @@ register_runtime(app)  # agent, bridge, mocap, record, run, router, virtual-crea
 
 
 def main() -> None:
-    """Console-script entry point: config errors end in a clear message, not a traceback."""
+    """Console-script entry point: bad input ends in one line and exit code 2, not a traceback.
+
+    Usage errors (an unknown option, a value outside the choices) are one line too, naming the
+    command and the flag, instead of click's framed box.
+    """
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
+
     try:
-        app()
+        code = app(standalone_mode=False)
+    except NoArgsIsHelpError as err:
+        from typer import rich_utils
+
+        rich_utils.rich_format_error(err)
+        sys.exit(err.exit_code)
+    except UsageError as err:
+        cmd = err.ctx.command_path if err.ctx is not None else "fiedler"
+        msg = " ".join(err.format_message().replace("Value error, ", "").split())
+        typer.secho(f"error: {cmd}: {msg} (see {cmd} --help)", fg=typer.colors.RED, err=True)
+        sys.exit(err.exit_code)
+    except ClickException as err:
+        typer.secho(f"error: {' '.join(err.format_message().split())}", fg=typer.colors.RED,
+                    err=True)
+        sys.exit(err.exit_code)
     except (ConfigError, EstimatorGainError) as err:
         typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
         sys.exit(2)
+    except OSError as err:  # a file or device the checks could not foresee: one line
+        where = f"{err.filename}: " if err.filename else ""
+        typer.secho(f"error: {where}{err.strerror or err}", fg=typer.colors.RED, err=True)
+        sys.exit(1)
     except KeyboardInterrupt:
         typer.secho("interrupted", fg=typer.colors.YELLOW, err=True)
         sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

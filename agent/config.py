@@ -9,15 +9,31 @@ is documented in docs/decisions.md.
 from __future__ import annotations
 
 import math
+import re
+import types
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegFloat = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Physical bounds (issue 11): a value outside them is a typo, never an experiment.
+Radius = Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)]  # [m]
+RateHz = Annotated[float, Field(gt=0.0, le=1000.0, allow_inf_nan=False)]  # [Hz]
+DurationS = Annotated[float, Field(gt=0.0, le=86_400.0, allow_inf_nan=False)]  # [s], a day
+DeadmanS = Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)]  # [s]
+MAX_TICKS = 1_000_000  # duration_s · rate_hz: 2.8 h at 100 Hz; bounds the simulator's arrays
 
 WHEEL_BASE_M = {"create1": 0.258, "create2": 0.235}  # libcreate axleLength
 
@@ -26,8 +42,49 @@ class ConfigError(Exception):
     """A configuration file that cannot be used; the message names file, field and problem."""
 
 
+def _scalar_kinds(annotation: Any) -> set[type]:
+    """The scalar types (bool, int, float, str) a field annotation admits, through Optional,
+    unions, Annotated and the items of tuple/list."""
+    origin = get_origin(annotation)
+    if origin is Annotated:
+        return _scalar_kinds(get_args(annotation)[0])
+    if origin in (Union, types.UnionType, tuple, list):
+        return set().union(*(_scalar_kinds(a) for a in get_args(annotation) if a is not ...))
+    return {annotation} & {bool, int, float, str}
+
+
+def _strict_scalar(value: Any, kinds: set[type]) -> str | None:
+    """Why `value` must not be coerced into a field of these kinds, or None (issue 11: YAML
+    `k_f: true` or `k_f: "1.0"` used to become 1.0). Ints stay welcome in float fields."""
+    if isinstance(value, list | tuple):
+        return next((why for v in value if (why := _strict_scalar(v, kinds))), None)
+    numeric = kinds & {int, float}
+    if isinstance(value, bool):
+        if numeric and bool not in kinds:
+            return f"expected a number, got the boolean {str(value).lower()}"
+    elif isinstance(value, str):
+        if str not in kinds and (numeric or bool in kinds):
+            what = "a number" if numeric else "true or false"
+            return f"expected {what}, got the string {value!r} (write it without quotes)"
+    elif isinstance(value, int | float) and bool in kinds and not numeric:
+        return f"expected true or false, got {value!r}"
+    elif isinstance(value, float) and int in kinds and float not in kinds and value != int(value):
+        return f"expected a whole number, got {value!r}"
+    return None
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_coercion(cls, value: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields.get(info.field_name or "")
+        if field is not None:
+            why = _strict_scalar(value, _scalar_kinds(field.annotation))
+            if why:
+                raise ValueError(why)
+        return value
 
 
 class StartPose(_Model):
@@ -75,10 +132,10 @@ class ControlConfig(_Model):
     alpha_bar: NonNegFloat = Field(1.0, description="λ2 threshold of IV.3b.")
     alpha_bar_det: NonNegFloat = Field(20.0, description="det M threshold of IV.2.")
     alpha_lower: NonNegFloat = Field(0.0, description="Lower det M bound of IV.2.")
-    rho1: PositiveFloat = 0.7
-    rho2: PositiveFloat = 2.3
-    R: PositiveFloat = 0.7
-    r: PositiveFloat = 0.4
+    rho1: Radius = 0.7
+    rho2: Radius = 2.3
+    R: Radius = 0.7
+    r: Radius = 0.4
     lambda_floor: PositiveFloat = Field(0.25, description="Floor on λ̂2 inside β2 (|β2| bound).")
     local_graph: Literal["induced", "star"] = "induced"
     weight_floor: PositiveFloat = Field(1e-12, description="Clip of k–j weights in G_k.")
@@ -89,6 +146,9 @@ class ControlConfig(_Model):
             raise ValueError(f"rho1 ({self.rho1}) must be < rho2 ({self.rho2})")
         if not self.r < self.R:
             raise ValueError(f"r ({self.r}) must be < R ({self.R})")
+        if self.k_a > 0 and self.rho2 < self.R:
+            raise ValueError(f"R ({self.R}) must be <= rho2 ({self.rho2}) when k_a > 0: a robot "
+                             "inside the avoidance radius must be a neighbour (IV.14-IV.16)")
         if self.mode == "centralized" and not self.alpha_lower < self.alpha_bar_det:
             raise ValueError("alpha_lower must be < alpha_bar_det")
         return self
@@ -201,13 +261,13 @@ class BridgeConfig(_Model):
     model_config = ConfigDict(extra="allow", frozen=True)
 
     backend: str = Field("loopback", description="loopback | virtual-create | create.")
-    deadman_s: PositiveFloat = Field(
+    deadman_s: DeadmanS = Field(
         0.2, description="[s] zero the wheels when no fresh command came for this long."
     )
     integration_hz: Annotated[float, Field(ge=100.0, le=10_000.0)] = Field(
         200.0, description="[Hz] loopback integration rate (real-time clock)."
     )
-    truth_hz: PositiveFloat = Field(100.0, description="[Hz] loopback true-pose publication.")
+    truth_hz: RateHz = Field(100.0, description="[Hz] loopback true-pose publication.")
     actuation_delay_s: NonNegFloat = Field(
         0.0, description="[s] loopback: delay between a command and the wheels."
     )
@@ -223,7 +283,7 @@ class MocapConfig(_Model):
     model_config = ConfigDict(extra="allow", frozen=True)
 
     source: str = Field("sim", description="sim | vicon-udp | replay.")
-    rate_hz: PositiveFloat | None = Field(None, description="[Hz] default: rate_hz.")
+    rate_hz: RateHz | None = Field(None, description="[Hz] default: rate_hz.")
     noise_m: NonNegFloat = Field(0.0, description="[m] sim: std of position noise.")
     noise_rad: NonNegFloat = Field(0.0, description="[rad] sim: std of heading noise.")
     latency_s: NonNegFloat = Field(0.0, description="[s] sim: capture-to-publish latency.")
@@ -253,8 +313,8 @@ class ExperimentConfig(_Model):
     limits: LimitsConfig = LimitsConfig()
     estimator: EstimatorConfig = EstimatorConfig()
     release: ReleaseConfig = ReleaseConfig()
-    rate_hz: PositiveFloat = Field(100.0, description="[Hz] control and mocap rate.")
-    duration_s: PositiveFloat = 60.0
+    rate_hz: RateHz = Field(100.0, description="[Hz] control and mocap rate.")
+    duration_s: DurationS = 60.0
     seed: Annotated[int, Field(ge=0)] = 0
     sim: SimConfig = SimConfig()
     runtime: RuntimeConfig = RuntimeConfig()
@@ -271,6 +331,19 @@ class ExperimentConfig(_Model):
         if len(set(names)) != len(names):
             raise ValueError(f"mocap names must be unique, got {names}")
         return sorted(robots, key=lambda r: r.id)  # peers are always handled in id order
+
+    @model_validator(mode="after")
+    def _bounded(self) -> ExperimentConfig:
+        ticks = self.duration_s * self.rate_hz
+        if ticks > MAX_TICKS:
+            raise ValueError(
+                f"duration_s x rate_hz = {self.duration_s:g} s x {self.rate_hz:g} Hz = "
+                f"{ticks:.3g} ticks; at most {MAX_TICKS:,} (shorten duration_s)")
+        c_rho1 = self.estimator.consensus_rho1
+        if c_rho1 is not None and not c_rho1 < self.control.rho2:
+            raise ValueError(f"estimator.consensus_rho1 ({c_rho1}) must be < control.rho2 "
+                             f"({self.control.rho2})")
+        return self
 
     @property
     def dt(self) -> float:
@@ -290,23 +363,34 @@ class ExperimentConfig(_Model):
     def robot_ids(self) -> list[int]:
         return [r.id for r in self.robots]
 
-    def with_overrides(self, **sections: dict[str, Any]) -> ExperimentConfig:
-        """A copy with some fields replaced, e.g. with_overrides(sim={"oracle": True})."""
+    def with_overrides(
+        self, source: str = "<overrides>", **sections: dict[str, Any]
+    ) -> ExperimentConfig:
+        """A copy with some fields replaced, e.g. with_overrides(sim={"oracle": True}).
+
+        Validated like a file (parse_config): a bad value raises ConfigError naming `source`
+        (e.g. "formation.yaml with --seed -1"), the field and the rule.
+        """
         data = self.model_dump()
         for key, value in sections.items():
             if isinstance(value, dict) and isinstance(data.get(key), dict):
                 data[key] = {**data[key], **value}
             else:
                 data[key] = value
-        return ExperimentConfig.model_validate(data)
+        return parse_config(data, source)
 
 
 def _format_errors(source: str, err: ValidationError) -> str:
-    lines = [f"{source}: {err.error_count()} problem(s) in the experiment config"]
+    """One line: source, then per problem the field, the rule and (for a scalar) the value."""
+    parts = []
     for e in err.errors():
         where = ".".join(str(p) for p in e["loc"]) or "(top level)"
-        lines.append(f"  - {where}: {e['msg']} (got {e.get('input')!r:.60})")
-    return "\n".join(lines)
+        msg = re.sub(r"^(Value|Assertion) error, ", "", e["msg"])
+        got = e.get("input")
+        shown = "" if isinstance(got, dict | list | tuple) or e["type"] == "missing" \
+            else f" (got {got!r:.60})"
+        parts.append(f"{where}: {msg}{shown}")
+    return f"{source}: " + "; ".join(parts)
 
 
 def parse_config(data: Any, source: str = "<config>") -> ExperimentConfig:
@@ -321,17 +405,49 @@ def parse_config(data: Any, source: str = "<config>") -> ExperimentConfig:
         raise ConfigError(_format_errors(source, err)) from None
 
 
+class StrictLoader(yaml.SafeLoader):
+    """PyYAML's SafeLoader that refuses a duplicated key (a second `control:` would silently
+    replace the first block) and reads 1e9 as a float (YAML 1.2; YAML 1.1 makes it a string)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, yaml.Node] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)  # type: ignore[no-untyped-call]
+            if key in seen:
+                first = seen[key].start_mark.line + 1
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r} (first at line {first})",
+                    key_node.start_mark)
+            seen[key] = key_node
+        return super().construct_mapping(node, deep=deep)
+
+
+StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
 def load_config(path: str | Path) -> ExperimentConfig:
-    """Read and validate an experiment YAML file."""
+    """Read and validate an experiment YAML file (UTF-8, no duplicated keys)."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{p}: is a directory, not an experiment YAML file")
     try:
-        text = p.read_text(encoding="utf-8")
+        raw = p.read_bytes()
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such file") from None
     except OSError as err:
         raise ConfigError(f"{p}: cannot read ({err.strerror})") from None
     try:
-        data = yaml.safe_load(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw[: err.start].count(b"\n") + 1
+        raise ConfigError(f"{p}: not UTF-8 text (byte 0x{raw[err.start]:02x} on line {line}); "
+                          "save the file as UTF-8") from None
+    try:
+        data = yaml.load(text, Loader=StrictLoader)  # a SafeLoader subclass
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""

@@ -134,8 +134,9 @@ class Watch:
             return dict(self.statuses), {k: now - v for k, v in self.stamps.items()}
 
 
-def _default_out(cfg: ExperimentConfig) -> Path:
-    return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+def default_out(cfg: ExperimentConfig) -> Path:
+    """Where a run's MCAP goes without --out: out/<name>.mcap, as `fiedler simulate`."""
+    return Path("out") / f"{cfg.name}.mcap"
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -206,7 +207,7 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
             links[rid] = link_dir / f"create{rid}"
             children.append(Child(
                 f"vcreate-{rid}", "vcreate",
-                [*base, "virtual-create", "--config", cfg_path, "--id", str(rid),
+                [*base, "virtual-create", cfg_path, "--id", str(rid),
                  "--link", str(links[rid]), *no_clock, *zargs(i)],
                 log_dir / f"vcreate-{rid}.log"))
             i += 1
@@ -331,7 +332,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     if problem:
         console.print(f"[red]error:[/] {problem}")
         return 2
-    out = opts.out or _default_out(cfg)
+    out = opts.out or default_out(cfg)
     out.parent.mkdir(parents=True, exist_ok=True)
     report_dir = opts.report_dir or out.with_name(out.stem + "_report")
     log_dir = report_dir / "logs"

@@ -11,6 +11,7 @@ mocap/service.py, agent/recorder.py and agent/orchestrator.py.
 from __future__ import annotations
 
 import logging
+import math
 import re
 import signal
 import threading
@@ -22,16 +23,39 @@ from typing import Annotated
 import typer
 import zenoh
 from fiedler.agent import wire
-from fiedler.agent.config import ConfigError, ExperimentConfig, load_config
+from fiedler.agent.cli_support import (
+    BridgeBackend,
+    Clock,
+    LogLevelOpt,
+    MocapSource,
+    Model,
+    OcclusionStyle,
+    PresenceWatch,
+    QuietOpt,
+    RunBackend,
+    RunMocap,
+    SilenceWatch,
+    VerboseOpt,
+    events,
+    link_path,
+    load_experiment,
+    log_level,
+    out_dir,
+    out_file,
+    overrides,
+    preflight,
+    setup_logging,
+)
+from fiedler.agent.config import ConfigError, ExperimentConfig
 from fiedler.agent.core.state import Pose2D
 from fiedler.agent.ports import DriveBackend, PoseSource
-from fiedler.agent.transport import open_session, zenoh_config
+from fiedler.agent.transport import check_endpoint, open_session, zenoh_config
 
 log = logging.getLogger(__name__)
 
-ConfigArg = Annotated[
-    Path, typer.Argument(help="Experiment YAML file.", exists=True, dir_okay=False)
-]
+ConfigArg = Annotated[str, typer.Argument(
+    help="Experiment YAML file, or the name of a shipped config (`fiedler config list`).",
+    show_default=False)]
 FleetOpt = Annotated[
     str | None,
     typer.Option(help="Fleet namespace (key chunk); default runtime.fleet or the config name."),
@@ -52,11 +76,25 @@ ZenohCfgOpt = Annotated[
                  exists=True, dir_okay=False),
 ]
 ClockOpt = Annotated[
-    str | None,
-    typer.Option("--clock", help="realtime (hardware; default runtime.clock) or lockstep "
-                 "(deterministic loopback world)."),
+    Clock | None,
+    typer.Option("--clock", help="realtime (hardware) or lockstep (deterministic loopback "
+                 "world) [default: runtime.clock]."),
 ]
-LogLevelOpt = Annotated[str, typer.Option("--log-level", help="Python log level.")]
+DurationOpt = Annotated[float | None, typer.Option(
+    "--duration", help="Seconds, in (0, 86400] [default: see above].")]
+
+
+def check_duration(value: float | None, flag: str = "--duration") -> float | None:
+    """A duration flag that is not a config field: in (0, 86400] s, finite."""
+    if value is not None and not (math.isfinite(value) and 0.0 < value <= 86_400.0):
+        raise ConfigError(f"{flag} {value}: must be a number of seconds in (0, 86400]")
+    return value
+
+
+def robot_of(cfg: ExperimentConfig, robot_id: int, source: str | Path) -> None:
+    if robot_id not in cfg.robot_ids:
+        raise ConfigError(f"--id {robot_id}: no such robot in {source}; ids are "
+                          f"{cfg.robot_ids}")
 
 
 def fleet_name(cfg: ExperimentConfig, fleet: str | None) -> str:
@@ -70,18 +108,15 @@ def fleet_name(cfg: ExperimentConfig, fleet: str | None) -> str:
 
 
 def _clock(cfg: ExperimentConfig, clock: str | None) -> str:
-    c = clock or cfg.runtime.clock
-    if c not in ("realtime", "lockstep"):
-        raise typer.BadParameter(f"--clock must be realtime or lockstep, got {c!r}")
-    return c
+    return str(clock or cfg.runtime.clock)
 
 
-def _setup_logging(level: str) -> None:
-    logging.basicConfig(
-        level=getattr(logging, level.upper(), logging.INFO),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+def _setup_logging(level: str | None, verbose: int = 0, quiet: bool = False,
+                   default: str = "warning") -> str:
+    eff = log_level(level, verbose, quiet, default)
+    setup_logging(eff, quiet)
     zenoh.init_log_from_env_or("error")
+    return eff
 
 
 @contextmanager
@@ -102,7 +137,7 @@ def stop_on_signals() -> Iterator[threading.Event]:
 
 
 def _serve(
-    config: Path,
+    cfg: ExperimentConfig,
     fleet: str | None,
     listen: list[str] | None,
     connect: list[str] | None,
@@ -111,7 +146,6 @@ def _serve(
     *,
     mode: str | None = None,
 ) -> None:
-    cfg = load_config(config)
     keys = wire.KeySpace(fleet_name(cfg, fleet))
     zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), mode=mode,
                       config_file=zcfg)
@@ -159,24 +193,108 @@ def make_source(name: str, cfg: ExperimentConfig, path: Path | None, *,
     """A pose source by name; None means the simulated mocap (built by the service).
 
     host/port (vicon-udp): the local UDP address to bind; they override
-    `mocap: {vicon_udp: {host, port}}` of the config.
+    `mocap: {vicon_udp: {host, port}}` of the config. host (datastream): the Vicon
+    DataStream server, overriding `mocap: {datastream: {hostname}}`.
     """
     if name == "sim":
-        if host is not None or port is not None:
-            raise ConfigError("--host/--port are for --source vicon-udp, not sim")
+        if host is not None or port is not None or path is not None:
+            raise ConfigError("--host/--port/--file are for --source vicon-udp, datastream or "
+                              "replay, not sim")
         return None
     from fiedler.mocap.errors import MocapError
     from fiedler.mocap.sources import open_source
 
+    if path is not None and name != "replay":
+        raise ConfigError(f"--file is for --source replay, not {name}")
     opts: dict[str, object] = {"path": str(path)} if path else {}
-    if host is not None or port is not None:
+    extra = cfg.mocap.model_extra or {}
+    if name == "replay" and path is None and "path" not in (extra.get("replay") or {}):
+        raise ConfigError("--source replay needs --file FILE.csv (a Nexus or Tracker CSV "
+                          "export) or mocap.replay.path in the config")
+    if name == "datastream":
+        if port is not None:
+            raise ConfigError("--port is for --source vicon-udp; DataStream uses port 801")
+        if host is not None:
+            opts["hostname"] = host
+        elif "hostname" not in (extra.get("datastream") or {}):
+            raise ConfigError("--source datastream needs the Vicon DataStream host: --host "
+                              "HOST, or mocap.datastream.hostname in the config")
+    elif host is not None or port is not None:
         if name != "vicon-udp":
             raise ConfigError(f"--host/--port are for --source vicon-udp, not {name}")
         opts.update({k: v for k, v in (("host", host), ("port", port)) if v is not None})
     try:
         return open_source(name, config=cfg, **opts)
-    except (MocapError, OSError, ValueError) as err:
-        raise ConfigError(f"mocap source {name!r}: {err}") from None
+    except OSError as err:
+        if name == "vicon-udp":
+            udp = {**(extra.get("vicon_udp") or {}), **opts}
+            where = f"udp {udp.get('host', '0.0.0.0')}:{udp.get('port', 51001)}"
+            raise ConfigError(f"--source vicon-udp: cannot receive on {where} "
+                              f"({err.strerror or err}); is another mocap adapter running, "
+                              "or is --host not an address of this machine?") from None
+        raise ConfigError(f"--source {name}: {err.strerror or err}") from None
+    except (MocapError, ValueError) as err:
+        raise ConfigError(f"--source {name}: {err}") from None
+
+
+class AnnouncedSource:
+    """A PoseSource that says (fiedler.events) when its frames start, stop and resume."""
+
+    def __init__(self, inner: PoseSource, what: str, silent_s: float = 1.0) -> None:
+        self.inner = inner
+        self.watch = SilenceWatch(what, silent_s)
+
+    def read(self, timeout: float) -> object:
+        frame = self.inner.read(timeout)
+        if frame is not None:
+            seen = [b.name for b in frame.bodies if b.pose is not None]  # type: ignore[attr-defined]
+            self.watch.seen(f"{len(seen)} subjects: {', '.join(seen)}")
+        else:
+            self.watch.check()
+        return frame
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.inner, name)
+
+
+class AnnouncedBackend:
+    """A DriveBackend that says (fiedler.events) when the robot answers, and why not: the
+    create backend's diagnosis ("no data from the robot ...") reaches the terminal once per
+    cause instead of only the status record."""
+
+    def __init__(self, inner: DriveBackend, what: str) -> None:
+        self.inner = inner
+        self.what = what
+        self.last: tuple[bool, str] | None = None
+
+    def poll(self) -> object:
+        st = self.inner.poll()
+        cause = re.sub(r"[0-9.]+ ?(s|bytes)\b", "", st.reason)  # type: ignore[attr-defined]
+        if cause.startswith("waiting for the first"):
+            cause = ""
+        key = (bool(st.ok), cause)  # type: ignore[attr-defined]
+        if key != self.last and (st.ok or cause):  # type: ignore[attr-defined]
+            if st.ok:  # type: ignore[attr-defined]
+                events.info("%s: robot answering (mode %s)", self.what, st.mode)  # type: ignore[attr-defined]
+            else:
+                events.warning("%s: %s", self.what, st.reason)  # type: ignore[attr-defined]
+            self.last = key
+        return st
+
+    def drive(self, v: float, omega: float) -> None:
+        self.inner.drive(v, omega)
+
+    def stop(self) -> None:
+        self.inner.stop()
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.inner, name)
 
 
 def _serve_virtual_robot(
@@ -246,6 +364,10 @@ def _serve_virtual_robot(
 # --------------------------------------------------------------------------- commands
 
 
+def _robot_peers(cfg: ExperimentConfig, rid: int) -> list[str]:
+    return [f"agent {i}" for i in cfg.robot_ids if i != rid]
+
+
 def register(app: typer.Typer) -> None:
     """Add the runtime commands to the `fiedler` app."""
 
@@ -261,40 +383,58 @@ def register(app: typer.Typer) -> None:
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
         clock: ClockOpt = None,
-        log_level: LogLevelOpt = "warning",
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
     ) -> None:
         """Run one robot's agent: mocap pose + neighbours' states in, (v, ω) out, on Zenoh.
 
         Ticks on every own mocap frame; warms up until the release test passes; Ctrl-C or
-        SIGTERM publishes a zero command, closes the session and exits 0.
+        SIGTERM publishes a zero command, closes the session and exits 0. Says what it waits
+        for, and when a peer, the mocap or its own pose appears or goes silent.
         """
         from fiedler.agent.process import AgentLoop
 
-        _setup_logging(log_level)
+        _setup_logging(log_level, verbose, quiet)
+        path, cfg = load_experiment(config)
+        robot_of(cfg, robot_id, path)
+        preflight(cfg, path)
+        me = f"agent {robot_id}"
 
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
-            AgentLoop(s, cfg, robot_id, k, clock=_clock(cfg, clock), stop=stop,
-                      wait_recorder=wait_recorder).run()
+            watch = PresenceWatch(s, k, me, [*_robot_peers(cfg, robot_id), "mocap",
+                                             f"bridge {robot_id}"])
+            pose = SilenceWatch(f"{me}: mocap pose of {cfg.robot(robot_id).subject}")
+            sub = s.declare_subscriber(k.mocap(robot_id), lambda _s: pose.seen())
+            ticker = threading.Thread(target=_tick_watch, args=(pose, stop), daemon=True)
+            ticker.start()
+            try:
+                AgentLoop(s, cfg, robot_id, k, clock=_clock(cfg, clock), stop=stop,
+                          wait_recorder=wait_recorder).run()
+            finally:
+                sub.undeclare()
+                watch.close()
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
 
     @app.command("bridge")
     def bridge_cmd(
         config: ConfigArg,
         robot_id: Annotated[int, typer.Option("--id", help="Robot id (as in the config).")],
-        backend: Annotated[str | None, typer.Option(
+        backend: Annotated[BridgeBackend | None, typer.Option(
             help="loopback (simulated Create, publishes its true pose) or create (an iRobot "
-            "Create on --port: a real serial device, or the pty of `fiedler virtual-create`); "
-            "default bridge.backend.")] = None,
+            "Create on --port: a real serial device, or the pty of `fiedler virtual-create`) "
+            "[default: bridge.backend].")] = None,
         port: Annotated[str | None, typer.Option(
             help="Serial device for --backend create, e.g. /dev/ttyUSB0 or a stable "
             "/dev/serial/by-id/... path.")] = None,
-        model: Annotated[str | None, typer.Option(help="create1 | create2 (default: the "
-                                                  "robot's model in the config).")] = None,
+        model: Annotated[Model | None, typer.Option(
+            help="--backend create: the robot's model [default: robots[].model in the "
+            "config].")] = None,
         deadman: Annotated[float | None, typer.Option(
-            "--deadman", help="Seconds without a command after which the wheels are zeroed; "
-            "default bridge.deadman_s (0.2).")] = None,
+            "--deadman", help="Seconds in (0, 1] without a command after which the wheels "
+            "are zeroed [default: bridge.deadman_s, 0.2].")] = None,
         wait_recorder: Annotated[bool, typer.Option(
             "--wait-recorder", help="Lockstep: take no step before a recorder is seen, so "
             "the log has every step (fiedler run).")] = False,
@@ -303,48 +443,75 @@ def register(app: typer.Typer) -> None:
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
         clock: ClockOpt = None,
-        log_level: LogLevelOpt = "warning",
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
     ) -> None:
-        """Run one robot's bridge: commands from Zenoh to the wheels, with a deadman and estop."""
+        """Run one robot's bridge: commands from Zenoh to the wheels, with a deadman and estop.
+
+        Says what it waits for (its agent, the robot's sensor stream) and, on the terminal,
+        why the robot does not answer ("no data from the robot ...").
+        """
         from fiedler.bridge.service import BridgeService
 
-        _setup_logging(log_level)
+        _setup_logging(log_level, verbose, quiet)
+        path, cfg = load_experiment(config)
+        robot_of(cfg, robot_id, path)
+        if deadman is not None:
+            cfg = overrides(cfg, path, {"--deadman": deadman}, bridge={"deadman_s": deadman})
+        name = str(backend or cfg.bridge.backend)
+        if name not in list(BridgeBackend):
+            raise ConfigError(f"{path}: bridge.backend {name!r}: choose loopback or create (a "
+                              "virtual Create is --backend create on the pty of `fiedler "
+                              "virtual-create`)")
+        if name == "loopback" and (model is not None or port is not None):
+            raise ConfigError("--model/--port are for --backend create; the loopback Create's "
+                              "model is robots[].model in the config")
+        lockstep = _clock(cfg, clock) == "lockstep"
+        if lockstep and name != "loopback":
+            raise ConfigError("--clock lockstep needs --backend loopback")
+        me = f"bridge {robot_id}"
 
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
-            name = backend or cfg.bridge.backend
-            be = make_backend(name, cfg, robot_id, port=port, model=model)
-            lockstep = _clock(cfg, clock) == "lockstep"
-            if lockstep and name != "loopback":
-                be.close()
-                raise ConfigError("--clock lockstep needs --backend loopback")
-            BridgeService(
-                s, k, robot_id, be, known_ids=frozenset(cfg.robot_ids),
-                deadman_s=deadman or cfg.bridge.deadman_s, rate_hz=cfg.rate_hz,
-                poll_hz=cfg.bridge.integration_hz, truth_hz=cfg.bridge.truth_hz,
-                lockstep=lockstep, lockstep_timeout_s=cfg.runtime.lockstep_timeout_s,
-                status_hz=cfg.runtime.status_hz, stop=stop, wait_recorder=wait_recorder,
-            ).run()
+            be = make_backend(name, cfg, robot_id, port=port,
+                              model=None if model is None else str(model))
+            if name == "create":
+                events.info("%s: waiting for the robot's sensor stream on %s", me, port)
+                be = AnnouncedBackend(be, me)  # type: ignore[assignment]
+            watch = PresenceWatch(s, k, me, [f"agent {robot_id}"])
+            try:
+                BridgeService(
+                    s, k, robot_id, be, known_ids=frozenset(cfg.robot_ids),
+                    deadman_s=cfg.bridge.deadman_s, rate_hz=cfg.rate_hz,
+                    poll_hz=cfg.bridge.integration_hz, truth_hz=cfg.bridge.truth_hz,
+                    lockstep=lockstep, lockstep_timeout_s=cfg.runtime.lockstep_timeout_s,
+                    status_hz=cfg.runtime.status_hz, stop=stop, wait_recorder=wait_recorder,
+                ).run()
+            finally:
+                watch.close()
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
 
     @app.command("mocap")
     def mocap_cmd(
         config: ConfigArg,
-        source: Annotated[str | None, typer.Option(
-            help="sim (from the loopback true poses), vicon-udp or replay; default "
-            "mocap.source.")] = None,
+        source: Annotated[MocapSource | None, typer.Option(
+            help="sim (from the loopback true poses), vicon-udp (Tracker's UDP stream), "
+            "replay (--file CSV) or datastream (--host of the Vicon DataStream server) "
+            "[default: mocap.source].")] = None,
         replay_file: Annotated[Path | None, typer.Option(
             "--file", help="CSV export for --source replay.")] = None,
         host: Annotated[str | None, typer.Option(
             help="vicon-udp: local address to receive Tracker's UDP stream on (default "
-            "mocap.vicon_udp.host, else 0.0.0.0: every interface).")] = None,
+            "mocap.vicon_udp.host, else 0.0.0.0: every interface); datastream: the Vicon "
+            "host (default mocap.datastream.hostname).")] = None,
         port: Annotated[int | None, typer.Option(
             min=1, max=65535, help="vicon-udp: UDP port Tracker sends to (default "
             "mocap.vicon_udp.port, else 51001).")] = None,
         duration: Annotated[float | None, typer.Option(
-            help="Seconds to publish, then report done (default: duration_s for sim, "
-            "forever otherwise).")] = None,
+            help="Seconds to publish, in (0, 86400], then report done (default: duration_s "
+            "for sim, forever otherwise).")] = None,
         wait_recorder: Annotated[bool, typer.Option(
             "--wait-recorder", help="Do not start before a recorder is up (fiedler run).")]
         = False,
@@ -353,39 +520,64 @@ def register(app: typer.Typer) -> None:
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
         clock: ClockOpt = None,
-        log_level: LogLevelOpt = "warning",
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
     ) -> None:
-        """Run the mocap adapter: a pose source through the sanity gate onto the fleet keys."""
+        """Run the mocap adapter: a pose source through the sanity gate onto the fleet keys.
+
+        Says what it waits for (agents, bridges, the pose source) and when the source's frames
+        start, stop and resume.
+        """
         from fiedler.mocap.service import MocapService
 
-        _setup_logging(log_level)
+        _setup_logging(log_level, verbose, quiet)
+        path, cfg = load_experiment(config)
+        check_duration(duration)
+        name = str(source or cfg.mocap.source)
+        if name not in list(MocapSource):
+            raise ConfigError(f"{path}: mocap.source {name!r}: choose one of "
+                              f"{', '.join(MocapSource)}")
+        wants = ("agent", "bridge", *(("recorder",) if wait_recorder else ()))
 
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
-            name = source or cfg.mocap.source
             src = make_source(name, cfg, replay_file, host=host, port=port)
+            if src is not None:
+                where = ""
+                addr = getattr(src, "address", None)
+                if addr is not None:
+                    where = " on udp {}:{}".format(*addr)
+                events.info("mocap: waiting for %s frames%s", name, where)
+                src = AnnouncedSource(src, f"mocap: {name}")  # type: ignore[assignment]
             rate = cfg.mocap.rate_hz or cfg.rate_hz
             if duration is not None:
                 frames: int | None = round(duration * rate)
             else:
                 frames = round(cfg.duration_s * rate) if name == "sim" else None
-            MocapService(s, k, cfg, source=src, lockstep=_clock(cfg, clock) == "lockstep",
-                         max_frames=frames, stop=stop,
-                         wait_for=("agent", "bridge", *(("recorder",) if wait_recorder else ())),
-                         ).run()
+            peers = [f"{role} {i}" for role in ("agent", "bridge") for i in cfg.robot_ids]
+            watch = PresenceWatch(s, k, "mocap", peers + (["recorder"] if wait_recorder else []))
+            try:
+                MocapService(s, k, cfg, source=src, lockstep=_clock(cfg, clock) == "lockstep",
+                             max_frames=frames, stop=stop, wait_for=wants).run()
+            finally:
+                watch.close()
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
 
     @app.command("record")
     def record_cmd(
         config: ConfigArg,
-        out: Annotated[Path, typer.Option(help="MCAP file to write.", dir_okay=False)],
+        out: Annotated[Path, typer.Option(
+            help="MCAP file to write (its folder is created).", dir_okay=False)],
         fleet: FleetOpt = None,
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
         clock: ClockOpt = None,
-        log_level: LogLevelOpt = "warning",
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
     ) -> None:
         """Record the whole fleet namespace into MCAP (the `fiedler simulate` layout + true λ2).
 
@@ -393,21 +585,30 @@ def register(app: typer.Typer) -> None:
         """
         from fiedler.agent.recorder import Recorder
 
-        _setup_logging(log_level)
+        _setup_logging(log_level, verbose, quiet)
+        _path, cfg = load_experiment(config)
+        out_file(out)
 
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
-            Recorder(s, k, cfg, out, stop=stop,
-                     lockstep=_clock(cfg, clock) == "lockstep").run()
+            peers = [f"{role} {i}" for role in ("agent", "bridge") for i in cfg.robot_ids]
+            watch = PresenceWatch(s, k, "recorder", [*peers, "mocap"])
+            try:
+                Recorder(s, k, cfg, out, stop=stop,
+                         lockstep=_clock(cfg, clock) == "lockstep").run()
+            finally:
+                watch.close()
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
 
     @app.command("router")
     def router_cmd(
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
-        log_level: LogLevelOpt = "info",
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
     ) -> None:
         """Run a Zenoh router (for larger fleets or across subnets) until Ctrl-C.
 
@@ -415,43 +616,46 @@ def register(app: typer.Typer) -> None:
         """
         from fiedler.agent.config import RuntimeConfig
 
-        _setup_logging(log_level)
+        _setup_logging(log_level, verbose, quiet, default="info")
         eps = listen or ["tcp/0.0.0.0:7447"]
         zc = zenoh_config(RuntimeConfig(), listen=eps, connect=connect or (), mode="router",
                           config_file=zenoh_cfg)
         with stop_on_signals() as stop, open_session(zc) as session:
             log.info("router %s listening on %s", session.info.zid(), eps)
-            typer.echo(f"fiedler router listening on {', '.join(eps)} (Ctrl-C to stop)")
+            if not quiet:
+                typer.echo(f"fiedler router listening on {', '.join(eps)} (Ctrl-C to stop)")
             while not stop.wait(0.2):
                 pass
 
     @app.command("virtual-create")
     def virtual_create_cmd(
-        config: Annotated[Path | None, typer.Option(
-            "--config", exists=True, dir_okay=False,
-            help="Experiment YAML. With --id the robot's model and start pose come from it and "
-            "the emulated true pose is published on <ns>/sim/truth/<id> over Zenoh (what "
-            "`fiedler run --backend virtual-create` starts). Without: a bare pty emulator, no "
-            "network.")] = None,
+        config: Annotated[str | None, typer.Argument(
+            help="Experiment YAML (or a shipped config's name). With --id the robot's model "
+            "and start pose come from it and the emulated true pose is published on "
+            "<ns>/sim/truth/<id> over Zenoh (what `fiedler run --backend virtual-create` "
+            "starts). Without: a bare pty emulator, no network.", show_default=False)] = None,
+        config_opt: Annotated[str | None, typer.Option(
+            "--config", hidden=True, help="Old spelling of the CONFIG argument.")] = None,
         robot_id: Annotated[int | None, typer.Option(
-            "--id", help="Robot id in --config (required with --config).")] = None,
-        model: Annotated[str | None, typer.Option(
-            help="create1 (57600 baud) or create2 (115200); default: the robot's model in "
-            "--config, else create1.")] = None,
+            "--id", help="Robot id in CONFIG (required with CONFIG).")] = None,
+        model: Annotated[Model | None, typer.Option(
+            help="create1 (57600 baud) or create2 (115200) [default: the robot's model in "
+            "CONFIG, else create1].")] = None,
         link: Annotated[Path | None, typer.Option(
-            help="Also make this path a symlink to the pty slave (removed on exit).")] = None,
+            help="Also make this path a symlink to the pty slave (removed on exit); its "
+            "folder must exist.")] = None,
         start_x: Annotated[float | None, typer.Option(
-            help="Start x in m; default: the robot's start in --config, else 0.")] = None,
+            help="Start x in m; default: the robot's start in CONFIG, else 0.")] = None,
         start_y: Annotated[float | None, typer.Option(
-            help="Start y in m; default: the robot's start in --config, else 0.")] = None,
+            help="Start y in m; default: the robot's start in CONFIG, else 0.")] = None,
         start_theta_deg: Annotated[float | None, typer.Option(
-            help="Start heading in deg, CCW; default: the robot's start in --config, else 0.")]
+            help="Start heading in deg, CCW; default: the robot's start in CONFIG, else 0.")]
         = None,
         rate_hz: Annotated[float, typer.Option(
             help="Physics and output loop rate in Hz (>= 100; the OI streams every 15 ms).")]
         = 200.0,
         truth_hz: Annotated[float | None, typer.Option(
-            help="True-pose publication rate in Hz with --config (rounded to a divisor of "
+            help="True-pose publication rate in Hz with CONFIG (rounded to a divisor of "
             "--rate-hz); default bridge.truth_hz (100).")] = None,
         inject_corrupt_every: Annotated[int, typer.Option(
             min=0, help="Corrupt the checksum of every N-th stream frame (0: never).")] = 0,
@@ -463,32 +667,38 @@ def register(app: typer.Typer) -> None:
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
-        log_level: LogLevelOpt = "warning",
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
     ) -> None:
         """Run a byte-exact iRobot Create OI emulator on a pseudo-terminal until SIGINT/SIGTERM.
 
         Prints `virtual <model> on /dev/pts/N` when the pty is ready; point `fiedler bridge
-        --backend create --port <pty or --link>` at it. With --config/--id it is robot <id> of
+        --backend create --port <pty or --link>` at it. With CONFIG --id K it is robot K of
         the loopback world: it publishes its true pose (sim/truth), a status record
         (vcreate-<id>) and a liveliness token (alive/vcreate/<id>). On exit it prints the OI
         mode and the last commands it received (a bridge stopped before it leaves Passive/Off).
         """
-        import math
-
         from fiedler.bridge.pty_server import (
             VirtualCreateArgError,
             build_virtual_create,
             serve_virtual_create,
         )
 
-        _setup_logging(log_level)
+        _setup_logging(log_level, verbose, quiet)
+        if config is not None and config_opt is not None:
+            raise ConfigError("give the config once: CONFIG or --config, not both")
+        config = config or config_opt
         if (config is None) != (robot_id is None):
-            raise ConfigError("--config and --id go together: --config CONFIG --id K runs "
-                              "robot K of the experiment; neither runs a bare emulator")
+            raise ConfigError("CONFIG and --id go together: `fiedler virtual-create CONFIG --id "
+                              "K` runs robot K of the experiment; neither runs a bare emulator")
+        if link is not None:
+            link_path(link)
         robot = None
         cfg = None
         if config is not None and robot_id is not None:
-            cfg = load_config(config)
+            path, cfg = load_experiment(config)
+            robot_of(cfg, robot_id, path)
             robot = cfg.robot(robot_id)
 
         def pick(given: float | None, from_cfg: float | None) -> float:
@@ -501,9 +711,9 @@ def register(app: typer.Typer) -> None:
         )
         try:
             core = build_virtual_create(
-                model or (robot.model if robot else "create1"), start, rate_hz=rate_hz,
-                corrupt_every=inject_corrupt_every, garbage_every=inject_garbage_every,
-                wrong_baud=wrong_baud)
+                str(model) if model else (robot.model if robot else "create1"), start,
+                rate_hz=rate_hz, corrupt_every=inject_corrupt_every,
+                garbage_every=inject_garbage_every, wrong_baud=wrong_baud)
         except VirtualCreateArgError as err:
             raise ConfigError(str(err)) from None
         if cfg is None or robot is None:
@@ -522,34 +732,35 @@ def register(app: typer.Typer) -> None:
             "vicon-udp`.")] = "127.0.0.1",
         port: Annotated[int, typer.Option(
             min=1, max=65535, help="UDP port to send to (Tracker's default is 51001).")] = 51001,
-        noise_mm: Annotated[float | None, typer.Option(
-            "--noise-mm", help="Std of position noise in mm; default mocap.noise_m.")] = None,
-        noise_deg: Annotated[float | None, typer.Option(
-            "--noise-deg", help="Std of yaw (and roll/pitch) noise in deg; default "
-            "mocap.noise_rad.")] = None,
-        latency_ms: Annotated[float | None, typer.Option(
-            "--latency-ms", help="Capture-to-send latency in ms; default mocap.latency_s.")]
+        noise_m: Annotated[float | None, typer.Option(
+            "--noise-m", help="Std of position noise in m [default: mocap.noise_m].")] = None,
+        noise_rad: Annotated[float | None, typer.Option(
+            "--noise-rad", help="Std of yaw (and roll/pitch) noise in rad [default: "
+            "mocap.noise_rad].")] = None,
+        latency_s: Annotated[float | None, typer.Option(
+            "--latency-s", help="Capture-to-send latency in s [default: mocap.latency_s].")]
         = None,
         dropout: Annotated[float | None, typer.Option(
             "--dropout", help="Probability in [0, 1) that a whole frame is not sent (a frame "
-            "gap); default mocap.dropout_probability.")] = None,
+            "gap) [default: mocap.dropout_probability].")] = None,
         occlude: Annotated[list[str] | None, typer.Option(
             "--occlude", help="SUBJECT:T0:T1: leave the subject out of frames captured from "
             "T0 to T1 s (repeatable; adds to mocap.vicon_emulator.occlusions).")] = None,
         swap: Annotated[list[str] | None, typer.Option(
             "--swap", help="SUBJECT_A:SUBJECT_B:T0:T1: exchange the two names from T0 to T1 s "
             "(repeatable; adds to mocap.vicon_emulator.swaps).")] = None,
-        occlusion_style: Annotated[str | None, typer.Option(
+        occlusion_style: Annotated[OcclusionStyle | None, typer.Option(
             help="How an occluded subject is sent: omit (left out) or zeros (all six values "
-            "0.0); default omit.")] = None,
-        seed: Annotated[int | None, typer.Option(help="Noise seed (default: the config's).")]
-        = None,
+            "0.0) [default: omit].")] = None,
+        seed: Annotated[int | None, typer.Option(
+            min=0, help="Noise seed (default: the config's).")] = None,
         duration: Annotated[float | None, typer.Option(
-            help="Stop after this many seconds (default: until SIGINT/SIGTERM).")] = None,
-        truth_max_age_ms: Annotated[float, typer.Option(
-            "--truth-max-age-ms", min=0.0, help="Leave a subject out of the frame (occluded) "
-            "when its latest true pose is older than this many ms (a stalled world process "
-            "would otherwise look like a jump to the gate); 0: never.")] = 100.0,
+            help="Stop after this many seconds, in (0, 86400] (default: until "
+            "SIGINT/SIGTERM).")] = None,
+        truth_max_age_s: Annotated[float, typer.Option(
+            "--truth-max-age-s", min=0.0, max=10.0, help="Leave a subject out of the frame "
+            "(occluded) when its latest true pose is older than this many s (a stalled world "
+            "process would otherwise look like a jump to the gate); 0: never.")] = 0.1,
         wait_mocap: Annotated[bool, typer.Option(
             "--wait-mocap", help="Send nothing until the fleet's mocap adapter runs, so "
             "that T0/T1 are experiment time (fiedler run).")] = False,
@@ -557,87 +768,135 @@ def register(app: typer.Typer) -> None:
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
-        log_level: LogLevelOpt = "warning",
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
     ) -> None:
         """Emulate a Vicon Tracker: the loopback world's true poses (sim/truth) in, real Tracker
         UDP Object Stream datagrams out at the mocap rate (100 Hz), with noise, latency,
         dropouts, occlusions and identity swaps. Feed it to `fiedler mocap --source vicon-udp`.
         """
-        import math
-
-        from fiedler.mocap.vicon_emulator import ViconEmulator, emulator_options, run_emulator
-
-        _setup_logging(log_level)
-        cfg = load_config(config)
-        try:
-            opts = emulator_options(
-                cfg, occlude=occlude or (), swap=swap or (),
-                noise_m=None if noise_mm is None else noise_mm / 1000.0,
-                noise_rad=None if noise_deg is None else math.radians(noise_deg),
-                latency_s=None if latency_ms is None else latency_ms / 1000.0,
-                dropout_p=dropout, occlusion_style=occlusion_style, seed=seed,
-            )
-            ViconEmulator([r.subject for r in cfg.robots], **opts)  # type: ignore[arg-type]
-        except ValueError as err:
-            raise ConfigError(f"vicon-emulator: {err}") from None
+        _setup_logging(log_level, verbose, quiet)
+        _path, cfg = load_experiment(config)
+        check_duration(duration)
+        opts = vicon_emulator_options(
+            cfg, occlude=occlude or (), swap=swap or (), noise_m=noise_m, noise_rad=noise_rad,
+            latency_s=latency_s, dropout_p=dropout,
+            occlusion_style=None if occlusion_style is None else str(occlusion_style),
+            seed=seed)
+        check_udp_target(host, port)
+        from fiedler.mocap.vicon_emulator import run_emulator
 
         def body(s: zenoh.Session, c: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
             try:
                 run_emulator(c, host, port, session=s, stop=stop, duration_s=duration, keys=k,
                              wait_for_mocap=wait_mocap,
-                             truth_max_age_s=truth_max_age_ms / 1000.0 or None, **opts)
+                             truth_max_age_s=truth_max_age_s or None, **opts)
             except ValueError as err:  # ViconEmulator's parameter checks
                 raise ConfigError(f"vicon-emulator: {err}") from None
             except OSError as err:
-                raise ConfigError(f"vicon-emulator: cannot send to {host}:{port}: {err}") \
-                    from None
+                raise ConfigError(f"vicon-emulator: cannot send to {host}:{port}: "
+                                  f"{err.strerror or err}") from None
 
-        typer.echo(f"vicon emulator -> udp {host}:{port}", color=False)
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        if not quiet:
+            typer.echo(f"vicon emulator -> udp {host}:{port}", color=False)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
 
     @app.command("run")
     def run_cmd(
         config: ConfigArg,
         duration: Annotated[float | None, typer.Option(
-            help="Experiment time in seconds (default duration_s of the config).")] = None,
+            help="Experiment time in seconds [default: duration_s of the config].")] = None,
         out: Annotated[Path | None, typer.Option(
-            help="MCAP file (default runs/<name>-<time>.mcap).", dir_okay=False)] = None,
+            help="MCAP file [default: out/<name>.mcap; its folder is created].",
+            dir_okay=False)] = None,
         clock: ClockOpt = None,
-        backend: Annotated[str, typer.Option(
+        backend: Annotated[RunBackend, typer.Option(
             help="loopback (simulated Create in the bridge) or virtual-create (the serial "
             "path: per robot a `fiedler virtual-create` OI emulator on a pty and a bridge "
-            "with --backend create on it; real time only).")] = "loopback",
-        mocap: Annotated[str, typer.Option(
+            "with --backend create on it; real time only).")] = RunBackend.loopback,
+        mocap: Annotated[RunMocap, typer.Option(
             help="sim (sampled true poses) or vicon-udp (`fiedler vicon-emulator` sends "
             "Tracker UDP datagrams to `fiedler mocap --source vicon-udp`; real time only).")]
-        = "sim",
+        = RunMocap.sim,
         fleet: FleetOpt = None,
         connect: Annotated[list[str] | None, typer.Option(
             "--connect", help="Extra Zenoh endpoint every process connects to, e.g. a "
             "monitoring session or router (repeatable).")] = None,
         report_dir: Annotated[Path | None, typer.Option(
-            help="Where the report goes (default: next to the MCAP, <stem>_report/).")] = None,
-        no_report: Annotated[bool, typer.Option("--no-report", help="Skip the report.")] = False,
+            help="Where the report goes [default: next to the MCAP, <stem>_report/].")]
+        = None,
+        report: Annotated[bool, typer.Option(
+            "--report/--no-report", help="Write PNG plots and metrics.json.")] = True,
         status: Annotated[bool, typer.Option(
             help="Live status table (default on a terminal).")] = True,
-        log_level: LogLevelOpt = "warning",
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
     ) -> None:
         """Run the whole fleet as separate processes on peer-to-peer Zenoh, record, report.
 
         Starts N agents, N bridges, the mocap adapter and the recorder; stops them in order
         (agents first, so the robots get zero commands); exits non-zero when a process died
-        or a safety check (true λ2 > 0, d_min > r) failed.
+        or a safety check (true λ2 > 0, d_min > r) failed. Everything each process would
+        refuse is checked before the first one starts.
         """
-        from fiedler.agent.orchestrator import RunOptions, run_fleet
+        from fiedler.agent.orchestrator import RunOptions, check_options, default_out, run_fleet
 
-        _setup_logging(log_level)
-        cfg = load_config(config)
+        level = _setup_logging(log_level, verbose, quiet)
+        path, cfg = load_experiment(config)
+        if duration is not None:
+            cfg_run = overrides(cfg, path, {"--duration": duration}, duration_s=duration)
+            duration = cfg_run.duration_s
+        else:
+            cfg_run = cfg
+        preflight(cfg_run, path)
+        for ep in connect or ():
+            check_endpoint(ep, "connect")
         opts = RunOptions(
-            config_path=config, duration_s=duration, out=out, clock=_clock(cfg, clock),
-            backend=backend, mocap=mocap, fleet=fleet_name(cfg, fleet),
-            report_dir=report_dir, report=not no_report, status=status, log_level=log_level,
-            connect=tuple(connect or ()),
+            config_path=path, duration_s=duration, out=out or default_out(cfg),
+            clock=_clock(cfg, clock), backend=str(backend), mocap=str(mocap),
+            fleet=fleet_name(cfg, fleet), report_dir=report_dir, report=report,
+            status=status and not quiet, log_level=level, connect=tuple(connect or ()),
         )
+        problem = check_options(opts)
+        if problem:
+            raise ConfigError(problem)
+        if opts.mocap == "vicon-udp":
+            vicon_emulator_options(cfg)
+        out_file(opts.out, "--out")  # type: ignore[arg-type]
+        if report_dir is not None:
+            out_dir(report_dir, "--report-dir")
         code = run_fleet(cfg, opts)
         raise typer.Exit(code)
+
+
+def _tick_watch(watch: SilenceWatch, stop: threading.Event) -> None:
+    while not stop.wait(0.25):
+        watch.check()
+
+
+def vicon_emulator_options(cfg: ExperimentConfig, **kw: object) -> dict[str, object]:
+    """emulator_options + ViconEmulator's own checks, as one ConfigError line."""
+    from fiedler.mocap.vicon_emulator import ViconEmulator, emulator_options
+
+    try:
+        opts = emulator_options(cfg, **kw)  # type: ignore[arg-type]
+        ViconEmulator([r.subject for r in cfg.robots], **opts)  # type: ignore[arg-type]
+    except ValueError as err:
+        raise ConfigError(f"vicon-emulator: {err}") from None
+    return opts
+
+
+def check_udp_target(host: str, port: int) -> None:
+    """--host must resolve to an IPv4 address (else every frame would fail to send)."""
+    import socket
+
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as err:
+        why = err.strerror if isinstance(err, socket.gaierror) else str(err)
+        raise ConfigError(f"--host {host}: cannot resolve it ({why}); give the IP address "
+                          "or host name of the machine running `fiedler mocap --source "
+                          "vicon-udp`") from None

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import socket
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -43,12 +44,15 @@ def zenoh_config(
         try:
             cfg = zenoh.Config.from_json5(text)
         except zenoh.ZError as err:
-            raise ConfigError(f"{p}: invalid Zenoh json5: {err}") from None
+            raise ConfigError(f"{p}: invalid Zenoh json5: {zenoh_message(err)}") from None
     else:
         cfg = zenoh.Config()
     _insert(cfg, "mode", mode or rt.zenoh_mode)
     listen_eps = list(listen) or list(rt.listen)
     connect_eps = list(connect) or list(rt.connect)
+    for kind, eps in (("listen", listen_eps), ("connect", connect_eps)):
+        for ep in eps:
+            check_endpoint(ep, kind)
     if listen_eps:
         _insert(cfg, "listen/endpoints", listen_eps)
     if connect_eps:
@@ -67,7 +71,38 @@ def _insert(cfg: zenoh.Config, key: str, value: object) -> None:
     try:
         cfg.insert_json5(key, json.dumps(value))
     except zenoh.ZError as err:
-        raise ConfigError(f"zenoh config {key}={value!r}: {err}") from None
+        raise ConfigError(f"zenoh config {key}={value!r}: {zenoh_message(err)}") from None
+
+
+_ENDPOINT = re.compile(r"^(?P<proto>[a-z0-9-]+)/(?P<addr>[^?#]+)(?:[?#].*)?$")
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(ep: str, kind: str = "listen") -> None:
+    """Refuse a malformed Zenoh endpoint with one line (Zenoh's own error names the Rust source
+    file of the build machine and hides which endpoint it means)."""
+    m = _ENDPOINT.match(ep)
+    if m is None:
+        raise ConfigError(f"{kind} endpoint {ep!r}: not of the form <protocol>/<address>, "
+                          "e.g. tcp/192.168.1.10:7447")
+    if m["proto"] not in _IP_PROTOCOLS:
+        return
+    host, sep, port = m["addr"].rpartition(":")
+    lo = 0 if kind == "listen" else 1
+    if not sep or not host or not port.isdigit() or not lo <= int(port) <= 65535:
+        raise ConfigError(f"{kind} endpoint {ep!r}: needs <host>:<port> with a port in "
+                          f"{lo}..65535, e.g. {m['proto']}/192.168.1.10:7447")
+
+
+def zenoh_message(err: BaseException) -> str:
+    """Zenoh's error text as one readable line: no Rust source paths, no Json5Err wrapper."""
+    text = str(err)
+    m = re.search(r'Json5Err\(Message \{ msg: "(.*?)", location', text, re.S)
+    if m:
+        text = m.group(1)
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", text)
+    text = re.sub(r"\s+", " ", text).strip(" .")
+    return text.replace("[", "").replace("]", "")
 
 
 @contextmanager
@@ -76,7 +111,15 @@ def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as err:
-        raise ConfigError(f"cannot open Zenoh session: {err}") from None
+        msg = zenoh_message(err)
+        hint = ""
+        if "Address already in use" in msg:
+            hint = " (another process listens there: pick another port or stop it)"
+        elif "Cannot assign requested address" in msg:
+            hint = " (that address is not one of this machine's interfaces)"
+        elif "lookup address" in msg:
+            hint = " (a host name in --listen/--connect does not resolve)"
+        raise ConfigError(f"cannot open Zenoh session: {msg}{hint}") from None
     try:
         yield session
     finally:

@@ -331,8 +331,8 @@ class CreateBackend:
                 )
             else:
                 self._link_reason = (
-                    f"no data from the robot on {self.port} for {since:.1f} s: is the robot on / "
-                    "cable connected? (in Passive it sleeps after 5 min: press Power)"
+                    f"no data from the robot on {self.port} for {since:.1f} s — is it on, is the "
+                    "cable in? (in Passive it sleeps after 5 min: press Power)"
                 )
             return
         mode = self.sensors.oi_mode if self.sensors is not None else None
@@ -350,8 +350,8 @@ class CreateBackend:
         age = now - self._last_frame_t
         if age > self.no_data_timeout_s:
             self._link_reason = (
-                f"sensor stream stopped {age:.1f} s ago on {self.port}: is the robot on / "
-                "cable connected?"
+                f"sensor stream stopped {age:.1f} s ago on {self.port} — is it on, is the "
+                "cable in?"
             )
             if now - self._last_restart_t >= self.restart_period_s:
                 self._send_startup()
@@ -426,6 +426,11 @@ class CreateBackend:
         finally:
             with contextlib.suppress(OSError):
                 ser.close()
+        if self._counters["frames"] == 0:
+            # Never heard from it: what state it is in is unknown (maybe off, maybe no cable).
+            log.info("closed %s (the robot never answered; sent zero wheels and Passive in "
+                     "case it listens)", self.port)
+            return
         log.info(
             "closed %s (%s left in %s)",
             self.port,

@@ -478,10 +478,18 @@ class VirtualCreateShell:
         self.slave_path = os.ttyname(slave)
         if self.link is not None:
             tmp = self.link.with_name(self.link.name + ".tmp")
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            tmp.symlink_to(self.slave_path)
-            tmp.replace(self.link)
+            try:
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+                tmp.symlink_to(self.slave_path)
+                tmp.replace(self.link)
+            except OSError:
+                # e.g. the link's folder is missing or a directory is in the way: leave no
+                # dangling *.tmp link and no open pty behind
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+                self._close_pty()
+                raise
         log.info("virtual %s on %s", self.core.model, self.slave_path)
 
     def _close_pty(self) -> None:

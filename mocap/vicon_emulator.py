@@ -322,6 +322,16 @@ def emulator_options(
     swap_in = [*_windows(opts.get("swaps", []), 2), *_windows(list(swap), 2)]
     occ = [Occlusion(n[0], t0, t1) for n, t0, t1 in occ_in]
     swaps = [Swap(n[0], n[1], t0, t1) for n, t0, t1 in swap_in]
+    for sw in swaps:
+        if sw.a == sw.b:
+            raise ValueError(f"swap {sw.a}:{sw.b}: a subject cannot swap with itself; give "
+                             "two different subjects A:B:T0:T1")
+    for w in [*occ, *swaps]:
+        if not w.t_start < w.t_end:
+            raise ValueError(f"window {w}: T0 ({w.t_start}) must be < T1 ({w.t_end})")
+    style = opts.get("occlusion_style", "omit")
+    if style not in ("omit", "zeros"):
+        raise ValueError(f"occlusion_style {style!r}: choose omit or zeros")
     for name in [o.subject for o in occ] + [x for sw in swaps for x in (sw.a, sw.b)]:
         if name not in subjects:
             raise ValueError(f"unknown subject {name!r} in an occlusion/swap; subjects are "

@@ -288,7 +288,7 @@ def test_stale_stream_refuses_to_drive_and_says_why(
 ) -> None:
     shell.with_core(lambda c: setattr(c, "silent", True))
     st = wait_for(ready, lambda s: "stream stopped" in s.reason, "a stale-stream reason")
-    assert not st.ok and "is the robot on / cable connected?" in st.reason
+    assert not st.ok and "is it on, is the cable in?" in st.reason
     ready.drive(0.2, 0.0)
     assert ready.last_command_mm_s == (0, 0)
 
@@ -306,7 +306,7 @@ def test_no_bytes_at_all_say_is_the_robot_on(shell: VirtualCreateShell) -> None:
     shell.with_core(lambda c: setattr(c, "silent", True))
     with CreateBackend(str(shell.link), "create1", **FAST) as b:  # type: ignore[arg-type]
         st = wait_for(b, lambda s: "no data" in s.reason, "a no-data diagnosis")
-        assert "is the robot on / cable connected?" in st.reason and not st.ok
+        assert "is it on, is the cable in?" in st.reason and not st.ok
         # the start sequence is re-sent while nothing arrives (robot may have been asleep)
         wait_core(shell, lambda c: c.counters.opcodes.get(128, 0) >= 2, "a re-sent Start", b)
 

@@ -259,8 +259,8 @@ def test_lockstep_with_hardware_backends_is_refused_clearly() -> None:
 
 def test_virtual_create_config_without_id_is_a_clear_error(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "fiedler.agent.cli", "virtual-create", "--config", str(THREE),
+        [sys.executable, "-m", "fiedler.agent.cli", "virtual-create", str(THREE),
          "--link", str(tmp_path / "vc")],
         cwd=REPO, capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2
-    assert "--config and --id go together" in proc.stderr and "Traceback" not in proc.stderr
+    assert "CONFIG and --id go together" in proc.stderr and "Traceback" not in proc.stderr
