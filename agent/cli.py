@@ -258,6 +258,11 @@ register_runtime(app)  # agent, bridge, mocap, record, run, router, virtual-crea
 # --- end of command registration ------------------------------------------------------------
 
 
+def one_line(msg: str) -> str:
+    """A list-shaped message ("gains rejected:\n  - a\n  - b") as one line ("...: a; b")."""
+    return " ".join(msg.replace(":\n  - ", ": ").replace("\n  - ", "; ").split())
+
+
 def main() -> None:
     """Console-script entry point: bad input ends in one line and exit code 2, not a traceback.
 
@@ -283,7 +288,7 @@ def main() -> None:
                     err=True)
         sys.exit(err.exit_code)
     except (ConfigError, EstimatorGainError) as err:
-        typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
+        typer.secho(f"error: {one_line(str(err))}", fg=typer.colors.RED, err=True)
         sys.exit(2)
     except OSError as err:  # a file or device the checks could not foresee: one line
         where = f"{err.filename}: " if err.filename else ""

@@ -151,7 +151,8 @@ def preflight(cfg: ExperimentConfig, source: str | Path) -> None:
     try:
         TickParams.for_fleet(cfg)
     except EstimatorGainError as err:
-        raise ConfigError(f"{source}: estimator: {err}") from None
+        msg = str(err).replace(":\n  - ", ": ").replace("\n  - ", "; ")
+        raise ConfigError(f"{source}: estimator: {msg}") from None
 
 
 def overrides(cfg: ExperimentConfig, source: str | Path, flags: dict[str, object],
