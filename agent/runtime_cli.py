@@ -49,7 +49,7 @@ from fiedler.agent.cli_support import (
 from fiedler.agent.config import ConfigError, ExperimentConfig
 from fiedler.agent.core.state import Pose2D
 from fiedler.agent.ports import DriveBackend, PoseSource
-from fiedler.agent.transport import check_endpoint, open_session, zenoh_config
+from fiedler.agent.transport import open_session, zenoh_config
 
 log = logging.getLogger(__name__)
 
@@ -223,6 +223,12 @@ def make_source(name: str, cfg: ExperimentConfig, path: Path | None, *,
         if name != "vicon-udp":
             raise ConfigError(f"--host/--port are for --source vicon-udp, not {name}")
         opts.update({k: v for k, v in (("host", host), ("port", port)) if v is not None})
+    if name == "vicon-udp":
+        udp_port = {**(extra.get("vicon_udp") or {}), **opts}.get("port", 51001)
+        if isinstance(udp_port, bool) or not isinstance(udp_port, int) \
+                or not 0 <= udp_port <= 65535:
+            raise ConfigError(f"mocap.vicon_udp.port {udp_port!r}: must be a whole number in "
+                              "0..65535 (Tracker's default is 51001)")
     try:
         return open_source(name, config=cfg, **opts)
     except OSError as err:
@@ -852,8 +858,7 @@ def register(app: typer.Typer) -> None:
         else:
             cfg_run = cfg
         preflight(cfg_run, path)
-        for ep in connect or ():
-            check_endpoint(ep, "connect")
+        zenoh_config(cfg.runtime, connect=connect or ())  # endpoints, runtime.zenoh_config
         opts = RunOptions(
             config_path=path, duration_s=duration, out=out or default_out(cfg),
             clock=_clock(cfg, clock), backend=str(backend), mocap=str(mocap),

@@ -250,6 +250,22 @@ def test_runtime_flags(run_cli, args: tuple[str, ...], fragments: tuple[str, ...
     assert ".rs:" not in line and "Json5Err" not in line
 
 
+def test_vicon_udp_port_out_of_range_in_the_yaml(run_cli, tmp_path: Path) -> None:
+    p = variant(tmp_path, "vp.yaml", "name: formation",
+                "name: formation\nmocap: {vicon_udp: {port: 99999}}")
+    code, _, err = run_cli("mocap", str(p), "--source", "vicon-udp")  # was an OverflowError
+    one_error_line(code, err, "mocap.vicon_udp.port 99999", "0..65535")
+
+
+def test_run_refuses_a_missing_zenoh_config_before_it_spawns_anything(
+        run_cli, tmp_path: Path) -> None:
+    p = variant(tmp_path, "zc.yaml", "name: formation",
+                "name: formation\nruntime: {zenoh_config: missing.json5}")
+    code, _, err = run_cli("run", str(p), "--out", "o/x.mcap")
+    one_error_line(code, err, "missing.json5", "cannot read Zenoh config")
+    assert not (tmp_path / "o").exists()
+
+
 def test_run_duration_refused_before_any_process_starts(run_cli, tmp_path: Path) -> None:
     # It used to start 14 processes, write an empty report and exit 0.
     t0 = time.monotonic()
