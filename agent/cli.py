@@ -39,7 +39,7 @@ config_app = typer.Typer(help="List, show, check and describe experiment configu
 app.add_typer(config_app, name="config")
 ConfigArg = Annotated[str, typer.Argument(
     help="Experiment YAML file, or the name of a shipped config (`fiedler config list`).",
-    show_default=False)]
+    show_default=False, metavar="CONFIG")]
 
 
 def _version(value: bool) -> None:
@@ -88,7 +88,7 @@ def config_show(name: ConfigArg) -> None:
 @config_app.command("validate")
 def config_validate(
     config: Annotated[list[str], typer.Argument(help="Experiment YAML files or shipped names.",
-                                                show_default=False)],
+                                                show_default=False, metavar="CONFIG")],
 ) -> None:
     """Check config files as every command would (fields, bounds, relations, estimator gains);
     exit 0 when all are fine, 2 at the first that is not."""

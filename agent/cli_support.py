@@ -12,6 +12,7 @@ import contextlib
 import logging
 import os
 import sys
+import threading
 import time
 from enum import StrEnum
 from importlib import resources
@@ -232,22 +233,25 @@ class SilenceWatch:
         self.clock = clock
         self.last: float | None = None
         self.silent = False
+        self._lock = threading.Lock()  # seen() on a Zenoh thread, check() on a timer
 
     def seen(self, detail: str = "") -> None:
-        now = self.clock()  # type: ignore[operator]
-        if self.last is None:
-            events.info("%s: first data%s", self.what, f" ({detail})" if detail else "")
-        elif self.silent:
-            events.info("%s: data again after %.1f s", self.what, now - self.last)
-        self.last, self.silent = now, False
+        with self._lock:
+            now = self.clock()  # type: ignore[operator]
+            if self.last is None:
+                events.info("%s: first data%s", self.what, f" ({detail})" if detail else "")
+            elif self.silent:
+                events.info("%s: data again after a %.1f s gap", self.what, now - self.last)
+            self.last, self.silent = now, False
 
     def check(self) -> None:
-        if self.last is None or self.silent:
-            return
-        quiet_for = self.clock() - self.last  # type: ignore[operator]
-        if quiet_for >= self.silent_s:
-            self.silent = True
-            events.warning("%s: silent for %.1f s", self.what, quiet_for)
+        with self._lock:
+            if self.last is None or self.silent:
+                return
+            quiet_for = self.clock() - self.last  # type: ignore[operator]
+            if quiet_for >= self.silent_s:
+                self.silent = True
+                events.warning("%s: silent for %.1f s", self.what, quiet_for)
 
 
 class PresenceWatch:

@@ -55,7 +55,7 @@ log = logging.getLogger(__name__)
 
 ConfigArg = Annotated[str, typer.Argument(
     help="Experiment YAML file, or the name of a shipped config (`fiedler config list`).",
-    show_default=False)]
+    show_default=False, metavar="CONFIG")]
 FleetOpt = Annotated[
     str | None,
     typer.Option(help="Fleet namespace (key chunk); default runtime.fleet or the config name."),
@@ -412,7 +412,10 @@ def register(app: typer.Typer) -> None:
             watch = PresenceWatch(s, k, me, [*_robot_peers(cfg, robot_id), "mocap",
                                              f"bridge {robot_id}"])
             pose = SilenceWatch(f"{me}: mocap pose of {cfg.robot(robot_id).subject}")
-            sub = s.declare_subscriber(k.mocap(robot_id), lambda _s: pose.seen())
+            # direct (indirect=False): a time stamp per frame on Zenoh's receive thread, no
+            # hand-over to a helper thread (as the agent loop's own subscribers)
+            sub = s.declare_subscriber(k.mocap(robot_id), zenoh.handlers.Callback(
+                lambda _s: pose.seen(), indirect=False))
             ticker = threading.Thread(target=_tick_watch, args=(pose, stop), daemon=True)
             ticker.start()
             try:
@@ -639,7 +642,8 @@ def register(app: typer.Typer) -> None:
             help="Experiment YAML (or a shipped config's name). With --id the robot's model "
             "and start pose come from it and the emulated true pose is published on "
             "<ns>/sim/truth/<id> over Zenoh (what `fiedler run --backend virtual-create` "
-            "starts). Without: a bare pty emulator, no network.", show_default=False)] = None,
+            "starts). Without: a bare pty emulator, no network.", show_default=False,
+            metavar="CONFIG")] = None,
         config_opt: Annotated[str | None, typer.Option(
             "--config", hidden=True, help="Old spelling of the CONFIG argument.")] = None,
         robot_id: Annotated[int | None, typer.Option(
