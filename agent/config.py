@@ -260,7 +260,7 @@ class BridgeConfig(_Model):
 
     model_config = ConfigDict(extra="allow", frozen=True)
 
-    backend: str = Field("loopback", description="loopback | virtual-create | create.")
+    backend: str = Field("loopback", description="loopback | create.")
     deadman_s: DeadmanS = Field(
         0.2, description="[s] zero the wheels when no fresh command came for this long."
     )
@@ -282,7 +282,7 @@ class MocapConfig(_Model):
 
     model_config = ConfigDict(extra="allow", frozen=True)
 
-    source: str = Field("sim", description="sim | vicon-udp | replay.")
+    source: str = Field("sim", description="sim | vicon-udp | replay | datastream.")
     rate_hz: RateHz | None = Field(None, description="[Hz] default: rate_hz.")
     noise_m: NonNegFloat = Field(0.0, description="[m] sim: std of position noise.")
     noise_rad: NonNegFloat = Field(0.0, description="[rad] sim: std of heading noise.")

@@ -379,23 +379,30 @@ def test_the_console_script_prints_one_line_not_a_traceback(tmp_path: Path) -> N
 
 
 def test_silence_watch_says_first_silent_and_again_once_each(
-        caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch: pytest.MonkeyPatch) -> None:
     import logging
 
     from fiedler.agent.cli_support import EVENTS, SilenceWatch
 
+    msgs: list[str] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            msgs.append(record.getMessage())
+
+    ev = logging.getLogger(EVENTS)
+    monkeypatch.setattr(ev, "handlers", [Collect()])
+    monkeypatch.setattr(ev, "propagate", False)
+    monkeypatch.setattr(ev, "level", logging.INFO)
     t = [0.0]
     w = SilenceWatch("mocap: vicon-udp", 1.0, clock=lambda: t[0])
-    monkeypatch.setattr(logging.getLogger(EVENTS), "propagate", True)
-    with caplog.at_level(logging.INFO, logger=EVENTS):
-        w.check()  # nothing seen yet: nothing to say (the "waiting for" line says it)
-        w.seen("3 subjects")
-        for t[0] in (0.5, 0.99, 1.0, 1.5, 2.0):  # silent from 1.0 s on: said once
-            w.check()
-        t[0] = 2.5
-        w.seen()
-        w.seen()
-    msgs = [r.getMessage() for r in caplog.records]
+    w.check()  # nothing seen yet: nothing to say (the "waiting for" line says it)
+    w.seen("3 subjects")
+    for t[0] in (0.5, 0.99, 1.0, 1.5, 2.0):  # silent from 1.0 s on: said once
+        w.check()
+    t[0] = 2.5
+    w.seen()
+    w.seen()
     assert msgs == ["mocap: vicon-udp: first data (3 subjects)",
                     "mocap: vicon-udp: silent for 1.0 s",
                     "mocap: vicon-udp: data again after a 2.5 s gap"]
