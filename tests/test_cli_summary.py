@@ -32,12 +32,12 @@ def test_help_shows_units_and_defaults() -> None:
     sim = fiedler("simulate", "--help")
     assert sim.returncode == 0, sim.stderr
     text = flat(sim.stdout)
-    assert "MCAP log to write [default: out/<name>.mcap]." in text
-    assert "Override the duration [s]." in text
+    assert "MCAP log to write [default: out/<name>.mcap; its folder is created]." in text
+    assert "Override the duration [s], in (0, 86400]." in text
     run = flat(fiedler("run", "--help").stdout)
     assert "[default: loopback]" in run
     rep = flat(fiedler("report", "--help").stdout)
-    assert "[default: <log>_report/]" in rep
+    assert "[default: <log>_report/; created]" in rep
 
 
 def _table_rows(text: str) -> list[str]:
@@ -68,4 +68,4 @@ def test_report_prints_the_same_summary_table_as_simulate(tmp_path: Path) -> Non
     assert kinds[0] == ("start", None) and kinds[-1] == ("stop", None)
     assert sorted(k for k in kinds if k[0] == "release") == [("release", i) for i in (1, 2, 3)]
     checked, errors, _ = foxglove_messages(out)
-    assert errors == [] and checked["foxglove.Log"] == 5
+    assert errors == [] and checked["foxglove.Log"] == len(kinds)

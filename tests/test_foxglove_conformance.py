@@ -107,15 +107,18 @@ def test_every_foxglove_message_of_a_simulated_log_validates(tmp_path: Path) -> 
     assert checked["foxglove.PoseInFrame"] >= 2 * 3 * 200
     assert checked["foxglove.FrameTransforms"] >= 3 * 200
     assert checked["foxglove.SceneUpdate"] >= 1 + 19  # /scene + /scene/graph at 10 Hz over 2 s
-    assert checked["foxglove.Log"] == 3
-    levels = {m["kind"]: m["level"] for t, _, m in messages if t == "/events"}
+    events = [m for t, _, m in messages if t == "/events"]
+    assert checked["foxglove.Log"] == len(events)
+    levels = {m["kind"]: m["level"] for m in events if m["kind"] != "estimate"}
     assert levels == {"start": 2, "leave": 3, "error": 4}
-    names = [m["name"] for t, _, m in messages if t == "/events"]
+    # the simulator's own estimate-health events: untrusted at the first tick, then trusted
+    assert {m["level"] for m in events if m["kind"] == "estimate"} <= {2, 3}
+    names = [m["name"] for m in events if m["kind"] != "estimate"]
     assert names == ["fleet", "robot_2", "fleet"]
     # fiedler's reader still gets the events back from foxglove.Log.
     events = read_log(path).events
-    assert [(e.kind, e.robot_id) for e in events] == [("start", None), ("leave", 2),
-                                                      ("error", None)]
+    assert [(e.kind, e.robot_id) for e in events if e.kind != "estimate"] == [
+        ("start", None), ("leave", 2), ("error", None)]
 
 
 def test_circles_are_frame_locked_to_each_robot_and_the_graph_follows_psi(tmp_path: Path) -> None:
