@@ -12,6 +12,7 @@ import typer
 from fiedler.agent.config import ConfigError, config_json_schema, load_config
 from fiedler.agent.core.estimator import EstimatorGainError
 from fiedler.agent.runtime_cli import register as register_runtime
+from fiedler.agent.verdict import EXIT_FAILED
 
 app = typer.Typer(
     name="fiedler",
@@ -102,18 +103,27 @@ def simulate(
         result = run_simulation(cfg, log=log, progress=progress)
     wall = time.perf_counter() - t0
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s")
-    _print_sim_summary(console, result, wall)
+    failed = _print_sim_summary(console, result, wall)
     if report:
         from fiedler.agent.report import write_report
 
         report_dir = out.with_name(out.stem + "_report")
-        write_report(out, report_dir)
+        metrics = write_report(out, report_dir)
         console.print(f"report: {report_dir}/ (PNG plots, metrics.json)")
+        failed = sorted(set(failed) | set(metrics.get("verdict", {}).get("failed", [])))
+    if failed:
+        console.print(f"verdict: NOT a clean result, failed: {', '.join(failed)}",
+                      style="red", markup=False)
+        raise typer.Exit(EXIT_FAILED)
 
 
-def _print_sim_summary(console: object, result: object, wall: float) -> None:
-    """The closing table of `fiedler simulate`: per robot, then the paper's fleet checks."""
+def _print_sim_summary(console: object, result: object, wall: float) -> list[str]:
+    """The closing table of `fiedler simulate`: per robot, then the paper's fleet checks.
+
+    Returns the verdict checks that failed (agent/verdict.py): lambda2_positive, no_collision,
+    released (a robot with a goal never released although the run was long enough)."""
     import numpy as np
+    from fiedler.agent.verdict import LAMBDA2_MIN, RELEASE_GRACE_S
     from rich.table import Table
 
     cfg = result.config  # type: ignore[attr-defined]
@@ -132,7 +142,7 @@ def _print_sim_summary(console: object, result: object, wall: float) -> None:
     console.print(table)  # type: ignore[attr-defined]
     lam2 = result.lambda2  # type: ignore[attr-defined]
     d_min = float(np.nanmin(result.d_min))  # type: ignore[attr-defined]
-    ok_conn = bool(np.nanmin(lam2) > 0)
+    ok_conn = bool(np.nanmin(lam2) > LAMBDA2_MIN)
     ok_coll = d_min > cfg.control.r
     console.print(  # type: ignore[attr-defined]
         f"true λ2: min {np.nanmin(lam2):.3f}, final {lam2[-1]:.3f} "
@@ -140,6 +150,16 @@ def _print_sim_summary(console: object, result: object, wall: float) -> None:
         f"closest pair {d_min:.3f} m vs r = {cfg.control.r} m "
         f"({'no collision' if ok_coll else 'COLLISION'})"
     )
+    movers = {r.id for r in cfg.robots if r.goal is not None and not r.pinned}
+    t = result.t  # type: ignore[attr-defined]
+    stuck: list[int] = []
+    if len(t) and t[-1] >= cfg.release.hold_s + RELEASE_GRACE_S:
+        stuck = [rid for k, rid in enumerate(result.ids)  # type: ignore[attr-defined]
+                 if rid in movers and not result.released[:, k].any()]  # type: ignore[attr-defined]
+        if stuck:
+            console.print(f"never released: robots {stuck}", style="red")  # type: ignore[attr-defined]
+    return ([] if ok_conn else ["lambda2_positive"]) + ([] if ok_coll else ["no_collision"]) \
+        + (["released"] if stuck else [])
 
 
 @app.command()
@@ -152,6 +172,7 @@ def report(
     """Write PNG plots and metrics.json from an MCAP log (reads nothing but the MCAP file)."""
     from fiedler.agent.recording import LogFormatError
     from fiedler.agent.report import write_report
+    from fiedler.agent.verdict import completeness_lines
 
     if not log.is_file():
         raise ConfigError(f"{log}: no such file")
@@ -162,8 +183,15 @@ def report(
         raise ConfigError(f"{log}: not a fiedler MCAP log ({err})") from None
     checks = metrics.get("checks", {})
     typer.echo(f"report: {out_dir}/")
+    for line in completeness_lines(metrics.get("completeness")):
+        typer.echo(line)
     for name, value in checks.items():
         typer.echo(f"  {name}: {value}")
+    failed = metrics.get("verdict", {}).get("failed", [])
+    if failed:
+        typer.secho(f"verdict: NOT a clean result, failed: {', '.join(failed)}", fg="red",
+                    err=True)
+        raise typer.Exit(EXIT_FAILED)
 
 
 # --- command registration -------------------------------------------------------------------

@@ -89,6 +89,9 @@ class ControlConfig(_Model):
             raise ValueError(f"rho1 ({self.rho1}) must be < rho2 ({self.rho2})")
         if not self.r < self.R:
             raise ValueError(f"r ({self.r}) must be < R ({self.R})")
+        if self.rho2 <= self.R:
+            raise ValueError(f"R ({self.R}) must be < rho2 ({self.rho2}): the avoidance "
+                             "region must lie inside the communication range")
         if self.mode == "centralized" and not self.alpha_lower < self.alpha_bar_det:
             raise ValueError("alpha_lower must be < alpha_bar_det")
         return self
@@ -271,6 +274,37 @@ class ExperimentConfig(_Model):
         if len(set(names)) != len(names):
             raise ValueError(f"mocap names must be unique, got {names}")
         return sorted(robots, key=lambda r: r.id)  # peers are always handled in id order
+
+    @model_validator(mode="after")
+    def _paper_start_state(self) -> ExperimentConfig:
+        """The start state the paper assumes: every pair farther apart than r (no collision at
+        t = 0) and a connected start graph (an edge wherever d < ρ2, the support of the bump
+        weight of eq. II.2), so that λ2(0) > 0."""
+        pos = {r.id: (r.start.x, r.start.y) for r in self.robots}
+        ids = sorted(pos)
+        r_min, rho2 = self.control.r, self.control.rho2
+        close = []
+        for i, a in enumerate(ids):
+            for b in ids[i + 1:]:
+                d = math.dist(pos[a], pos[b])
+                if d <= r_min:
+                    close.append(f"robots {a} and {b} start {d:.3f} m apart")
+        if close:
+            raise ValueError(f"{'; '.join(close)}: closer than r = {r_min} m (a collision "
+                             "at t = 0)")
+        seen = {ids[0]}
+        todo = [ids[0]]
+        while todo:
+            a = todo.pop()
+            for b in ids:
+                if b not in seen and math.dist(pos[a], pos[b]) < rho2:
+                    seen.add(b)
+                    todo.append(b)
+        if len(seen) < len(ids):
+            apart = sorted(set(ids) - seen)
+            raise ValueError(f"the start graph is disconnected (an edge needs d < rho2 = "
+                             f"{rho2} m): robots {sorted(seen)} cannot reach robots {apart}")
+        return self
 
     @property
     def dt(self) -> float:

@@ -23,7 +23,8 @@ those bytes first), the mocap adapter and the Vicon emulator, last the recorder 
 finalized). Ctrl-C/SIGTERM on `fiedler run` does
 the same with short deadlines (every child gone within 3 s). Afterwards the report is written
 (agent.report) and the exit code is 0 only if no process died, every process stopped cleanly
-and the safety checks passed.
+and the verdict is clean (agent/verdict.py: connectivity, collisions, releases and a complete
+log, stream by stream).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
-from fiedler.agent import wire
+from fiedler.agent import verdict, wire
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.status_view import status_table
 from fiedler.agent.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
@@ -177,7 +178,8 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
     cfg_path = str(opts.config_path)
     children = [
         Child("recorder", "recorder",
-              [*base, "record", cfg_path, "--out", str(out), *common, *zargs(0)],
+              [*base, "record", cfg_path, "--out", str(out), *common, *zargs(0),
+               *(["--duration", repr(opts.duration_s)] if opts.duration_s is not None else [])],
               log_dir / "recorder.log"),
     ]
     mocap_args = [*base, "mocap", cfg_path, "--source", opts.mocap, "--wait-recorder", *common,
@@ -398,8 +400,13 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
             summary["report_error"] = str(err)
     checks = (metrics or {}).get("checks", {})
     summary["checks"] = checks
-    safety_failed = [k for k in ("lambda2_positive", "no_collision") if checks.get(k) is False]
+    # The verdict (agent/verdict.py): safety checks and log completeness; a check that could
+    # not be computed fails it too. Without a report (--no-report) only the processes judge.
+    safety_failed = list((metrics or {}).get("verdict", {}).get("failed", []))
+    if opts.report and metrics is None:
+        safety_failed.append("report")
     summary["safety_failed"] = safety_failed
+    summary["completeness"] = (metrics or {}).get("completeness")
     report_dir.mkdir(parents=True, exist_ok=True)
     (report_dir / "run.json").write_text(json.dumps(wire.json_clean(summary), indent=2) + "\n")
     _print_summary(console, summary, report_dir)
@@ -478,8 +485,11 @@ def _print_summary(console: Console, summary: dict[str, Any], report_dir: Path) 
         console.print(f"[red]  died: {d['process']} (exit code {d['rc']})[/]")
     for name in summary["unclean_stop"]:
         console.print(f"[red]  did not stop cleanly: {name}[/]")
+    for line in verdict.completeness_lines(summary.get("completeness")):
+        console.print(line, markup=False, highlight=False)
     for k in summary["safety_failed"]:
-        console.print(f"[red]  safety check failed: {k}[/]")
+        console.print(f"[red]  check failed: {k}[/]")
     checks = summary.get("checks") or {}
     if checks:
         console.print("  checks: " + ", ".join(f"{k}={v}" for k, v in checks.items()))
+

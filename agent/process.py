@@ -32,6 +32,7 @@ from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
 from fiedler.agent.recording import json_safe
+from fiedler.agent.streams import declare_logged_publisher
 
 log = logging.getLogger(__name__)
 
@@ -217,10 +218,15 @@ class AgentLoop:
     def declare(self) -> None:
         s, k = self.session, self.keys
         rt = zenoh.Priority.REAL_TIME
-        self.pub_state = s.declare_publisher(k.state(self.rid), priority=rt, express=True)
-        self.pub_cmd = s.declare_publisher(k.cmd(self.rid), priority=rt, express=True)
-        self.pub_diag = s.declare_publisher(k.diag(self.rid), express=True)
-        self.pub_status = s.declare_publisher(k.status(f"agent-{self.rid}"))
+        hz, rt_cfg = self.cfg.rate_hz, self.cfg.runtime
+        self.pub_state = declare_logged_publisher(s, k.state(self.rid), rate_hz=hz, priority=rt,
+                                                  express=True)
+        self.pub_cmd = declare_logged_publisher(s, k.cmd(self.rid), rate_hz=hz, priority=rt,
+                                                express=True)
+        self.pub_diag = declare_logged_publisher(s, k.diag(self.rid), rate_hz=rt_cfg.diag_hz,
+                                                 express=True)
+        self.pub_status = declare_logged_publisher(s, k.status(f"agent-{self.rid}"),
+                                                   rate_hz=rt_cfg.status_hz)
         self._declared += [self.pub_state, self.pub_cmd, self.pub_diag, self.pub_status]
         # indirect=False: the Inbox callbacks (a deque append under a lock, no Zenoh calls) run
         # on Zenoh's receive thread instead of being forwarded to a helper Python thread: one

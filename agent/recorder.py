@@ -36,10 +36,23 @@ from fiedler.agent.core.graph import (
     weight_matrix,
 )
 from fiedler.agent.recording import LogWriter
+from fiedler.agent.streams import (
+    StreamBook,
+    declare_logged_publisher,
+    declare_recovering_subscriber,
+)
 
 log = logging.getLogger(__name__)
 
-QUEUE_MAX = 200_000  # raw samples buffered (≈ 30 s of a 20-robot fleet)
+QUEUE_MAX = 10_000  # liveliness events buffered (joins and leaves: a handful per process)
+FIFO_CAPACITY = 20_000
+"""[samples] waiting between Zenoh's receive threads and the writer: ≈ 8 s of a 6-robot fleet
+at 100 Hz; at most MAX_PAYLOAD_BYTES each is copied out, so the recorder's memory stays bounded
+(when it is full, Zenoh holds back on the link and the publishers' caches cover the gap)."""
+DRAIN_BATCH = 2000
+IDLE_SLEEP_S = 0.002
+STOP_DRAIN_S = 0.5
+"""[s] the recorder keeps draining after the stop request (recoveries in flight)."""
 
 
 def fleet_connectivity(
@@ -83,21 +96,13 @@ class Recorder:
         self.cond = threading.Condition()
         self._q: deque[tuple[str, bytes, bool, bool]] = deque(maxlen=QUEUE_MAX)
         self.overflow = 0
+        self.streams = StreamBook()
         self.frame0: int | None = None
         self.cur_frame: int | None = None
         self.frame_poses: dict[int, tuple[float, float]] = {}
         self.last_pose: dict[int, tuple[float, float]] = {}
         self.counts: dict[str, int] = {}
         self.last_status = -math.inf
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        item = (str(sample.key_expr), sample.payload.to_bytes(), False,
-                sample.kind == zenoh.SampleKind.PUT)
-        with self.cond:
-            if len(self._q) == self._q.maxlen:
-                self.overflow += 1
-            self._q.append(item)
-            self.cond.notify()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         item = (str(sample.key_expr), b"", True, sample.kind == zenoh.SampleKind.PUT)
@@ -116,31 +121,43 @@ class Recorder:
 
     def run(self) -> None:
         s, k = self.session, self.keys
+        sub = declare_recovering_subscriber(s, k.all, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+        # A plain subscription beside it only counts: what it lacks and `sub` has was recovered.
+        direct = s.declare_subscriber(k.all, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
         declared: list[Any] = [
-            s.declare_subscriber(k.all, self._on_sample),
+            direct,
+            sub,
+            sub.sample_miss_listener(self.streams.on_miss),
             s.liveliness().declare_subscriber(f"{k.ns}/alive/**", self._on_alive, history=True),
         ]
-        pub_status = s.declare_publisher(k.status("recorder"))
+        pub_status = declare_logged_publisher(s, k.status("recorder"), rate_hz=2.0)
         declared.append(pub_status)
         with LogWriter(self.out, self.cfg, source="run") as writer:
             declared.append(s.liveliness().declare_token(k.alive("recorder", "0")))
             try:
+                stop_at: float | None = None
                 while True:
                     with self.cond:
-                        if not self._q and not self.stop.is_set():
-                            self.cond.wait(0.05)
-                        items = list(self._q)
+                        events = list(self._q)
                         self._q.clear()
-                    for key, data, is_alive, put in items:
+                    for key, data, is_alive, put in events:
                         self._write(writer, key, data, is_alive, put)
+                    n = self._drain(writer, sub)
+                    self._count_direct(direct)
                     now = time.monotonic()
                     if now - self.last_status > 0.5:
                         self.last_status = now
                         pub_status.put(wire.encode(wire.Status("recorder", self.status_body())))
-                    if self.stop.is_set() and not items:
-                        break
+                    if self.stop.is_set():
+                        # Take what is still in flight (recoveries included) before closing.
+                        stop_at = stop_at or now
+                        if now - stop_at >= STOP_DRAIN_S and n < DRAIN_BATCH:
+                            break
+                    if not n and not events:
+                        time.sleep(IDLE_SLEEP_S)
                 self._finish_frame(writer)
                 writer.event(self.t_now, "stop", "recorder finalized the log")
+                writer.completeness(self.streams.summary(self.keys, self.known))
             finally:
                 for ent in reversed(declared):
                     try:
@@ -149,11 +166,39 @@ class Recorder:
                         log.debug("undeclare failed: %s", err)
         log.info("recorder: %s finalized (%s)", self.out, self.counts)
 
+    def _drain(self, writer: LogWriter, sub: Any) -> int:
+        """Write up to DRAIN_BATCH samples waiting in the FIFO; how many were taken."""
+        n = 0
+        while n < DRAIN_BATCH:
+            sample = sub.try_recv()
+            if sample is None:
+                break
+            n += 1
+            key = str(sample.key_expr)
+            size = len(sample.payload)
+            if size > wire.MAX_PAYLOAD_BYTES:  # never copied: a flood of these costs no memory
+                self.rejects.add("sample", "oversized")
+                continue
+            put = sample.kind == zenoh.SampleKind.PUT
+            if put:
+                info = sample.source_info
+                self.streams.seen(key, None if info is None else info.source_sn)
+            self._write(writer, key, sample.payload.to_bytes(), False, put)
+        return n
+
+    def _count_direct(self, direct: Any) -> None:
+        for _ in range(2 * DRAIN_BATCH):
+            sample = direct.try_recv()
+            if sample is None:
+                return
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.streams.direct(str(sample.key_expr))
+
     def status_body(self) -> dict[str, Any]:
         return {"role": "recorder", "state": "stopping" if self.stop.is_set() else "recording",
                 "out": str(self.out), "frame": self.cur_frame, "counts": dict(self.counts),
-                "overflow": self.overflow, "rejects": self.rejects.as_dict(),
-                "rejects_total": self.rejects.total}
+                "overflow": self.overflow, "streams": self.streams.totals(),
+                "rejects": self.rejects.as_dict(), "rejects_total": self.rejects.total}
 
     def _count(self, what: str) -> None:
         self.counts[what] = self.counts.get(what, 0) + 1
@@ -236,7 +281,6 @@ class Recorder:
             w.pose(t, rec.robot_id, rec.x, rec.y, rec.theta)
             if rec.frame == self.cur_frame:
                 self.frame_poses[rec.robot_id] = (rec.x, rec.y)
-        self._count("MocapPose")
 
     def _finish_frame(self, w: LogWriter) -> None:
         if self.cur_frame is None or not self.frame_poses:

@@ -48,6 +48,8 @@ DEFAULT_CHUNK_SIZE = 256 * 1024
 bounds what a killed writer loses."""
 
 METADATA_NAME = "experiment"
+COMPLETENESS_NAME = "completeness"
+"""Metadata record the recorder writes at close: what arrived of every published stream."""
 WORLD_FRAME = "world"
 
 _NS_PER_S = 1_000_000_000
@@ -561,6 +563,12 @@ class LogWriter:
         msg = {"process": str(process), **fields}
         self._write(f"/processes/{process}/status", "fiedler.ProcessStatus", seconds_to_ns(t), msg)
 
+    def completeness(self, summary: Mapping[str, Any]) -> None:
+        """The `completeness` metadata record (docs/log_format.md, "Completeness"): per
+        published stream expected / recorded / recovered / missing, by sequence numbers."""
+        self._check_open()
+        self._writer.add_metadata(COMPLETENESS_NAME, {"json": _dumps(summary).decode()})
+
     # -- internals ------------------------------------------------------------------------
 
     def _check_open(self) -> None:
@@ -777,6 +785,9 @@ class LogData:
     truncated: bool
     message_count: int
     topic_counts: dict[str, int] = field(default_factory=dict)
+    completeness: dict[str, Any] | None = None
+    """The recorder's stream accounting (None: in-process log, or a recorder that never
+    closed the file)."""
 
     def robot(self, robot_id: int) -> RobotLog:
         return self.robots[robot_id]
@@ -987,7 +998,19 @@ def _assemble(
         truncated=truncated,
         message_count=len(raw),
         topic_counts=counts,
+        completeness=_completeness_record(metadata),
     )
+
+
+def _completeness_record(metadata: Mapping[str, Mapping[str, str]]) -> dict[str, Any] | None:
+    rec = metadata.get(COMPLETENESS_NAME)
+    if rec is None or "json" not in rec:
+        return None
+    try:
+        obj = json.loads(rec["json"])
+    except json.JSONDecodeError:
+        return None
+    return obj if isinstance(obj, dict) else None
 
 
 def _pose_series(rows: list[tuple[float, Any, Any, float]]) -> PoseSeries:

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from fiedler.agent import verdict
 from fiedler.agent.recording import LogData, RobotLog, json_safe, read_log
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
@@ -242,14 +243,18 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
         robot = log.robots[robot_cfg.id]
         no_goal[str(robot_cfg.id)] = _no_goal_metrics(robot, t_cross, alpha_bar)
 
+    complete = verdict.completeness(log)
     checks = {
-        "lambda2_positive": None if lam["min"] is None else lam["min"] > 0.0,
+        "lambda2_positive": verdict.lambda2_ok(lam["min"]),
         "no_collision": None if dmin["min_m"] is None else dmin["min_m"] > ctl.r,
+        "released": verdict.released_check(log, releases),
+        "log_complete": complete["complete"],
         "estimator_overestimate_within_2s": None
         if not est_robots
         else not estimator["any_overestimate_flag"],
         "truncated": log.truncated,
     }
+    failed = verdict.failed_checks(checks)
     return json_safe(
         {
             "experiment": cfg.name,
@@ -274,7 +279,15 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
             "release_s": releases,
             "estimator": estimator,
             "no_goal_robots": no_goal,
+            "completeness": complete,
             "checks": checks,
+            "verdict": {
+                "clean": not failed,
+                "failed": failed,
+                "never_released": verdict.never_released(log, releases),
+                "release_expected": verdict.release_expected(log),
+                "lambda2_min_threshold": verdict.LAMBDA2_MIN,
+            },
         }
     )
 

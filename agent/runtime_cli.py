@@ -214,8 +214,11 @@ def _serve_virtual_robot(
                                         if f.name != "opcodes"}}
 
     with stop_on_signals() as stop, open_session(zc) as session:
-        pub = session.declare_publisher(keys.truth(robot_id), express=True)
-        pub_status = session.declare_publisher(keys.status(name))
+        from fiedler.agent.streams import declare_logged_publisher
+
+        pub = declare_logged_publisher(session, keys.truth(robot_id), express=True,
+                                       rate_hz=rate_hz / max(every, 1))
+        pub_status = declare_logged_publisher(session, keys.status(name), rate_hz=4.0)
         # the "vcreate" role is outside wire.ROLES (agents, bridges and mocap never wait for
         # it); the recorder logs its join/leave events and the orchestrator sees it go.
         token = session.liveliness().declare_token(keys.alive("vcreate", robot_id))
@@ -385,11 +388,16 @@ def register(app: typer.Typer) -> None:
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
         clock: ClockOpt = None,
+        duration: Annotated[float | None, typer.Option(
+            min=0.01, help="Experiment time [s] of this run (default duration_s): written "
+            "into the log's config, so the report knows how long the log should be.")] = None,
         log_level: LogLevelOpt = "warning",
     ) -> None:
         """Record the whole fleet namespace into MCAP (the `fiedler simulate` layout + true λ2).
 
         Finalized on SIGINT/SIGTERM; a killed recorder leaves a file readable to its last chunk.
+        Every published stream is numbered (zenoh-ext); the log's `completeness` record says
+        per stream how many records were expected, recorded, recovered and missing.
         """
         from fiedler.agent.recorder import Recorder
 
@@ -397,6 +405,8 @@ def register(app: typer.Typer) -> None:
 
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
+            if duration is not None:
+                cfg = cfg.with_overrides(duration_s=duration)
             Recorder(s, k, cfg, out, stop=stop,
                      lockstep=_clock(cfg, clock) == "lockstep").run()
 

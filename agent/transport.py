@@ -60,7 +60,17 @@ def zenoh_config(
             _insert(cfg, "scouting/multicast/interface", rt.multicast_interface)
         _insert(cfg, "scouting/gossip/enabled", rt.gossip)
         _insert(cfg, "transport/link/tx/lease", rt.lease_ms)
+        # Zenoh's default is 2 batches per priority and a drop after 1 ms: a burst of six
+        # express mocap poses into the recorder's link on a loaded 2-core machine overflowed
+        # it (17 % of /tf lost). 16 batches absorb a burst; the drop rule stays (agent/streams.py
+        # recovers what is still dropped for the recorder).
+        _insert(cfg, "transport/link/tx/queue/size", dict.fromkeys(_PRIORITIES, TX_QUEUE_BATCHES))
     return cfg
+
+
+TX_QUEUE_BATCHES = 16
+_PRIORITIES = ("control", "real_time", "interactive_high", "interactive_low", "data_high", "data",
+               "data_low", "background")
 
 
 def _insert(cfg: zenoh.Config, key: str, value: object) -> None:

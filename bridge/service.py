@@ -29,6 +29,7 @@ import zenoh
 from fiedler.agent import wire
 from fiedler.agent.core.state import Pose2D
 from fiedler.agent.ports import BackendStatus, DriveBackend
+from fiedler.agent.streams import declare_logged_publisher
 
 log = logging.getLogger(__name__)
 
@@ -134,8 +135,10 @@ class BridgeService:
 
     def declare(self) -> None:
         s, k = self.session, self.keys
-        self.pub_truth = s.declare_publisher(k.truth(self.rid), express=True)
-        self.pub_status = s.declare_publisher(k.status(f"bridge-{self.rid}"))
+        self.pub_truth = declare_logged_publisher(s, k.truth(self.rid), express=True,
+                                                  rate_hz=1.0 / self.truth_period)
+        self.pub_status = declare_logged_publisher(s, k.status(f"bridge-{self.rid}"),
+                                                   rate_hz=1.0 / self.status_period)
         self._declared += [self.pub_truth, self.pub_status]
         self._declared.append(s.declare_subscriber(k.cmd(self.rid), self._on_sample))
         self._declared.append(s.declare_subscriber(k.estop, self._on_sample))

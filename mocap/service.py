@@ -30,6 +30,7 @@ from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core.state import Pose2D
 from fiedler.agent.ports import BodySample, MocapFrame, PoseSource
+from fiedler.agent.streams import declare_logged_publisher
 from fiedler.mocap.sanity import GateConfig, SanityGate
 
 log = logging.getLogger(__name__)
@@ -274,11 +275,12 @@ class MocapService:
                             for r in cfg.robots},
         )
         self.pubs = {
-            rid: session.declare_publisher(keys.mocap(rid), priority=zenoh.Priority.REAL_TIME,
-                                           express=True)
+            rid: declare_logged_publisher(session, keys.mocap(rid), rate_hz=cfg.rate_hz,
+                                          priority=zenoh.Priority.REAL_TIME, express=True)
             for rid in sorted(self.known)
         }
-        self.pub_status = session.declare_publisher(keys.status("mocap"))
+        self.pub_status = declare_logged_publisher(session, keys.status("mocap"),
+                                                   rate_hz=cfg.runtime.status_hz)
         self._declared += [*self.pubs.values(), self.pub_status]
         self.counters = MocapCounters()
         self.state = "waiting"

@@ -91,6 +91,8 @@ def test_metrics_lambda2_and_distance(report: tuple[Path, dict[str, Any]]) -> No
     assert m["checks"] == {
         "lambda2_positive": True,
         "no_collision": True,
+        "released": True,
+        "log_complete": True,  # in-process writer, covers duration_s
         "estimator_overestimate_within_2s": False,  # robot 3: 3 s with λ̂ > ᾱ ≥ λ2
         "truncated": False,
     }
