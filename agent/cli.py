@@ -24,6 +24,40 @@ app = typer.Typer(
 )
 config_app = typer.Typer(help="Inspect experiment configuration files.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
+log_app = typer.Typer(help="Inspect and repair MCAP experiment logs.", no_args_is_help=True)
+app.add_typer(log_app, name="log")
+
+
+@log_app.command("repair")
+def log_repair(
+    src: Annotated[Path, typer.Argument(help="Damaged or cut-short MCAP file.")],
+    dst: Annotated[Path, typer.Argument(help="Repaired MCAP file to write.")],
+) -> None:
+    """Copy every readable chunk of SRC into a complete MCAP file DST (like `mcap recover`).
+
+    A recorder killed mid-run leaves no summary or footer, which stock MCAP readers refuse;
+    a flipped byte spoils one chunk. DST holds every message, channel, schema and metadata
+    record that could be read, with a fresh index, plus a `repair` metadata record naming
+    what was lost. Exit code 1 when something was lost, 0 when SRC was only missing its end.
+    """
+    from fiedler.agent.mcap_recover import repair
+
+    if not src.is_file():
+        raise ConfigError(f"{src}: no such file")
+    if src.resolve() == dst.resolve():
+        raise ConfigError("repair writes a new file: DST must differ from SRC")
+    s = repair(src, dst)
+    typer.echo(f"repaired {src} -> {dst}: {len(s.messages)} messages from {s.chunks_read} "
+               f"chunks ({'footer found' if s.footer else 'no footer: cut short'})")
+    for r in s.lost:
+        d = r.as_dict()
+        when = "" if d["t_start_s"] is None else f", t {d['t_start_s']:.2f}-{d['t_end_s']:.2f} s"
+        typer.echo(f"  lost: offset {r.offset} ({r.length} B): {r.reason}{when}")
+    if s.orphan_messages:
+        typer.echo(f"  lost: {s.orphan_messages} messages whose channel record was damaged")
+    lost_data = [r for r in s.lost if not r.reason.startswith("file ends")]
+    if lost_data or s.orphan_messages:
+        raise typer.Exit(EXIT_FAILED)
 
 
 @config_app.command("schema")

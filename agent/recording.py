@@ -16,12 +16,10 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import io
 import json
 import logging
 import math
 import re
-import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
@@ -31,10 +29,7 @@ from typing import Any
 
 import numpy as np
 from fiedler.agent.config import ExperimentConfig, parse_config
-from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Footer, Message, Metadata
-from mcap.stream_reader import StreamReader, breakup_chunk
+from fiedler.agent.mcap_recover import scan
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -57,23 +52,6 @@ _SCENE_CIRCLE_POINTS = 32  # per circle: smooth enough on screen, small enough f
 
 _ROBOT_TOPIC = re.compile(r"/robots/(\d+)/(pose|true_pose|estimator|command|diagnostics)")
 _STATUS_TOPIC = re.compile(r"/processes/(.+)/status")
-
-# Everything a damaged (truncated, half-written) file can make the mcap reader raise. zstandard
-# and lz4 report corrupt frames as ZstdError (an Exception subclass) and RuntimeError.
-try:  # pragma: no cover - zstandard is a hard dependency of mcap
-    from zstandard import ZstdError as _ZstdError
-except ImportError:  # pragma: no cover
-    _ZstdError = McapError
-_DAMAGED_FILE_ERRORS: tuple[type[BaseException], ...] = (
-    McapError,
-    struct.error,
-    EOFError,
-    ValueError,
-    RuntimeError,
-    UnicodeDecodeError,
-    _ZstdError,
-)
-
 
 # --------------------------------------------------------------------------------------------
 # JSON helpers
@@ -788,6 +766,8 @@ class LogData:
     completeness: dict[str, Any] | None = None
     """The recorder's stream accounting (None: in-process log, or a recorder that never
     closed the file)."""
+    damage: dict[str, Any] | None = None
+    """What a damaged file lost (agent/mcap_recover.py); None for an undamaged file."""
 
     def robot(self, robot_id: int) -> RobotLog:
         return self.robots[robot_id]
@@ -813,72 +793,34 @@ _Raw = tuple[str, int, bytes]  # topic, log_time [ns], JSON payload
 def read_log(path: str | Path) -> LogData:
     """Read an experiment log written by `LogWriter`, from the MCAP file alone.
 
-    A complete file is read through its index, in log-time order. A file without a valid
-    summary (a writer killed mid-run) is read as a stream up to the first broken record; what
-    was read is returned, sorted by log time, with `truncated=True`.
+    Every chunk is read and CRC-checked on its own (agent/mcap_recover.py): a damaged chunk
+    costs its own messages only (`damage` names it, with its time range), a damaged record
+    length is skipped by the chunk index or a forward scan, and a file without a footer (a
+    writer killed mid-run) yields every complete chunk, with `truncated=True`. Messages are
+    returned in log-time order.
 
     Raises FileNotFoundError, LogFormatError (no `experiment` metadata) and ConfigError (the
     stored config does not validate).
     """
     p = Path(path)
     data = p.read_bytes()  # logs are tens of MB at most; one read makes both passes cheap
-    try:
-        metadata, raw = _read_indexed(data)
-        truncated = False
-    except _DAMAGED_FILE_ERRORS as err:
-        logger.warning("%s: no usable index (%s); reading it as a stream", p, err)
-        metadata, raw, truncated = _read_stream(data)
-        if truncated:
-            logger.warning(
-                "%s: truncated; read %d messages up to the first broken record", p, len(raw)
-            )
-    return _assemble(p, metadata, raw, truncated)
-
-
-def _read_indexed(data: bytes) -> tuple[dict[str, dict[str, str]], list[_Raw]]:
-    reader = SeekingReader(io.BytesIO(data))
-    # Raises on a file without a footer (killed writer); a complete file without a summary is
-    # read linearly by mcap itself.
-    reader.get_summary()
-    metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    raw = [
-        (channel.topic, message.log_time, message.data)
-        for _, channel, message in reader.iter_messages(log_time_order=True)
-    ]
-    return metadata, raw
-
-
-def _read_stream(data: bytes) -> tuple[dict[str, dict[str, str]], list[_Raw], bool]:
-    metadata: dict[str, dict[str, str]] = {}
-    channels: dict[int, Channel] = {}
-    raw: list[_Raw] = []
-
-    def take(record: object) -> None:
-        if isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
-            ch = channels.get(record.channel_id)
-            if ch is not None:
-                raw.append((ch.topic, record.log_time, record.data))
-        elif isinstance(record, Metadata):
-            metadata[record.name] = dict(record.metadata)
-
-    reader = StreamReader(io.BytesIO(data), emit_chunks=True)
-    complete = False
-    try:
-        for record in reader.records:
-            if isinstance(record, Chunk):
-                # All-or-nothing per chunk: a cut chunk fails to decompress or its CRC mismatches.
-                for inner in breakup_chunk(record, validate_crc=True):
-                    take(inner)
-            else:
-                take(record)
-            if isinstance(record, Footer):
-                complete = True
-    except _DAMAGED_FILE_ERRORS as err:
-        logger.debug("stream read stopped: %r", err)
-    raw.sort(key=lambda r: r[1])  # stable: ties keep file order, as the indexed reader does
-    return metadata, raw, not complete
+    s = scan(data)
+    metadata = {m.name: dict(m.metadata) for m in s.metadata}
+    raw = [(s.channels[m.channel_id].topic, m.log_time, m.data) for m in s.messages]
+    raw.sort(key=lambda r: r[1])  # stable: ties keep file order
+    truncated = not s.footer
+    if s.damaged or truncated:
+        lost = [r for r in s.lost if r.reason.startswith("chunk")]
+        logger.warning(
+            "%s: %s; read %d messages from %d chunks, %d damaged chunks skipped%s", p,
+            "damaged" if s.damaged else "truncated (no footer)", len(raw), s.chunks_read,
+            len(lost), "".join(
+                f"; lost {r.t_start_ns / 1e9:.2f}-{r.t_end_ns / 1e9:.2f} s"
+                for r in lost[:5] if r.t_start_ns is not None and r.t_end_ns is not None))
+    log = _assemble(p, metadata, raw, truncated)
+    if s.damaged:
+        log = dataclasses.replace(log, damage=s.damage())
+    return log
 
 
 def _assemble(

@@ -64,6 +64,7 @@ def completeness(log: Any) -> dict[str, Any]:
         "t_end_s": log.t_end,
         "covers_duration": bool(duration_ok),
         "truncated": bool(log.truncated),
+        "damage": getattr(log, "damage", None),
     }
     rec = log.completeness
     if rec is None:
@@ -71,7 +72,8 @@ def completeness(log: Any) -> dict[str, Any]:
         out.update(method="in-process writer" if in_process else "none (no recorder accounting)",
                    channels={}, streams_below_threshold=[], min_fraction=None,
                    accounted=in_process)
-        out["complete"] = bool(duration_ok and not log.truncated and in_process)
+        out["complete"] = bool(duration_ok and not log.truncated and in_process
+                               and out["damage"] is None)
         return out
     channels: dict[str, dict[str, Any]] = {}
     below: list[str] = []
@@ -99,7 +101,8 @@ def completeness(log: Any) -> dict[str, Any]:
     out.update(method=rec.get("method", "sequence numbers"), channels=channels,
                totals=totals, streams_below_threshold=sorted(below),
                min_fraction=min(fractions) if fractions else None, accounted=True)
-    out["complete"] = bool(duration_ok and not log.truncated and not below and fractions)
+    out["complete"] = bool(duration_ok and not log.truncated and not below and fractions
+                           and out["damage"] is None)
     return out
 
 
@@ -166,6 +169,15 @@ def completeness_lines(comp: dict[str, Any] | None) -> list[str]:
     if not comp.get("covers_duration", True):
         lines.append(f"  log ends at {comp['t_end_s']:.2f} s of a {comp['duration_s']:.2f} s "
                      "experiment (incomplete)")
+    dmg = comp.get("damage")
+    if dmg:
+        lost = [r for r in dmg["lost"]]
+        lines.append(f"  log damaged: {dmg['chunks_lost']} chunk(s) lost, "
+                     f"{dmg['chunks_read']} read, {dmg['orphan_messages']} orphan messages")
+        for r in lost[:10]:
+            when = "" if r["t_start_s"] is None else \
+                f", t {r['t_start_s']:.2f}-{r['t_end_s']:.2f} s"
+            lines.append(f"    offset {r['offset']} ({r['length']} B): {r['reason']}{when}")
     if comp.get("truncated"):
         lines.append("  log truncated (no summary/footer): see `fiedler log repair`")
     return lines
