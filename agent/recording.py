@@ -87,6 +87,39 @@ def json_safe(value: Any) -> Any:
     return str(value)
 
 
+def _num(x: float) -> str:
+    """One JSON number exactly as json.dumps writes it (float repr); non-finite → null."""
+    f = float(x)
+    return repr(f) if f - f == 0.0 else "null"  # inf − inf and nan − nan are nan
+
+
+def _fast_json(value: Any) -> str | None:
+    """Compact JSON of a flat mapping of numbers, bools, strings, None and short numeric
+    sequences, byte-identical to `_dumps`; None when the value needs the general path."""
+    parts = []
+    for k, v in value.items():
+        if not isinstance(k, str):
+            return None
+        if v is True:
+            s = "true"
+        elif v is False:
+            s = "false"
+        elif v is None:
+            s = "null"
+        elif type(v) is float or isinstance(v, np.floating):
+            s = _num(v)
+        elif type(v) is int:
+            s = str(v)
+        elif isinstance(v, tuple | list | np.ndarray) and all(
+            type(e) is float or isinstance(e, np.floating) for e in v
+        ):
+            s = "[" + ",".join(_num(e) for e in v) + "]"
+        else:
+            return None
+        parts.append(f"{json.dumps(k)}:{s}")
+    return "{" + ",".join(parts) + "}"
+
+
 def _dumps(value: Any) -> bytes:
     # allow_nan=False: after json_safe there is nothing non-finite left; fail loudly otherwise.
     return json.dumps(json_safe(value), allow_nan=False, separators=(",", ":")).encode("utf-8")
@@ -437,28 +470,22 @@ class LogWriter:
         """
         ns = seconds_to_ns(t)
         rid = int(robot_id)
-        q = _yaw_quaternion(theta)
-        position = {"x": float(x), "y": float(y), "z": 0.0}
-        msg = {
-            "timestamp": _stamp(ns),
-            "frame_id": WORLD_FRAME,
-            "pose": {"position": position, "orientation": q},
-        }
+        # Written as text, not through json_safe: the shape is fixed and this is the hottest
+        # path of the writer (two messages per robot and frame). Same bytes as _dumps(msg).
+        half = 0.5 * float(theta)
+        sec, nsec = divmod(ns, _NS_PER_S)
+        stamp = f'{{"sec":{sec},"nsec":{nsec}}}'
+        position = f'{{"x":{_num(x)},"y":{_num(y)},"z":0.0}}'
+        quat = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(half))},"w":{_num(math.cos(half))}}}'
+        msg = (f'{{"timestamp":{stamp},"frame_id":"{WORLD_FRAME}","pose":{{"position":'
+               f'{position},"orientation":{quat}}}}}')
         kind = "true_pose" if truth else "pose"
-        self._write(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns, msg, rid)
+        self._write_raw(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns, msg.encode(), rid)
         if not truth:
-            tf = {
-                "transforms": [
-                    {
-                        "timestamp": _stamp(ns),
-                        "parent_frame_id": WORLD_FRAME,
-                        "child_frame_id": f"robot_{rid}",
-                        "translation": position,
-                        "rotation": q,
-                    }
-                ]
-            }
-            self._write("/tf", "foxglove.FrameTransforms", ns, tf)
+            tf = (f'{{"transforms":[{{"timestamp":{stamp},"parent_frame_id":"{WORLD_FRAME}",'
+                  f'"child_frame_id":"robot_{rid}","translation":{position},'
+                  f'"rotation":{quat}}}]}}')
+            self._write_raw("/tf", "foxglove.FrameTransforms", ns, tf.encode())
 
     def estimator(
         self,
@@ -469,24 +496,25 @@ class LogWriter:
         released: bool,
     ) -> None:
         """Estimator state est = [y, z1, z2, w1, w2], its λ2 estimate [-] and the release flag."""
-        values = [float(v) for v in est]
+        values = [_num(v) for v in est]
         if len(values) != 5:
             raise ValueError(
                 f"estimator state must have 5 entries [y,z1,z2,w1,w2], got {len(values)}"
             )
-        msg = dict(zip(("y", "z1", "z2", "w1", "w2"), values, strict=True))
-        msg["lambda2_hat"] = float(lambda2_hat)
-        msg["released"] = bool(released)
+        y, z1, z2, w1, w2 = values
+        msg = (f'{{"y":{y},"z1":{z1},"z2":{z2},"w1":{w1},"w2":{w2},'
+               f'"lambda2_hat":{_num(lambda2_hat)},"released":{"true" if released else "false"}}}')
         rid = int(robot_id)
-        self._write(
-            f"/robots/{rid}/estimator", "fiedler.EstimatorState", seconds_to_ns(t), msg, rid
+        self._write_raw(
+            f"/robots/{rid}/estimator", "fiedler.EstimatorState", seconds_to_ns(t), msg.encode(),
+            rid,
         )
 
     def command(self, t: float, robot_id: int, v: float, omega: float) -> None:
         """Command sent to the robot: v [m/s], omega [rad/s] (after saturation)."""
         rid = int(robot_id)
-        msg = {"v": float(v), "omega": float(omega)}
-        self._write(f"/robots/{rid}/command", "fiedler.Command", seconds_to_ns(t), msg, rid)
+        msg = f'{{"v":{_num(v)},"omega":{_num(omega)}}}'.encode()
+        self._write_raw(f"/robots/{rid}/command", "fiedler.Command", seconds_to_ns(t), msg, rid)
 
     def diagnostics(self, t: float, robot_id: int, diag: Mapping[str, Any] | Any) -> None:
         """Per-tick diagnostics: any mapping (or dataclass) of JSON-able values, written as is.
@@ -494,15 +522,21 @@ class LogWriter:
         Typical fields: lambda2_hat, beta2, n_neighbors, released, tau_c, tau_f, tau_a, tau
         ([x, y] in m/s), e_theta [rad], v [m/s], omega [rad/s]. NaN/inf are written as null.
         """
+        ns = seconds_to_ns(t)
+        rid = int(robot_id)
+        if dataclasses.is_dataclass(diag) and not isinstance(diag, type):
+            diag = {f.name: getattr(diag, f.name) for f in dataclasses.fields(diag)}
+        fast = _fast_json(diag) if isinstance(diag, Mapping) else None
+        if fast is not None:
+            self._write_raw(f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", ns,
+                            fast.encode(), rid)
+            return
         data = json_safe(diag)
         if not isinstance(data, dict):
             raise TypeError(
                 f"diagnostics must be a mapping or dataclass, got {type(diag).__name__}"
             )
-        rid = int(robot_id)
-        self._write(
-            f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", seconds_to_ns(t), data, rid
-        )
+        self._write(f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", ns, data, rid)
 
     def fleet(
         self,
@@ -513,14 +547,12 @@ class LogWriter:
         d_min_pair: Sequence[int] | None,
     ) -> None:
         """Ground truth over all robots: λ2 [-], det M [-], min distance d_min [m], its id pair."""
-        pair = None if d_min_pair is None else [int(i) for i in d_min_pair]
-        msg = {
-            "lambda2": float(lambda2),
-            "det_m": float(det_m),
-            "d_min": float(d_min),
-            "d_min_pair": pair,
-        }
-        self._write("/fleet/connectivity", "fiedler.FleetConnectivity", seconds_to_ns(t), msg)
+        pair = "null" if d_min_pair is None else \
+            "[" + ",".join(str(int(i)) for i in d_min_pair) + "]"
+        msg = (f'{{"lambda2":{_num(lambda2)},"det_m":{_num(det_m)},"d_min":{_num(d_min)},'
+               f'"d_min_pair":{pair}}}')
+        self._write_raw("/fleet/connectivity", "fiedler.FleetConnectivity", seconds_to_ns(t),
+                        msg.encode())
 
     def event(self, t: float, kind: str, message: str, robot_id: int | None = None) -> None:
         """A discrete event on `/events` (kind e.g. "release", "stop", "error")."""
@@ -570,12 +602,21 @@ class LogWriter:
     def _write(
         self, topic: str, schema: str, ns: int, msg: Mapping[str, Any], robot_id: int | None = None
     ) -> None:
-        self._check_open()
-        cid = self._channel(topic, schema, robot_id)
+        self._write_raw(topic, schema, ns, _dumps(msg), robot_id)
+
+    def _write_raw(
+        self, topic: str, schema: str, ns: int, data: bytes, robot_id: int | None = None
+    ) -> None:
+        """Write one already-encoded JSON message (the fast channel methods)."""
+        if self._closed:
+            self._check_open()
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channel(topic, schema, robot_id)
         seq = self._sequence[cid]
         self._sequence[cid] = seq + 1
         self._writer.add_message(
-            channel_id=cid, log_time=ns, publish_time=ns, data=_dumps(msg), sequence=seq
+            channel_id=cid, log_time=ns, publish_time=ns, data=data, sequence=seq
         )
 
     def _write_scene(self) -> None:
