@@ -97,9 +97,13 @@ def _fast_json(value: Any) -> str | None:
     """Compact JSON of a flat mapping of numbers, bools, strings, None and short numeric
     sequences, byte-identical to `_dumps`; None when the value needs the general path."""
     parts = []
+    keys = _JSON_KEYS
     for k, v in value.items():
-        if not isinstance(k, str):
-            return None
+        key = keys.get(k)
+        if key is None:
+            if not isinstance(k, str):
+                return None
+            key = keys[k] = json.dumps(k) + ":"
         if v is True:
             s = "true"
         elif v is False:
@@ -116,8 +120,11 @@ def _fast_json(value: Any) -> str | None:
             s = "[" + ",".join(_num(e) for e in v) + "]"
         else:
             return None
-        parts.append(f"{json.dumps(k)}:{s}")
+        parts.append(key + s)
     return "{" + ",".join(parts) + "}"
+
+
+_JSON_KEYS: dict[str, str] = {}  # key → its JSON text and ":" (diagnostics field names)
 
 
 def _dumps(value: Any) -> bytes:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
@@ -300,5 +300,5 @@ def _log_tick(
         log.estimator(t, rid, [float(e) for e in est[k]], float(lam_hat[k]), bool(released[k]))
         log.command(t, rid, float(v[k]), float(omega[k]))
         if diags:
-            log.diagnostics(t, rid, asdict(diags[k]))
+            log.diagnostics(t, rid, diags[k])  # a dataclass: the writer reads its fields
     log.fleet(t, metrics.lambda2, metrics.det_m, metrics.d_min, metrics.d_min_pair)
