@@ -87,6 +87,7 @@ class RunOptions:
     log_level: str = "warning"
     python: str = sys.executable
     connect: tuple[str, ...] = ()  # extra endpoints every process connects to (tools, tests)
+    live: str | None = None  # [HOST:]PORT: the recorder serves a Foxglove live view
 
 
 @dataclass
@@ -179,7 +180,8 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
     children = [
         Child("recorder", "recorder",
               [*base, "record", cfg_path, "--out", str(out), *common, *zargs(0),
-               *(["--duration", repr(opts.duration_s)] if opts.duration_s is not None else [])],
+               *(["--duration", repr(opts.duration_s)] if opts.duration_s is not None else []),
+               *(["--live", opts.live] if opts.live else [])],
               log_dir / "recorder.log"),
     ]
     mocap_args = [*base, "mocap", cfg_path, "--source", opts.mocap, "--wait-recorder", *common,

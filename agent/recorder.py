@@ -82,7 +82,9 @@ class Recorder:
         *,
         stop: threading.Event,
         lockstep: bool = False,
+        live: Any = None,
     ) -> None:
+        self.live = live  # agent.live.LiveView: every message written is also served live
         self.lockstep = lockstep
         self.last_logged: dict[tuple[str, int], Any] = {}
         self.session = session
@@ -132,7 +134,7 @@ class Recorder:
         ]
         pub_status = declare_logged_publisher(s, k.status("recorder"), rate_hz=2.0)
         declared.append(pub_status)
-        with LogWriter(self.out, self.cfg, source="run") as writer:
+        with LogWriter(self.out, self.cfg, source="run", live=self.live) as writer:
             declared.append(s.liveliness().declare_token(k.alive("recorder", "0")))
             try:
                 stop_at: float | None = None

@@ -385,6 +385,7 @@ class LogWriter:
         source: str,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         compression: str = "zstd",
+        live: Any = None,
     ) -> None:
         try:
             ctype = {
@@ -401,6 +402,7 @@ class LogWriter:
         self.path = Path(path)
         self.config = config
         self.source = source
+        self.live = live  # agent.live.LiveView (or any .publish(topic, schema, data, ns, msg))
         self._closed = False
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
@@ -418,11 +420,12 @@ class LogWriter:
                     "log_format_version": LOG_FORMAT_VERSION,
                 },
             )
+            self._schema_json = {name: _dumps(schema) for name, schema in _schemas().items()}
             self._schema_ids = {
                 name: self._writer.register_schema(
-                    name=name, encoding=SchemaEncoding.JSONSchema, data=_dumps(schema)
+                    name=name, encoding=SchemaEncoding.JSONSchema, data=data
                 )
-                for name, schema in _schemas().items()
+                for name, data in self._schema_json.items()
             }
             self._write_scene()
         except BaseException:
@@ -625,6 +628,8 @@ class LogWriter:
         self._writer.add_message(
             channel_id=cid, log_time=ns, publish_time=ns, data=data, sequence=seq
         )
+        if self.live is not None:
+            self.live.publish(topic, schema, self._schema_json[schema], ns, data)
 
     def _write_scene(self) -> None:
         cfg = self.config

@@ -57,6 +57,9 @@ ClockOpt = Annotated[
                  "(deterministic loopback world)."),
 ]
 LogLevelOpt = Annotated[str, typer.Option("--log-level", help="Python log level.")]
+LiveOpt = Annotated[str | None, typer.Option(
+    "--live", metavar="[HOST:]PORT", help="Serve the log's channels live over the Foxglove "
+    "WebSocket protocol (off by default; HOST defaults to 127.0.0.1, loopback only).")]
 
 
 def fleet_name(cfg: ExperimentConfig, fleet: str | None) -> str:
@@ -391,6 +394,7 @@ def register(app: typer.Typer) -> None:
         duration: Annotated[float | None, typer.Option(
             min=0.01, help="Experiment time [s] of this run (default duration_s): written "
             "into the log's config, so the report knows how long the log should be.")] = None,
+        live: LiveOpt = None,
         log_level: LogLevelOpt = "warning",
     ) -> None:
         """Record the whole fleet namespace into MCAP (the `fiedler simulate` layout + true λ2).
@@ -399,16 +403,25 @@ def register(app: typer.Typer) -> None:
         Every published stream is numbered (zenoh-ext); the log's `completeness` record says
         per stream how many records were expected, recorded, recovered and missing.
         """
+        from fiedler.agent.live import LiveView, parse_address
         from fiedler.agent.recorder import Recorder
 
         _setup_logging(log_level)
+        address = parse_address(live) if live is not None else None
 
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
             if duration is not None:
                 cfg = cfg.with_overrides(duration_s=duration)
-            Recorder(s, k, cfg, out, stop=stop,
-                     lockstep=_clock(cfg, clock) == "lockstep").run()
+            view = LiveView(*address) if address is not None else None
+            if view is not None:
+                typer.echo(f"live view: ws://{view.host}:{view.port} (Foxglove WebSocket)")
+            try:
+                Recorder(s, k, cfg, out, stop=stop, live=view,
+                         lockstep=_clock(cfg, clock) == "lockstep").run()
+            finally:
+                if view is not None:
+                    view.close()
 
         _serve(config, fleet, listen, connect, zenoh_cfg, body)
 
@@ -631,23 +644,28 @@ def register(app: typer.Typer) -> None:
         no_report: Annotated[bool, typer.Option("--no-report", help="Skip the report.")] = False,
         status: Annotated[bool, typer.Option(
             help="Live status table (default on a terminal).")] = True,
+        live: LiveOpt = None,
         log_level: LogLevelOpt = "warning",
     ) -> None:
         """Run the whole fleet as separate processes on peer-to-peer Zenoh, record, report.
 
         Starts N agents, N bridges, the mocap adapter and the recorder; stops them in order
-        (agents first, so the robots get zero commands); exits non-zero when a process died
-        or a safety check (true λ2 > 0, d_min > r) failed.
+        (agents first, so the robots get zero commands); exits 1 when a process died or the
+        verdict is not clean (true λ2 > 1e-6, d_min > r, every robot released, a complete
+        log: README "Exit codes").
         """
+        from fiedler.agent.live import parse_address
         from fiedler.agent.orchestrator import RunOptions, run_fleet
 
         _setup_logging(log_level)
         cfg = load_config(config)
+        if live is not None:
+            parse_address(live)  # refuse a bad address before starting anything
         opts = RunOptions(
             config_path=config, duration_s=duration, out=out, clock=_clock(cfg, clock),
             backend=backend, mocap=mocap, fleet=fleet_name(cfg, fleet),
             report_dir=report_dir, report=not no_report, status=status, log_level=log_level,
-            connect=tuple(connect or ()),
+            connect=tuple(connect or ()), live=live,
         )
         code = run_fleet(cfg, opts)
         raise typer.Exit(code)
