@@ -25,6 +25,7 @@ from fiedler.agent.cli_support import log_level as effective_level
 from fiedler.agent.config import ConfigError, config_json_schema
 from fiedler.agent.core.estimator import EstimatorGainError
 from fiedler.agent.runtime_cli import register as register_runtime
+from fiedler.agent.verdict import EXIT_FAILED
 
 app = typer.Typer(
     name="fiedler",
@@ -63,6 +64,42 @@ def _root(
 ) -> None:
     """Decentralized connectivity-preserving formation control for iRobot Creates
     (Poonawala, Satici, Eckert, Spong) over Zenoh peer-to-peer."""
+
+
+log_app = typer.Typer(help="Inspect and repair MCAP experiment logs.", no_args_is_help=True)
+app.add_typer(log_app, name="log")
+
+
+@log_app.command("repair")
+def log_repair(
+    src: Annotated[Path, typer.Argument(help="Damaged or cut-short MCAP file.")],
+    dst: Annotated[Path, typer.Argument(help="Repaired MCAP file to write.")],
+) -> None:
+    """Copy every readable chunk of SRC into a complete MCAP file DST (like `mcap recover`).
+
+    A recorder killed mid-run leaves no summary or footer, which stock MCAP readers refuse;
+    a flipped byte spoils one chunk. DST holds every message, channel, schema and metadata
+    record that could be read, with a fresh index, plus a `repair` metadata record naming
+    what was lost. Exit code 1 when something was lost, 0 when SRC was only missing its end.
+    """
+    from fiedler.agent.mcap_recover import repair
+
+    if not src.is_file():
+        raise ConfigError(f"{src}: no such file")
+    if src.resolve() == dst.resolve():
+        raise ConfigError("repair writes a new file: DST must differ from SRC")
+    s = repair(src, dst)
+    typer.echo(f"repaired {src} -> {dst}: {len(s.messages)} messages from {s.chunks_read} "
+               f"chunks ({'footer found' if s.footer else 'no footer: cut short'})")
+    for r in s.lost:
+        d = r.as_dict()
+        when = "" if d["t_start_s"] is None else f", t {d['t_start_s']:.2f}-{d['t_end_s']:.2f} s"
+        typer.echo(f"  lost: offset {r.offset} ({r.length} B): {r.reason}{when}")
+    if s.orphan_messages:
+        typer.echo(f"  lost: {s.orphan_messages} messages whose channel record was damaged")
+    lost_data = [r for r in s.lost if not r.reason.startswith("file ends")]
+    if lost_data or s.orphan_messages:
+        raise typer.Exit(EXIT_FAILED)
 
 
 @config_app.command("schema")
@@ -203,6 +240,11 @@ def simulate(
         console.print(
             f"report: {report_dir}/index.html (plots, animation.gif, metrics.json)", markup=False
         )
+    failed = metrics.get("verdict", {}).get("failed", [])
+    if failed:
+        console.print(f"verdict: NOT a clean result, failed: {', '.join(failed)}",
+                      style="red", markup=False)
+        raise typer.Exit(EXIT_FAILED)
 
 
 def _log_sim_events(log: object, result: object) -> None:
@@ -234,6 +276,7 @@ def report(
     and print the same summary table as `simulate` (reads nothing but the MCAP file)."""
     from fiedler.agent.recording import LogFormatError
     from fiedler.agent.report import write_report
+    from fiedler.agent.verdict import completeness_lines
 
     setup_logging(effective_level(log_level, verbose, quiet), quiet)
     if log.is_dir():
@@ -255,8 +298,15 @@ def report(
     title = f"{metrics['experiment']}: {metrics['t_end_s']:.1f} s logged ({metrics['source']})"
     print_summary(console, metrics, title)
     typer.echo(f"report: {dest}/index.html")
+    for line in completeness_lines(metrics.get("completeness")):
+        typer.echo(line)
     for name, value in checks.items():
         typer.echo(f"  {name}: {value}")
+    failed = metrics.get("verdict", {}).get("failed", [])
+    if failed:
+        typer.secho(f"verdict: NOT a clean result, failed: {', '.join(failed)}", fg="red",
+                    err=True)
+        raise typer.Exit(EXIT_FAILED)
 
 
 # --- command registration -------------------------------------------------------------------

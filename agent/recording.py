@@ -17,14 +17,12 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
-import io
 import json
 import logging
 import math
 import platform
 import re
 import socket
-import struct
 import subprocess
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -39,10 +37,7 @@ from typing import Any
 import numpy as np
 from fiedler.agent.config import ExperimentConfig, parse_config
 from fiedler.agent.core.graph import weight_matrix
-from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Footer, Message, Metadata
-from mcap.stream_reader import StreamReader, breakup_chunk
+from fiedler.agent.mcap_recover import scan
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -60,6 +55,8 @@ END_METADATA_NAME = "experiment_end"
 """Metadata record written by `close()`: wall-clock time the log was finished."""
 TIME_ZERO_METADATA_NAME = "time_zero"
 """Metadata record `LogWriter.time_zero` writes: the wall clock of t = 0 (runs)."""
+COMPLETENESS_NAME = "completeness"
+"""Metadata record the recorder writes at close: what arrived of every published stream."""
 WORLD_FRAME = "world"
 
 GRAPH_PERIOD_S = 0.1
@@ -77,23 +74,6 @@ _SCENE_CIRCLE_POINTS = 32  # per circle: smooth enough on screen, small enough f
 
 _ROBOT_TOPIC = re.compile(r"/robots/(\d+)/(pose|true_pose|estimator|command|diagnostics)")
 _STATUS_TOPIC = re.compile(r"/processes/(.+)/status")
-
-# Everything a damaged (truncated, half-written) file can make the mcap reader raise. zstandard
-# and lz4 report corrupt frames as ZstdError (an Exception subclass) and RuntimeError.
-try:  # pragma: no cover - zstandard is a hard dependency of mcap
-    from zstandard import ZstdError as _ZstdError
-except ImportError:  # pragma: no cover
-    _ZstdError = McapError
-_DAMAGED_FILE_ERRORS: tuple[type[BaseException], ...] = (
-    McapError,
-    struct.error,
-    EOFError,
-    ValueError,
-    RuntimeError,
-    UnicodeDecodeError,
-    _ZstdError,
-)
-
 
 # --------------------------------------------------------------------------------------------
 # JSON helpers
@@ -127,6 +107,46 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [json_safe(v) for v in value]
     return str(value)
+
+
+def _num(x: float) -> str:
+    """One JSON number exactly as json.dumps writes it (float repr); non-finite → null."""
+    f = float(x)
+    return repr(f) if f - f == 0.0 else "null"  # inf − inf and nan − nan are nan
+
+
+def _fast_json(value: Any) -> str | None:
+    """Compact JSON of a flat mapping of numbers, bools, strings, None and short numeric
+    sequences, byte-identical to `_dumps`; None when the value needs the general path."""
+    parts = []
+    keys = _JSON_KEYS
+    for k, v in value.items():
+        key = keys.get(k)
+        if key is None:
+            if not isinstance(k, str):
+                return None
+            key = keys[k] = json.dumps(k) + ":"
+        if v is True:
+            s = "true"
+        elif v is False:
+            s = "false"
+        elif v is None:
+            s = "null"
+        elif type(v) is float or isinstance(v, np.floating):
+            s = _num(v)
+        elif type(v) is int:
+            s = str(v)
+        elif isinstance(v, tuple | list | np.ndarray) and all(
+            type(e) is float or isinstance(e, np.floating) for e in v
+        ):
+            s = "[" + ",".join(_num(e) for e in v) + "]"
+        else:
+            return None
+        parts.append(key + s)
+    return "{" + ",".join(parts) + "}"
+
+
+_JSON_KEYS: dict[str, str] = {}  # key → its JSON text and ":" (diagnostics field names)
 
 
 def _dumps(value: Any) -> bytes:
@@ -365,6 +385,7 @@ class LogWriter:
         source: str,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         compression: str = "zstd",
+        live: Any = None,
     ) -> None:
         try:
             ctype = {
@@ -381,6 +402,7 @@ class LogWriter:
         self.path = Path(path)
         self.config = config
         self.source = source
+        self.live = live  # agent.live.LiveView (or any .publish(topic, schema, data, ns, msg))
         self._closed = False
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
@@ -400,11 +422,12 @@ class LogWriter:
                     **provenance(),
                 },
             )
+            self._schema_json = {name: _dumps(schema) for name, schema in _schemas().items()}
             self._schema_ids = {
                 name: self._writer.register_schema(
-                    name=name, encoding=SchemaEncoding.JSONSchema, data=_dumps(schema)
+                    name=name, encoding=SchemaEncoding.JSONSchema, data=data
                 )
-                for name, schema in _schemas().items()
+                for name, data in self._schema_json.items()
             }
             self._write_scene()
         except BaseException:
@@ -478,28 +501,22 @@ class LogWriter:
         """
         ns = seconds_to_ns(t)
         rid = int(robot_id)
-        q = _yaw_quaternion(theta)
-        position = {"x": float(x), "y": float(y), "z": 0.0}
-        msg = {
-            "timestamp": _stamp(ns),
-            "frame_id": WORLD_FRAME,
-            "pose": {"position": position, "orientation": q},
-        }
+        # Written as text, not through json_safe: the shape is fixed and this is the hottest
+        # path of the writer (two messages per robot and frame). Same bytes as _dumps(msg).
+        half = 0.5 * float(theta)
+        sec, nsec = divmod(ns, _NS_PER_S)
+        stamp = f'{{"sec":{sec},"nsec":{nsec}}}'
+        position = f'{{"x":{_num(x)},"y":{_num(y)},"z":0.0}}'
+        quat = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(half))},"w":{_num(math.cos(half))}}}'
+        msg = (f'{{"timestamp":{stamp},"frame_id":"{WORLD_FRAME}","pose":{{"position":'
+               f'{position},"orientation":{quat}}}}}')
         kind = "true_pose" if truth else "pose"
-        self._write(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns, msg, rid)
+        self._write_raw(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns, msg.encode(), rid)
         if not truth:
-            tf = {
-                "transforms": [
-                    {
-                        "timestamp": _stamp(ns),
-                        "parent_frame_id": WORLD_FRAME,
-                        "child_frame_id": f"robot_{rid}",
-                        "translation": position,
-                        "rotation": q,
-                    }
-                ]
-            }
-            self._write("/tf", "foxglove.FrameTransforms", ns, tf)
+            tf = (f'{{"transforms":[{{"timestamp":{stamp},"parent_frame_id":"{WORLD_FRAME}",'
+                  f'"child_frame_id":"robot_{rid}","translation":{position},'
+                  f'"rotation":{quat}}}]}}')
+            self._write_raw("/tf", "foxglove.FrameTransforms", ns, tf.encode())
 
     def estimator(
         self,
@@ -510,24 +527,25 @@ class LogWriter:
         released: bool,
     ) -> None:
         """Estimator state est = [y, z1, z2, w1, w2], its λ2 estimate [-] and the release flag."""
-        values = [float(v) for v in est]
+        values = [_num(v) for v in est]
         if len(values) != 5:
             raise ValueError(
                 f"estimator state must have 5 entries [y,z1,z2,w1,w2], got {len(values)}"
             )
-        msg = dict(zip(("y", "z1", "z2", "w1", "w2"), values, strict=True))
-        msg["lambda2_hat"] = float(lambda2_hat)
-        msg["released"] = bool(released)
+        y, z1, z2, w1, w2 = values
+        msg = (f'{{"y":{y},"z1":{z1},"z2":{z2},"w1":{w1},"w2":{w2},'
+               f'"lambda2_hat":{_num(lambda2_hat)},"released":{"true" if released else "false"}}}')
         rid = int(robot_id)
-        self._write(
-            f"/robots/{rid}/estimator", "fiedler.EstimatorState", seconds_to_ns(t), msg, rid
+        self._write_raw(
+            f"/robots/{rid}/estimator", "fiedler.EstimatorState", seconds_to_ns(t), msg.encode(),
+            rid,
         )
 
     def command(self, t: float, robot_id: int, v: float, omega: float) -> None:
         """Command sent to the robot: v [m/s], omega [rad/s] (after saturation)."""
         rid = int(robot_id)
-        msg = {"v": float(v), "omega": float(omega)}
-        self._write(f"/robots/{rid}/command", "fiedler.Command", seconds_to_ns(t), msg, rid)
+        msg = f'{{"v":{_num(v)},"omega":{_num(omega)}}}'.encode()
+        self._write_raw(f"/robots/{rid}/command", "fiedler.Command", seconds_to_ns(t), msg, rid)
 
     def diagnostics(self, t: float, robot_id: int, diag: Mapping[str, Any] | Any) -> None:
         """Per-tick diagnostics: any mapping (or dataclass) of JSON-able values, written as is.
@@ -535,15 +553,21 @@ class LogWriter:
         Typical fields: lambda2_hat, beta2, n_neighbors, released, tau_c, tau_f, tau_a, tau
         ([x, y] in m/s), e_theta [rad], v [m/s], omega [rad/s]. NaN/inf are written as null.
         """
+        ns = seconds_to_ns(t)
+        rid = int(robot_id)
+        if dataclasses.is_dataclass(diag) and not isinstance(diag, type):
+            diag = {f.name: getattr(diag, f.name) for f in dataclasses.fields(diag)}
+        fast = _fast_json(diag) if isinstance(diag, Mapping) else None
+        if fast is not None:
+            self._write_raw(f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", ns,
+                            fast.encode(), rid)
+            return
         data = json_safe(diag)
         if not isinstance(data, dict):
             raise TypeError(
                 f"diagnostics must be a mapping or dataclass, got {type(diag).__name__}"
             )
-        rid = int(robot_id)
-        self._write(
-            f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", seconds_to_ns(t), data, rid
-        )
+        self._write(f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", ns, data, rid)
 
     def fleet(
         self,
@@ -562,14 +586,11 @@ class LogWriter:
         experiment time.
         """
         ns = seconds_to_ns(t)
-        pair = None if d_min_pair is None else [int(i) for i in d_min_pair]
-        msg = {
-            "lambda2": float(lambda2),
-            "det_m": float(det_m),
-            "d_min": float(d_min),
-            "d_min_pair": pair,
-        }
-        self._write("/fleet/connectivity", "fiedler.FleetConnectivity", ns, msg)
+        pair = "null" if d_min_pair is None else \
+            "[" + ",".join(str(int(i)) for i in d_min_pair) + "]"
+        msg = (f'{{"lambda2":{_num(lambda2)},"det_m":{_num(det_m)},"d_min":{_num(d_min)},'
+               f'"d_min_pair":{pair}}}')
+        self._write_raw("/fleet/connectivity", "fiedler.FleetConnectivity", ns, msg.encode())
         if positions is not None and ns >= self._next_graph_ns:
             self._next_graph_ns = ns + _GRAPH_PERIOD_NS
             self._write_graph(ns, positions, float(lambda2))
@@ -604,6 +625,12 @@ class LogWriter:
         msg = {"process": str(process), **fields}
         self._write(f"/processes/{process}/status", "fiedler.ProcessStatus", seconds_to_ns(t), msg)
 
+    def completeness(self, summary: Mapping[str, Any]) -> None:
+        """The `completeness` metadata record (docs/log_format.md, "Completeness"): per
+        published stream expected / recorded / recovered / missing, by sequence numbers."""
+        self._check_open()
+        self._writer.add_metadata(COMPLETENESS_NAME, {"json": _dumps(summary).decode()})
+
     # -- internals ------------------------------------------------------------------------
 
     def _check_open(self) -> None:
@@ -627,13 +654,24 @@ class LogWriter:
     def _write(
         self, topic: str, schema: str, ns: int, msg: Mapping[str, Any], robot_id: int | None = None
     ) -> None:
-        self._check_open()
-        cid = self._channel(topic, schema, robot_id)
+        self._write_raw(topic, schema, ns, _dumps(msg), robot_id)
+
+    def _write_raw(
+        self, topic: str, schema: str, ns: int, data: bytes, robot_id: int | None = None
+    ) -> None:
+        """Write one already-encoded JSON message (the fast channel methods)."""
+        if self._closed:
+            self._check_open()
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channel(topic, schema, robot_id)
         seq = self._sequence[cid]
         self._sequence[cid] = seq + 1
         self._writer.add_message(
-            channel_id=cid, log_time=ns, publish_time=ns, data=_dumps(msg), sequence=seq
+            channel_id=cid, log_time=ns, publish_time=ns, data=data, sequence=seq
         )
+        if self.live is not None:
+            self.live.publish(topic, schema, self._schema_json[schema], ns, data)
 
     def _write_scene(self) -> None:
         """`/scene` at t = 0, lifetime 0 (stays): goal spheres in `world`; per robot the r and R
@@ -892,6 +930,11 @@ class LogData:
     truncated: bool
     message_count: int
     topic_counts: dict[str, int] = field(default_factory=dict)
+    completeness: dict[str, Any] | None = None
+    """The recorder's stream accounting (None: in-process log, or a recorder that never
+    closed the file)."""
+    damage: dict[str, Any] | None = None
+    """What a damaged file lost (agent/mcap_recover.py); None for an undamaged file."""
 
     def robot(self, robot_id: int) -> RobotLog:
         return self.robots[robot_id]
@@ -917,72 +960,34 @@ _Raw = tuple[str, int, bytes]  # topic, log_time [ns], JSON payload
 def read_log(path: str | Path) -> LogData:
     """Read an experiment log written by `LogWriter`, from the MCAP file alone.
 
-    A complete file is read through its index, in log-time order. A file without a valid
-    summary (a writer killed mid-run) is read as a stream up to the first broken record; what
-    was read is returned, sorted by log time, with `truncated=True`.
+    Every chunk is read and CRC-checked on its own (agent/mcap_recover.py): a damaged chunk
+    costs its own messages only (`damage` names it, with its time range), a damaged record
+    length is skipped by the chunk index or a forward scan, and a file without a footer (a
+    writer killed mid-run) yields every complete chunk, with `truncated=True`. Messages are
+    returned in log-time order.
 
     Raises FileNotFoundError, LogFormatError (no `experiment` metadata) and ConfigError (the
     stored config does not validate).
     """
     p = Path(path)
     data = p.read_bytes()  # logs are tens of MB at most; one read makes both passes cheap
-    try:
-        metadata, raw = _read_indexed(data)
-        truncated = False
-    except _DAMAGED_FILE_ERRORS as err:
-        logger.warning("%s: no usable index (%s); reading it as a stream", p, err)
-        metadata, raw, truncated = _read_stream(data)
-        if truncated:
-            logger.warning(
-                "%s: truncated; read %d messages up to the first broken record", p, len(raw)
-            )
-    return _assemble(p, metadata, raw, truncated)
-
-
-def _read_indexed(data: bytes) -> tuple[dict[str, dict[str, str]], list[_Raw]]:
-    reader = SeekingReader(io.BytesIO(data))
-    # Raises on a file without a footer (killed writer); a complete file without a summary is
-    # read linearly by mcap itself.
-    reader.get_summary()
-    metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    raw = [
-        (channel.topic, message.log_time, message.data)
-        for _, channel, message in reader.iter_messages(log_time_order=True)
-    ]
-    return metadata, raw
-
-
-def _read_stream(data: bytes) -> tuple[dict[str, dict[str, str]], list[_Raw], bool]:
-    metadata: dict[str, dict[str, str]] = {}
-    channels: dict[int, Channel] = {}
-    raw: list[_Raw] = []
-
-    def take(record: object) -> None:
-        if isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
-            ch = channels.get(record.channel_id)
-            if ch is not None:
-                raw.append((ch.topic, record.log_time, record.data))
-        elif isinstance(record, Metadata):
-            metadata[record.name] = dict(record.metadata)
-
-    reader = StreamReader(io.BytesIO(data), emit_chunks=True)
-    complete = False
-    try:
-        for record in reader.records:
-            if isinstance(record, Chunk):
-                # All-or-nothing per chunk: a cut chunk fails to decompress or its CRC mismatches.
-                for inner in breakup_chunk(record, validate_crc=True):
-                    take(inner)
-            else:
-                take(record)
-            if isinstance(record, Footer):
-                complete = True
-    except _DAMAGED_FILE_ERRORS as err:
-        logger.debug("stream read stopped: %r", err)
-    raw.sort(key=lambda r: r[1])  # stable: ties keep file order, as the indexed reader does
-    return metadata, raw, not complete
+    s = scan(data)
+    metadata = {m.name: dict(m.metadata) for m in s.metadata}
+    raw = [(s.channels[m.channel_id].topic, m.log_time, m.data) for m in s.messages]
+    raw.sort(key=lambda r: r[1])  # stable: ties keep file order
+    truncated = not s.footer
+    if s.damaged or truncated:
+        lost = [r for r in s.lost if r.reason.startswith("chunk")]
+        logger.warning(
+            "%s: %s; read %d messages from %d chunks, %d damaged chunks skipped%s", p,
+            "damaged" if s.damaged else "truncated (no footer)", len(raw), s.chunks_read,
+            len(lost), "".join(
+                f"; lost {r.t_start_ns / 1e9:.2f}-{r.t_end_ns / 1e9:.2f} s"
+                for r in lost[:5] if r.t_start_ns is not None and r.t_end_ns is not None))
+    log = _assemble(p, metadata, raw, truncated)
+    if s.damaged:
+        log = dataclasses.replace(log, damage=s.damage())
+    return log
 
 
 def _assemble(
@@ -1108,7 +1113,19 @@ def _assemble(
         truncated=truncated,
         message_count=len(raw),
         topic_counts=counts,
+        completeness=_completeness_record(metadata),
     )
+
+
+def _completeness_record(metadata: Mapping[str, Mapping[str, str]]) -> dict[str, Any] | None:
+    rec = metadata.get(COMPLETENESS_NAME)
+    if rec is None or "json" not in rec:
+        return None
+    try:
+        obj = json.loads(rec["json"])
+    except json.JSONDecodeError:
+        return None
+    return obj if isinstance(obj, dict) else None
 
 
 def _pose_series(rows: list[tuple[float, Any, Any, float]]) -> PoseSeries:

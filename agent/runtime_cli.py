@@ -95,6 +95,9 @@ def robot_of(cfg: ExperimentConfig, robot_id: int, source: str | Path) -> None:
     if robot_id not in cfg.robot_ids:
         raise ConfigError(f"--id {robot_id}: no such robot in {source}; ids are "
                           f"{cfg.robot_ids}")
+LiveOpt = Annotated[str | None, typer.Option(
+    "--live", metavar="[HOST:]PORT", help="Serve the log's channels live over the Foxglove "
+    "WebSocket protocol (off by default; HOST defaults to 127.0.0.1, loopback only).")]
 
 
 def fleet_name(cfg: ExperimentConfig, fleet: str | None) -> str:
@@ -338,8 +341,11 @@ def _serve_virtual_robot(
                                         if f.name != "opcodes"}}
 
     with stop_on_signals() as stop, open_session(zc) as session:
-        pub = session.declare_publisher(keys.truth(robot_id), express=True)
-        pub_status = session.declare_publisher(keys.status(name))
+        from fiedler.agent.streams import declare_logged_publisher
+
+        pub = declare_logged_publisher(session, keys.truth(robot_id), express=True,
+                                       rate_hz=rate_hz / max(every, 1))
+        pub_status = declare_logged_publisher(session, keys.status(name), rate_hz=4.0)
         # the "vcreate" role is outside wire.ROLES (agents, bridges and mocap never wait for
         # it); the recorder logs its join/leave events and the orchestrator sees it go.
         token = session.liveliness().declare_token(keys.alive("vcreate", robot_id))
@@ -584,6 +590,10 @@ def register(app: typer.Typer) -> None:
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
         clock: ClockOpt = None,
+        duration: Annotated[float | None, typer.Option(
+            help="Experiment time [s] of this run (default duration_s): written "
+            "into the log's config, so the report knows how long the log should be.")] = None,
+        live: LiveOpt = None,
         log_level: LogLevelOpt = None,
         verbose: VerboseOpt = 0,
         quiet: QuietOpt = False,
@@ -591,22 +601,34 @@ def register(app: typer.Typer) -> None:
         """Record the whole fleet namespace into MCAP (the `fiedler simulate` layout + true λ2).
 
         Finalized on SIGINT/SIGTERM; a killed recorder leaves a file readable to its last chunk.
+        Every published stream is numbered (zenoh-ext); the log's `completeness` record says
+        per stream how many records were expected, recorded, recovered and missing.
         """
+        from fiedler.agent.live import LiveView, parse_address
         from fiedler.agent.recorder import Recorder
 
         _setup_logging(log_level, verbose, quiet)
         _path, cfg = load_experiment(config)
         out_file(out)
+        check_duration(duration)
+        address = parse_address(live) if live is not None else None
 
         def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
+            if duration is not None:
+                cfg = cfg.with_overrides(duration_s=duration)
             peers = [f"{role} {i}" for role in ("agent", "bridge") for i in cfg.robot_ids]
             watch = PresenceWatch(s, k, "recorder", [*peers, "mocap"])
+            view = LiveView(*address) if address is not None else None
+            if view is not None:
+                typer.echo(f"live view: ws://{view.host}:{view.port} (Foxglove WebSocket)")
             try:
-                Recorder(s, k, cfg, out, stop=stop,
+                Recorder(s, k, cfg, out, stop=stop, live=view,
                          lockstep=_clock(cfg, clock) == "lockstep").run()
             finally:
                 watch.close()
+                if view is not None:
+                    view.close()
 
         _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
 
@@ -850,6 +872,7 @@ def register(app: typer.Typer) -> None:
         net_loss: Annotated[float | None, typer.Option(
             help="Injected probability that a peer message is lost (runtime.faults.loss).")]
         = None,
+        live: LiveOpt = None,
         log_level: LogLevelOpt = None,
         verbose: VerboseOpt = 0,
         quiet: QuietOpt = False,
@@ -857,10 +880,12 @@ def register(app: typer.Typer) -> None:
         """Run the whole fleet as separate processes on peer-to-peer Zenoh, record, report.
 
         Starts N agents, N bridges, the mocap adapter and the recorder; stops them in order
-        (agents first, so the robots get zero commands); exits non-zero when a process died
-        or a safety check (true λ2 > 0, d_min > r) failed. Everything each process would
-        refuse is checked before the first one starts.
+        (agents first, so the robots get zero commands); exits 1 when a process died or the
+        verdict is not clean (true λ2 > 1e-6, d_min > r, every robot released, a complete
+        log: README "Exit codes"). Everything each process would refuse is checked before
+        the first one starts.
         """
+        from fiedler.agent.live import parse_address
         from fiedler.agent.orchestrator import RunOptions, check_options, default_out, run_fleet
 
         level = _setup_logging(log_level, verbose, quiet)
@@ -877,6 +902,8 @@ def register(app: typer.Typer) -> None:
         cfg_run = overrides(cfg, path, flags, **sections)
         if duration is not None:
             duration = cfg_run.duration_s
+        if live is not None:
+            parse_address(live)  # refuse a bad address before starting anything
         preflight(cfg_run, path)
         zenoh_config(cfg.runtime, connect=connect or ())  # endpoints, runtime.zenoh_config
         opts = RunOptions(
@@ -885,6 +912,7 @@ def register(app: typer.Typer) -> None:
             clock=_clock(cfg, clock), backend=str(backend), mocap=str(mocap),
             fleet=fleet_name(cfg, fleet), report_dir=report_dir, report=report,
             status=status and not quiet, log_level=level, connect=tuple(connect or ()),
+            live=live,
         )
         problem = check_options(opts)
         if problem:

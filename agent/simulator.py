@@ -14,7 +14,7 @@ exactly what `fiedler agent` does, so the distributed lockstep run can be compar
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
@@ -429,7 +429,7 @@ def _log_tick(
         log.estimator(t, rid, [float(e) for e in est[k]], float(lam_hat[k]), bool(released[k]))
         log.command(t, rid, float(v[k]), float(omega[k]))
         if diags:
-            log.diagnostics(t, rid, asdict(diags[k]))
+            log.diagnostics(t, rid, diags[k])  # a dataclass: the writer reads its fields
     positions = {rid: (float(x[k, 0]), float(x[k, 1])) for k, rid in enumerate(ids)}
     log.fleet(
         t, metrics.lambda2, metrics.det_m, metrics.d_min, metrics.d_min_pair, positions=positions
