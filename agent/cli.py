@@ -74,6 +74,8 @@ app.add_typer(log_app, name="log")
 def log_repair(
     src: Annotated[Path, typer.Argument(help="Damaged or cut-short MCAP file.")],
     dst: Annotated[Path, typer.Argument(help="Repaired MCAP file to write.")],
+    verbose: VerboseOpt = 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Copy every readable chunk of SRC into a complete MCAP file DST (like `mcap recover`).
 
@@ -88,6 +90,7 @@ def log_repair(
         raise ConfigError(f"{src}: no such file")
     if src.resolve() == dst.resolve():
         raise ConfigError("repair writes a new file: DST must differ from SRC")
+    setup_logging(effective_level(None, verbose, quiet), quiet)
     s = repair(src, dst)
     typer.echo(f"repaired {src} -> {dst}: {len(s.messages)} messages from {s.chunks_read} "
                f"chunks ({'footer found' if s.footer else 'no footer: cut short'})")

@@ -108,7 +108,7 @@ def test_integers_still_welcome_in_float_fields(run_cli, tmp_path: Path) -> None
 def test_avoidance_radius_beyond_sensing_radius_is_refused(run_cli, tmp_path: Path) -> None:
     p = variant(tmp_path, "R.yaml", "R: 0.7", "R: 3.0")
     code, _, err = run_cli("simulate", str(p))
-    one_error_line(code, err, "R.yaml", "control", "R (3.0) must be <= rho2 (2.3)")
+    one_error_line(code, err, "R.yaml", "control", "R (3.0) must be < rho2 (2.3)")
 
 
 def test_rho1_above_rho2_names_the_rule_without_dumping_the_control_dict(
@@ -349,9 +349,17 @@ def test_every_command_takes_v_and_q_and_lists_its_choices() -> None:
     choices = {"clock": "<realtime|lockstep>", "model": "<create1|create2>",
                "log_level": "<debug|info|warning|error>", "occlusion_style": "<omit|zeros>",
                "source": "<sim|vicon-udp|replay|datastream>", "mocap": "<sim|vicon-udp>"}
-    for name, cmd in root.commands.items():  # type: ignore[attr-defined]
-        if name == "config":
-            continue
+    def commands(group: object, prefix: str = "") -> list[tuple[str, object]]:
+        out = []
+        for name, cmd in group.commands.items():  # type: ignore[attr-defined]
+            if hasattr(cmd, "commands"):  # a group (typer vendors click: no isinstance)
+                if name != "config":  # config list/show/schema print data: their output is all
+                    out += commands(cmd, f"{prefix}{name} ")
+            else:
+                out.append((f"{prefix}{name}", cmd))
+        return out
+
+    for name, cmd in commands(root):
         opts = {o for p in cmd.params for o in p.opts}
         assert {"-v", "--verbose", "-q", "--quiet"} <= opts, name
         ctx = cmd.make_context(name, ["formation", "--id", "1"] if name in (
