@@ -272,7 +272,7 @@ def main() -> None:
     from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
 
     try:
-        code = app(standalone_mode=False)
+        code = app(standalone_mode=False, prog_name="fiedler")
     except NoArgsIsHelpError as err:
         from typer import rich_utils
 

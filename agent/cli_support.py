@@ -171,6 +171,9 @@ def out_file(path: Path, flag: str = "--out") -> Path:
     if path.is_dir():
         raise ConfigError(f"{flag} {path}: is a directory; give a file name, e.g. "
                           f"{path / 'run.mcap'}")
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{flag} {path}: not a regular file (a device or pipe cannot hold an "
+                          "MCAP log that is read back)")
     _make_folder(path.parent, flag, path)
     existed = path.exists()
     try:

@@ -335,6 +335,10 @@ class ExperimentConfig(_Model):
     @model_validator(mode="after")
     def _bounded(self) -> ExperimentConfig:
         ticks = self.duration_s * self.rate_hz
+        if self.n_ticks < 1:
+            raise ValueError(
+                f"duration_s x rate_hz = {self.duration_s:g} s x {self.rate_hz:g} Hz = "
+                f"{ticks:.3g} ticks; need at least one tick")
         if ticks > MAX_TICKS:
             raise ValueError(
                 f"duration_s x rate_hz = {self.duration_s:g} s x {self.rate_hz:g} Hz = "
@@ -395,6 +399,9 @@ def _format_errors(source: str, err: ValidationError) -> str:
 
 def parse_config(data: Any, source: str = "<config>") -> ExperimentConfig:
     """Validate an already-parsed mapping; errors name the source, the field and the problem."""
+    if data is None:
+        raise ConfigError(f"{source}: the file is empty; an experiment needs at least name and "
+                          "robots (`fiedler config show formation` is an example)")
     if not isinstance(data, dict):
         raise ConfigError(
             f"{source}: expected a mapping at the top level, got {type(data).__name__}"

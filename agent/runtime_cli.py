@@ -748,7 +748,8 @@ def register(app: typer.Typer) -> None:
             "--noise-rad", help="Std of yaw (and roll/pitch) noise in rad [default: "
             "mocap.noise_rad].")] = None,
         latency_s: Annotated[float | None, typer.Option(
-            "--latency-s", help="Capture-to-send latency in s [default: mocap.latency_s].")]
+            "--latency-s", min=0.0, max=1.0,
+            help="Capture-to-send latency in s, in [0, 1] [default: mocap.latency_s].")]
         = None,
         dropout: Annotated[float | None, typer.Option(
             "--dropout", help="Probability in [0, 1) that a whole frame is not sent (a frame "
@@ -799,6 +800,7 @@ def register(app: typer.Typer) -> None:
 
         def body(s: zenoh.Session, c: ExperimentConfig, k: wire.KeySpace,
                  stop: threading.Event) -> None:
+            watch = PresenceWatch(s, k, "vicon-emulator", ["mocap"] if wait_mocap else [])
             try:
                 run_emulator(c, host, port, session=s, stop=stop, duration_s=duration, keys=k,
                              wait_for_mocap=wait_mocap,
@@ -808,6 +810,8 @@ def register(app: typer.Typer) -> None:
             except OSError as err:
                 raise ConfigError(f"vicon-emulator: cannot send to {host}:{port}: "
                                   f"{err.strerror or err}") from None
+            finally:
+                watch.close()
 
         if not quiet:
             typer.echo(f"vicon emulator -> udp {host}:{port}", color=False)

@@ -142,6 +142,12 @@ def test_estimator_gains_one_line(run_cli, tmp_path: Path) -> None:
     one_error_line(code, err, "g.yaml", "estimator", "k1/k2 = 0.5 must exceed")
 
 
+def test_empty_config_file(run_cli, tmp_path: Path) -> None:
+    (tmp_path / "empty.yaml").write_text("")
+    code, _, err = run_cli("simulate", "empty.yaml")
+    one_error_line(code, err, "empty.yaml", "the file is empty")
+
+
 def test_config_that_is_a_directory(run_cli, tmp_path: Path) -> None:
     code, _, err = run_cli("simulate", str(tmp_path))
     one_error_line(code, err, "is a directory")
@@ -158,6 +164,7 @@ def test_unknown_config_name_lists_the_shipped_ones(run_cli) -> None:
     (("--duration", "1e9"), ("--duration", "duration_s", "86400")),
     (("--duration", "-1"), ("--duration -1", "duration_s", "greater than 0")),
     (("--seed", "-1"), ("--seed -1", "seed", "greater than or equal to 0")),
+    (("--duration", "0.001"), ("--duration 0.001", "need at least one tick")),  # IndexError
 ])
 def test_simulate_overrides_are_validated_like_the_file(run_cli, flags: tuple[str, ...],
                                                         fragments: tuple[str, ...]) -> None:
@@ -173,6 +180,8 @@ def test_simulate_out_paths(run_cli, tmp_path: Path) -> None:
     one_error_line(code, err, "--out d", "is a directory")
     code, _, err = run_cli("simulate", "formation", "--out", "/proc/o.mcap")
     one_error_line(code, err, "--out /proc/o.mcap", "cannot write there")
+    code, _, err = run_cli("simulate", "formation", "--out", "/dev/null")  # was a traceback
+    one_error_line(code, err, "--out /dev/null", "not a regular file")
     assert not (tmp_path / "out").exists()  # nothing was simulated or written
 
 
@@ -222,6 +231,8 @@ def test_report_paths(run_cli, tmp_path: Path) -> None:
     (("vicon-emulator", "formation", "--host", "not_a_host"),
      ("--host not_a_host", "cannot resolve")),
     (("vicon-emulator", "formation", "--duration", "-2"), ("--duration -2", "(0, 86400]")),
+    (("vicon-emulator", "formation", "--latency-s", "1e9"),
+     ("fiedler vicon-emulator: ", "--latency-s", "less than or equal to 1")),
     (("mocap", "formation", "--duration", "-5"), ("--duration -5", "(0, 86400]")),
     (("mocap", "formation", "--source", "datastream"),
      ("--source datastream", "--host", "mocap.datastream.hostname")),

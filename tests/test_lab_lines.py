@@ -155,3 +155,17 @@ def test_bridge_on_a_silent_port_says_so_on_the_terminal(tmp_path: Path) -> None
     assert not any("left in passive" in ln for ln in bridge.lines)
     # the diagnosis is printed once per cause, not on every poll
     assert sum("no data from the robot" in ln for ln in bridge.lines) == 1
+
+
+def test_record_creates_a_missing_output_folder_and_finalizes_on_sigint(tmp_path: Path) -> None:
+    """`record --out` into a folder that does not exist yet: created (it was a traceback)."""
+    (zport,) = free_tcp_ports(1)
+    out = tmp_path / "new" / "folder" / "lab.mcap"
+    rec = Proc("record", str(THREE), "--out", str(out), "--listen", f"tcp/127.0.0.1:{zport}",
+               "--fleet", f"labr{os.getpid()}", cwd=tmp_path)
+    try:
+        rec.expect("recorder: waiting for agent 1, agent 2, agent 3, bridge 1", FIRST_LINE_S)
+        assert rec.stop() == 0, rec.lines
+    finally:
+        rec.kill()
+    assert out.is_file() and out.stat().st_size > 0
