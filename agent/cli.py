@@ -89,14 +89,17 @@ def config_show(name: ConfigArg) -> None:
 def config_validate(
     config: Annotated[list[str], typer.Argument(help="Experiment YAML files or shipped names.",
                                                 show_default=False, metavar="CONFIG")],
+    verbose: VerboseOpt = 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Check config files as every command would (fields, bounds, relations, estimator gains);
     exit 0 when all are fine, 2 at the first that is not."""
     for arg in config:
         path, cfg = load_experiment(arg)
         preflight(cfg, path)
-        typer.echo(f"{path}: ok ({cfg.name}: {len(cfg.robots)} robots, {cfg.duration_s:g} s at "
-                   f"{cfg.rate_hz:g} Hz, {cfg.n_ticks} ticks)")
+        if not quiet:
+            typer.echo(f"{path}: ok ({cfg.name}: {len(cfg.robots)} robots, {cfg.duration_s:g} s "
+                       f"at {cfg.rate_hz:g} Hz, {cfg.n_ticks} ticks)")
 
 
 @app.command()
