@@ -20,10 +20,12 @@ The run ends when the mocap adapter reports `done` (its frame budget spent). The
 agents (SIGTERM → each publishes a zero command), bridges (→ wheels stopped; a Create
 backend sends zero wheels, Passive and Stop), then together the virtual Creates (they read
 those bytes first), the mocap adapter and the Vicon emulator, last the recorder (→ MCAP
-finalized). Ctrl-C/SIGTERM on `fiedler run` does
-the same with short deadlines (every child gone within 3 s). Afterwards the report is written
-(agent.report) and the exit code is 0 only if no process died, every process stopped cleanly
-and the safety checks passed.
+finalized). Ctrl-C/SIGTERM/SIGHUP (terminal closed) on `fiedler run` does
+the same with short deadlines (every child gone within 3 s). No orphans however the
+orchestrator dies: every child is armed with PR_SET_PDEATHSIG = SIGTERM before exec, so a
+SIGKILLed `fiedler run` still makes each child stop its robot and exit. Afterwards the
+report is written (agent.report) and the exit code is 0 only if no process died, every
+process stopped cleanly and the safety checks passed.
 """
 
 from __future__ import annotations
@@ -65,6 +67,43 @@ VITAL_ROLES = ("mocap", "recorder", "emulator")  # the run cannot go on without 
 STOP_ORDER: tuple[tuple[str, ...], ...] = (
     ("agent",), ("bridge",), ("vcreate", "mocap", "emulator"), ("recorder",))
 LINK_TIMEOUT_S = 30.0  # [s] for a virtual Create's pty link to appear (imports + session)
+
+
+# Linux prctl(2): deliver this signal to the child when the parent (thread) that forked it dies.
+PR_SET_PDEATHSIG = 1
+ORPHAN_SIGNAL = signal.SIGTERM  # a child's own SIGTERM handler zeroes its robot, then exits
+
+
+def _libc_prctl() -> Any:
+    """prctl from libc, resolved once in the parent (the forked child must not import)."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.prctl
+    except (OSError, AttributeError):  # not Linux: the final killpg is all there is
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_PRCTL = _libc_prctl()
+
+
+def die_with_parent(parent_pid: int) -> Any:
+    """A Popen preexec_fn: the child gets ORPHAN_SIGNAL when `fiedler run` dies, however it
+    dies (SIGKILL, OOM, a crash). Checks the parent after arming, for the race where it died
+    between fork and prctl. PR_SET_PDEATHSIG survives exec (cleared only for set-uid files)."""
+    prctl, signum = _PRCTL, int(ORPHAN_SIGNAL)
+
+    def arm() -> None:
+        if prctl is not None:
+            prctl(PR_SET_PDEATHSIG, signum, 0, 0, 0)
+        if os.getppid() != parent_pid:
+            os._exit(1)
+
+    return arm
 
 
 class StartError(RuntimeError):
@@ -253,6 +292,7 @@ class Fleet:
                 c.proc = subprocess.Popen(
                     c.argv, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
                     env=env, process_group=0 if self.pgid is None else self.pgid,
+                    preexec_fn=die_with_parent(os.getpid()),
                 )
             if self.pgid is None:
                 self.pgid = c.proc.pid
@@ -347,7 +387,10 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     def on_signal(signum: int, _frame: object) -> None:
         interrupted.set()
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    # SIGHUP: the terminal of `fiedler run` closed; the children are in their own process
+    # group (no SIGHUP for them), so the run stops them in order as for Ctrl-C.
+    old = {s: signal.signal(s, on_signal)
+           for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     watch = Watch()
     zc = zenoh_config(cfg.runtime, listen=[tcp_endpoint(ports[2])],
                       connect=[*rendezvous, *opts.connect])
