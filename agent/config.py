@@ -162,6 +162,12 @@ class RuntimeConfig(_Model):
     own_pose_max_age_s: PositiveFloat = Field(
         0.1, description="[s] without a fresh own mocap pose the agent commands zero."
     )
+    frame_max_age_s: PositiveFloat = Field(
+        0.25,
+        description="[s] real time: a mocap frame that waited longer than this (queued in the "
+        "agent, or since the mocap published it; hosts' clocks synchronised) moves nothing: "
+        "the agent ticks on it but commands zero (a frozen or lagging agent, issue 10).",
+    )
     lockstep_timeout_s: PositiveFloat = Field(
         60.0,
         description="[s] wall time a lockstep participant waits for a peer that is still alive "

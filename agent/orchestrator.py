@@ -16,7 +16,10 @@ publishes the true pose) and starts each bridge as `--backend create --port <lin
 mocap adapter's start) and runs the adapter as `--source vicon-udp --port <that port>`. Both
 are real time only: lockstep needs the loopback world.
 
-The run ends when the mocap adapter reports `done` (its frame budget spent). Then, in order:
+The run ends on its own clock: in real time when the mocap adapter reports `done` (its frame
+budget spent) and the orchestrator's own wall clock agrees (≥ duration − 0.5 s since the first
+frame; a forged early "done" is ignored), or at duration + 2 s at the latest; in lockstep when
+`done` comes with the whole frame budget seen. Then, in order:
 agents (SIGTERM → each publishes a zero command), bridges (→ wheels stopped; a Create
 backend sends zero wheels, Passive and Stop), then together the virtual Creates (they read
 those bytes first), the mocap adapter and the Vicon emulator, last the recorder (→ MCAP
@@ -42,6 +45,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,6 +70,8 @@ VITAL_ROLES = ("mocap", "recorder", "emulator")  # the run cannot go on without 
 # stop order; roles in one tuple are stopped together
 STOP_ORDER: tuple[tuple[str, ...], ...] = (
     ("agent",), ("bridge",), ("vcreate", "mocap", "emulator"), ("recorder",))
+END_SLACK_S = 0.5  # [s] the mocap's first frame reaches us up to a status period (0.25 s) late
+END_GRACE_S = 2.0  # [s] real time: the run ends this long after its duration, done or not
 LINK_TIMEOUT_S = 30.0  # [s] for a virtual Create's pty link to appear (imports + session)
 
 
@@ -134,6 +140,8 @@ class Child:
     argv: list[str]
     log_path: Path
     needs: Path | None = None  # start only once this path exists (a virtual Create's pty link)
+    port: Path | None = None  # a bridge's serial port: the watchdog stops the wheels there
+    model: str = "create1"  # the robot's OI model (what the stop sequence looks like)
     proc: subprocess.Popen[bytes] | None = None
     died: bool = False  # exited before the orchestrator asked it to
     stopped_by_us: bool = False
@@ -152,6 +160,9 @@ class Watch:
     statuses: dict[str, dict[str, Any]] = field(default_factory=dict)
     stamps: dict[str, float] = field(default_factory=dict)
     left: list[tuple[float, str]] = field(default_factory=list)
+    # processes whose status went silent (frozen, SIGSTOPped, starved): reported live
+    silent_since: dict[str, float] = field(default_factory=dict)
+    stalls: list[dict[str, Any]] = field(default_factory=list)
 
     def on_status(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
@@ -171,6 +182,47 @@ class Watch:
         now = time.monotonic()
         with self.lock:
             return dict(self.statuses), {k: now - v for k, v in self.stamps.items()}
+
+
+class Emergency:
+    """A dead bridge is an emergency, not a log line (issue 10).
+
+    The watchdog thread of a bridge calls `on_bridge_death` as soon as waitpid returns. Then:
+    (1) below the dead bridge, its robot's serial port gets zero wheels + Passive (+ Stop on a
+    Create 2), the Create having no command timeout of its own; (2) the fleet is estopped (the
+    orchestrator is the operator); (3) the run ends with outcome "emergency" (exit code 1).
+    Bound (docs/runtime.md "Watchdogs"): waitpid wakes at once, the port opens and the 7
+    bytes go out in milliseconds, the Create applies them at its next 15 ms cycle.
+    """
+
+    def __init__(self) -> None:
+        from fiedler.bridge.create_backend import emergency_stop_port
+
+        self._stop_port = emergency_stop_port  # imported now, not in the emergency
+        self.lock = threading.Lock()
+        self.events: list[dict[str, Any]] = []
+        self.flag = threading.Event()
+        self.estop: Callable[[], None] | None = None
+
+    def on_bridge_death(self, c: Child, t_died: float) -> None:
+        reason = None
+        if c.port is not None:
+            reason = self._stop_port(str(c.port), c.model)  # type: ignore[arg-type]
+        t_wheels = time.monotonic()
+        if self.estop is not None:
+            try:
+                self.estop()
+            except Exception as err:  # the port stop above must stand whatever happens here
+                log.error("emergency estop not sent: %s", err)
+        event = {"process": c.name, "rc": c.rc, "port": None if c.port is None else str(c.port),
+                 "wheels_stopped": c.port is not None and reason is None, "reason": reason,
+                 "port_stop_ms": 1e3 * (t_wheels - t_died), "estop": self.estop is not None}
+        log.error("EMERGENCY: %s died (exit code %s); %s; fleet estopped", c.name, c.rc,
+                  f"wheels zeroed on {c.port}" if event["wheels_stopped"] else
+                  (reason or "no serial port below it (loopback: the robot went with it)"))
+        with self.lock:
+            self.events.append(event)
+        self.flag.set()
 
 
 def _default_out(cfg: ExperimentConfig) -> Path:
@@ -259,7 +311,8 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
             f"bridge-{rid}", "bridge",
             [*base, "bridge", cfg_path, "--id", str(rid), "--wait-recorder", *backend, *common,
              *zargs(i)],
-            log_dir / f"bridge-{rid}.log", needs=links.get(rid)))
+            log_dir / f"bridge-{rid}.log", needs=links.get(rid), port=links.get(rid),
+            model=cfg.robot(rid).model))
         i += 1
     for rid in cfg.robot_ids:
         children.append(Child(
@@ -273,9 +326,12 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
 class Fleet:
     """The running children: start, watch, stop in order."""
 
-    def __init__(self, children: list[Child]) -> None:
+    def __init__(self, children: list[Child],
+                 on_bridge_death: Callable[[Child, float], None] | None = None) -> None:
         self.children = children
         self.pgid: int | None = None
+        self.on_bridge_death = on_bridge_death
+        self.watchdogs: list[threading.Thread] = []
 
     def start(self, stop: threading.Event | None = None) -> None:
         """Start every child in order; a child with `needs` waits for that path first.
@@ -297,6 +353,18 @@ class Fleet:
             if self.pgid is None:
                 self.pgid = c.proc.pid
             log.info("started %s (pid %d)", c.name, c.proc.pid)
+            if c.role == "bridge" and self.on_bridge_death is not None:
+                t = threading.Thread(target=self._watch_bridge, args=(c,), daemon=True,
+                                     name=f"watchdog-{c.name}")
+                t.start()
+                self.watchdogs.append(t)
+
+    def _watch_bridge(self, c: Child) -> None:
+        """The watchdog below a bridge: blocks in waitpid, so a death is seen at once."""
+        assert c.proc is not None and self.on_bridge_death is not None
+        c.proc.wait()
+        if not c.stopped_by_us:
+            self.on_bridge_death(c, time.monotonic())
 
     def _wait_path(self, path: Path, stop: threading.Event | None) -> None:
         deadline = time.monotonic() + LINK_TIMEOUT_S
@@ -381,7 +449,8 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     udp_port = free_udp_port() if opts.mocap == "vicon-udp" else None
     children, rendezvous = plan_children(cfg, opts, out, log_dir, ports, link_dir=link_dir,
                                          udp_port=udp_port)
-    fleet = Fleet(children)
+    emergency = Emergency()
+    fleet = Fleet(children, on_bridge_death=emergency.on_bridge_death)
     interrupted = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -396,7 +465,12 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
                       connect=[*rendezvous, *opts.connect])
     session = zenoh.open(zc)
     keys = wire.KeySpace(opts.fleet)
+    pub_estop = session.declare_publisher(
+        keys.estop, priority=zenoh.Priority.REAL_TIME,
+        congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    emergency.estop = lambda: pub_estop.put(wire.encode(wire.Estop(True, time.time())))
     ents = [
+        pub_estop,
         session.declare_subscriber(f"{keys.ns}/status/*", watch.on_status),
         session.liveliness().declare_subscriber(f"{keys.ns}/alive/**", watch.on_alive),
     ]
@@ -410,9 +484,11 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
             console.print(f"[red]the fleet did not start: {err}[/]")
             outcome = "start-failed"
         else:
-            outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console)
+            outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console,
+                                 emergency)
     finally:
         fleet.stop_all(fast=interrupted.is_set() or outcome != "done")
+        emergency.estop = None  # the session closes next
         for e in ents:
             e.undeclare()
         close_session(session)
@@ -426,7 +502,9 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
                or (c.stopped_by_us and not c.died and c.rc not in (0, None))]
     summary: dict[str, Any] = {
         "outcome": outcome, "wall_s": wall, "mcap": str(out), "clock": opts.clock,
-        "died": deaths, "unclean_stop": unclean,
+        "died": deaths, "unclean_stop": unclean, "emergencies": emergency.events,
+        "stalls": watch.stalls + [{"process": p, "silent_s": None, "unresolved": True}
+                                  for p in watch.silent_since],
         "exit_codes": {c.name: c.rc for c in children},
         "final_status": statuses,
     }
@@ -448,7 +526,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     _print_summary(console, summary, report_dir)
     if interrupted.is_set():
         return EXIT_INTERRUPTED
-    if deaths or unclean or safety_failed or outcome != "done":
+    if deaths or unclean or safety_failed or emergency.events or outcome != "done":
         return EXIT_FAILED
     return EXIT_OK
 
@@ -468,7 +546,7 @@ def check_options(opts: RunOptions) -> str | None:
 
 def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Watch,
                interrupted: threading.Event, deaths: list[dict[str, Any]],
-               console: Console) -> str:
+               console: Console, emergency: Emergency | None = None) -> str:
     """Watch until the mocap is done, a vital process dies, progress stalls or Ctrl-C."""
     rt = cfg.runtime
     rate = cfg.mocap.rate_hz or cfg.rate_hz
@@ -476,6 +554,9 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
     start_deadline = time.monotonic() + rt.start_timeout_s + 30.0
     stall_s = rt.lockstep_timeout_s * 2 if opts.clock == "lockstep" else 5.0
     last_frame, last_progress = -1, time.monotonic()
+    duration = opts.duration_s or cfg.duration_s
+    t_first: float | None = None
+    early_done = False
     live = None
     if opts.status and console.is_terminal:
         live = Live(console=console, refresh_per_second=4, transient=False)
@@ -488,13 +569,38 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
                               f"log: {c.log_path}[/]")
                 if c.role in VITAL_ROLES:
                     return "vital-process-died"
+            if emergency is not None and emergency.flag.wait(0.0):
+                for e in emergency.events:
+                    wheels = f"zeroed on {e['port']}" if e["wheels_stopped"] else \
+                        f"not reachable below it: {e['reason']}"
+                    console.print(f"[red]EMERGENCY: {e['process']} died; wheels {wheels}; "
+                                  "fleet estopped[/]")
+                return "emergency"
             statuses, ages = watch.snapshot()
             m = statuses.get("mocap", {})
             frame = m.get("frame", -1)
             now = time.monotonic()
             if isinstance(frame, int) and frame > last_frame:
+                if last_frame < 0:
+                    t_first = now
                 last_frame, last_progress = frame, now
+            # The end comes from the run's own clock (real time: its wall clock since the
+            # first frame; lockstep: the frame budget), never from a "done" record alone,
+            # which anyone on the network can forge (issue 10); Ctrl-C is the operator's.
+            elapsed = now - t_first if t_first is not None else 0.0
             if m.get("state") == "done":
+                if opts.clock == "lockstep":
+                    if last_frame >= frames - 1:
+                        return "done"
+                elif elapsed >= duration - END_SLACK_S:
+                    return "done"
+                if not early_done:
+                    early_done = True
+                    console.print(f"[yellow]ignored a 'done' from the mocap status at "
+                                  f"{elapsed:.1f} s of {duration:.1f} s (frame {last_frame}/"
+                                  f"{frames}): the run ends on its own clock[/]")
+            if opts.clock != "lockstep" and t_first is not None \
+                    and elapsed >= duration + END_GRACE_S:
                 return "done"
             if last_frame < 0 and now > start_deadline:
                 console.print("[red]the fleet did not start (mocap never published)[/]")
@@ -503,6 +609,8 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
                 console.print(f"[red]no mocap progress for {stall_s:.0f} s at frame "
                               f"{last_frame}/{frames}[/]")
                 return "stalled"
+            _report_silent(watch, ages, {d["process"] for d in deaths},
+                           max(1.0, 4.0 / rt.status_hz), console)
             if live is not None:
                 dead = {d["process"] for d in deaths}
                 live.update(status_table(cfg.robot_ids, statuses, ages, dead=dead,
@@ -514,11 +622,34 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
             live.stop()
 
 
+def _report_silent(watch: Watch, ages: dict[str, float], dead: set[str], limit_s: float,
+                   console: Console) -> None:
+    """Say at once when a process's status goes silent for limit_s (it publishes at
+    status_hz: frozen, SIGSTOPped or starved), and when it is back (run.json "stalls")."""
+    now = time.monotonic()
+    for proc, age in ages.items():
+        if proc in dead:
+            continue
+        since = watch.silent_since.get(proc)
+        if age > limit_s and since is None:
+            watch.silent_since[proc] = now - age
+            console.print(f"[yellow]{proc} silent for {age:.1f} s: frozen or starved[/]")
+        elif age <= limit_s and since is not None:
+            del watch.silent_since[proc]
+            gap = now - age - since
+            watch.stalls.append({"process": proc, "silent_s": round(gap, 3)})
+            console.print(f"[yellow]{proc} is back after {gap:.1f} s of silence[/]")
+
+
 def _print_summary(console: Console, summary: dict[str, Any], report_dir: Path) -> None:
     console.print(f"run {summary['outcome']} in {summary['wall_s']:.1f} s; "
                   f"log {summary['mcap']}; report {report_dir}")
     for d in summary["died"]:
         console.print(f"[red]  died: {d['process']} (exit code {d['rc']})[/]")
+    for e in summary.get("emergencies", []):
+        console.print(f"[red]  emergency: {e['process']} died, wheels "
+                      f"{'zeroed' if e['wheels_stopped'] else 'NOT zeroed'} "
+                      f"({e['port_stop_ms']:.0f} ms after its death), fleet estopped[/]")
     for name in summary["unclean_stop"]:
         console.print(f"[red]  did not stop cleanly: {name}[/]")
     for k in summary["safety_failed"]:

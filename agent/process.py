@@ -131,6 +131,8 @@ class AgentCounters:
     lockstep_timeouts: int = 0
     duplicate_frames: int = 0
     late_frames: int = 0
+    stale_frames: int = 0  # own mocap frames older than frame_max_age_s: zero command
+    frame_age_max_s: float = 0.0
     tick_ms_max: float = 0.0
 
 
@@ -345,6 +347,7 @@ class AgentLoop:
             self.last_frame = n
             return
         self.last_pose_mono = t_recv
+        stale = not self.lockstep and self._stale(rec, t_recv)
         if self.lockstep:
             self._wait_for_peers(n - 1)
         ids, xy, est, age, obstacles = self._peer_arrays(n)
@@ -366,6 +369,8 @@ class AgentLoop:
         v, om = float(out.v), float(out.omega)
         if not (math.isfinite(v) and math.isfinite(om)):
             log.error("agent %d: non-finite command from the tick at frame %d", self.rid, n)
+            v = om = 0.0
+        if stale:
             v = om = 0.0
         if not all(math.isfinite(x) for x in est_out):
             log.error("agent %d: non-finite estimator state at frame %d", self.rid, n)
@@ -390,13 +395,32 @@ class AgentLoop:
                 if diag_msg is not None:
                     self.pub_diag.put(diag_msg)
             self.last_out = (state_msg, cmd, diag_msg)
-        self.phase = "released" if released else "warm-up"
+        self.phase = "stale" if stale else ("released" if released else "warm-up")
         self.view = {
             "frame": n, "lambda2_hat": l2, "pose": [rec.x, rec.y, rec.theta], "v": v,
             "omega": om, "n_neighbors": int(diag.n_neighbors),
             "peers_used": [int(i) for i in ids], "msg_age_frames": age,
             "obstacles": int(obstacles.shape[0]),
         }
+
+    def _stale(self, rec: wire.MocapPose, t_recv: float) -> bool:
+        """Real time: never move on a frame older than runtime.frame_max_age_s (issue 10).
+
+        Its age is the larger of the time it waited here (monotonic, since the Zenoh callback)
+        and the time since the mocap published it (Unix clocks: hosts must be synchronised,
+        docs/runtime.md). After a SIGSTOP/SIGCONT, or when the tick falls behind, queued frames
+        are old: the tick still runs on them (the estimator stays in step) but the command is
+        zero (counter `stale_frames`, largest age `frame_age_max_s`).
+        """
+        age = max(time.monotonic() - t_recv, self.wall() - rec.t_pub)
+        self.counters.frame_age_max_s = max(self.counters.frame_age_max_s, age)
+        if age <= self.cfg.runtime.frame_max_age_s:
+            return False
+        self.counters.stale_frames += 1
+        if self.phase != "stale":
+            log.warning("agent %d: mocap frame %d is %.3f s old: zero command", self.rid,
+                        rec.frame, age)
+        return True
 
     def _wait_for_peers(self, frame: int) -> None:
         """Lockstep: block until every live peer's state of `frame` is in (or it leaves)."""

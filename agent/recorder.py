@@ -1,7 +1,8 @@
 """The `record` process: the whole fleet namespace into one MCAP file.
 
 Same layout as `fiedler simulate` (agent.recording.LogWriter), source "run", plus the true λ2
-computed from the mocap poses (`/fleet/connectivity`): when the first record of mocap frame
+computed from the true poses when the backends publish them, else from the mocap poses
+(`/fleet/connectivity`): when the first record of mocap frame
 n + 1 arrives, frame n is complete and λ2, det M and d_min of the poses of frame n are logged
 (an occluded robot keeps its last mocap pose; before its first pose it is left out).
 
@@ -87,6 +88,8 @@ class Recorder:
         self.cur_frame: int | None = None
         self.frame_poses: dict[int, tuple[float, float]] = {}
         self.last_pose: dict[int, tuple[float, float]] = {}
+        # true poses (simulation backends): robot → {step: (x, y)}, the last few steps
+        self.truth_xy: dict[int, dict[int, tuple[float, float]]] = {}
         self.counts: dict[str, int] = {}
         self.last_status = -math.inf
 
@@ -176,6 +179,11 @@ class Recorder:
         if self._duplicate(rec):
             self._count("duplicate")
             return
+        if isinstance(rec, wire.TruePose):
+            book = self.truth_xy.setdefault(rec.robot_id, {})
+            book[rec.step] = (rec.x, rec.y)
+            if len(book) > 16:
+                del book[min(book)]
         if isinstance(rec, wire.MocapPose):
             self._on_mocap(w, rec)
         elif isinstance(rec, wire.TruePose) and self.lockstep:
@@ -238,6 +246,20 @@ class Recorder:
                 self.frame_poses[rec.robot_id] = (rec.x, rec.y)
         self._count("MocapPose")
 
+    def _truest_poses(self) -> dict[int, tuple[float, float]]:
+        """The safety checks use the truest pose the log has: the true poses when every robot
+        has one (lockstep: of step = this frame; real time: the latest), else the mocap's. A
+        robot whose bridge died still has a body: its truth (virtual Create) or its last one."""
+        if len(self.truth_xy) < len(self.cfg.robots):
+            return self.last_pose
+        if self.lockstep:
+            n = self.cur_frame
+            at = {rid: book.get(n) for rid, book in self.truth_xy.items()}  # type: ignore[arg-type]
+            if all(v is not None for v in at.values()):
+                return at  # type: ignore[return-value]
+            return self.last_pose
+        return {rid: book[max(book)] for rid, book in self.truth_xy.items()}
+
     def _finish_frame(self, w: LogWriter) -> None:
         if self.cur_frame is None or not self.frame_poses:
             return
@@ -246,5 +268,5 @@ class Recorder:
         if len(self.last_pose) < len(self.cfg.robots):
             return  # λ2 of a subset of the fleet would be a wrong number, not a partial one
         c = self.cfg.control
-        lam2, det_m, d_min, pair = fleet_connectivity(self.last_pose, c.rho1, c.rho2)
+        lam2, det_m, d_min, pair = fleet_connectivity(self._truest_poses(), c.rho1, c.rho2)
         w.fleet(self.t_of(self.cur_frame), lam2, det_m, d_min, pair)

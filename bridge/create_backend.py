@@ -77,6 +77,40 @@ def describe_open_error(port: str, err: OSError) -> str:
     return f"{port}: cannot open serial port: {err}"
 
 
+def close_sequence(model: oi.Model) -> bytes:
+    """Zero wheels (Drive Direct 0, 0), Passive (128), then Stop (173) on a Create 2 or, on a
+    Create 1 (no opcode 173), Pause Stream: what close() and emergency_stop_port() send."""
+    tail = oi.stop() if model == "create2" else oi.pause_resume_stream(False)
+    return oi.drive_direct(0, 0) + oi.passive() + tail
+
+
+def emergency_stop_port(port: str, model: oi.Model, *,
+                        serial_factory: Callable[..., Any] = serial.Serial) -> str | None:
+    """The watchdog below a bridge: open `port` and send close_sequence(model).
+
+    For a supervisor whose bridge process died (SIGKILL, crash): the Create keeps executing
+    its last Drive Direct, as the OI has no command timeout. The dead bridge's exclusive lock
+    went with its file descriptor, so the port opens here. Returns None when the bytes were
+    written, else a one-line reason (the port is gone, someone else holds it).
+    """
+    try:
+        ser = serial_factory(port=port, baudrate=oi.BAUD_RATE[model],
+                             bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
+                             stopbits=serial.STOPBITS_ONE, timeout=0, write_timeout=0.2,
+                             exclusive=True)
+    except OSError as err:
+        return describe_open_error(port, err)
+    try:
+        ser.write(close_sequence(model))
+        ser.flush()
+    except OSError as err:
+        return f"{port}: could not send the stop sequence: {err}"
+    finally:
+        with contextlib.suppress(OSError):
+            ser.close()
+    return None
+
+
 class CreateBackend:
     """DriveBackend for a real (or virtual) iRobot Create over pyserial.
 
@@ -419,7 +453,7 @@ class CreateBackend:
             return
         tail = oi.stop() if self.model == "create2" else oi.pause_resume_stream(False)
         try:
-            ser.write(oi.drive_direct(0, 0) + oi.passive() + tail)
+            ser.write(close_sequence(self.model))
             ser.flush()
         except OSError as err:
             log.warning("could not send the close sequence to %s: %s", self.port, err)

@@ -2,9 +2,10 @@
 
 `MocapService.run` waits until every robot's agent and bridge are alive (and, with the `sim`
 source, every true pose is in), then publishes frame after frame: for each robot either its
-gated pose, or an *occluded* record (the body was not seen, was rejected by the gate, or its
-bridge is gone), never a made-up pose. After `max_frames` frames it reports `done` in its
-status and publishes nothing more (the agents then command zero; the bridges' deadman fires).
+gated pose, or an *occluded* record (the body was not seen or was rejected by the gate), never a
+made-up pose. A body whose bridge is gone stays in the world at its latest true pose. After
+`max_frames` frames it reports `done` in its status and publishes nothing more (the agents
+then command zero; the bridges' deadman fires).
 
 `SimMocapSource` is the simulated VICON of the loopback world: it samples the loopback robots'
 true poses (`<ns>/sim/truth/<id>`) at rate_hz with Gaussian noise, a fixed latency and
@@ -170,8 +171,10 @@ class SimMocapSource:
             with self.cond:
                 if not any(self._raw.values()):
                     self.cond.wait(min(remaining, 0.05))
+        # A body whose bridge is gone stays in the world where it last was (a camera still
+        # sees the robot): its peers keep avoiding it there.
         bodies = tuple(
-            self._body(rid, self.truth[rid].get(n) if rid in live else None)
+            self._body(rid, self.truth[rid].get(n) if rid in live else self.latest.get(rid))
             for rid in sorted(self.known)
         )
         self.n += 1
@@ -191,11 +194,10 @@ class SimMocapSource:
                     self.n += skipped
                     self.rejects.add("frames", "skipped")
                 self._drain()
-                live = self.bridges.snapshot()
-                bodies = tuple(
-                    self._body(rid, self.latest.get(rid) if rid in live else None)
-                    for rid in sorted(self.known)
-                )
+                # The latest true pose whether or not the body's bridge is alive: a robot whose
+                # bridge died is still a physical body (a virtual Create keeps publishing its
+                # truth, a dead loopback bridge leaves its last pose).
+                bodies = tuple(self._body(rid, self.latest.get(rid)) for rid in sorted(self.known))
                 frame = MocapFrame(
                     frame=self.n, t_capture=now, bodies=bodies, latency_s=self.latency
                 )

@@ -8,11 +8,17 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pytest
+import zenoh
 from e2e_support import CONFIGS, finish, fleet_pids, monitor_for_run, true_xy, wait_for
+from fiedler.agent import wire
+from fiedler.agent.config import load_config
 from fiedler.agent.recording import read_log
 
 FORMATION = CONFIGS / "runtime_three.yaml"
@@ -59,3 +65,182 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+# ----------------------------------------------------------------------------- dead bridge
+
+BRIDGE_WATCHDOG_BOUND_S = 0.25  # [s] docs/runtime.md "Watchdogs": bridge death → wheels zero
+
+
+@dataclass
+class TruthTap:
+    """Every true pose of the run as it arrives at the test's session (monotonic stamp)."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    rows: list[tuple[float, int, float, float, float, float]] = field(default_factory=list)
+
+    def on_truth(self, sample: zenoh.Sample) -> None:
+        t = time.monotonic()
+        rid = int(str(sample.key_expr).rsplit("/", 1)[-1])
+        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.TRUE_POSE, rid)
+        if isinstance(rec, wire.TruePose):
+            with self.lock:
+                self.rows.append((t, rid, rec.v, rec.omega, rec.x, rec.y))
+
+    def of(self, rid: int) -> np.ndarray:
+        with self.lock:
+            return np.array([r for r in self.rows if r[1] == rid]).reshape(-1, 6)
+
+
+def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path: Path) -> None:
+    """The emulated Create, like a real one, keeps its last Drive Direct when its bridge dies:
+    the orchestrator's watchdog must zero the wheels through the serial port within the bound,
+    estop the fleet, keep the body in the world and end the run with an emergency (rc 1)."""
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "40", "--backend",
+                          "virtual-create")
+    tap = TruthTap()
+    try:
+        mon, run = next(gen)
+        sub = mon.session.declare_subscriber(f"{mon.keys.ns}/sim/truth/*", tap.on_truth)
+
+        def fastest() -> tuple[int, float]:
+            speeds = {rid: abs(tap.of(rid)[-1, 2]) if len(tap.of(rid)) else 0.0
+                      for rid in (1, 2, 3)}
+            rid = max(speeds, key=lambda r: speeds[r])
+            return rid, speeds[rid]
+
+        wait_for(lambda: fastest()[1] > 0.05, 60, "a robot driving at > 0.05 m/s")
+        victim, v_before = fastest()
+        pid = fleet_pids(run.fleet)[f"bridge-{victim}"]
+        t_kill = time.monotonic()
+        os.kill(pid, signal.SIGKILL)
+        rc = finish(run, 60)
+        sub.undeclare()
+    finally:
+        gen.close()
+    assert rc == 1, run.output()
+    summary = run.summary()
+    assert summary["outcome"] == "emergency"
+    [event] = summary["emergencies"]
+    assert event["process"] == f"bridge-{victim}" and event["wheels_stopped"], event
+    rows = tap.of(victim)
+    after = rows[rows[:, 0] > t_kill]
+    zero = after[(after[:, 2] == 0.0) & (after[:, 3] == 0.0)]
+    assert len(zero), f"robot {victim}'s wheels never stopped after its bridge died"
+    stop_s = zero[0, 0] - t_kill
+    print(f"bridge-{victim} SIGKILLed at {v_before:.2f} m/s: wheels zero after "
+          f"{1e3 * stop_s:.0f} ms (watchdog {event['port_stop_ms']:.1f} ms)")
+    assert stop_s < BRIDGE_WATCHDOG_BOUND_S
+    # and they stay zero: the emulator kept publishing its truth (the body is still there)
+    later = after[after[:, 0] >= zero[0, 0]]
+    assert np.all(later[:, 2] == 0.0) and np.all(later[:, 3] == 0.0)
+    assert np.ptp(later[:, 4:6], axis=0).max() < 0.01
+    log = read_log(run.out)
+    cfg = load_config(FORMATION)
+    # every safety check by true poses: the recorder's /fleet uses them when all robots have
+    assert len(log.fleet) > 0 and np.nanmin(log.fleet.d_min) > cfg.control.r
+    left = [e for e in log.events if e.kind == "leave" and f"bridge {victim}" in e.message]
+    assert left, "the bridge's death is not in the log"
+    poses = log.robots[victim].pose
+    assert (poses.t > left[0].t + 0.1).sum() > 5, "the mocap hid a body whose bridge died"
+    assert any(e.kind == "estop" for e in log.events), "the emergency estop is not in the log"
+
+
+# ----------------------------------------------------------------------------- stale frames
+
+
+@dataclass
+class CommandTap:
+    """Every command of one robot as it arrives here: (monotonic stamp, Command)."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    rows: list[tuple[float, wire.Command]] = field(default_factory=list)
+
+    def on_cmd(self, sample: zenoh.Sample) -> None:
+        t = time.monotonic()
+        rid = int(str(sample.key_expr).rsplit("/", 1)[-1])
+        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.COMMAND, rid)
+        if isinstance(rec, wire.Command):
+            with self.lock:
+                self.rows.append((t, rec))
+
+    def since(self, t0: float) -> list[wire.Command]:
+        with self.lock:
+            return [c for t, c in self.rows if t >= t0]
+
+
+def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: Path) -> None:
+    """SIGSTOP an agent for 2 s while its robot drives, then SIGCONT: the mocap frames queued
+    meanwhile are > 1.5 s old. No command computed from one of them may move the robot; the
+    orchestrator reports the silent agent while it is frozen."""
+    cfg = load_config(FORMATION)
+    limit = cfg.runtime.frame_max_age_s
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "40")
+    tap = CommandTap()
+    try:
+        mon, run = next(gen)
+        sub = mon.session.declare_subscriber(mon.keys.cmd(1), tap.on_cmd)
+        wait_for(lambda: mon.status("agent-1").get("state") == "released"
+                 and abs(mon.status("agent-1").get("v", 0.0)) > 0.05, 40, "robot 1 driving")
+        pid = fleet_pids(run.fleet)["agent-1"]
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(2.0)  # the fault under test: a 2 s freeze (nothing is waited on here)
+        t_cont = time.monotonic()
+        os.kill(pid, signal.SIGCONT)
+        wait_for(lambda: mon.status("agent-1").get("counters", {}).get("ticks", 0) > 0
+                 and len(tap.since(t_cont + 1.0)) > 20, 20, "agent 1 ticking again")
+        counters = mon.status("agent-1")["counters"]
+        run.proc.send_signal(signal.SIGINT)
+        rc = finish(run, 30)
+        sub.undeclare()
+    finally:
+        gen.close()
+    assert rc == 130
+    after = tap.since(t_cont)
+    assert after, "no command after SIGCONT"
+    moving = [c for c in after if c.v != 0.0 or c.omega != 0.0]
+    ages = [c.t_pub - c.t_capture for c in moving]
+    worst = max(ages, default=0.0)
+    print(f"after SIGCONT: {len(after)} commands, {len(moving)} non-zero, oldest frame acted "
+          f"on {1e3 * worst:.0f} ms; stale frames dropped {counters['stale_frames']}, "
+          f"largest frame age {counters['frame_age_max_s']:.2f} s")
+    assert counters["stale_frames"] > 0, "the freeze left no queued frame: the test saw nothing"
+    assert counters["frame_age_max_s"] > 1.5
+    # the age is checked before the tick: the command leaves up to one tick (the agent's own
+    # worst, counters.tick_ms_max) and its encoding (< 10 ms) later
+    margin = counters["tick_ms_max"] / 1e3 + 0.01
+    assert worst <= limit + margin, f"a command was computed from a frame {worst:.2f} s old"
+    stalls = [s for s in run.summary()["stalls"] if s["process"] == "agent-1"]
+    assert stalls and (stalls[0]["silent_s"] or 0) > 1.5, run.summary()["stalls"]
+    assert "agent-1 silent for" in run.output()
+
+
+# ----------------------------------------------------------------------------- forged end
+
+
+def test_a_forged_done_does_not_end_the_run(tmp_path: Path) -> None:
+    """Anyone on the network can publish a mocap status saying "done" (the attack of issue 10
+    ended a run at once, rc 0). The run ends on its own clock instead."""
+    duration = 8.0
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", str(duration))
+    try:
+        mon, run = next(gen)
+        wait_for(lambda: mon.status("mocap").get("state") == "running", 40, "mocap running")
+        t0 = time.monotonic()
+        pub = mon.session.declare_publisher(mon.keys.status("mocap"))
+        forged = wire.encode(wire.Status("mocap", {"role": "mocap", "state": "done"}))
+        while time.monotonic() - t0 < 1.0:  # 1 s of forged "done" at 200 Hz
+            pub.put(forged)
+            time.sleep(0.005)
+        pub.undeclare()
+        ended_early = run.proc.poll() is not None
+        rc = finish(run, 60)
+    finally:
+        gen.close()
+    out = run.output()
+    assert not ended_early, out
+    assert "ignored a 'done'" in out
+    summary = run.summary()
+    assert summary["outcome"] == "done"
+    assert summary["wall_s"] > duration, summary["wall_s"]
+    assert rc == 0, out
