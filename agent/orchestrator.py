@@ -53,6 +53,7 @@ from typing import Any
 import zenoh
 from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.estop import EstopSender
 from fiedler.agent.status_view import status_table
 from fiedler.agent.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 from rich.console import Console
@@ -201,8 +202,9 @@ class Emergency:
         self._stop_port = emergency_stop_port  # imported now, not in the emergency
         self.lock = threading.Lock()
         self.events: list[dict[str, Any]] = []
+        self.estop_results: list[str] = []
         self.flag = threading.Event()
-        self.estop: Callable[[], None] | None = None
+        self.estop: Callable[[str], None] | None = None  # arg: the dead bridge's name
 
     def on_bridge_death(self, c: Child, t_died: float) -> None:
         reason = None
@@ -211,7 +213,7 @@ class Emergency:
         t_wheels = time.monotonic()
         if self.estop is not None:
             try:
-                self.estop()
+                self.estop(c.name)
             except Exception as err:  # the port stop above must stand whatever happens here
                 log.error("emergency estop not sent: %s", err)
         event = {"process": c.name, "rc": c.rc, "port": None if c.port is None else str(c.port),
@@ -465,12 +467,17 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
                       connect=[*rendezvous, *opts.connect])
     session = zenoh.open(zc)
     keys = wire.KeySpace(opts.fleet)
-    pub_estop = session.declare_publisher(
-        keys.estop, priority=zenoh.Priority.REAL_TIME,
-        congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-    emergency.estop = lambda: pub_estop.put(wire.encode(wire.Estop(True, time.time())))
+    sender = EstopSender(session, keys, frozenset(cfg.robot_ids))
+
+    def fleet_estop(dead: str) -> None:
+        alive = frozenset(r for r in cfg.robot_ids if f"bridge-{r}" != dead)
+        result = sender.send(True, wait_for=alive)
+        log.error("%s", result.describe())
+        with emergency.lock:
+            emergency.estop_results.append(result.describe())
+
+    emergency.estop = fleet_estop
     ents = [
-        pub_estop,
         session.declare_subscriber(f"{keys.ns}/status/*", watch.on_status),
         session.liveliness().declare_subscriber(f"{keys.ns}/alive/**", watch.on_alive),
     ]
@@ -489,6 +496,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     finally:
         fleet.stop_all(fast=interrupted.is_set() or outcome != "done")
         emergency.estop = None  # the session closes next
+        sender.close()
         for e in ents:
             e.undeclare()
         close_session(session)
@@ -503,6 +511,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     summary: dict[str, Any] = {
         "outcome": outcome, "wall_s": wall, "mcap": str(out), "clock": opts.clock,
         "died": deaths, "unclean_stop": unclean, "emergencies": emergency.events,
+        "emergency_estops": emergency.estop_results,
         "stalls": watch.stalls + [{"process": p, "silent_s": None, "unresolved": True}
                                   for p in watch.silent_since],
         "exit_codes": {c.name: c.rc for c in children},

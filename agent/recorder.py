@@ -205,6 +205,11 @@ class Recorder:
             w.status(self.t_now, rec.process, rec.body)
         elif isinstance(rec, wire.Estop):
             w.event(self.t_now, "estop", "engaged" if rec.engaged else "released")
+        elif isinstance(rec, wire.EstopAck) \
+                and self.last_logged.get(("ack", rec.robot_id)) != rec.estop_t_pub:
+            self.last_logged[("ack", rec.robot_id)] = rec.estop_t_pub  # once per Estop
+            w.event(self.t_now, "estop_ack", f"bridge {rec.robot_id} holds the estop "
+                    f"{'engaged' if rec.engaged else 'cleared'}", rec.robot_id)
         self._count(type(rec).__name__)
 
     def _duplicate(self, rec: wire.Record) -> bool:

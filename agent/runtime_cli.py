@@ -1,5 +1,5 @@
-"""Runtime commands of `fiedler`: agent, bridge, mocap, record, run, router, virtual-create,
-vicon-emulator.
+"""Runtime commands of `fiedler`: agent, bridge, mocap, record, run, estop, router,
+virtual-create, vicon-emulator.
 
 This module is part of the composition root (registered from agent/cli.py): it is where the
 agent, bridge and mocap packages are joined, each process gets its Zenoh session
@@ -399,6 +399,45 @@ def register(app: typer.Typer) -> None:
                  stop: threading.Event) -> None:
             Recorder(s, k, cfg, out, stop=stop,
                      lockstep=_clock(cfg, clock) == "lockstep").run()
+
+        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+
+    @app.command("estop")
+    def estop_cmd(
+        config: ConfigArg,
+        clear: Annotated[bool, typer.Option(
+            "--clear", help="Release a latched estop (the bridges drive again on fresh "
+            "commands).")] = False,
+        timeout: Annotated[float, typer.Option(
+            min=0.05, help="Seconds to keep repeating before naming the bridges that did not "
+            "acknowledge.")] = 2.0,
+        fleet: FleetOpt = None,
+        listen: ListenOpt = None,
+        connect: ConnectOpt = None,
+        zenoh_cfg: ZenohCfgOpt = None,
+        log_level: LogLevelOpt = "warning",
+    ) -> None:
+        """Emergency stop of the whole fleet, repeated until every bridge acknowledges.
+
+        Every bridge latches the estop (wheels stopped, commands ignored) until `fiedler estop
+        --clear`. Exit code 0 when every bridge of the config acknowledged, 1 otherwise (the
+        line names the bridges that did not). With security on it needs the operator
+        certificate.
+        """
+        from fiedler.agent.estop import EstopSender
+
+        _setup_logging(log_level)
+
+        def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
+                 stop: threading.Event) -> None:
+            sender = EstopSender(s, k, frozenset(cfg.robot_ids))
+            try:
+                result = sender.send(not clear, timeout_s=timeout)
+            finally:
+                sender.close()
+            typer.echo(result.describe())
+            if not result.landed:
+                raise typer.Exit(1)
 
         _serve(config, fleet, listen, connect, zenoh_cfg, body)
 

@@ -52,9 +52,11 @@ def status_table(
         )
     m = statuses.get("mocap", {})
     r = statuses.get("recorder", {})
+    estopped = [rid for rid in robot_ids if statuses.get(f"bridge-{rid}", {}).get("estop")]
     t.caption = (
         f"mocap: {m.get('state', '…')} frame {m.get('frame', '–')}"
         f"{'/' + str(m['max_frames']) if m.get('max_frames') else ''}   "
         f"recorder: {r.get('state', '…')} ({sum((r.get('counts') or {}).values())} records)"
+        + (f"   ESTOPPED: robots {', '.join(map(str, estopped))}" if estopped else "")
     )
     return t

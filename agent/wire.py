@@ -15,7 +15,8 @@ key                                     record          published by
 ``<ns>/cmd/<id>``                       Command         agent, after every tick
 ``<ns>/sim/truth/<id>``                 TruePose        loopback bridge (simulation only)
 ``<ns>/status/<process>``               Status          every process, a few Hz
-``<ns>/estop``                          Estop           anyone (operator, tests)
+``<ns>/estop``                          Estop           the operator (fiedler estop, run)
+``<ns>/estop_ack/<id>``                 EstopAck        bridge, for every Estop it latched
 ``<ns>/alive/<role>/<id>``              liveliness      agent | bridge | mocap | recorder
 ======================================  ==============  =================================
 
@@ -52,6 +53,7 @@ class MsgType(IntEnum):
     ESTOP = 5
     STATUS = 6
     DIAG = 7
+    ESTOP_ACK = 8
 
 
 # ----------------------------------------------------------------------------- records
@@ -135,6 +137,17 @@ class Estop:
 
 
 @dataclass(frozen=True, slots=True)
+class EstopAck:
+    """A bridge's answer to one Estop: it holds `engaged` since it got the Estop whose t_pub is
+    `estop_t_pub` (the Estop's identity: its sender repeats it until every bridge acks)."""
+
+    robot_id: int
+    engaged: bool
+    estop_t_pub: float
+    t_pub: float
+
+
+@dataclass(frozen=True, slots=True)
 class Status:
     """A process's health and counters (a JSON object, at most MAX_JSON_BYTES)."""
 
@@ -151,7 +164,7 @@ class Diag:
     body: dict[str, Any]
 
 
-Record = MocapPose | AgentState | Command | TruePose | Estop | Status | Diag
+Record = MocapPose | AgentState | Command | TruePose | Estop | Status | Diag | EstopAck
 
 # ----------------------------------------------------------------------------- structs
 
@@ -160,6 +173,7 @@ _STATE = struct.Struct("<HBQQdd3d5dd")
 _CMD = struct.Struct("<HBQQdddd")
 _TRUTH = struct.Struct("<HQd3ddd")
 _ESTOP = struct.Struct("<Bd")
+_ESTOP_ACK = struct.Struct("<HBdd")
 _DIAG_HEAD = struct.Struct("<HQ")
 
 _F_OCCLUDED = 1
@@ -229,6 +243,11 @@ def encode(rec: Record) -> bytes:
         return _head(MsgType.TRUE_POSE) + _TRUTH.pack(rec.robot_id, rec.step, rec.t_sim, *vals)
     if isinstance(rec, Estop):
         return _head(MsgType.ESTOP) + _ESTOP.pack(1 if rec.engaged else 0, rec.t_pub)
+    if isinstance(rec, EstopAck):
+        if not _finite(rec.estop_t_pub, rec.t_pub):
+            raise ValueError(f"non-finite estop ack of robot {rec.robot_id}")
+        return _head(MsgType.ESTOP_ACK) + _ESTOP_ACK.pack(
+            rec.robot_id, 1 if rec.engaged else 0, rec.estop_t_pub, rec.t_pub)
     if isinstance(rec, Status):
         obj = json_clean({"process": rec.process, **rec.body})
         data = json.dumps(obj, allow_nan=False).encode()
@@ -286,6 +305,9 @@ class KeySpace:
     def estop(self) -> str:
         return f"{self.ns}/estop"
 
+    def estop_ack(self, rid: int | str) -> str:
+        return f"{self.ns}/estop_ack/{rid}"
+
     def alive(self, role: str, ident: int | str) -> str:
         if role not in ROLES:
             raise ValueError(f"unknown liveliness role {role!r}; roles are {ROLES}")
@@ -316,6 +338,8 @@ class KeySpace:
                 return MsgType.STATUS, proc
             case ["estop"]:
                 return MsgType.ESTOP, ""
+            case ["estop_ack", rid]:
+                return MsgType.ESTOP_ACK, rid
             case ["alive", role, ident]:
                 return None, f"{role}/{ident}"
         return None, None
@@ -339,6 +363,7 @@ _FIXED_SIZE = {
     MsgType.COMMAND: _CMD.size,
     MsgType.TRUE_POSE: _TRUTH.size,
     MsgType.ESTOP: _ESTOP.size,
+    MsgType.ESTOP_ACK: _ESTOP_ACK.size,
 }
 
 
@@ -436,6 +461,15 @@ def decode(
         if not _finite(t_pub):
             return None, "nonfinite"
         return Estop(bool(engaged), t_pub), None
+    if expected is MsgType.ESTOP_ACK:
+        rid, engaged, t_id, t_pub = _ESTOP_ACK.unpack(body)
+        if (bad := id_ok(rid)) is not None:
+            return None, bad
+        if engaged > 1:
+            return None, "flags"
+        if not _finite(t_id, t_pub):
+            return None, "nonfinite"
+        return EstopAck(rid, bool(engaged), t_id, t_pub), None
     if expected is MsgType.STATUS:
         obj = _json_object(body)
         if obj is None or not isinstance(obj.get("process"), str):

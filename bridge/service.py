@@ -9,7 +9,12 @@ validates every record (rejects are counted, never raised), and drives the backe
 * lockstep (loopback only): the robot advances exactly one step of dt per mocap frame n, with
   the command of frame n; a robot whose agent is gone or silent for `lockstep_timeout_s` takes
   its last command for at most round(deadman_s · rate_hz) frames, then zero;
-* estop: an engaged Estop stops the robot and holds it until an Estop(engaged=False).
+* estop (issue 10): on its own subscriber, decoded on the Zenoh thread into a one-record slot
+  (no queue that a flood of commands or garbage can fill), applied before any command of the
+  same wake-up. An engaged Estop is latched (wheels stopped, commands ignored) until an
+  Estop(engaged=False); with security on only the operator role may publish either. Every
+  Estop the bridge holds is acknowledged on `<ns>/estop_ack/<id>` (EstopAck, echoing the
+  Estop's t_pub), so its sender repeats it until every bridge has answered.
 
 Simulation backends expose their true pose, which is published on `<ns>/sim/truth/<id>`.
 On exit (stop flag) the backend is stopped and closed in `finally`.
@@ -33,6 +38,7 @@ from fiedler.agent.ports import BackendStatus, DriveBackend
 log = logging.getLogger(__name__)
 
 REPUBLISH_S = 0.1  # [s] lockstep: re-send the current true pose while nothing advances
+ACK_REPEAT_S = 0.01  # [s] shortest interval between two acks of the same Estop
 
 
 class SimulatedRobot(Protocol):
@@ -56,6 +62,8 @@ class BridgeCounters:
     lockstep_steps: int = 0
     lockstep_timeouts: int = 0
     stale_frames: int = 0
+    estop_acks: int = 0
+    estop_rejects: int = 0
 
 
 class BridgeService:
@@ -101,6 +109,10 @@ class BridgeService:
         self._agent_alive: bool | None = None
         self._declared: list[Any] = []
         self.estop = False
+        self._estop_slot: wire.Estop | None = None  # the newest valid Estop, not yet applied
+        self._estop_seen = 0  # valid Estop records received (callback thread)
+        self._ack_due: wire.Estop | None = None
+        self._last_ack = (-math.inf, None)  # (when, (engaged, t_pub)) of the last ack sent
         self.last_cmd: wire.Command | None = None
         self.last_cmd_mono = -math.inf
         self.driving = False
@@ -121,6 +133,20 @@ class BridgeService:
             self._inbox.append(item)
             self.cond.notify_all()
 
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        """Zenoh thread: decode (cheap, bounded size) and keep the newest valid Estop."""
+        rec, _reason = wire.decode(sample.payload.to_bytes(), wire.MsgType.ESTOP)
+        with self.cond:
+            if not isinstance(rec, wire.Estop):
+                self.counters.estop_rejects += 1
+                return
+            self._estop_seen += 1
+            slot = self._estop_slot
+            # an engaged Estop is never overwritten by a clear older than itself
+            if slot is None or rec.t_pub >= slot.t_pub or (rec.engaged and not slot.engaged):
+                self._estop_slot = rec
+            self.cond.notify_all()
+
     def _on_alive(self, sample: zenoh.Sample) -> None:
         with self.cond:
             self._agent_alive = sample.kind == zenoh.SampleKind.PUT
@@ -136,9 +162,13 @@ class BridgeService:
         s, k = self.session, self.keys
         self.pub_truth = s.declare_publisher(k.truth(self.rid), express=True)
         self.pub_status = s.declare_publisher(k.status(f"bridge-{self.rid}"))
-        self._declared += [self.pub_truth, self.pub_status]
+        self.pub_ack = s.declare_publisher(k.estop_ack(self.rid), priority=zenoh.Priority.REAL_TIME,
+                                           express=True)
+        self._declared += [self.pub_truth, self.pub_status, self.pub_ack]
         self._declared.append(s.declare_subscriber(k.cmd(self.rid), self._on_sample))
-        self._declared.append(s.declare_subscriber(k.estop, self._on_sample))
+        direct = zenoh.handlers.Callback
+        self._declared.append(s.declare_subscriber(
+            k.estop, direct(self._on_estop, indirect=False)))
         if self.lockstep:
             self._declared.append(s.declare_subscriber(k.mocap(self.rid), self._on_sample))
         self._declared.append(
@@ -170,7 +200,11 @@ class BridgeService:
                         self.cond.wait(self.poll_period)
                     items = list(self._inbox)
                     self._inbox.clear()
+                    estop, self._estop_slot = self._estop_slot, None
                 now = time.monotonic()
+                if estop is not None:
+                    self._apply_estop(estop)
+                self._send_ack(now)
                 for key, data, t_recv in items:
                     self._handle(key, data, t_recv)
                 if self.lockstep:
@@ -202,17 +236,41 @@ class BridgeService:
                 self._publish_status()
                 self.undeclare()
 
+    def _apply_estop(self, rec: wire.Estop) -> None:
+        if rec.engaged:
+            if not self.estop:
+                self.counters.estops += 1
+                log.warning("bridge %d: emergency stop (latched)", self.rid)
+            self.backend.stop()
+            self.driving = False
+            self.state = "estop"
+        elif self.estop:
+            log.warning("bridge %d: emergency stop cleared", self.rid)
+            self.state = "idle"
+        self.estop = rec.engaged
+        self._ack_due = rec
+
+    def _send_ack(self, now: float) -> None:
+        """Acknowledge the Estop just applied; a repetition of the same one at most every
+        ACK_REPEAT_S (the sender repeats until it hears the ack; acks may be lost too)."""
+        rec = self._ack_due
+        if rec is None:
+            return
+        ident = (rec.engaged, rec.t_pub)
+        if ident == self._last_ack[1] and now - self._last_ack[0] < ACK_REPEAT_S:
+            return
+        self._ack_due = None
+        self._last_ack = (now, ident)
+        try:
+            self.pub_ack.put(wire.encode(
+                wire.EstopAck(self.rid, rec.engaged, rec.t_pub, time.time())))
+            self.counters.estop_acks += 1
+        except (ValueError, zenoh.ZError) as err:
+            log.error("bridge %d: estop ack not sent: %s", self.rid, err)
+
     def _handle(self, key: str, data: bytes, t_recv: float) -> None:
         rec = wire.decode_sample(self.keys, key, data, self.known, self.rejects)
-        if isinstance(rec, wire.Estop):
-            if rec.engaged and not self.estop:
-                self.counters.estops += 1
-                log.warning("bridge %d: emergency stop", self.rid)
-                self.backend.stop()
-                self.driving = False
-            self.estop = rec.engaged
-            self.state = "estop" if rec.engaged else "idle"
-        elif isinstance(rec, wire.Command):
+        if isinstance(rec, wire.Command):
             self.counters.commands += 1
             if self.last_cmd is not None and rec.frame < self.last_cmd.frame \
                     and self.last_cmd.frame - rec.frame < 100:

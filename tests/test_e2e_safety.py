@@ -123,6 +123,8 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
     assert summary["outcome"] == "emergency"
     [event] = summary["emergencies"]
     assert event["process"] == f"bridge-{victim}" and event["wheels_stopped"], event
+    [estop] = summary["emergency_estops"]
+    assert estop.startswith("estop engaged: acknowledged by bridges"), estop
     rows = tap.of(victim)
     after = rows[rows[:, 0] > t_kill]
     zero = after[(after[:, 2] == 0.0) & (after[:, 3] == 0.0)]
