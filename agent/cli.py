@@ -12,6 +12,7 @@ import typer
 from fiedler.agent.config import ConfigError, config_json_schema, load_config
 from fiedler.agent.core.estimator import EstimatorGainError
 from fiedler.agent.runtime_cli import register as register_runtime
+from fiedler.agent.security_cli import register as register_keys
 
 app = typer.Typer(
     name="fiedler",
@@ -169,7 +170,8 @@ def report(
 # --- command registration -------------------------------------------------------------------
 # Each area defines its commands in its own module with `register(app)`; this is the only place
 # that joins agent, bridge and mocap. One call per module, sorted.
-register_runtime(app)  # agent, bridge, mocap, record, run, router, virtual-create, vicon-emulator
+register_keys(app)  # keys init
+register_runtime(app)  # agent, bridge, mocap, record, run, estop, router, virtual-create, ...
 # --- end of command registration ------------------------------------------------------------
 
 

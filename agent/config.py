@@ -248,6 +248,19 @@ class PaperRef(_Model):
     notes: str = ""
 
 
+class SecurityConfig(_Model):
+    """Fleet credentials (issue 10; docs/security.md). Off (plain TCP, anyone on the network
+    may read and publish) unless `credentials` is set."""
+
+    credentials: str | None = Field(
+        None,
+        description="Directory made by `fiedler keys init DIR --config CONFIG` (relative: to "
+        "this YAML file's folder). Set: every process uses mutually authenticated TLS "
+        "(tls/ endpoints) and the fleet's access-control rules, and refuses to start "
+        "without a valid certificate.",
+    )
+
+
 class ExperimentConfig(_Model):
     """One experiment: robots, gains, estimator, timing. The root of every YAML file."""
 
@@ -266,6 +279,7 @@ class ExperimentConfig(_Model):
     runtime: RuntimeConfig = RuntimeConfig()
     bridge: BridgeConfig = BridgeConfig()
     mocap: MocapConfig = MocapConfig()
+    security: SecurityConfig = SecurityConfig()
 
     @field_validator("robots")
     @classmethod

@@ -256,10 +256,11 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
     base = [opts.python, "-m", "fiedler.agent.cli"]
     common = ["--fleet", opts.fleet, "--clock", opts.clock, "--log-level", opts.log_level]
     no_clock = ["--fleet", opts.fleet, "--log-level", opts.log_level]
-    rendezvous = [tcp_endpoint(ports[0]), tcp_endpoint(ports[1])]
+    tls = cfg.security.credentials is not None  # security on: every endpoint is tls/
+    rendezvous = [tcp_endpoint(ports[0], tls=tls), tcp_endpoint(ports[1], tls=tls)]
 
     def zargs(i: int) -> list[str]:
-        args = ["--listen", tcp_endpoint(ports[i])]
+        args = ["--listen", tcp_endpoint(ports[i], tls=tls)]
         for j, ep in enumerate(rendezvous):
             if j != i:
                 args += ["--connect", ep]
@@ -441,6 +442,8 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     if problem:
         console.print(f"[red]error:[/] {problem}")
         return 2
+    security = _check_credentials(cfg, opts)  # SecurityError (one line) before anything starts
+    tls = security is not None
     out = opts.out or _default_out(cfg)
     out.parent.mkdir(parents=True, exist_ok=True)
     report_dir = opts.report_dir or out.with_name(out.stem + "_report")
@@ -463,10 +466,10 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     old = {s: signal.signal(s, on_signal)
            for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     watch = Watch()
-    zc = zenoh_config(cfg.runtime, listen=[tcp_endpoint(ports[2])],
-                      connect=[*rendezvous, *opts.connect])
-    session = zenoh.open(zc)
     keys = wire.KeySpace(opts.fleet)
+    zc = zenoh_config(cfg.runtime, listen=[tcp_endpoint(ports[2], tls=tls)],
+                      connect=[*rendezvous, *opts.connect], security=security)
+    session = zenoh.open(zc)
     sender = EstopSender(session, keys, frozenset(cfg.robot_ids))
 
     def fleet_estop(dead: str) -> None:
@@ -538,6 +541,26 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     if deaths or unclean or safety_failed or emergency.events or outcome != "done":
         return EXIT_FAILED
     return EXIT_OK
+
+
+def _check_credentials(cfg: ExperimentConfig, opts: RunOptions) -> Any:
+    """Security on: every child's identity is checked here, so a missing or expired
+    certificate stops the run in one line before any process starts; returns the
+    orchestrator's own (operator) session security, or None when security is off."""
+    from fiedler.agent.security import credentials_dir, load_identity, session_security
+
+    d = credentials_dir(cfg, opts.config_path)
+    if d is None:
+        return None
+    names = ["recorder", "mocap", *(f"{r}-{i}" for i in cfg.robot_ids for r in ("agent",
+                                                                               "bridge"))]
+    if opts.backend == "virtual-create":
+        names += [f"vcreate-{i}" for i in cfg.robot_ids]
+    if opts.mocap == "vicon-udp":
+        names.append("emulator")
+    for cn in names:
+        load_identity(d, cn)
+    return session_security(cfg, opts.config_path, "operator", wire.KeySpace(opts.fleet))
 
 
 def check_options(opts: RunOptions) -> str | None:

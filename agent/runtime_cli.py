@@ -109,12 +109,17 @@ def _serve(
     zcfg: Path | None,
     body: Callable[[zenoh.Session, ExperimentConfig, wire.KeySpace, threading.Event], None],
     *,
+    identity: str,
     mode: str | None = None,
 ) -> None:
+    """Open this process's session (as `identity` when security is on) and run body."""
+    from fiedler.agent.security import session_security
+
     cfg = load_config(config)
     keys = wire.KeySpace(fleet_name(cfg, fleet))
     zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), mode=mode,
-                      config_file=zcfg)
+                      config_file=zcfg,
+                      security=session_security(cfg, config, identity, keys))
     with stop_on_signals() as stop, open_session(zc) as session:
         body(session, cfg, keys, stop)
 
@@ -180,7 +185,8 @@ def make_source(name: str, cfg: ExperimentConfig, path: Path | None, *,
 
 
 def _serve_virtual_robot(
-    cfg: ExperimentConfig, robot_id: int, core: object, *, link: Path | None, rate_hz: float,
+    cfg: ExperimentConfig, robot_id: int, core: object, *, config_path: Path | None,
+    link: Path | None, rate_hz: float,
     truth_hz: float | None, fleet: str | None, listen: list[str] | None,
     connect: list[str] | None, zcfg: Path | None,
 ) -> None:
@@ -200,9 +206,12 @@ def _serve_virtual_robot(
     if not (hz > 0 and hz <= rate_hz):
         raise ConfigError(f"--truth-hz must be in (0, --rate-hz = {rate_hz}], got {hz}")
     every = max(1, round(rate_hz / hz))
+    from fiedler.agent.security import session_security
+
     keys = wire.KeySpace(fleet_name(cfg, fleet))
-    zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), config_file=zcfg)
     name = f"vcreate-{robot_id}"
+    zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), config_file=zcfg,
+                      security=session_security(cfg, config_path, name, keys))
 
     def body(c: VirtualCreate, state: str) -> dict[str, object]:
         p = c.pose
@@ -277,7 +286,7 @@ def register(app: typer.Typer) -> None:
             AgentLoop(s, cfg, robot_id, k, clock=_clock(cfg, clock), stop=stop,
                       wait_recorder=wait_recorder).run()
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(config, fleet, listen, connect, zenoh_cfg, body, identity=f"agent-{robot_id}")
 
     @app.command("bridge")
     def bridge_cmd(
@@ -326,7 +335,7 @@ def register(app: typer.Typer) -> None:
                 status_hz=cfg.runtime.status_hz, stop=stop, wait_recorder=wait_recorder,
             ).run()
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(config, fleet, listen, connect, zenoh_cfg, body, identity=f"bridge-{robot_id}")
 
     @app.command("mocap")
     def mocap_cmd(
@@ -374,7 +383,7 @@ def register(app: typer.Typer) -> None:
                          wait_for=("agent", "bridge", *(("recorder",) if wait_recorder else ())),
                          ).run()
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(config, fleet, listen, connect, zenoh_cfg, body, identity="mocap")
 
     @app.command("record")
     def record_cmd(
@@ -400,7 +409,7 @@ def register(app: typer.Typer) -> None:
             Recorder(s, k, cfg, out, stop=stop,
                      lockstep=_clock(cfg, clock) == "lockstep").run()
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(config, fleet, listen, connect, zenoh_cfg, body, identity="recorder")
 
     @app.command("estop")
     def estop_cmd(
@@ -439,25 +448,36 @@ def register(app: typer.Typer) -> None:
             if not result.landed:
                 raise typer.Exit(1)
 
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(config, fleet, listen, connect, zenoh_cfg, body, identity="operator")
 
     @app.command("router")
     def router_cmd(
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
+        config: Annotated[Path | None, typer.Option(
+            "--config", exists=True, dir_okay=False,
+            help="Experiment YAML: with a `security:` section the router uses the `router` "
+            "certificate, TLS with mutual authentication, and the fleet's access-control "
+            "rules (behind a router they must be on the router: it is the sender).")] = None,
+        fleet: FleetOpt = None,
         log_level: LogLevelOpt = "info",
     ) -> None:
         """Run a Zenoh router (for larger fleets or across subnets) until Ctrl-C.
 
-        Point every process at it with --connect tcp/<router-host>:7447.
+        Point every process at it with --connect tcp/<router-host>:7447 (tls/… with security).
         """
         from fiedler.agent.config import RuntimeConfig
+        from fiedler.agent.security import session_security
 
         _setup_logging(log_level)
-        eps = listen or ["tcp/0.0.0.0:7447"]
+        sec = None
+        if config is not None:
+            cfg = load_config(config)
+            sec = session_security(cfg, config, "router", wire.KeySpace(fleet_name(cfg, fleet)))
+        eps = listen or [f"{'tls' if sec else 'tcp'}/0.0.0.0:7447"]
         zc = zenoh_config(RuntimeConfig(), listen=eps, connect=connect or (), mode="router",
-                          config_file=zenoh_cfg)
+                          config_file=zenoh_cfg, security=sec)
         with stop_on_signals() as stop, open_session(zc) as session:
             log.info("router %s listening on %s", session.info.zid(), eps)
             typer.echo(f"fiedler router listening on {', '.join(eps)} (Ctrl-C to stop)")
@@ -549,7 +569,7 @@ def register(app: typer.Typer) -> None:
             with stop_on_signals() as stop:
                 serve_virtual_create(core, link=link, rate_hz=rate_hz, stop=stop)
             return
-        _serve_virtual_robot(cfg, robot.id, core, link=link, rate_hz=rate_hz,
+        _serve_virtual_robot(cfg, robot.id, core, config_path=config, link=link, rate_hz=rate_hz,
                              truth_hz=truth_hz, fleet=fleet, listen=listen, connect=connect,
                              zcfg=zenoh_cfg)
 
@@ -633,7 +653,7 @@ def register(app: typer.Typer) -> None:
                     from None
 
         typer.echo(f"vicon emulator -> udp {host}:{port}", color=False)
-        _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        _serve(config, fleet, listen, connect, zenoh_cfg, body, identity="emulator")
 
     @app.command("run")
     def run_cmd(

@@ -17,9 +17,15 @@ import socket
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 from fiedler.agent.config import ConfigError, RuntimeConfig
+
+if TYPE_CHECKING:
+    from fiedler.agent.security import Identity
+
+Security = tuple["Identity", dict[str, Any]]
 
 log = logging.getLogger(__name__)
 
@@ -31,8 +37,14 @@ def zenoh_config(
     connect: Sequence[str] = (),
     mode: str | None = None,
     config_file: str | Path | None = None,
+    security: Security | None = None,
 ) -> zenoh.Config:
-    """The Zenoh config of one process. listen/connect/mode/config_file override rt."""
+    """The Zenoh config of one process. listen/connect/mode/config_file override rt.
+
+    security: (identity, access-control section) from agent.security: every endpoint must be
+    tls/…, the session authenticates with the identity's certificate under the fleet CA
+    (mutual TLS) and enforces the fleet's access-control rules.
+    """
     path = config_file or rt.zenoh_config
     if path is not None:
         p = Path(path)
@@ -60,6 +72,13 @@ def zenoh_config(
             _insert(cfg, "scouting/multicast/interface", rt.multicast_interface)
         _insert(cfg, "scouting/gossip/enabled", rt.gossip)
         _insert(cfg, "transport/link/tx/lease", rt.lease_ms)
+    if security is not None:
+        from fiedler.agent.security import check_endpoints, tls_config
+
+        identity, acl = security
+        check_endpoints([*listen_eps, *connect_eps])
+        _insert(cfg, "transport/link/tls", tls_config(identity))
+        _insert(cfg, "access_control", acl)
     return cfg
 
 
@@ -106,5 +125,6 @@ def free_tcp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
             s.close()
 
 
-def tcp_endpoint(port: int, host: str = "127.0.0.1") -> str:
-    return f"tcp/{host}:{port}"
+def tcp_endpoint(port: int, host: str = "127.0.0.1", *, tls: bool = False) -> str:
+    """A TCP endpoint; tls=True: the same port with TLS on top (security on)."""
+    return f"{'tls' if tls else 'tcp'}/{host}:{port}"
