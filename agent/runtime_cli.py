@@ -11,6 +11,7 @@ mocap/service.py, agent/recorder.py and agent/orchestrator.py.
 from __future__ import annotations
 
 import logging
+import os
 import re
 import signal
 import threading
@@ -84,6 +85,16 @@ def _setup_logging(level: str) -> None:
     zenoh.init_log_from_env_or("error")
 
 
+STOP_DEADLINE_S = 30.0  # [s] after SIGINT/SIGTERM a process exits, finished or not (above
+# every deadline `fiedler run` gives its children, 20 s for the recorder)
+
+
+def _hard_exit(signum: int) -> None:
+    log.error("did not stop within %.0f s of signal %d: exiting now", STOP_DEADLINE_S, signum)
+    logging.shutdown()
+    os._exit(128 + signum)
+
+
 @contextmanager
 def stop_on_signals() -> Iterator[threading.Event]:
     """A stop flag set by SIGINT or SIGTERM (the service loops poll it)."""
@@ -91,6 +102,12 @@ def stop_on_signals() -> Iterator[threading.Event]:
 
     def handler(signum: int, _frame: object) -> None:
         log.info("signal %d: stopping", signum)
+        if not stop.is_set():
+            # A stop that hangs is still a stop: an orphan (its `fiedler run` died, so nobody
+            # escalates to SIGKILL) exits on its own after STOP_DEADLINE_S.
+            t = threading.Timer(STOP_DEADLINE_S, _hard_exit, (signum,))
+            t.daemon = True
+            t.start()
         stop.set()
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -9,6 +9,12 @@ command's way back). Beside it, the raw Zenoh round trip between this process an
 process (callbacks on the receive threads too), same config, same payload size.
 
     .venv/bin/python bench/latency.py --robots 6 --rate 100 --seconds 20
+    .venv/bin/python bench/latency.py --robots 6 --rate 100 --seconds 20 --secure
+
+--secure: the same with security on (issue 10): fresh fleet credentials, every link TLS with
+mutual authentication, every process enforcing the fleet's access-control rules. The mocap
+role then runs on a session with the `mocap` certificate and the bridge role on one with the
+`operator` certificate (which may read commands), both in this process (one clock).
 
 Prints p50/p90/p99/max in ms and writes a JSON line with --json.
 """
@@ -46,7 +52,13 @@ def fleet_config(n: int, rate: float) -> dict:
     return {"name": "bench", "robots": robots, "rate_hz": rate, "duration_s": 3600.0}
 
 
-def zconfig(listen: str, connect: list[str]) -> zenoh.Config:
+def zconfig(listen: str, connect: list[str], security: tuple | None = None) -> zenoh.Config:
+    if security is not None:
+        from fiedler.agent.config import RuntimeConfig
+        from fiedler.agent.transport import zenoh_config
+
+        return zenoh_config(RuntimeConfig(), listen=[listen], connect=connect,
+                            security=security)
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("listen/endpoints", json.dumps([listen]))
@@ -128,16 +140,37 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--warmup", type=float, default=3.0, help="[s] frames not counted")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--secure", action="store_true", help="TLS + mutual auth + ACL")
     args = ap.parse_args()
     n = args.robots
     tmp = Path(tempfile.mkdtemp(prefix="fiedler-bench-"))
     cfg_path = tmp / "bench.yaml"
-    cfg_path.write_text(yaml.safe_dump(fleet_config(n, args.rate)))
+    data = fleet_config(n, args.rate)
     fleet = f"bench{os.getpid()}"
     keys = wire.KeySpace(fleet)
-    ports = free_tcp_ports(n + 1)
-    me = f"tcp/127.0.0.1:{ports[0]}"
-    session = zenoh.open(zconfig(me, []))
+    ports = free_tcp_ports(n + 2)
+    scheme = "tls" if args.secure else "tcp"
+    me = f"{scheme}/127.0.0.1:{ports[0]}"
+    if args.secure:
+        from fiedler.agent.config import parse_config
+        from fiedler.agent.security import identities, init_credentials, session_security
+
+        data["security"] = {"credentials": "creds"}
+        init_credentials(tmp / "creds", identities(parse_config(data)))
+    cfg_path.write_text(yaml.safe_dump(data))
+    if args.secure:
+        from fiedler.agent.config import load_config
+
+        fcfg = load_config(cfg_path)
+        session = zenoh.open(zconfig(me, [], session_security(fcfg, cfg_path, "mocap", keys)))
+        reader_ep = f"tls/127.0.0.1:{ports[n + 1]}"
+        reader = zenoh.open(zconfig(reader_ep, [], session_security(fcfg, cfg_path,
+                                                                    "operator", keys)))
+        connect_to = [me, reader_ep]
+    else:
+        session = zenoh.open(zconfig(me, []))
+        reader = session
+        connect_to = [me]
     lock = threading.Lock()
     sent: dict[int, float] = {}
     lat: list[float] = []
@@ -155,13 +188,14 @@ def main() -> None:
                     lat.append(t - t0)
                     agent_side.append(rec.t_pub - rec.t_capture)
 
-    sub = session.declare_subscriber(f"{keys.ns}/cmd/*", direct(on_cmd))
+    sub = reader.declare_subscriber(f"{keys.ns}/cmd/*", direct(on_cmd))
     rt = zenoh.Priority.REAL_TIME
     pubs = {i: session.declare_publisher(keys.mocap(i), express=True, priority=rt)
             for i in range(1, n + 1)}
     procs = [subprocess.Popen(
         [sys.executable, "-m", "fiedler.agent.cli", "agent", str(cfg_path), "--id", str(i),
-         "--fleet", fleet, "--listen", f"tcp/127.0.0.1:{ports[i]}", "--connect", me],
+         "--fleet", fleet, "--listen", f"{scheme}/127.0.0.1:{ports[i]}",
+         *[a for ep in connect_to for a in ("--connect", ep)]],
         cwd=ROOT, start_new_session=True) for i in range(1, n + 1)]
     cfg = fleet_config(n, args.rate)
     period = 1.0 / args.rate
@@ -196,30 +230,37 @@ def main() -> None:
             e2e = pct(lat)
             inside = pct(agent_side)
             expected = counted * n
-        result = {"robots": n, "rate_hz": args.rate, "frame_to_command": e2e,
+        result = {"robots": n, "rate_hz": args.rate, "secure": args.secure,
+                  "frame_to_command": e2e,
                   "frame_pub_to_command_pub": inside,
                   "commands_expected": expected, "commands_received": e2e.get("n", 0),
-                  "zenoh_rtt_same_payload": zenoh_rtt(session, me, 2000, period)}
+                  # the echo is a plain peer: with --secure it could not connect
+                  "zenoh_rtt_same_payload": None if args.secure else
+                  zenoh_rtt(session, me, 2000, period)}
     finally:
         for p in procs:
             p.send_signal(signal.SIGTERM)
         for p in procs:
             p.wait(10)
         sub.undeclare()
+        if reader is not session:
+            reader.close()
         session.close()
     if args.json:
         print(json.dumps(result))
     else:
         f, r = result["frame_to_command"], result["zenoh_rtt_same_payload"]
-        print(f"{n} agents at {args.rate:.0f} Hz, {f['n']} commands "
+        print(f"{n} agents at {args.rate:.0f} Hz{' (secure: mTLS + ACL)' if args.secure else ''}"
+              f", {f['n']} commands "
               f"(of {result['commands_expected']} expected)")
         print(f"  mocap frame → command at bridge: p50 {f['p50_ms']:.3f} ms  p90 "
               f"{f['p90_ms']:.3f}  p99 {f['p99_ms']:.3f}  max {f['max_ms']:.3f}")
         a = result["frame_pub_to_command_pub"]
         print(f"  of which mocap t_pub → agent's command t_pub: p50 {a['p50_ms']:.3f} ms  p90 "
               f"{a['p90_ms']:.3f}  p99 {a['p99_ms']:.3f}  max {a['max_ms']:.3f}")
-        print(f"  raw Zenoh round trip ({period * 1e3:.0f} ms apart): p50 {r['p50_ms']:.3f} ms  "
-              f"p90 {r['p90_ms']:.3f}  p99 {r['p99_ms']:.3f}  max {r['max_ms']:.3f}")
+        if r is not None:
+            print(f"  raw Zenoh round trip ({period * 1e3:.0f} ms apart): p50 {r['p50_ms']:.3f} "
+                  f"ms  p90 {r['p90_ms']:.3f}  p99 {r['p99_ms']:.3f}  max {r['max_ms']:.3f}")
 
 
 if __name__ == "__main__":

@@ -44,6 +44,9 @@ def test_no_child_outlives_fiedler_run(tmp_path: Path, sig: signal.Signals) -> N
         final = {p: mon.status(p) for p in ("bridge-1", "bridge-2", "bridge-3")}
     finally:
         gen.close()
+        if "run" in locals():
+            for pid in fleet_pids(run.fleet).values():  # orphans, if the test failed
+                os.kill(pid, signal.SIGKILL)
     assert gone < ORPHAN_BOUND_S
     assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 130)
     for name, st in final.items():
