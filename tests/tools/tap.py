@@ -1,0 +1,51 @@
+"""Record one key's TruePose records with the (system-wide) monotonic clock, for tests that
+observe a robot from inside its own network namespace (tests/test_netns.py).
+
+    python tests/tools/tap.py CONNECT_ENDPOINT FLEET ROBOT_ID OUT_FILE
+
+Writes one line per true pose: `t_mono v omega x y`, flushed; stops on SIGTERM.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import threading
+import time
+
+import zenoh
+from fiedler.agent import wire
+
+
+def main() -> None:
+    endpoint, fleet, rid_arg, out = sys.argv[1:5]
+    rid = int(rid_arg)
+    keys = wire.KeySpace(fleet)
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    lock = threading.Lock()
+    with open(out, "w") as f:
+        def on(sample: zenoh.Sample) -> None:
+            t = time.monotonic()
+            rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.TRUE_POSE, rid)
+            if isinstance(rec, wire.TruePose):
+                with lock:
+                    f.write(f"{t!r} {rec.v!r} {rec.omega!r} {rec.x!r} {rec.y!r}\n")
+                    f.flush()
+
+        session = zenoh.open(c)
+        sub = session.declare_subscriber(keys.truth(rid), on)
+        print("ready", flush=True)
+        while not stop.wait(0.1):
+            pass
+        sub.undeclare()
+        session.close()
+
+
+if __name__ == "__main__":
+    main()
