@@ -18,7 +18,8 @@ are real time only: lockstep needs the loopback world.
 
 The run ends on its own clock: in real time when the mocap adapter reports `done` (its frame
 budget spent) and the orchestrator's own wall clock agrees (≥ duration − 0.5 s since the first
-frame; a forged early "done" is ignored), or at duration + 2 s at the latest; in lockstep when
+frame, or 80 % of the duration for long runs; a forged early "done" is ignored), or at
+duration + 2 s at the latest; in lockstep when
 `done` comes with the whole frame budget seen. Then, in order:
 agents (SIGTERM → each publishes a zero command), bridges (→ wheels stopped; a Create
 backend sends zero wheels, Passive and Stop), then together the virtual Creates (they read
@@ -72,6 +73,10 @@ VITAL_ROLES = ("mocap", "recorder", "emulator")  # the run cannot go on without 
 STOP_ORDER: tuple[tuple[str, ...], ...] = (
     ("agent",), ("bridge",), ("vcreate", "mocap", "emulator"), ("recorder",))
 END_SLACK_S = 0.5  # [s] the mocap's first frame reaches us up to a status period (0.25 s) late
+# ... and a hardware source counts received frames, so a backlog of datagrams read at start
+# makes its "done" early (~1 s measured with the Vicon emulator): a forged "done" can shorten
+# a run by at most this fraction (with security on it cannot be forged at all)
+END_SLACK_FRACTION = 0.2
 END_GRACE_S = 2.0  # [s] real time: the run ends this long after its duration, done or not
 LINK_TIMEOUT_S = 30.0  # [s] for a virtual Create's pty link to appear (imports + session)
 
@@ -624,7 +629,7 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
                 if opts.clock == "lockstep":
                     if last_frame >= frames - 1:
                         return "done"
-                elif elapsed >= duration - END_SLACK_S:
+                elif elapsed >= duration - max(END_SLACK_S, END_SLACK_FRACTION * duration):
                     return "done"
                 if not early_done:
                     early_done = True
