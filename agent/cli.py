@@ -25,6 +25,7 @@ from fiedler.agent.cli_support import log_level as effective_level
 from fiedler.agent.config import ConfigError, config_json_schema
 from fiedler.agent.core.estimator import EstimatorGainError
 from fiedler.agent.runtime_cli import register as register_runtime
+from fiedler.agent.security_cli import register as register_keys
 from fiedler.agent.verdict import EXIT_FAILED
 
 app = typer.Typer(
@@ -318,7 +319,8 @@ def report(
 # --- command registration -------------------------------------------------------------------
 # Each area defines its commands in its own module with `register(app)`; this is the only place
 # that joins agent, bridge and mocap. One call per module, sorted.
-register_runtime(app)  # agent, bridge, mocap, record, run, router, virtual-create, vicon-emulator
+register_keys(app)  # keys init
+register_runtime(app)  # agent, bridge, mocap, record, run, estop, router, virtual-create, ...
 # --- end of command registration ------------------------------------------------------------
 
 

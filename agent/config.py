@@ -274,6 +274,12 @@ class RuntimeConfig(_Model):
     own_pose_max_age_s: PositiveFloat = Field(
         0.1, description="[s] without a fresh own mocap pose the agent commands zero."
     )
+    frame_max_age_s: PositiveFloat = Field(
+        0.25,
+        description="[s] real time: a mocap frame that waited longer than this (queued in the "
+        "agent, or since the mocap published it; hosts' clocks synchronised) moves nothing: "
+        "the agent ticks on it but commands zero (a frozen or lagging agent, issue 10).",
+    )
     lockstep_timeout_s: PositiveFloat = Field(
         60.0,
         description="[s] wall time a lockstep participant waits for a peer that is still alive "
@@ -357,6 +363,19 @@ class PaperRef(_Model):
     notes: str = ""
 
 
+class SecurityConfig(_Model):
+    """Fleet credentials (issue 10; docs/security.md). Off (plain TCP, anyone on the network
+    may read and publish) unless `credentials` is set."""
+
+    credentials: str | None = Field(
+        None,
+        description="Directory made by `fiedler keys init DIR --config CONFIG` (relative: to "
+        "this YAML file's folder). Set: every process uses mutually authenticated TLS "
+        "(tls/ endpoints) and the fleet's access-control rules, and refuses to start "
+        "without a valid certificate.",
+    )
+
+
 class ExperimentConfig(_Model):
     """One experiment: robots, gains, estimator, timing. The root of every YAML file."""
 
@@ -375,6 +394,7 @@ class ExperimentConfig(_Model):
     runtime: RuntimeConfig = RuntimeConfig()
     bridge: BridgeConfig = BridgeConfig()
     mocap: MocapConfig = MocapConfig()
+    security: SecurityConfig = SecurityConfig()
 
     @field_validator("robots")
     @classmethod

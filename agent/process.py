@@ -162,6 +162,8 @@ class AgentCounters:
     late_frames: int = 0
     untrusted_ticks: int = 0
     late_rounds: int = 0
+    stale_frames: int = 0  # own mocap frames older than frame_max_age_s: zero command
+    frame_age_max_s: float = 0.0
     tick_ms_max: float = 0.0
 
 
@@ -393,6 +395,7 @@ class AgentLoop:
             self.last_frame = n
             return
         self.last_pose_mono = t_recv
+        stale = not self.lockstep and self._stale(rec, t_recv)
         if self.lockstep:
             self._wait_for_peers(n - 1)
         ids, xy, est, age, obstacles = self._peer_arrays(n)
@@ -425,6 +428,8 @@ class AgentLoop:
         if not (math.isfinite(v) and math.isfinite(om)):
             log.error("agent %d: non-finite command from the tick at frame %d", self.rid, n)
             v = om = 0.0
+        if stale:
+            v = om = 0.0
         if not all(math.isfinite(x) for x in est_out):
             log.error("agent %d: non-finite estimator state at frame %d", self.rid, n)
             self._publish_zero(n, rec.t_capture)
@@ -454,7 +459,9 @@ class AgentLoop:
                     self.pub_diag.put(diag_msg)
             self.prev_state = self.last_out[0] if self.last_out is not None else None
             self.last_out = (state_msg, cmd, diag_msg)
-        if released and not diag.trusted:
+        if stale:
+            self.phase = "stale"
+        elif released and not diag.trusted:
             self.phase = "holding"
         else:
             self.phase = "released" if released else "warm-up"
@@ -466,6 +473,25 @@ class AgentLoop:
             "peers_used": [int(i) for i in ids], "msg_age_frames": age,
             "obstacles": int(obstacles.shape[0]),
         }
+
+    def _stale(self, rec: wire.MocapPose, t_recv: float) -> bool:
+        """Real time: never move on a frame older than runtime.frame_max_age_s (issue 10).
+
+        Its age is the larger of the time it waited here (monotonic, since the Zenoh callback)
+        and the time since the mocap published it (Unix clocks: hosts must be synchronised,
+        docs/runtime.md). After a SIGSTOP/SIGCONT, or when the tick falls behind, queued frames
+        are old: the tick still runs on them (the estimator stays in step) but the command is
+        zero (counter `stale_frames`, largest age `frame_age_max_s`).
+        """
+        age = max(time.monotonic() - t_recv, self.wall() - rec.t_pub)
+        self.counters.frame_age_max_s = max(self.counters.frame_age_max_s, age)
+        if age <= self.cfg.runtime.frame_max_age_s:
+            return False
+        self.counters.stale_frames += 1
+        if self.phase != "stale":
+            log.warning("agent %d: mocap frame %d is %.3f s old: zero command", self.rid,
+                        rec.frame, age)
+        return True
 
     def _wait_for_peers(self, frame: int) -> None:
         """Lockstep: block until every live peer's state of `frame` is in (or it leaves)."""

@@ -1,5 +1,5 @@
-"""Runtime commands of `fiedler`: agent, bridge, mocap, record, run, router, virtual-create,
-vicon-emulator.
+"""Runtime commands of `fiedler`: agent, bridge, mocap, record, run, estop, router,
+virtual-create, vicon-emulator.
 
 This module is part of the composition root (registered from agent/cli.py): it is where the
 agent, bridge and mocap packages are joined, each process gets its Zenoh session
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import re
 import signal
 import threading
@@ -122,6 +123,16 @@ def _setup_logging(level: str | None, verbose: int = 0, quiet: bool = False,
     return eff
 
 
+STOP_DEADLINE_S = 30.0  # [s] after SIGINT/SIGTERM a process exits, finished or not (above
+# every deadline `fiedler run` gives its children, 20 s for the recorder)
+
+
+def _hard_exit(signum: int) -> None:
+    log.error("did not stop within %.0f s of signal %d: exiting now", STOP_DEADLINE_S, signum)
+    logging.shutdown()
+    os._exit(128 + signum)
+
+
 @contextmanager
 def stop_on_signals() -> Iterator[threading.Event]:
     """A stop flag set by SIGINT or SIGTERM (the service loops poll it)."""
@@ -129,6 +140,12 @@ def stop_on_signals() -> Iterator[threading.Event]:
 
     def handler(signum: int, _frame: object) -> None:
         log.info("signal %d: stopping", signum)
+        if not stop.is_set():
+            # A stop that hangs is still a stop: an orphan (its `fiedler run` died, so nobody
+            # escalates to SIGKILL) exits on its own after STOP_DEADLINE_S.
+            t = threading.Timer(STOP_DEADLINE_S, _hard_exit, (signum,))
+            t.daemon = True
+            t.start()
         stop.set()
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -147,11 +164,20 @@ def _serve(
     zcfg: Path | None,
     body: Callable[[zenoh.Session, ExperimentConfig, wire.KeySpace, threading.Event], None],
     *,
+    identity: str,
+    config_path: str | Path | None = None,
     mode: str | None = None,
 ) -> None:
+    """Open this process's session (as `identity` when security is on) and run body.
+
+    config_path: the experiment file, where a relative `security.credentials` is resolved.
+    """
+    from fiedler.agent.security import session_security
+
     keys = wire.KeySpace(fleet_name(cfg, fleet))
     zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), mode=mode,
-                      config_file=zcfg)
+                      config_file=zcfg,
+                      security=session_security(cfg, config_path, identity, keys))
     with stop_on_signals() as stop, open_session(zc) as session:
         body(session, cfg, keys, stop)
 
@@ -307,7 +333,8 @@ class AnnouncedBackend:
 
 
 def _serve_virtual_robot(
-    cfg: ExperimentConfig, robot_id: int, core: object, *, link: Path | None, rate_hz: float,
+    cfg: ExperimentConfig, robot_id: int, core: object, *, config_path: Path | None,
+    link: Path | None, rate_hz: float,
     truth_hz: float | None, fleet: str | None, listen: list[str] | None,
     connect: list[str] | None, zcfg: Path | None,
 ) -> None:
@@ -327,9 +354,12 @@ def _serve_virtual_robot(
     if not (hz > 0 and hz <= rate_hz):
         raise ConfigError(f"--truth-hz must be in (0, --rate-hz = {rate_hz}], got {hz}")
     every = max(1, round(rate_hz / hz))
+    from fiedler.agent.security import session_security
+
     keys = wire.KeySpace(fleet_name(cfg, fleet))
-    zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), config_file=zcfg)
     name = f"vcreate-{robot_id}"
+    zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), config_file=zcfg,
+                      security=session_security(cfg, config_path, name, keys))
 
     def body(c: VirtualCreate, state: str) -> dict[str, object]:
         p = c.pose
@@ -431,7 +461,8 @@ def register(app: typer.Typer) -> None:
                 sub.undeclare()
                 watch.close()
 
-        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body, identity=f"agent-{robot_id}",
+               config_path=path)
 
     @app.command("bridge")
     def bridge_cmd(
@@ -506,7 +537,8 @@ def register(app: typer.Typer) -> None:
             finally:
                 watch.close()
 
-        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body, identity=f"bridge-{robot_id}",
+               config_path=path)
 
     @app.command("mocap")
     def mocap_cmd(
@@ -578,7 +610,8 @@ def register(app: typer.Typer) -> None:
             finally:
                 watch.close()
 
-        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body, identity="mocap",
+               config_path=path)
 
     @app.command("record")
     def record_cmd(
@@ -630,10 +663,19 @@ def register(app: typer.Typer) -> None:
                 if view is not None:
                     view.close()
 
-        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body, identity="recorder",
+               config_path=_path)
 
-    @app.command("router")
-    def router_cmd(
+    @app.command("estop")
+    def estop_cmd(
+        config: ConfigArg,
+        clear: Annotated[bool, typer.Option(
+            "--clear", help="Release a latched estop (the bridges drive again on fresh "
+            "commands).")] = False,
+        timeout: Annotated[float, typer.Option(
+            min=0.05, help="Seconds to keep repeating before naming the bridges that did not "
+            "acknowledge.")] = 2.0,
+        fleet: FleetOpt = None,
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
@@ -641,16 +683,62 @@ def register(app: typer.Typer) -> None:
         verbose: VerboseOpt = 0,
         quiet: QuietOpt = False,
     ) -> None:
+        """Emergency stop of the whole fleet, repeated until every bridge acknowledges.
+
+        Every bridge latches the estop (wheels stopped, commands ignored) until `fiedler estop
+        --clear`. Exit code 0 when every bridge of the config acknowledged, 1 otherwise (the
+        line names the bridges that did not). With security on it needs the operator
+        certificate.
+        """
+        from fiedler.agent.estop import EstopSender
+
+        _setup_logging(log_level, verbose, quiet)
+        path, cfg = load_experiment(config)
+
+        def body(s: zenoh.Session, cfg: ExperimentConfig, k: wire.KeySpace,
+                 stop: threading.Event) -> None:
+            sender = EstopSender(s, k, frozenset(cfg.robot_ids))
+            try:
+                result = sender.send(not clear, timeout_s=timeout)
+            finally:
+                sender.close()
+            typer.echo(result.describe())
+            if not result.landed:
+                raise typer.Exit(1)
+
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body, identity="operator",
+               config_path=path)
+
+    @app.command("router")
+    def router_cmd(
+        listen: ListenOpt = None,
+        connect: ConnectOpt = None,
+        zenoh_cfg: ZenohCfgOpt = None,
+        config: Annotated[Path | None, typer.Option(
+            "--config", exists=True, dir_okay=False,
+            help="Experiment YAML: with a `security:` section the router uses the `router` "
+            "certificate, TLS with mutual authentication, and the fleet's access-control "
+            "rules (behind a router they must be on the router: it is the sender).")] = None,
+        fleet: FleetOpt = None,
+        log_level: LogLevelOpt = None,
+        verbose: VerboseOpt = 0,
+        quiet: QuietOpt = False,
+    ) -> None:
         """Run a Zenoh router (for larger fleets or across subnets) until Ctrl-C.
 
-        Point every process at it with --connect tcp/<router-host>:7447.
+        Point every process at it with --connect tcp/<router-host>:7447 (tls/… with security).
         """
         from fiedler.agent.config import RuntimeConfig
+        from fiedler.agent.security import session_security
 
         _setup_logging(log_level, verbose, quiet, default="info")
-        eps = listen or ["tcp/0.0.0.0:7447"]
+        sec = None
+        if config is not None:
+            _p, cfg = load_experiment(str(config))
+            sec = session_security(cfg, config, "router", wire.KeySpace(fleet_name(cfg, fleet)))
+        eps = listen or [f"{'tls' if sec else 'tcp'}/0.0.0.0:7447"]
         zc = zenoh_config(RuntimeConfig(), listen=eps, connect=connect or (), mode="router",
-                          config_file=zenoh_cfg)
+                          config_file=zenoh_cfg, security=sec)
         with stop_on_signals() as stop, open_session(zc) as session:
             log.info("router %s listening on %s", session.info.zid(), eps)
             if not quiet:
@@ -752,7 +840,7 @@ def register(app: typer.Typer) -> None:
             with stop_on_signals() as stop:
                 serve_virtual_create(core, link=link, rate_hz=rate_hz, stop=stop)
             return
-        _serve_virtual_robot(cfg, robot.id, core, link=link, rate_hz=rate_hz,
+        _serve_virtual_robot(cfg, robot.id, core, config_path=config, link=link, rate_hz=rate_hz,
                              truth_hz=truth_hz, fleet=fleet, listen=listen, connect=connect,
                              zcfg=zenoh_cfg)
 
@@ -837,7 +925,8 @@ def register(app: typer.Typer) -> None:
 
         if not quiet:
             typer.echo(f"vicon emulator -> udp {host}:{port}", color=False)
-        _serve(cfg, fleet, listen, connect, zenoh_cfg, body)
+        _serve(cfg, fleet, listen, connect, zenoh_cfg, body, identity="emulator",
+               config_path=_path)
 
     @app.command("run")
     def run_cmd(
