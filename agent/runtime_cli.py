@@ -714,10 +714,11 @@ def register(app: typer.Typer) -> None:
         listen: ListenOpt = None,
         connect: ConnectOpt = None,
         zenoh_cfg: ZenohCfgOpt = None,
-        config: Annotated[Path | None, typer.Option(
-            "--config", exists=True, dir_okay=False,
-            help="Experiment YAML: with a `security:` section the router uses the `router` "
-            "certificate, TLS with mutual authentication, and the fleet's access-control "
+        config: Annotated[str | None, typer.Option(
+            "--config", metavar="CONFIG",
+            help="Experiment YAML (or a shipped config's name): with a `security:` section "
+            "the router uses the `router` certificate, TLS with mutual authentication, and "
+            "the fleet's access-control "
             "rules (behind a router they must be on the router: it is the sender).")] = None,
         fleet: FleetOpt = None,
         log_level: LogLevelOpt = None,
@@ -734,8 +735,8 @@ def register(app: typer.Typer) -> None:
         _setup_logging(log_level, verbose, quiet, default="info")
         sec = None
         if config is not None:
-            _p, cfg = load_experiment(str(config))
-            sec = session_security(cfg, config, "router", wire.KeySpace(fleet_name(cfg, fleet)))
+            cfg_path, cfg = load_experiment(config)
+            sec = session_security(cfg, cfg_path, "router", wire.KeySpace(fleet_name(cfg, fleet)))
         eps = listen or [f"{'tls' if sec else 'tcp'}/0.0.0.0:7447"]
         zc = zenoh_config(RuntimeConfig(), listen=eps, connect=connect or (), mode="router",
                           config_file=zenoh_cfg, security=sec)

@@ -232,6 +232,8 @@ def grants(cfg: ExperimentConfig, keys: wire.KeySpace) -> dict[str, Grants]:
 
 
 LIVELINESS_MSGS = ["declare_liveliness_subscriber", "liveliness_query", "reply"]
+ADV = "@adv/**"  # zenoh-ext advanced publishers' cache, heartbeat and liveliness (agent.streams)
+RECOVERING = ("recorder",)  # identities that subscribe with miss recovery (the recorder)
 
 
 def acl_rules(cfg: ExperimentConfig, keys: wire.KeySpace) -> dict[str, Any]:
@@ -256,21 +258,40 @@ def acl_rules(cfg: ExperimentConfig, keys: wire.KeySpace) -> dict[str, Any]:
          "messages": LIVELINESS_MSGS, "key_exprs": [f"{ns}/alive/**"]},
         {"id": "router-all", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": ["put", "delete", "declare_subscriber", "liveliness_token",
-                      *LIVELINESS_MSGS],
+                      "declare_queryable", "query", *LIVELINESS_MSGS],
          "key_exprs": [keys.all]},
+        # The recorder's miss recovery (agent/streams.py): publishers announce their cache
+        # (queryable, liveliness, heartbeat puts) under <key>/@adv/**, the recorder queries it.
+        {"id": "adv-out", "permission": "allow", "flows": ["egress"],
+         "messages": ["declare_queryable", "query", "reply", "put", "liveliness_token",
+                      "declare_liveliness_subscriber", "liveliness_query"],
+         "key_exprs": [f"{ns}/**/{ADV}"]},
+        {"id": "adv-recover", "permission": "allow", "flows": ["ingress"],
+         "messages": ["query", "declare_liveliness_subscriber", "liveliness_query",
+                      "declare_subscriber", "liveliness_token"],
+         "key_exprs": [f"{ns}/**/{ADV}"]},
     ]
     subjects = [{"id": cn, "cert_common_names": [cn]} for cn in fleet_ids]
     policies: list[dict[str, Any]] = [
-        {"id": "fleet-declare", "rules": ["declare-out", "liveliness-in"],
+        {"id": "fleet-declare", "rules": ["declare-out", "liveliness-in", "adv-out"],
          "subjects": fleet_ids},
+        {"id": "recovering", "rules": ["adv-recover"],
+         "subjects": [cn for cn in RECOVERING if cn in table]},
         {"id": "router", "rules": ["router-all"], "subjects": ["router"]},
     ]
     for cn, gr in table.items():
         own: list[str] = []
         if gr.publish:
+            # a cache reply carries the sample's own key: X may answer recovery on its keys
             rules.append({"id": f"{cn}-publish", "permission": "allow", "flows": ["ingress"],
-                          "messages": ["put", "delete"], "key_exprs": list(gr.publish)})
-            own.append(f"{cn}-publish")
+                          "messages": ["put", "delete", "reply"],
+                          "key_exprs": list(gr.publish)})
+            # ...and the recovery side of the same streams: cache, heartbeat, announcement
+            rules.append({"id": f"{cn}-publish-adv", "permission": "allow",
+                          "flows": ["ingress"],
+                          "messages": ["put", "reply", "declare_queryable", "liveliness_token"],
+                          "key_exprs": [f"{k}/{ADV}" for k in gr.publish]})
+            own += [f"{cn}-publish", f"{cn}-publish-adv"]
         if gr.read:
             rules.append({"id": f"{cn}-read", "permission": "allow", "flows": ["egress"],
                           "messages": ["put", "delete"], "key_exprs": list(gr.read)})

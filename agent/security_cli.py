@@ -6,7 +6,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from fiedler.agent.config import load_config
+from fiedler.agent.cli_support import QuietOpt, VerboseOpt, load_experiment, setup_logging
+from fiedler.agent.cli_support import log_level as effective_level
 
 keys_app = typer.Typer(help="Fleet credentials: a CA and one certificate per process identity.",
                        no_args_is_help=True)
@@ -16,10 +17,10 @@ keys_app = typer.Typer(help="Fleet credentials: a CA and one certificate per pro
 def keys_init(
     directory: Annotated[Path, typer.Argument(help="Where the CA and certificates go "
                                               "(created 0700; every file 0600).")],
-    config: Annotated[Path, typer.Option(
-        "--config", exists=True, dir_okay=False,
-        help="Experiment YAML: one certificate per robot for agent-K, bridge-K, vcreate-K, "
-        "plus mocap, emulator, recorder, operator, router.")],
+    config: Annotated[str, typer.Option(
+        "--config", metavar="CONFIG",
+        help="Experiment YAML (or a shipped config's name): one certificate per robot for "
+        "agent-K, bridge-K, vcreate-K, plus mocap, emulator, recorder, operator, router.")],
     days: Annotated[float, typer.Option(min=0.001, help="Validity in days.")] = 365.0,
     host: Annotated[list[str] | None, typer.Option(
         "--host", help="Extra DNS name or IP for the certificates' subjectAltName "
@@ -27,6 +28,8 @@ def keys_init(
     force: Annotated[bool, typer.Option(
         "--force", help="Replace an existing CA (every old certificate stops working).")]
     = False,
+    verbose: VerboseOpt = 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Make the fleet CA and every certificate the config's fleet needs, with `cryptography`.
 
@@ -36,9 +39,12 @@ def keys_init(
     """
     from fiedler.agent.security import identities, init_credentials
 
-    cfg = load_config(config)
+    setup_logging(effective_level(None, verbose, quiet), quiet)
+    _path, cfg = load_experiment(config)
     names = identities(cfg)
     written = init_credentials(directory, names, days=days, hosts=host or (), force=force)
+    if quiet:
+        return
     typer.echo(f"wrote {len(written)} files to {directory}: fleet CA + {len(names)} "
                f"certificates ({', '.join(names)}), valid {days:g} days")
     typer.echo(f"now add to {config}:  security: {{credentials: {directory}}}")
