@@ -45,14 +45,18 @@ from fiedler.agent.streams import (
 log = logging.getLogger(__name__)
 
 QUEUE_MAX = 10_000  # liveliness events buffered (joins and leaves: a handful per process)
-FIFO_CAPACITY = 20_000
-"""[samples] waiting between Zenoh's receive threads and the writer: ≈ 8 s of a 6-robot fleet
-at 100 Hz; at most MAX_PAYLOAD_BYTES each is copied out, so the recorder's memory stays bounded
-(when it is full, Zenoh holds back on the link and the publishers' caches cover the gap)."""
+FIFO_CAPACITY = 8_000
+"""[samples] waiting between Zenoh's receive threads and the writer: ≈ 3 s of a 6-robot fleet
+at 100 Hz. With Zenoh's receive limit (transport.MAX_MESSAGE_BYTES) the queue holds at most
+FIFO_CAPACITY × 64 KiB whatever arrives, and only payloads of at most MAX_PAYLOAD_BYTES are
+copied out: the recorder's memory stays bounded. When the queue is full Zenoh holds back on
+the link; the publishers' caches (agent/streams.py) then cover the gap."""
 DRAIN_BATCH = 2000
 IDLE_SLEEP_S = 0.002
 STOP_DRAIN_S = 0.5
 """[s] the recorder keeps draining after the stop request (recoveries in flight)."""
+STOP_DRAIN_MAX_S = 3.0
+"""[s] after the stop request the log is closed even if samples keep coming."""
 
 
 def fleet_connectivity(
@@ -154,6 +158,10 @@ class Recorder:
                         # Take what is still in flight (recoveries included) before closing.
                         stop_at = stop_at or now
                         if now - stop_at >= STOP_DRAIN_S and n < DRAIN_BATCH:
+                            break
+                        if now - stop_at >= STOP_DRAIN_MAX_S:  # a flood never lets up
+                            log.warning("recorder: still receiving %.0f s after the stop; "
+                                        "closing the log", STOP_DRAIN_MAX_S)
                             break
                     if not n and not events:
                         time.sleep(IDLE_SLEEP_S)

@@ -65,10 +65,16 @@ def zenoh_config(
         # it (17 % of /tf lost). 16 batches absorb a burst; the drop rule stays (agent/streams.py
         # recovers what is still dropped for the recorder).
         _insert(cfg, "transport/link/tx/queue/size", dict.fromkeys(_PRIORITIES, TX_QUEUE_BATCHES))
+        # Zenoh reassembles messages of up to 1 GiB by default: a flood of huge samples would
+        # sit in a process's memory before any fiedler code could reject it. No fiedler
+        # record exceeds wire.MAX_PAYLOAD_BYTES (≈ 8 kB).
+        _insert(cfg, "transport/link/rx/max_message_size", MAX_MESSAGE_BYTES)
     return cfg
 
 
 TX_QUEUE_BATCHES = 16
+MAX_MESSAGE_BYTES = 64 * 1024
+"""[B] largest Zenoh message a fiedler process accepts (its records are at most ≈ 8 kB)."""
 _PRIORITIES = ("control", "real_time", "interactive_high", "interactive_low", "data_high", "data",
                "data_low", "background")
 
