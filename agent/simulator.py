@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Literal, Protocol
 
 import numpy as np
@@ -300,5 +300,6 @@ def _log_tick(
         log.estimator(t, rid, [float(e) for e in est[k]], float(lam_hat[k]), bool(released[k]))
         log.command(t, rid, float(v[k]), float(omega[k]))
         if diags:
-            log.diagnostics(t, rid, diags[k])  # a dataclass: the writer reads its fields
+            d = diags[k]  # its fields as a dict, shallow (asdict deep-copied every tuple)
+            log.diagnostics(t, rid, {f.name: getattr(d, f.name) for f in fields(d)})
     log.fleet(t, metrics.lambda2, metrics.det_m, metrics.d_min, metrics.d_min_pair)

@@ -255,7 +255,9 @@ def test_fleet_tick_equals_agent_tick_for_every_agent(seed):
     n = 6
     data = copy.deepcopy(BASE)
     data["robots"] = [
-        {"id": i + 1, "start": {"x": 0.0, "y": 0.0}, "goal": list(rng.uniform(-2, 2, 2))}
+        # placeholder starts (the tick gets its poses below), as the config requires: > r apart
+        # and a connected chain
+        {"id": i + 1, "start": {"x": 0.5 * i, "y": 0.0}, "goal": list(rng.uniform(-2, 2, 2))}
         for i in range(n)
     ]
     data["robots"][2].pop("goal")
@@ -413,7 +415,7 @@ def test_obstacles_repel_but_nan_obstacles_change_nothing():
             "name": "obstacle",
             "robots": [
                 {"id": 1, "start": {"x": 0.0, "y": 0.0}, "goal": [2.0, 0.05]},
-                {"id": 2, "start": {"x": 0.0, "y": 3.0}},
+                {"id": 2, "start": {"x": 0.0, "y": 2.2}},  # < rho2: a connected start
             ],
             "release": {"hold_s": 0.0},
         }
