@@ -211,7 +211,7 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
     lab.start("base", "recorder", [*py, "record", str(CONFIG), "--out", str(out), *common,
                                    *zargs("base", 7447)])
     lab.start("base", "mocap", [*py, "mocap", str(CONFIG), "--source", "sim",
-                                "--wait-recorder", "--duration", "18", *common,
+                                "--wait-recorder", "--duration", "25", *common,
                                 *zargs("base", 7448)])
     where = {1: "r1", 2: "r2", 3: "r2"}
     for rid in cfg.robot_ids:

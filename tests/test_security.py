@@ -213,6 +213,14 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
     op = _session("operator", creds, connect=[], listen=[f"tls/127.0.0.1:{p_op}"], acl=acl)
     tap = Tap()
     op.declare_subscriber(f"{keys.ns}/status/*", tap.on_status)
+    speeds4: list[float] = []  # robot 4's applied speed, from its true pose records
+
+    def on_truth4(sample: zenoh.Sample) -> None:
+        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.TRUE_POSE, 4)
+        if isinstance(rec, wire.TruePose):
+            speeds4.append(abs(rec.v))
+
+    op.declare_subscriber(keys.truth(4), on_truth4)
     out = tmp_path / "run.mcap"
     run = subprocess.Popen(
         [sys.executable, "-m", "fiedler.agent.cli", "run", str(config), "--out", str(out),
@@ -237,6 +245,7 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
         seen = Tap()
         att.declare_subscriber(f"{keys.ns}/**", seen.on_any)
         time.sleep(1.0)  # let the attacker meet the peers (gossip); nothing is waited on
+        n_before = len(speeds4)
         t_att = time.monotonic()
         n = 0
         while time.monotonic() - t_att < 3.0:  # 600 forged commands etc., as in issue 10
@@ -284,11 +293,17 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
     for i in cfg.robot_ids:
         b = summary["final_status"][f"bridge-{i}"]["counters"]
         assert b["estops"] == 1, (i, b)  # the operator's, never the insider's
+    # robot 4 never applied a forged 0.3 m/s, not even for one frame (the holding controller
+    # itself commands a few mm/s at most)
+    attacked = speeds4[n_before:]
+    assert len(attacked) > 100 and max(attacked) < 0.05, max(attacked, default=None)
     log = read_log(out)
     for r in cfg.robots:
         tp = log.robots[r.id].true_pose
         drift = np.hypot(tp.x - r.start.x, tp.y - r.start.y).max()
-        assert drift < 0.01, f"robot {r.id} moved {drift:.3f} m"
+        # 600 forged commands moved a robot 0.96 m in issue 10; holding still under a loaded
+        # machine's estimator lag moves one up to ~1 cm
+        assert drift < 0.05, f"robot {r.id} moved {drift:.3f} m"
         pose = log.robots[r.id].pose
         assert np.hypot(pose.x - 5.0, pose.y - 5.0).min() > 1.0, f"a forged pose of {r.id}"
     est = log.robots[1].estimator
