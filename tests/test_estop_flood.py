@@ -179,3 +179,21 @@ def test_fiedler_estop_names_the_bridges_that_did_not_answer() -> None:
     assert r.returncode == 1, r.stdout + r.stderr
     assert "estop engaged: NOT acknowledged by bridges [1, 2, 3]" in r.stdout
     assert "Traceback" not in r.stderr
+
+
+def test_live_table_shows_who_is_estopped() -> None:
+    from fiedler.agent.status_view import status_table
+    from rich.console import Console
+
+    statuses = {"bridge-1": {"state": "estop", "estop": True},
+                "bridge-2": {"state": "driving", "estop": False},
+                "bridge-3": {"state": "estop", "estop": True}}
+    table = status_table([1, 2, 3], statuses, {}, title="t")
+    console = Console(width=200, record=True)
+    console.print(table)
+    text = console.export_text()
+    assert "ESTOPPED: robots 1, 3" in text
+    calm = status_table([1, 2], {"bridge-1": {"estop": False}}, {}, title="t")
+    c2 = Console(width=200, record=True)
+    c2.print(calm)
+    assert "ESTOPPED" not in c2.export_text()

@@ -31,11 +31,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 import zenoh
 from e2e_support import CONFIGS, REPO, wait_for
 from fiedler.agent import wire
 from fiedler.agent.config import load_config
 from fiedler.agent.recording import read_log
+from fiedler.agent.security import identities, init_credentials, session_security
+from fiedler.agent.transport import zenoh_config
 
 pytestmark = pytest.mark.e2e
 
@@ -81,6 +84,7 @@ class Lab:
     subnet: str
     procs: list[tuple[str, subprocess.Popen[bytes]]] = field(default_factory=list)
     log_dir: Path = Path()
+    scheme: str = "tcp"
 
     def ns(self, host: str) -> str:
         return f"{self.tag}-{host}"
@@ -89,7 +93,7 @@ class Lab:
         return f"{self.subnet}.{HOSTS[host]}"
 
     def ep(self, host: str, port: int) -> str:
-        return f"tcp/{self.ip(host)}:{port}"
+        return f"{self.scheme}/{self.ip(host)}:{port}"
 
     def start(self, host: str, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
         logf = (self.log_dir / f"{name}.log").open("wb")
@@ -184,11 +188,22 @@ def _tap_rows(path: Path) -> np.ndarray:
 
 
 @needs_netns
-@pytest.mark.parametrize("topology", ["peers", "router"])
+@pytest.mark.parametrize("topology", ["peers", "router", "secure-peers"])
 def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp_path: Path,
                                                                    topology: str) -> None:
-    cfg = load_config(CONFIG)
+    """secure-peers: the lab set-up of docs/security.md (credentials from `keys init`, tls/
+    endpoints, every process with its own certificate and the fleet's rules)."""
+    config = CONFIG
     fleet = f"n{uuid.uuid4().hex[:8]}"
+    secure = topology.startswith("secure")
+    if secure:
+        data = yaml.safe_load(CONFIG.read_text())
+        data["security"] = {"credentials": str(tmp_path / "creds")}
+        config = tmp_path / "secured.yaml"
+        config.write_text(yaml.safe_dump(data))
+        init_credentials(tmp_path / "creds", identities(load_config(config)))
+        lab.scheme = "tls"
+    cfg = load_config(config)
     py = [sys.executable, "-m", "fiedler.agent.cli"]
     common = ["--fleet", fleet, "--clock", "realtime", "--log-level", "info"]
     rec_ep, mocap_ep = lab.ep("base", 7447), lab.ep("base", 7448)
@@ -208,26 +223,31 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         return out
 
     out = tmp_path / "run.mcap"
-    lab.start("base", "recorder", [*py, "record", str(CONFIG), "--out", str(out), *common,
+    lab.start("base", "recorder", [*py, "record", str(config), "--out", str(out), *common,
                                    *zargs("base", 7447)])
-    lab.start("base", "mocap", [*py, "mocap", str(CONFIG), "--source", "sim",
+    lab.start("base", "mocap", [*py, "mocap", str(config), "--source", "sim",
                                 "--wait-recorder", "--duration", "25", *common,
                                 *zargs("base", 7448)])
     where = {1: "r1", 2: "r2", 3: "r2"}
     for rid in cfg.robot_ids:
         lab.start(where[rid], f"bridge-{rid}", [
-            *py, "bridge", str(CONFIG), "--id", str(rid), "--backend", "loopback",
+            *py, "bridge", str(config), "--id", str(rid), "--backend", "loopback",
             "--wait-recorder", *common, *zargs(where[rid], 7450 + 2 * rid)])
         lab.start(where[rid], f"agent-{rid}", [
-            *py, "agent", str(CONFIG), "--id", str(rid), "--wait-recorder", *common,
+            *py, "agent", str(config), "--id", str(rid), "--wait-recorder", *common,
             *zargs(where[rid], 7451 + 2 * rid)])
     tap_file = tmp_path / "tap1.txt"
     lab.start("r1", "tap", [sys.executable, str(REPO / "tests" / "tools" / "tap.py"),
-                            lab.ep("r1", 7452), fleet, "1", str(tap_file)])
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("connect/endpoints", json.dumps(rendezvous))
-    c.insert_json5("scouting/multicast/enabled", "false")
+                            lab.ep("r1", 7452), fleet, "1", str(tap_file),
+                            *([str(config)] if secure else [])])
+    if secure:  # the test watches as the operator
+        c = zenoh_config(cfg.runtime, connect=rendezvous, security=session_security(
+            cfg, config, "operator", wire.KeySpace(fleet)))
+    else:
+        c = zenoh.Config()
+        c.insert_json5("mode", '"peer"')
+        c.insert_json5("connect/endpoints", json.dumps(rendezvous))
+        c.insert_json5("scouting/multicast/enabled", "false")
     session = zenoh.open(c)
     watch = Watch()
     try:

@@ -1,7 +1,9 @@
 """Record one key's TruePose records with the (system-wide) monotonic clock, for tests that
 observe a robot from inside its own network namespace (tests/test_netns.py).
 
-    python tests/tools/tap.py CONNECT_ENDPOINT FLEET ROBOT_ID OUT_FILE
+    python tests/tools/tap.py CONNECT_ENDPOINT FLEET ROBOT_ID OUT_FILE [SECURED_CONFIG]
+
+With SECURED_CONFIG (a YAML with a `security:` section) it connects as the `operator`.
 
 Writes one line per true pose: `t_mono v omega x y`, flushed; stops on SIGTERM.
 """
@@ -22,10 +24,19 @@ def main() -> None:
     endpoint, fleet, rid_arg, out = sys.argv[1:5]
     rid = int(rid_arg)
     keys = wire.KeySpace(fleet)
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    c.insert_json5("scouting/multicast/enabled", "false")
+    if len(sys.argv) > 5:
+        from fiedler.agent.config import load_config
+        from fiedler.agent.security import session_security
+        from fiedler.agent.transport import zenoh_config
+
+        cfg = load_config(sys.argv[5])
+        c = zenoh_config(cfg.runtime, connect=[endpoint],
+                         security=session_security(cfg, sys.argv[5], "operator", keys))
+    else:
+        c = zenoh.Config()
+        c.insert_json5("mode", '"peer"')
+        c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        c.insert_json5("scouting/multicast/enabled", "false")
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     lock = threading.Lock()
