@@ -89,9 +89,12 @@ STOP_DEADLINE_S = 30.0  # [s] after SIGINT/SIGTERM a process exits, finished or 
 # every deadline `fiedler run` gives its children, 20 s for the recorder)
 
 
+ORPHAN_DEADLINE_S = 2.0  # [s] the same for a child whose `fiedler run` died (issue 10: < 3 s)
+
+
 def _hard_exit(signum: int) -> None:
-    log.error("did not stop within %.0f s of signal %d: exiting now", STOP_DEADLINE_S, signum)
-    logging.shutdown()
+    # no logging here: the stuck thread may hold a handler's lock
+    os.write(2, f"did not stop in time after signal {signum}: exiting now\n".encode())
     os._exit(128 + signum)
 
 
@@ -99,13 +102,17 @@ def _hard_exit(signum: int) -> None:
 def stop_on_signals() -> Iterator[threading.Event]:
     """A stop flag set by SIGINT or SIGTERM (the service loops poll it)."""
     stop = threading.Event()
+    parent = os.getppid()
 
     def handler(signum: int, _frame: object) -> None:
         log.info("signal %d: stopping", signum)
         if not stop.is_set():
-            # A stop that hangs is still a stop: an orphan (its `fiedler run` died, so nobody
-            # escalates to SIGKILL) exits on its own after STOP_DEADLINE_S.
-            t = threading.Timer(STOP_DEADLINE_S, _hard_exit, (signum,))
+            # A stop that hangs is still a stop. An orphan (its `fiedler run` died: the signal
+            # is PR_SET_PDEATHSIG's, and nobody escalates to SIGKILL) has ORPHAN_DEADLINE_S to
+            # zero its robot and leave; anything else STOP_DEADLINE_S.
+            orphan = os.getppid() != parent
+            t = threading.Timer(ORPHAN_DEADLINE_S if orphan else STOP_DEADLINE_S, _hard_exit,
+                                (signum,))
             t.daemon = True
             t.start()
         stop.set()
