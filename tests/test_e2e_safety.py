@@ -210,7 +210,9 @@ def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: P
           f"on {1e3 * worst:.0f} ms; stale frames dropped {counters['stale_frames']}, "
           f"largest frame age {counters['frame_age_max_s']:.2f} s")
     assert counters["stale_frames"] > 0, "the freeze left no queued frame: the test saw nothing"
-    assert counters["frame_age_max_s"] > 1.5
+    # frames far beyond the limit were queued (how many of the 2 s survive the sender's drop
+    # policy varies: 1.47–2.0 s seen), so the rule below was really exercised
+    assert counters["frame_age_max_s"] > 2 * limit
     # the age is checked before the tick: the command leaves up to one tick (the agent's own
     # worst, counters.tick_ms_max) and its encoding (< 10 ms) later
     margin = counters["tick_ms_max"] / 1e3 + 0.01
