@@ -208,9 +208,8 @@ class _DiagLog:
     def fleet(self, *args, **kwargs) -> None: ...
     def event(self, *args, **kwargs) -> None: ...
 
-    def diagnostics(self, t: float, robot_id: int, diag: object) -> None:
-        # the simulator hands the tick's Diagnostics dataclass (the writer reads its fields)
-        self.n_neighbors[(round(t, 6), robot_id)] = diag.n_neighbors  # type: ignore[attr-defined]
+    def diagnostics(self, t: float, robot_id: int, diag: dict) -> None:
+        self.n_neighbors[(round(t, 6), robot_id)] = diag["n_neighbors"]
 
 
 def test_neighbour_information_is_one_tick_old():
