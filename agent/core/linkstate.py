@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from fiedler.agent.core.graph import bump
+from fiedler.agent.core import kernels
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -69,21 +69,12 @@ def fresh_entries(view: LinkView, frame: int, max_age_frames: int) -> BoolArray:
 def view_lambda2(xy: FloatArray, include: BoolArray, rho1: float, rho2: float) -> FloatArray:
     """λ2 of the bump-weighted Laplacian (II.1–II.2) of each agent's included nodes, (B,).
 
-    Left-out nodes get no edges and the diagonal 2N + 1, above every eigenvalue of the
-    included subgraph (≤ 2·max degree ≤ 2(N − 1) for weights ≤ 1), so the second smallest is
-    that subgraph's λ2; a small bound keeps eigvalsh's absolute error at ~N·1e-16.
+    The Laplacian of the included nodes alone (left-out nodes have no edges), reduced to
+    tridiagonal form and bisected for its second eigenvalue, in one compiled loop
+    (kernels.view_lambda2); it equals numpy's eigvalsh to ~1e-15·N (tests/test_kernels.py).
     Fewer than two included nodes: λ2 = 0 (no graph to speak of).
     """
-    diff = xy[:, :, None, :] - xy[:, None, :, :]
-    dist = np.sqrt((diff * diff).sum(-1))
-    w = bump(dist, rho1, rho2)
-    both = include[:, :, None] & include[:, None, :]
-    w = np.where(both, w, 0.0)
-    n = xy.shape[1]
-    diag = np.arange(n)
-    w[:, diag, diag] = 0.0
-    lap = -w
-    lap[:, diag, diag] = np.where(include, w.sum(-1), 2.0 * n + 1.0)
-    eig = np.linalg.eigvalsh(lap)
-    lam2 = eig[:, 1] if n > 1 else np.zeros(xy.shape[0])
-    return np.where(include.sum(-1) >= 2, lam2, 0.0)
+    return kernels.view_lambda2(
+        np.ascontiguousarray(xy, dtype=np.float64), np.ascontiguousarray(include, dtype=np.bool_),
+        float(rho1), float(rho2),
+    )

@@ -15,20 +15,14 @@ once, the agent process passes B = 1 through `agent_tick`. Both run the very sam
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 from fiedler.agent.config import ExperimentConfig
-from fiedler.agent.core.connectivity import (
-    connectivity_gain,
-    det_gain,
-    global_logdet_gradient,
-    gradient_coefficients,
-    local_leverage,
-)
+from fiedler.agent.core import kernels
+from fiedler.agent.core.connectivity import det_gain, global_logdet_gradient
 from fiedler.agent.core.estimator import (
     EstimatorGains,
     consensus_weights,
@@ -39,9 +33,7 @@ from fiedler.agent.core.estimator import (
     lambda2_estimate,
     validate_gains,
 )
-from fiedler.agent.core.graph import bump_terms, bump_value
-from fiedler.agent.core.potentials import avoidance_coefficients
-from fiedler.agent.core.unicycle import unicycle_command
+from fiedler.agent.core.graph import bump_value
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -98,6 +90,7 @@ class TickParams:
     movable: BoolArray = field(init=False)  # (B,): not pinned
     est_matrices: tuple[FloatArray, FloatArray] = field(init=False)
     est_restart: FloatArray = field(init=False)  # (B, 5): where a diverged estimator restarts
+    kernel_args: tuple[float, ...] = field(init=False)  # scalars of kernels.control_terms
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "formation_gain", np.where(self.has_goal, -self.k_f, 0.0)[:, None])
@@ -108,6 +101,9 @@ class TickParams:
         restart = np.zeros((len(self.robot_ids), 5))
         restart[:, 0], restart[:, 1], restart[:, 2] = y0, y0, y0 * y0
         object.__setattr__(self, "est_restart", restart)
+        object.__setattr__(self, "kernel_args", tuple(float(v) for v in (
+            self.rho1, self.rho2, self.r, self.R, self.k_c, self.k_a, self.alpha_bar,
+            self.lambda_floor, self.weight_floor)))
 
     @classmethod
     def for_robots(cls, cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
@@ -371,42 +367,6 @@ def yang_round(
         return estimator_step(est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
 
 
-def _obstacle_push(own: FloatArray, obstacle_xy: FloatArray, p: TickParams) -> FloatArray:
-    """−k_a ∇V_a (IV.15) of static obstacles (B, K, 2) on every agent; NaN rows ignored."""
-    rel = own[:, None, :2] - obstacle_xy
-    d2 = (rel * rel).sum(-1)
-    coef = -p.k_a * avoidance_coefficients(d2, np.isfinite(d2), p.r, p.R)
-    return (np.where(np.isfinite(rel), rel, 0.0) * coef[..., None]).sum(-2)
-
-
-def _unicycle(
-    p: TickParams, tau: FloatArray, own: FloatArray, move: BoolArray
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """IV.18–IV.20 per moving agent; zero for the others. Also τ saturated to v_max."""
-    n_b = tau.shape[0]
-    v = np.zeros(n_b)
-    omega = np.zeros(n_b)
-    e_theta = np.zeros(n_b)
-    tau_sat = np.zeros((n_b, 2))
-    for b in np.flatnonzero(move):
-        tx, ty = float(tau[b, 0]), float(tau[b, 1])
-        v[b], omega[b], e_theta[b] = unicycle_command(
-            tx,
-            ty,
-            float(own[b, 2]),
-            k_p=p.k_p,
-            K_theta=p.K_theta,
-            v_max=p.v_max,
-            omega_max=p.omega_max,
-            v_sign=p.v_sign,
-        )
-        norm = math.hypot(tx, ty)
-        scale = p.v_max / norm if norm > p.v_max else 1.0
-        if math.isfinite(norm):
-            tau_sat[b] = (tx * scale, ty * scale)
-    return v, omega, e_theta, tau_sat
-
-
 def _fleet_tick(
     own_pose: FloatArray,
     peer_xy: FloatArray,
@@ -427,30 +387,16 @@ def _fleet_tick(
         own = np.where(own_ok[:, None], own_pose, 0.0)
         peer_xy = np.where(valid[..., None], peer_xy, FAR)
         peer_est = np.where(valid[..., None], peer_est, 0.0)
-    peer_xy, peer_est, valid = _nearby_peers(own[:, :2], peer_xy, peer_est, valid, max(p.rho2, p.R))
-    n_b, n_m = valid.shape
-    all_valid = bool(valid.all())
-
-    # Every distance among {k} ∪ peers, and the bump terms of all of them, in one pass.
-    nodes = np.empty((n_b, n_m + 1, 2))
-    nodes[:, 0] = own[:, :2]
-    nodes[:, 1:] = peer_xy if all_valid else np.where(valid[..., None], peer_xy, FAR)
-    diff = nodes[:, :, None, :] - nodes[:, None, :, :]
-    dist = np.sqrt((diff * diff).sum(-1))
-    d = dist[:, 0, 1:]
-    if dist.size <= SPLIT_BUMP_ABOVE:  # one call: cheapest for a single agent
-        psi, log_slope_all = bump_terms(dist, p.rho1, p.rho2)
-        log_slope = log_slope_all[:, 0, 1:]
-    else:  # ψ'/ψ is only needed on the k–j row: half the exp() work for large fleets
-        psi = bump_value(dist, p.rho1, p.rho2)
-        log_slope = bump_terms(d, p.rho1, p.rho2)[1]
-    rel = diff[:, 0, 1:, :]  # x_k − x_j
-    nb = valid & (d < p.rho2)
-    pest = peer_est if all_valid else np.where(valid[..., None], peer_est, 0.0)
+    n_b = own.shape[0]
 
     # λ2 estimate: from an estimator stage, or one synchronous Yang step on peer_est here.
+    nb = pest = None
     if estimate is None:
-        a = psi[:, 0, 1:] * nb
+        rel = own[:, None, :2] - peer_xy
+        d = np.sqrt((rel * rel).sum(-1))
+        nb = valid & (d < p.rho2)
+        pest = np.where(valid[..., None], peer_est, 0.0)
+        a = bump_value(d, p.rho1, p.rho2) * nb
         if p.consensus == "smooth":
             c = bump_value(d, p.consensus_rho1, p.rho2) * nb
         else:
@@ -489,29 +435,28 @@ def _fleet_tick(
         )
     trusted = (health == 0) | (lambda2_override is not None)
 
-    # Connectivity (IV.3a/b or IV.2 / Section III) and avoidance (IV.15) as weights on x_k − x_j.
-    if p.mode == "decentralized":
-        lev = local_leverage(
-            psi[:, 0, 1:],
-            psi[:, 1:, 1:],
-            nb,
-            local_graph=p.local_graph,
-            weight_floor=p.weight_floor,
-        )
-        beta2 = connectivity_gain(lam_used, p.alpha_bar, p.lambda_floor)
-        coef_c = (-p.k_c * beta2)[:, None] * gradient_coefficients(lev, log_slope, d)
-        tau_c = (coef_c[..., None] * rel).sum(-2)
-    else:
-        beta2, tau_c = _centralized_terms(p, nodes, valid)
-    coef_a = -p.k_a * avoidance_coefficients(d * d, valid, p.r, p.R)
-    tau_a = (coef_a[..., None] * rel).sum(-2)
-    if obstacle_xy is not None and obstacle_xy.shape[1] > 0:
-        tau_a = tau_a + _obstacle_push(own, obstacle_xy, p)
+    # Connectivity (IV.3a/b or IV.2 / Section III) and avoidance (IV.15), compiled per agent.
+    own = np.ascontiguousarray(own, dtype=np.float64)
+    peer_xy = np.ascontiguousarray(peer_xy, dtype=np.float64)
+    obstacles = (
+        np.ascontiguousarray(obstacle_xy, dtype=np.float64) if obstacle_xy is not None
+        else np.zeros((n_b, 0, 2))
+    )
+    decentralized = p.mode == "decentralized"
+    tau_c, tau_a, beta2, n_nb = kernels.control_terms(
+        own, peer_xy, np.ascontiguousarray(valid, dtype=np.bool_), obstacles,
+        np.ascontiguousarray(lam_used, dtype=np.float64), decentralized, p.local_graph == "induced",
+        *p.kernel_args,
+    )
+    if not decentralized:
+        beta2, tau_c = _centralized_terms(p, own, peer_xy, peer_est, valid)
     tau_f = p.formation_gain * (own[:, :2] - p.goals)
     tau = tau_c + tau_f + tau_a
 
     move = released & own_ok & p.movable & trusted
-    v, omega, e_theta, tau_sat = _unicycle(p, tau, own, move)
+    v, omega, e_theta, tau_sat = kernels.unicycle(
+        tau, own, move, p.k_p, p.K_theta, p.v_max, p.omega_max, p.v_sign
+    )
 
     new_state = AgentState(
         est=est, released=released, hist=hist, ticks=ticks, n_new=state.n_new + advanced
@@ -520,7 +465,7 @@ def _fleet_tick(
         lambda2_hat=lam_hat,
         lambda2_used=lam_used,
         beta2=beta2,
-        n_neighbors=nb.sum(-1),
+        n_neighbors=n_nb,
         released=released,
         pose_ok=own_ok,
         tau_c=tau_c,
@@ -604,15 +549,16 @@ def _release_test(
 
 
 def _centralized_terms(
-    p: TickParams, nodes: FloatArray, valid: BoolArray
+    p: TickParams, own: FloatArray, peer_xy: FloatArray, peer_est: FloatArray, valid: BoolArray
 ) -> tuple[FloatArray, FloatArray]:
     """IV.2 (β(det M) with det M thresholds) or Section III (always ascend log det M)."""
-    n_b = nodes.shape[0]
+    peer_xy, _, valid = _nearby_peers(own[:, :2], peer_xy, peer_est, valid, max(p.rho2, p.R))
+    n_b = own.shape[0]
     beta = np.zeros(n_b)
     tau_c = np.zeros((n_b, 2))
     for b in range(n_b):
         g_b, det_m = global_logdet_gradient(
-            nodes[b, 0], nodes[b, 1:][valid[b]], p.rho1, p.rho2, weight_floor=p.weight_floor
+            own[b, :2], peer_xy[b][valid[b]], p.rho1, p.rho2, weight_floor=p.weight_floor
         )
         beta[b] = -1.0 if p.mode == "logdet" else det_gain(det_m, p.alpha_bar_det, p.alpha_lower)
         tau_c[b] = -p.k_c * beta[b] * g_b

@@ -1,0 +1,362 @@
+"""Compiled kernels of the tick's hot path (numba): the per-agent control terms and λ2 of a view.
+
+A tick of one agent is ~100 numpy calls on 6×6 arrays, so call overhead, not arithmetic, sets
+its cost (runtime-facts.md §6). These kernels do the same arithmetic as the numpy formulas of
+agent.core.graph / connectivity / potentials / unicycle, element by element in one compiled
+loop per agent. They are the production path of `fleet_tick` (and so of `fiedler agent` and
+`fiedler simulate`); tests/reference_tick.py keeps the numpy implementation and
+tests/test_kernels.py checks both agree to ~1e-12.
+
+Compilation: `cache=True` into NUMBA_CACHE_DIR, which this module sets (unless the user did)
+to a directory the project controls, ~/.cache/fiedler/numba. Several processes compiling the
+same cache at once race (numba #4807, #10128), so `fiedler run` calls `warm()` once before it
+spawns agents; every later process loads the cache (~0.3 s). Every argument is passed on each
+call (omitted defaults cost ~70 µs of dispatch, runtime-facts.md §6).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+CACHE_DIR = Path(
+    os.environ.get("FIEDLER_NUMBA_CACHE_DIR")
+    or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "fiedler" / "numba"
+)
+os.environ.setdefault("NUMBA_CACHE_DIR", str(CACHE_DIR))
+
+import numba  # noqa: E402  (NUMBA_CACHE_DIR must be set before numba reads its config)
+import numpy as np  # noqa: E402
+
+_TINY = 1e-150  # as agent.core.graph._TINY
+R2_CLAMP = 1.0001  # as agent.core.potentials.R2_CLAMP
+TAU_EPS = 1e-9  # as agent.core.unicycle.TAU_EPS
+
+
+@numba.njit(cache=True, inline="always")
+def _bump(d: float, rho1: float, rho2: float) -> float:
+    """ψ(d) (II.1), the logistic form of graph.bump_value."""
+    s = 1.0 / max(d - rho1, _TINY) - 1.0 / max(rho2 - d, _TINY)
+    return 1.0 / (1.0 + math.exp(-s))
+
+
+@numba.njit(cache=True, inline="always")
+def _log_slope(d: float, rho1: float, rho2: float) -> float:
+    """ψ'/ψ (d) as graph.bump_terms: −(1 − ψ)(1/a² + 1/b²)."""
+    ia = 1.0 / max(d - rho1, _TINY)
+    ib = 1.0 / max(rho2 - d, _TINY)
+    one_minus_psi = 1.0 / (1.0 + math.exp(ia - ib))
+    return -one_minus_psi * (ia * ia + ib * ib)
+
+
+@numba.njit(cache=True)
+def _inverse_diagonal(a: np.ndarray, m: int, out: np.ndarray) -> None:
+    """out[:m] = diag(A⁻¹) of the SPD m×m block of A (Cholesky A = LLᵀ, diag = Σ (L⁻¹)²)."""
+    for j in range(m):
+        s = a[j, j]
+        for k in range(j):
+            s -= a[j, k] * a[j, k]
+        ljj = math.sqrt(s)
+        a[j, j] = ljj
+        for i in range(j + 1, m):
+            t = a[i, j]
+            for k in range(j):
+                t -= a[i, k] * a[j, k]
+            a[i, j] = t / ljj
+    # L⁻¹ column by column (forward substitution), accumulating squares per row of L⁻ᵀ
+    col = np.empty(m)
+    for j in range(m):
+        out[j] = 0.0
+    for c in range(m):
+        for i in range(m):
+            col[i] = 0.0
+        col[c] = 1.0 / a[c, c]
+        for i in range(c + 1, m):
+            t = 0.0
+            for k in range(c, i):
+                t -= a[i, k] * col[k]
+            col[i] = t / a[i, i]
+        # (A⁻¹)_cc = Σ_i (L⁻¹)_ic²
+        s = 0.0
+        for i in range(c, m):
+            s += col[i] * col[i]
+        out[c] = s
+
+
+@numba.njit(cache=True)
+def control_terms(
+    own: np.ndarray,  # (B, 3)
+    peer_xy: np.ndarray,  # (B, M, 2)
+    valid: np.ndarray,  # (B, M) bool
+    obstacles: np.ndarray,  # (B, K, 2), NaN rows ignored
+    lam_used: np.ndarray,  # (B,)
+    decentralized: bool,
+    induced: bool,
+    rho1: float,
+    rho2: float,
+    r: float,
+    R: float,
+    k_c: float,
+    k_a: float,
+    alpha_bar: float,
+    lambda_floor: float,
+    weight_floor: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """τ_c (IV.3a with β2 of IV.3b and the leverages of IV.7–IV.9), τ_a (IV.15) for B agents.
+
+    Returns (tau_c (B, 2), tau_a (B, 2), beta2 (B,), n_neighbors (B,)). Only valid peers with
+    d_kj < ρ2 are neighbours; τ_c and β2 are zero unless `decentralized`.
+    """
+    n_b, n_m = valid.shape
+    n_k = obstacles.shape[1]
+    tau_c = np.zeros((n_b, 2))
+    tau_a = np.zeros((n_b, 2))
+    beta2 = np.zeros(n_b)
+    n_nb = np.zeros(n_b, dtype=np.int64)
+    nbr = np.empty(n_m, dtype=np.int64)
+    dk = np.empty(n_m)
+    lap = np.empty((n_m, n_m))
+    inv_diag = np.empty(n_m)
+    w_k = np.empty(n_m)
+    rr, big_rr = r * r, R * R
+    clamp = R2_CLAMP * rr
+    for b in range(n_b):
+        ox, oy = own[b, 0], own[b, 1]
+        ax, ay = 0.0, 0.0
+        m = 0
+        for j in range(n_m):
+            if not valid[b, j]:
+                continue
+            dx, dy = ox - peer_xy[b, j, 0], oy - peer_xy[b, j, 1]
+            d2 = dx * dx + dy * dy
+            if d2 < big_rr:
+                d2c = max(d2, clamp)
+                coef = -k_a * (4.0 * (big_rr - rr) * (d2c - big_rr) / (d2c - rr) ** 3)
+                ax += coef * dx
+                ay += coef * dy
+            d = math.sqrt(d2)
+            if d < rho2:
+                nbr[m] = j
+                dk[m] = d
+                m += 1
+        for q in range(n_k):
+            dx, dy = ox - obstacles[b, q, 0], oy - obstacles[b, q, 1]
+            d2 = dx * dx + dy * dy
+            if math.isfinite(d2) and d2 < big_rr:
+                d2c = max(d2, clamp)
+                coef = -k_a * (4.0 * (big_rr - rr) * (d2c - big_rr) / (d2c - rr) ** 3)
+                ax += coef * dx
+                ay += coef * dy
+        tau_a[b, 0], tau_a[b, 1] = ax, ay
+        n_nb[b] = m
+        if not decentralized:
+            continue
+        lam = max(lam_used[b], lambda_floor)
+        g = min(1.0 - (alpha_bar * alpha_bar) / (lam * lam), 0.0)
+        beta2[b] = g
+        if m == 0:
+            continue
+        if induced:
+            # L grounded at k: diag(w_k + W_nn·1) − W_nn over the neighbours (IV.8–IV.9)
+            for i in range(m):
+                lap[i, i] = max(_bump(dk[i], rho1, rho2), weight_floor)
+            for i in range(m):
+                xi, yi = peer_xy[b, nbr[i], 0], peer_xy[b, nbr[i], 1]
+                for j in range(i + 1, m):
+                    ex, ey = xi - peer_xy[b, nbr[j], 0], yi - peer_xy[b, nbr[j], 1]
+                    w = _bump(math.sqrt(ex * ex + ey * ey), rho1, rho2)
+                    lap[i, j] = -w
+                    lap[j, i] = -w
+            for i in range(m):
+                w_k[i] = lap[i, i]
+            for i in range(m):
+                s = w_k[i]
+                for j in range(m):
+                    if j != i:
+                        s -= lap[i, j]
+                lap[i, i] = s
+            _inverse_diagonal(lap, m, inv_diag)
+        cx, cy = 0.0, 0.0
+        for i in range(m):
+            lev = w_k[i] * inv_diag[i] if induced else 1.0
+            if lev > 0.0:
+                j = nbr[i]
+                c = (-k_c * g) * (lev * _log_slope(dk[i], rho1, rho2) / max(dk[i], 1e-12))
+                cx += c * (ox - peer_xy[b, j, 0])
+                cy += c * (oy - peer_xy[b, j, 1])
+        tau_c[b, 0], tau_c[b, 1] = cx, cy
+    return tau_c, tau_a, beta2, n_nb
+
+
+@numba.njit(cache=True, inline="always")
+def _wrap(a: float) -> float:
+    w = math.atan2(math.sin(a), math.cos(a))
+    return math.pi if w == -math.pi else w
+
+
+@numba.njit(cache=True)
+def unicycle(
+    tau: np.ndarray,  # (B, 2)
+    own: np.ndarray,  # (B, 3)
+    move: np.ndarray,  # (B,) bool
+    k_p: float,
+    K_theta: float,
+    v_max: float,
+    omega_max: float,
+    v_sign: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """IV.18–IV.20 (unicycle.unicycle_command) per moving agent, and τ saturated to v_max."""
+    n_b = tau.shape[0]
+    v = np.zeros(n_b)
+    omega = np.zeros(n_b)
+    e_theta = np.zeros(n_b)
+    tau_sat = np.zeros((n_b, 2))
+    for b in range(n_b):
+        if not move[b]:
+            continue
+        tx, ty = tau[b, 0], tau[b, 1]
+        norm = math.hypot(tx, ty)
+        if norm > TAU_EPS:
+            e = _wrap(own[b, 2] - math.atan2(ty, tx))
+            v[b] = max(-v_max, min(v_max, v_sign * k_p * math.cos(e) * norm))
+            omega[b] = max(-omega_max, min(omega_max, -K_theta * e))
+            e_theta[b] = e
+        if math.isfinite(norm):
+            scale = v_max / norm if norm > v_max else 1.0
+            tau_sat[b, 0], tau_sat[b, 1] = tx * scale, ty * scale
+    return v, omega, e_theta, tau_sat
+
+
+@numba.njit(cache=True)
+def _second_smallest_tridiagonal(diag: np.ndarray, off: np.ndarray, n: int) -> float:
+    """λ2 of the symmetric tridiagonal (diag, off) by Sturm-count bisection to full precision."""
+    lo, hi = math.inf, -math.inf
+    for i in range(n):  # Gershgorin: every eigenvalue lies in [lo, hi]
+        rad = (abs(off[i - 1]) if i > 0 else 0.0) + (abs(off[i]) if i < n - 1 else 0.0)
+        lo = min(lo, diag[i] - rad)
+        hi = max(hi, diag[i] + rad)
+    lo -= 1e-300 + 1e-15 * abs(lo)
+    hi += 1e-300 + 1e-15 * abs(hi)
+    scale = max(abs(lo), abs(hi), 1e-300)
+    pivmin = 1e-300
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi or hi - lo <= 4e-16 * scale:
+            break
+        # number of eigenvalues < mid (LDLᵀ pivots of T − mid I)
+        count = 0
+        q = diag[0] - mid
+        if abs(q) < pivmin:
+            q = -pivmin
+        if q < 0.0:
+            count += 1
+        for i in range(1, n):
+            q = diag[i] - mid - off[i - 1] * off[i - 1] / q
+            if abs(q) < pivmin:
+                q = -pivmin
+            if q < 0.0:
+                count += 1
+        if count >= 2:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+@numba.njit(cache=True)
+def view_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: float) -> np.ndarray:
+    """λ2 of the bump-weighted Laplacian (II.1–II.2) of each agent's included nodes, (B,).
+
+    xy (B, N, 2), include (B, N). Householder tridiagonalisation of the included nodes'
+    Laplacian, then bisection: λ2 to ~1e-15·‖L‖. Fewer than two included nodes: 0.
+    """
+    n_b, n = include.shape
+    out = np.zeros(n_b)
+    a = np.empty((n, n))
+    idx = np.empty(n, dtype=np.int64)
+    v = np.empty(n)
+    p = np.empty(n)
+    d = np.empty(n)
+    e = np.empty(n)
+    for b in range(n_b):
+        m = 0
+        for i in range(n):
+            if include[b, i]:
+                idx[m] = i
+                m += 1
+        if m < 2:
+            continue
+        for i in range(m):
+            a[i, i] = 0.0
+        for i in range(m):
+            xi, yi = xy[b, idx[i], 0], xy[b, idx[i], 1]
+            for j in range(i + 1, m):
+                ex, ey = xi - xy[b, idx[j], 0], yi - xy[b, idx[j], 1]
+                w = _bump(math.sqrt(ex * ex + ey * ey), rho1, rho2)
+                a[i, j] = -w
+                a[j, i] = -w
+                a[i, i] += w
+                a[j, j] += w
+        # Householder reduction to tridiagonal form (A ← HAH, lower part)
+        for k in range(m - 2):
+            alpha = 0.0
+            for i in range(k + 1, m):
+                alpha += a[i, k] * a[i, k]
+            alpha = math.sqrt(alpha)
+            if alpha == 0.0:
+                e[k] = 0.0
+                d[k] = a[k, k]
+                continue
+            if a[k + 1, k] > 0.0:
+                alpha = -alpha
+            for i in range(k + 1, m):
+                v[i] = a[i, k]
+            v[k + 1] -= alpha
+            vnorm2 = 0.0
+            for i in range(k + 1, m):
+                vnorm2 += v[i] * v[i]
+            if vnorm2 == 0.0:
+                d[k] = a[k, k]
+                e[k] = a[k + 1, k]
+                continue
+            beta = 2.0 / vnorm2
+            # p = β A v, K = β vᵀp / 2, q = p − K v; A ← A − v qᵀ − q vᵀ
+            for i in range(k + 1, m):
+                s = 0.0
+                for j in range(k + 1, m):
+                    s += a[i, j] * v[j]
+                p[i] = beta * s
+            kk = 0.0
+            for i in range(k + 1, m):
+                kk += v[i] * p[i]
+            kk *= 0.5 * beta
+            for i in range(k + 1, m):
+                p[i] -= kk * v[i]
+            for i in range(k + 1, m):
+                for j in range(k + 1, m):
+                    a[i, j] -= v[i] * p[j] + p[i] * v[j]
+            d[k] = a[k, k]
+            e[k] = alpha
+        d[m - 2] = a[m - 2, m - 2]
+        e[m - 2] = a[m - 1, m - 2]
+        d[m - 1] = a[m - 1, m - 1]
+        out[b] = _second_smallest_tridiagonal(d, e, m)
+    return out
+
+
+def warm() -> float:
+    """Compile (or load from the cache) every kernel with the argument types the tick uses.
+
+    Returns the seconds it took: the first-ever compile, or the cache load afterwards.
+    """
+    t0 = time.perf_counter()
+    own = np.zeros((1, 3))
+    xy = np.array([[[0.5, 0.0], [0.0, 0.5]]])
+    ok = np.ones((1, 2), dtype=np.bool_)
+    control_terms(own, xy, ok, np.zeros((1, 0, 2)), np.ones(1), True, True,
+                  0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12)
+    unicycle(np.ones((1, 2)), own, np.ones(1, dtype=np.bool_), 1.0, 1.0, 0.3, 1.0, 1.0)
+    view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
+    return time.perf_counter() - t0

@@ -1,0 +1,123 @@
+"""The compiled tick (agent.core.kernels inside fleet_tick) equals the numpy reference tick.
+
+tests/reference_tick.py is the numpy implementation the kernels replaced; every output a
+shell uses (v, ω, τ, the estimator state, every diagnostic) must agree to ~1e-12, on random
+fleets with and without obstacles, invalid and non-finite peers, far peers, every control
+mode and local graph, with and without an estimator stage. λ2 of a link-state view (the
+kernel's tridiagonal bisection) must equal numpy's eigvalsh.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+from fiedler.agent.config import parse_config
+from fiedler.agent.core import kernels
+from fiedler.agent.core.linkstate import view_lambda2
+from fiedler.agent.core.tick import AgentState, EstimateInput, TickParams, fleet_tick
+
+from tests.reference_tick import reference_fleet_tick, reference_view_lambda2
+
+
+def _fleet(n: int, rng: np.random.Generator, **control) -> TickParams:
+    robots = [
+        {"id": i + 1, "start": {"x": 0.0, "y": 0.0}, "goal": list(rng.uniform(-2, 2, 2))}
+        for i in range(n)
+    ]
+    robots[1].pop("goal")
+    robots[-1]["pinned"] = True
+    data = {"name": "kernels", "robots": robots, "release": {"hold_s": 0.1, "window_s": 0.1},
+            "control": control, "seed": 3,
+            "estimator": {"lambda2_max": 6.5, "lambda_max": 12.0, "substeps": 2}}
+    return TickParams.for_fleet(parse_config(copy.deepcopy(data)))
+
+
+def _inputs(n: int, m: int, rng: np.random.Generator, spread: float, window: int):
+    pose = np.column_stack([rng.uniform(-spread, spread, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
+    peer_xy = pose[:, None, :2] + rng.uniform(-spread, spread, (n, m, 2))
+    peer_est = rng.uniform(-1.0, 1.0, (n, m, 5))
+    valid = rng.random((n, m)) > 0.2
+    released = rng.random(n) > 0.3
+    state = AgentState(est=rng.uniform(-1, 1, (n, 5)), released=released,
+                       hist=rng.uniform(0.5, 0.6, (n, window)), ticks=500,
+                       n_new=np.full(n, 500))
+    return pose, peer_xy, peer_est, valid, state
+
+
+def _assert_same(a, b) -> None:
+    for name in ("v", "omega", "tau"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(a.state.est, b.state.est, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(a.state.released, b.state.released)
+    for f in dataclasses.fields(a.diag):
+        x, y = getattr(a.diag, f.name), getattr(b.diag, f.name)
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12, err_msg=f.name)
+
+
+CASES = [
+    dict(n=6, m=5, spread=1.5, control={}),
+    dict(n=6, m=5, spread=1.5, control={"local_graph": "star"}),
+    dict(n=5, m=4, spread=1.0, control={"mode": "centralized"}),
+    dict(n=5, m=4, spread=1.0, control={"mode": "logdet"}),
+    dict(n=4, m=30, spread=3.0, control={}),  # many peers, most out of reach
+    dict(n=8, m=7, spread=0.6, control={}),  # crowded: avoidance near r
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: f"{c['n']}x{c['m']}-{c['control']}")
+@pytest.mark.parametrize("seed", range(4))
+def test_compiled_tick_equals_numpy_reference(case, seed):
+    rng = np.random.default_rng(seed)
+    p = _fleet(case["n"], rng, **case["control"])
+    pose, peer_xy, peer_est, valid, state = _inputs(
+        case["n"], case["m"], rng, case["spread"], p.window_ticks)
+    override = rng.uniform(0.1, 3.0, case["n"]) if seed % 2 else None
+    obstacles = None
+    if seed >= 2:
+        obstacles = pose[:, None, :2] + rng.uniform(-0.8, 0.8, (case["n"], 3, 2))
+        obstacles[0, 1] = np.nan  # a NaN row is ignored
+    args = (pose, peer_xy, peer_est, valid, p, state, override, obstacles)
+    got, want = fleet_tick(*args), reference_fleet_tick(*args)
+    _assert_same(got, want)
+    assert np.any(got.v != 0.0) or case["control"].get("mode")  # moving robots were compared
+    # with an estimator stage (link state): λ̂2 from the stage, no synchronous Yang step
+    est = EstimateInput(est=np.zeros((case["n"], 5)), lam_hat=rng.uniform(0.2, 2.0, case["n"]),
+                        advanced=np.ones(case["n"], bool), agree=rng.random(case["n"]) > 0.2,
+                        health=np.where(rng.random(case["n"]) > 0.8, 2, 0), settle=False)
+    _assert_same(fleet_tick(*args, estimate=est), reference_fleet_tick(*args, estimate=est))
+
+
+def test_compiled_tick_equals_reference_with_bad_inputs():
+    rng = np.random.default_rng(11)
+    p = _fleet(6, rng)
+    pose, peer_xy, peer_est, valid, state = _inputs(6, 5, rng, 1.5, p.window_ticks)
+    pose[2, 0] = np.nan  # an unusable own pose: the robot holds, its estimator freezes
+    peer_xy[0, 1, 1] = np.inf  # a non-finite peer is ignored
+    peer_est[3, 2, 4] = np.nan
+    args = (pose, peer_xy, peer_est, valid, p, state, None, None)
+    got = fleet_tick(*args)
+    _assert_same(got, reference_fleet_tick(*args))
+    assert got.v[2] == 0.0 and got.omega[2] == 0.0
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 10, 25, 60])
+def test_view_lambda2_equals_eigvalsh(n):
+    rng = np.random.default_rng(n)
+    xy = rng.uniform(0.0, 1.2 * np.sqrt(n), (16, n, 2))
+    include = rng.random((16, n)) < 0.85
+    xy[0, :] = xy[0, :1]  # every robot at one point: all weights 1, λ2 = m
+    xy[1, :, 0] = np.arange(n) * 3.0  # all apart: split, λ2 = 0
+    got = view_lambda2(xy, include, 0.7, 2.3)
+    want = reference_view_lambda2(xy, include, 0.7, 2.3)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * max(n, 1))
+    if n > 1:
+        assert got[0] == pytest.approx(include[0].sum() if include[0].sum() >= 2 else 0.0)
+        assert abs(got[1]) < 1e-12
+
+
+def test_warm_reports_its_time():
+    assert kernels.warm() >= 0.0
+    assert kernels.CACHE_DIR.name == "numba"
