@@ -86,12 +86,49 @@ def _inverse_diagonal(a: np.ndarray, m: int, out: np.ndarray) -> None:
 
 
 @numba.njit(cache=True)
-def control_terms(
-    own: np.ndarray,  # (B, 3)
+def all_finite(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+    """Every entry of the three arrays finite (the tick's usual case), without a warning."""
+    s = 0.0  # x·0 is NaN for ±inf and NaN: one non-finite entry makes the sum NaN
+    for x in a.ravel():
+        s += x * 0.0
+    for x in b.ravel():
+        s += x * 0.0
+    for x in c.ravel():
+        s += x * 0.0
+    return s == 0.0
+
+
+# Columns of tick_terms' packed output, one row per agent.
+V, OMEGA, E_THETA, TAU_SAT, TAU_C, TAU_A, TAU_F, TAU, BETA2, N_NB = 0, 1, 2, 3, 5, 7, 9, 11, 13, 14
+N_OUT = 15
+
+
+@numba.njit(cache=True, inline="always")
+def _avoid(dx: float, dy: float, d2: float, k_a: float, rr: float, big_rr: float,
+           clamp: float) -> tuple[float, float]:
+    """−k_a a_kj (x_k − x_j) of IV.15 (potentials.avoidance_coefficients) for one pair."""
+    if not d2 < big_rr:
+        return 0.0, 0.0
+    d2c = max(d2, clamp)
+    coef = -k_a * (4.0 * (big_rr - rr) * (d2c - big_rr) / (d2c - rr) ** 3)
+    return coef * dx, coef * dy
+
+
+@numba.njit(cache=True)
+def tick_terms(
+    own: np.ndarray,  # (B, 3) [m, m, rad]
     peer_xy: np.ndarray,  # (B, M, 2)
     valid: np.ndarray,  # (B, M) bool
-    obstacles: np.ndarray,  # (B, K, 2), NaN rows ignored
-    lam_used: np.ndarray,  # (B,)
+    obstacles: np.ndarray,  # (B, K, 2), non-finite rows ignored
+    lam_used: np.ndarray,  # (B,) λ2 the law uses
+    goals: np.ndarray,  # (B, 2)
+    formation_gain: np.ndarray,  # (B,) −k_f where a goal exists, else 0
+    released: np.ndarray,  # (B,) bool
+    own_ok: np.ndarray,  # (B,) bool: own pose usable
+    movable: np.ndarray,  # (B,) bool: not pinned
+    trusted: np.ndarray,  # (B,) bool: the estimate may be acted on
+    tau_c_in: np.ndarray,  # (B, 2) τ_c of the centralized laws (used unless decentralized)
+    beta_in: np.ndarray,  # (B,)
     decentralized: bool,
     induced: bool,
     rho1: float,
@@ -103,18 +140,21 @@ def control_terms(
     alpha_bar: float,
     lambda_floor: float,
     weight_floor: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """τ_c (IV.3a with β2 of IV.3b and the leverages of IV.7–IV.9), τ_a (IV.15) for B agents.
+    k_p: float,
+    K_theta: float,
+    v_max: float,
+    omega_max: float,
+    v_sign: float,
+) -> np.ndarray:
+    """The control step of B agents after the estimate (IV.3, IV.7–IV.9, IV.14–IV.20).
 
-    Returns (tau_c (B, 2), tau_a (B, 2), beta2 (B,), n_neighbors (B,)). Only valid peers with
-    d_kj < ρ2 are neighbours; τ_c and β2 are zero unless `decentralized`.
+    τ_k = −k_c β2(λ2) g_k − k_f (x_k − x_kd) − k_a ∇V_a, then (v, ω). Only valid peers with
+    d_kj < ρ2 are neighbours, and G_k is grounded at k over them (induced) or a star. Returns
+    (B, N_OUT): v, ω, e_θ, τ saturated to v_max (zero unless moving), τ_c, τ_a, τ_f, τ, β2, |N_k|.
     """
     n_b, n_m = valid.shape
     n_k = obstacles.shape[1]
-    tau_c = np.zeros((n_b, 2))
-    tau_a = np.zeros((n_b, 2))
-    beta2 = np.zeros(n_b)
-    n_nb = np.zeros(n_b, dtype=np.int64)
+    out = np.zeros((n_b, N_OUT))
     nbr = np.empty(n_m, dtype=np.int64)
     dk = np.empty(n_m)
     lap = np.empty((n_m, n_m))
@@ -131,11 +171,9 @@ def control_terms(
                 continue
             dx, dy = ox - peer_xy[b, j, 0], oy - peer_xy[b, j, 1]
             d2 = dx * dx + dy * dy
-            if d2 < big_rr:
-                d2c = max(d2, clamp)
-                coef = -k_a * (4.0 * (big_rr - rr) * (d2c - big_rr) / (d2c - rr) ** 3)
-                ax += coef * dx
-                ay += coef * dy
+            px, py = _avoid(dx, dy, d2, k_a, rr, big_rr, clamp)
+            ax += px
+            ay += py
             d = math.sqrt(d2)
             if d < rho2:
                 nbr[m] = j
@@ -144,89 +182,69 @@ def control_terms(
         for q in range(n_k):
             dx, dy = ox - obstacles[b, q, 0], oy - obstacles[b, q, 1]
             d2 = dx * dx + dy * dy
-            if math.isfinite(d2) and d2 < big_rr:
-                d2c = max(d2, clamp)
-                coef = -k_a * (4.0 * (big_rr - rr) * (d2c - big_rr) / (d2c - rr) ** 3)
-                ax += coef * dx
-                ay += coef * dy
-        tau_a[b, 0], tau_a[b, 1] = ax, ay
-        n_nb[b] = m
-        if not decentralized:
-            continue
-        lam = max(lam_used[b], lambda_floor)
-        g = min(1.0 - (alpha_bar * alpha_bar) / (lam * lam), 0.0)
-        beta2[b] = g
-        if m == 0:
-            continue
-        if induced:
-            # L grounded at k: diag(w_k + W_nn·1) − W_nn over the neighbours (IV.8–IV.9)
+            if math.isfinite(d2):
+                px, py = _avoid(dx, dy, d2, k_a, rr, big_rr, clamp)
+                ax += px
+                ay += py
+        cx, cy = tau_c_in[b, 0], tau_c_in[b, 1]
+        g = beta_in[b]
+        if decentralized:
+            lam = max(lam_used[b], lambda_floor)
+            g = min(1.0 - (alpha_bar * alpha_bar) / (lam * lam), 0.0)
+            cx, cy = 0.0, 0.0
+            if induced and m > 0:
+                # L grounded at k: diag(w_k + W_nn·1) − W_nn over the neighbours (IV.8–IV.9)
+                for i in range(m):
+                    w_k[i] = max(_bump(dk[i], rho1, rho2), weight_floor)
+                for i in range(m):
+                    xi, yi = peer_xy[b, nbr[i], 0], peer_xy[b, nbr[i], 1]
+                    for j in range(i + 1, m):
+                        ex, ey = xi - peer_xy[b, nbr[j], 0], yi - peer_xy[b, nbr[j], 1]
+                        w = _bump(math.sqrt(ex * ex + ey * ey), rho1, rho2)
+                        lap[i, j] = -w
+                        lap[j, i] = -w
+                for i in range(m):
+                    s = w_k[i]
+                    for j in range(m):
+                        if j != i:
+                            s -= lap[i, j]
+                    lap[i, i] = s
+                _inverse_diagonal(lap, m, inv_diag)
             for i in range(m):
-                lap[i, i] = max(_bump(dk[i], rho1, rho2), weight_floor)
-            for i in range(m):
-                xi, yi = peer_xy[b, nbr[i], 0], peer_xy[b, nbr[i], 1]
-                for j in range(i + 1, m):
-                    ex, ey = xi - peer_xy[b, nbr[j], 0], yi - peer_xy[b, nbr[j], 1]
-                    w = _bump(math.sqrt(ex * ex + ey * ey), rho1, rho2)
-                    lap[i, j] = -w
-                    lap[j, i] = -w
-            for i in range(m):
-                w_k[i] = lap[i, i]
-            for i in range(m):
-                s = w_k[i]
-                for j in range(m):
-                    if j != i:
-                        s -= lap[i, j]
-                lap[i, i] = s
-            _inverse_diagonal(lap, m, inv_diag)
-        cx, cy = 0.0, 0.0
-        for i in range(m):
-            lev = w_k[i] * inv_diag[i] if induced else 1.0
-            if lev > 0.0:
-                j = nbr[i]
-                c = (-k_c * g) * (lev * _log_slope(dk[i], rho1, rho2) / max(dk[i], 1e-12))
-                cx += c * (ox - peer_xy[b, j, 0])
-                cy += c * (oy - peer_xy[b, j, 1])
-        tau_c[b, 0], tau_c[b, 1] = cx, cy
-    return tau_c, tau_a, beta2, n_nb
+                lev = w_k[i] * inv_diag[i] if induced else 1.0
+                if lev > 0.0:
+                    j = nbr[i]
+                    c = (-k_c * g) * (lev * _log_slope(dk[i], rho1, rho2) / max(dk[i], 1e-12))
+                    cx += c * (ox - peer_xy[b, j, 0])
+                    cy += c * (oy - peer_xy[b, j, 1])
+        fx = formation_gain[b] * (ox - goals[b, 0])
+        fy = formation_gain[b] * (oy - goals[b, 1])
+        tx, ty = cx + fx + ax, cy + fy + ay
+        row = out[b]
+        row[TAU_C], row[TAU_C + 1] = cx, cy
+        row[TAU_A], row[TAU_A + 1] = ax, ay
+        row[TAU_F], row[TAU_F + 1] = fx, fy
+        row[TAU], row[TAU + 1] = tx, ty
+        row[BETA2] = g
+        row[N_NB] = m
+        if not (released[b] and own_ok[b] and movable[b] and trusted[b]):
+            continue  # holds still
+        norm = math.hypot(tx, ty)  # IV.18–IV.20 (unicycle.unicycle_command)
+        if norm > TAU_EPS:
+            e = _wrap(own[b, 2] - math.atan2(ty, tx))
+            row[V] = max(-v_max, min(v_max, v_sign * k_p * math.cos(e) * norm))
+            row[OMEGA] = max(-omega_max, min(omega_max, -K_theta * e))
+            row[E_THETA] = e
+        if math.isfinite(norm):
+            scale = v_max / norm if norm > v_max else 1.0
+            row[TAU_SAT], row[TAU_SAT + 1] = tx * scale, ty * scale
+    return out
 
 
 @numba.njit(cache=True, inline="always")
 def _wrap(a: float) -> float:
     w = math.atan2(math.sin(a), math.cos(a))
     return math.pi if w == -math.pi else w
-
-
-@numba.njit(cache=True)
-def unicycle(
-    tau: np.ndarray,  # (B, 2)
-    own: np.ndarray,  # (B, 3)
-    move: np.ndarray,  # (B,) bool
-    k_p: float,
-    K_theta: float,
-    v_max: float,
-    omega_max: float,
-    v_sign: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """IV.18–IV.20 (unicycle.unicycle_command) per moving agent, and τ saturated to v_max."""
-    n_b = tau.shape[0]
-    v = np.zeros(n_b)
-    omega = np.zeros(n_b)
-    e_theta = np.zeros(n_b)
-    tau_sat = np.zeros((n_b, 2))
-    for b in range(n_b):
-        if not move[b]:
-            continue
-        tx, ty = tau[b, 0], tau[b, 1]
-        norm = math.hypot(tx, ty)
-        if norm > TAU_EPS:
-            e = _wrap(own[b, 2] - math.atan2(ty, tx))
-            v[b] = max(-v_max, min(v_max, v_sign * k_p * math.cos(e) * norm))
-            omega[b] = max(-omega_max, min(omega_max, -K_theta * e))
-            e_theta[b] = e
-        if math.isfinite(norm):
-            scale = v_max / norm if norm > v_max else 1.0
-            tau_sat[b, 0], tau_sat[b, 1] = tx * scale, ty * scale
-    return v, omega, e_theta, tau_sat
 
 
 @numba.njit(cache=True)
@@ -355,8 +373,11 @@ def warm() -> float:
     own = np.zeros((1, 3))
     xy = np.array([[[0.5, 0.0], [0.0, 0.5]]])
     ok = np.ones((1, 2), dtype=np.bool_)
-    control_terms(own, xy, ok, np.zeros((1, 0, 2)), np.ones(1), True, True,
-                  0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12)
-    unicycle(np.ones((1, 2)), own, np.ones(1, dtype=np.bool_), 1.0, 1.0, 0.3, 1.0, 1.0)
+    one = np.ones(1)
+    yes = np.ones(1, dtype=np.bool_)
+    all_finite(own, xy, own)
+    tick_terms(own, xy, ok, np.zeros((1, 0, 2)), one, np.zeros((1, 2)), one,
+               yes, yes, yes, yes, np.zeros((1, 2)), one, True, True,
+               0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12, 1.0, 1.0, 0.3, 1.0, 1.0)
     view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
     return time.perf_counter() - t0

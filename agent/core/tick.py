@@ -90,7 +90,12 @@ class TickParams:
     movable: BoolArray = field(init=False)  # (B,): not pinned
     est_matrices: tuple[FloatArray, FloatArray] = field(init=False)
     est_restart: FloatArray = field(init=False)  # (B, 5): where a diverged estimator restarts
-    kernel_args: tuple[float, ...] = field(init=False)  # scalars of kernels.control_terms
+    kernel_args: tuple[float, ...] = field(init=False)  # scalars of kernels.tick_terms
+    no_tau_c: FloatArray = field(init=False)  # (B, 2) zeros: τ_c input of the decentralized law
+    no_beta: FloatArray = field(init=False)  # (B,) zeros
+    fgain: FloatArray = field(init=False)  # (B,) formation_gain as a flat array
+    all_ok: BoolArray = field(init=False)  # (B,) True, read-only: every own pose usable
+    no_reset: BoolArray = field(init=False)  # (B,) False, read-only: no estimator restarted
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "formation_gain", np.where(self.has_goal, -self.k_f, 0.0)[:, None])
@@ -103,7 +108,18 @@ class TickParams:
         object.__setattr__(self, "est_restart", restart)
         object.__setattr__(self, "kernel_args", tuple(float(v) for v in (
             self.rho1, self.rho2, self.r, self.R, self.k_c, self.k_a, self.alpha_bar,
-            self.lambda_floor, self.weight_floor)))
+            self.lambda_floor, self.weight_floor, self.k_p, self.K_theta, self.v_max,
+            self.omega_max, self.v_sign)))
+        object.__setattr__(self, "no_tau_c", np.zeros((len(self.robot_ids), 2)))
+        object.__setattr__(self, "no_beta", np.zeros(len(self.robot_ids)))
+        object.__setattr__(self, "fgain", np.ascontiguousarray(self.formation_gain[:, 0]))
+        all_ok = np.ones(len(self.robot_ids), dtype=bool)
+        all_ok.flags.writeable = False
+        object.__setattr__(self, "all_ok", all_ok)
+        no_reset = np.zeros(len(self.robot_ids), dtype=bool)
+        no_reset.flags.writeable = False
+        object.__setattr__(self, "no_reset", no_reset)
+        object.__setattr__(self, "goals", np.ascontiguousarray(self.goals, dtype=np.float64))
 
     @classmethod
     def for_robots(cls, cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
@@ -333,11 +349,10 @@ def fleet_tick(
     (`yang_round` behind the round synchronizer, or the link-state view); without it the tick
     runs one Yang step on peer_est itself (the synchronous iteration).
     """
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _fleet_tick(
-            own_pose, peer_xy, peer_est, peer_valid, params, state, lambda2_override, obstacle_xy,
-            estimate,
-        )
+    return _fleet_tick(
+        own_pose, peer_xy, peer_est, peer_valid, params, state, lambda2_override, obstacle_xy,
+        estimate,
+    )
 
 
 def yang_round(
@@ -378,8 +393,8 @@ def _fleet_tick(
     obstacle_xy: FloatArray | None,
     estimate: EstimateInput | None,
 ) -> FleetOutput:
-    if np.isfinite(own_pose.sum() + peer_xy.sum() + peer_est.sum()):  # the usual case
-        own_ok = np.ones(own_pose.shape[0], dtype=bool)
+    if kernels.all_finite(own_pose, peer_xy, peer_est):  # the usual case
+        own_ok = p.all_ok
         valid, own = peer_valid, own_pose
     else:
         own_ok = np.isfinite(own_pose.sum(-1))
@@ -392,29 +407,31 @@ def _fleet_tick(
     # λ2 estimate: from an estimator stage, or one synchronous Yang step on peer_est here.
     nb = pest = None
     if estimate is None:
-        rel = own[:, None, :2] - peer_xy
-        d = np.sqrt((rel * rel).sum(-1))
-        nb = valid & (d < p.rho2)
-        pest = np.where(valid[..., None], peer_est, 0.0)
-        a = bump_value(d, p.rho1, p.rho2) * nb
-        if p.consensus == "smooth":
-            c = bump_value(d, p.consensus_rho1, p.rho2) * nb
-        else:
-            c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
-        est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            rel = own[:, None, :2] - peer_xy
+            d = np.sqrt((rel * rel).sum(-1))
+            nb = valid & (d < p.rho2)
+            pest = np.where(valid[..., None], peer_est, 0.0)
+            a = bump_value(d, p.rho1, p.rho2) * nb
+            if p.consensus == "smooth":
+                c = bump_value(d, p.consensus_rho1, p.rho2) * nb
+            else:
+                c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
+            est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps,
+                                 p.est_matrices)
         if not own_ok.all():
             est = np.where(own_ok[:, None], est, state.est)
         advanced = own_ok
         health = np.zeros(n_b, dtype=np.int64)
     else:
-        est, advanced, health = estimate.est, estimate.advanced & own_ok, estimate.health.copy()
-    est_reset = np.zeros(n_b, dtype=bool)
-    if not np.isfinite(est.sum()):
+        est, advanced, health = estimate.est, estimate.advanced & own_ok, estimate.health
+    est_reset = p.no_reset
+    if not kernels.all_finite(est, est, est):
         # A diverged estimator (e.g. far too much message delay, algorithm.md §1.5) must not
         # leave the robot stuck: restart it from a non-zero state and hold until it re-settles.
         est_reset = ~np.all(np.isfinite(est), axis=-1)
         est = np.where(est_reset[:, None], p.est_restart, est)
-        health |= np.where(est_reset, HEALTH_RESET, 0)
+        health = health | np.where(est_reset, HEALTH_RESET, 0)
         state = replace(
             state,
             released=state.released & ~est_reset,
@@ -430,33 +447,30 @@ def _fleet_tick(
     if state.released.all():
         released, hist = state.released, state.hist
     else:
-        released, hist = _release_test(
-            p, state, ticks, lam_hat, pest, nb, own_ok, lambda2_override, estimate, advanced
-        )
-    trusted = (health == 0) | (lambda2_override is not None)
+        with np.errstate(invalid="ignore"):
+            released, hist = _release_test(
+                p, state, ticks, lam_hat, pest, nb, own_ok, lambda2_override, estimate, advanced
+            )
+    trusted = health == 0 if lambda2_override is None else p.all_ok
 
-    # Connectivity (IV.3a/b or IV.2 / Section III) and avoidance (IV.15), compiled per agent.
-    own = np.ascontiguousarray(own, dtype=np.float64)
-    peer_xy = np.ascontiguousarray(peer_xy, dtype=np.float64)
-    obstacles = (
-        np.ascontiguousarray(obstacle_xy, dtype=np.float64) if obstacle_xy is not None
-        else np.zeros((n_b, 0, 2))
-    )
+    # Connectivity (IV.3a/b or IV.2 / Section III), avoidance (IV.15), formation (IV.14) and
+    # the unicycle map (IV.18–IV.20): one compiled loop over the agents.
     decentralized = p.mode == "decentralized"
-    tau_c, tau_a, beta2, n_nb = kernels.control_terms(
-        own, peer_xy, np.ascontiguousarray(valid, dtype=np.bool_), obstacles,
-        np.ascontiguousarray(lam_used, dtype=np.float64), decentralized, p.local_graph == "induced",
-        *p.kernel_args,
+    if decentralized:
+        tau_c_in, beta_in = p.no_tau_c, p.no_beta
+    else:
+        beta_in, tau_c_in = _centralized_terms(p, own, peer_xy, peer_est, valid)
+    out = kernels.tick_terms(
+        np.ascontiguousarray(own, dtype=np.float64),
+        np.ascontiguousarray(peer_xy, dtype=np.float64),
+        np.ascontiguousarray(valid, dtype=np.bool_),
+        np.zeros((n_b, 0, 2)) if obstacle_xy is None
+        else np.ascontiguousarray(obstacle_xy, dtype=np.float64),
+        np.ascontiguousarray(lam_used, dtype=np.float64),
+        p.goals, p.fgain, released, own_ok, p.movable, trusted, tau_c_in, beta_in,
+        decentralized, p.local_graph == "induced", *p.kernel_args,
     )
-    if not decentralized:
-        beta2, tau_c = _centralized_terms(p, own, peer_xy, peer_est, valid)
-    tau_f = p.formation_gain * (own[:, :2] - p.goals)
-    tau = tau_c + tau_f + tau_a
-
-    move = released & own_ok & p.movable & trusted
-    v, omega, e_theta, tau_sat = kernels.unicycle(
-        tau, own, move, p.k_p, p.K_theta, p.v_max, p.omega_max, p.v_sign
-    )
+    v, omega = out[:, kernels.V], out[:, kernels.OMEGA]
 
     new_state = AgentState(
         est=est, released=released, hist=hist, ticks=ticks, n_new=state.n_new + advanced
@@ -464,22 +478,25 @@ def _fleet_tick(
     diag = FleetDiagnostics(
         lambda2_hat=lam_hat,
         lambda2_used=lam_used,
-        beta2=beta2,
-        n_neighbors=n_nb,
+        beta2=out[:, kernels.BETA2],
+        n_neighbors=out[:, kernels.N_NB].astype(np.int64),
         released=released,
         pose_ok=own_ok,
-        tau_c=tau_c,
-        tau_f=tau_f,
-        tau_a=tau_a,
-        tau=tau,
-        e_theta=e_theta,
+        tau_c=out[:, kernels.TAU_C : kernels.TAU_C + 2],
+        tau_f=out[:, kernels.TAU_F : kernels.TAU_F + 2],
+        tau_a=out[:, kernels.TAU_A : kernels.TAU_A + 2],
+        tau=out[:, kernels.TAU : kernels.TAU + 2],
+        e_theta=out[:, kernels.E_THETA],
         v=v,
         omega=omega,
         estimator_reset=est_reset,
         trusted=trusted,
         health=health,
     )
-    return FleetOutput(v=v, omega=omega, tau=tau_sat, state=new_state, diag=diag)
+    return FleetOutput(
+        v=v, omega=omega, tau=out[:, kernels.TAU_SAT : kernels.TAU_SAT + 2], state=new_state,
+        diag=diag,
+    )
 
 
 def _nearby_peers(
