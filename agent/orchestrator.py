@@ -353,6 +353,13 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     udp_port = free_udp_port() if opts.mocap == "vicon-udp" else None
     children, rendezvous = plan_children(cfg, opts, out, log_dir, ports, link_dir=link_dir,
                                          udp_port=udp_port)
+    # Compile the tick once here (or load it from the cache) before any agent starts: agents
+    # that all compiled at once would race on numba's cache (runtime-facts.md §6).
+    from fiedler.agent.core import kernels
+
+    warm_s = kernels.warm()
+    if warm_s > 2.0:
+        console.print(f"compiled the tick in {warm_s:.1f} s (once; cached in {kernels.CACHE_DIR})")
     fleet = Fleet(children)
     interrupted = threading.Event()
 

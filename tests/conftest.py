@@ -10,3 +10,11 @@ settings.register_profile(
     suppress_health_check=[HealthCheck.too_slow],
 )
 settings.load_profile("fiedler")
+
+
+def pytest_sessionstart(session):
+    """Compile the tick's kernels once before any test spawns agent processes, which then load
+    them from the cache instead of compiling (and racing on the cache) all at once."""
+    from fiedler.agent.core import kernels
+
+    kernels.warm()
