@@ -32,6 +32,7 @@ import numpy as np
 import zenoh
 from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.tick import TickParams, agent_tick, health_names, initial_agent_state
 from fiedler.agent.recording import json_safe
@@ -225,6 +226,7 @@ class AgentLoop:
         self.wall = wall
         self.known = frozenset(cfg.robot_ids)
         cfg.robot(robot_id)  # raises ConfigError for an unknown id
+        kernels.warm()  # the compiled tick from the cache (fiedler run compiled it already)
         self.params = TickParams.from_config(cfg, robot_id)
         self.state = initial_agent_state(self.params, seed=cfg.seed)
         self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep,
@@ -264,8 +266,11 @@ class AgentLoop:
         direct = zenoh.handlers.Callback
         self._declared.append(s.declare_subscriber(
             k.mocap(self.rid), direct(self.inbox.on_mocap, indirect=False)))
+        # allowed_origin REMOTE: not our own state back (each agent has its own session), which
+        # was one callback and one key.peer reject per frame.
         self._declared.append(s.declare_subscriber(
-            f"{k.ns}/agent/*/state", direct(self.inbox.on_peer_state, indirect=False)))
+            f"{k.ns}/agent/*/state", direct(self.inbox.on_peer_state, indirect=False),
+            allowed_origin=zenoh.Locality.REMOTE))
         self._declared.append(
             s.liveliness().declare_subscriber(
                 k.alive_all("agent"), self.inbox.on_liveliness, history=True

@@ -94,6 +94,8 @@ class AgentEstimator:
         self.reach = max(params.rho2, params.R) + settings.margin
         n = len(self.ids)
         self.view = LinkView(np.zeros((1, n, 2)), np.full((1, n), UNKNOWN, dtype=np.int64))
+        self._stamps: list[int] = [UNKNOWN] * n  # view.stamp[0] as a list (receive's compares)
+        self._view_index: dict[tuple[int, ...], list[int]] = {}  # view_ids → view rows
         self.book = RoundBook()
         self.round = 0
         self.est = np.asarray(est0, dtype=float).reshape(1, 5)
@@ -116,15 +118,19 @@ class AgentEstimator:
             self.book.saw(msg.robot_id, msg.x, msg.y)  # known, and not a neighbour to wait for
             return False
         if msg.view_ids:
-            idx = np.array([self.index.get(i, -1) for i in msg.view_ids])
-            ok = idx >= 0
-            stamp = np.asarray(msg.view_stamp, dtype=np.int64)[ok]
-            xy = np.asarray(msg.view_xy, dtype=float).reshape(-1, 2)[ok]
-            idx = idx[ok]
-            newer = stamp > self.view.stamp[0, idx]
-            if newer.any():
-                self.view.stamp[0, idx[newer]] = stamp[newer]
-                self.view.xy[0, idx[newer]] = xy[newer]
+            idx = self._view_index.get(msg.view_ids)
+            if idx is None:
+                if len(self._view_index) > 64:  # ids of messages from another fleet config
+                    self._view_index.clear()
+                idx = self._view_index[msg.view_ids] = [self.index.get(i, -1)
+                                                        for i in msg.view_ids]
+            known = self._stamps  # a list mirror of view.stamp[0]: cheap compares per entry
+            vxy, vst = self.view.xy[0], self.view.stamp[0]
+            for i, stamp, xy in zip(idx, msg.view_stamp, msg.view_xy, strict=True):
+                if i >= 0 and stamp > known[i]:
+                    known[i] = stamp
+                    vst[i] = stamp
+                    vxy[i] = xy
         if self.p.kind == "yang":
             r = msg.round
             self.book.add(msg.robot_id, r, RoundData(*msg.round_xy, msg.round_est))
@@ -147,6 +153,7 @@ class AgentEstimator:
         k = self.index[self.rid]
         self.view.xy[0, k] = own_xy
         self.view.stamp[0, k] = frame
+        self._stamps = self.view.stamp[0].tolist()
         fresh = fresh_entries(self.view, frame, self.s.max_age_frames)
         self.complete = bool(fresh.all())
         self.lam_view = float(view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2)[0])
@@ -219,17 +226,20 @@ class AgentEstimator:
     def message(self, frame: int, own_xy: tuple[float, float], lam_hat: float,
                 released: bool) -> PeerMessage:
         """What to send after this tick."""
-        known = np.flatnonzero(self.view.stamp[0] != UNKNOWN)
+        stamps = self.view.stamp[0].tolist()
+        known = [i for i, st in enumerate(stamps) if st != UNKNOWN]
         rxy = self.round_xy if self.round_xy is not None else own_xy
         pxy = self.prev_xy if self.prev_xy is not None else rxy
+        vxy = self.view.xy[0].tolist()
+        ids = self.ids
         return PeerMessage(
             robot_id=self.rid, frame=frame, x=own_xy[0], y=own_xy[1],
             lambda2_hat=lam_hat, released=released, round=self.round,
             round_xy=(float(rxy[0]), float(rxy[1])),
-            round_est=tuple(float(v) for v in self.est[0]),  # type: ignore[arg-type]
+            round_est=tuple(self.est[0].tolist()),  # type: ignore[arg-type]
             prev_xy=(float(pxy[0]), float(pxy[1])),
-            prev_est=tuple(float(v) for v in self.prev_est[0]),  # type: ignore[arg-type]
-            view_ids=tuple(self.ids[i] for i in known),
-            view_xy=tuple((float(a), float(b)) for a, b in self.view.xy[0, known]),
-            view_stamp=tuple(int(s) for s in self.view.stamp[0, known]),
+            prev_est=tuple(self.prev_est[0].tolist()),  # type: ignore[arg-type]
+            view_ids=tuple(ids[i] for i in known),
+            view_xy=tuple((vxy[i][0], vxy[i][1]) for i in known),
+            view_stamp=tuple(stamps[i] for i in known),
         )
