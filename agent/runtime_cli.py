@@ -10,9 +10,12 @@ mocap/service.py, agent/recorder.py and agent/orchestrator.py.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import re
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -99,6 +102,15 @@ def stop_on_signals() -> Iterator[threading.Event]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def _fast_exit(code: int) -> None:
+    """Flush the logs and standard streams, then end the process at once (os._exit)."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 def _serve(
@@ -278,6 +290,10 @@ def register(app: typer.Typer) -> None:
                       wait_recorder=wait_recorder).run()
 
         _serve(config, fleet, listen, connect, zenoh_cfg, body)
+        # Stopped cleanly (zero command sent, session closed): leave without the interpreter's
+        # teardown, which with the compiled tick loaded (numba/LLVM) took 0.1–0.2 s per agent,
+        # too long when 20 agents stop at once within `fiedler run`'s Ctrl-C deadline.
+        _fast_exit(0)
 
     @app.command("bridge")
     def bridge_cmd(

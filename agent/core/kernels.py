@@ -364,6 +364,70 @@ def view_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: float) 
     return out
 
 
+@numba.njit(cache=True)
+def merge_delivered(view_xy: np.ndarray, view_stamp: np.ndarray, sent_xy: np.ndarray,
+                    sent_stamp: np.ndarray, mask: np.ndarray) -> None:
+    """In place: receiver i keeps, robot by robot, the newest entry of its view and of the
+    views sent by every j with mask[i, j] (linkstate.merge_views; ties keep the older holder).
+
+    view_xy (N, R, 2), view_stamp (N, R); sent_xy (S, R, 2), sent_stamp (S, R); mask (N, S).
+    """
+    n_recv, n_send = mask.shape
+    n_rob = view_stamp.shape[1]
+    for i in range(n_recv):
+        for r in range(n_rob):
+            best, best_j = view_stamp[i, r], -1
+            for j in range(n_send):
+                if mask[i, j] and sent_stamp[j, r] > best:
+                    best, best_j = sent_stamp[j, r], j
+            if best_j >= 0:
+                view_stamp[i, r] = best
+                view_xy[i, r, 0] = sent_xy[best_j, r, 0]
+                view_xy[i, r, 1] = sent_xy[best_j, r, 1]
+
+
+@numba.njit(cache=True)
+def min_distance(xy: np.ndarray) -> tuple[float, int, int]:
+    """Closest pair of xy (N, 2): (distance, i, j) with i < j."""
+    n = xy.shape[0]
+    best, bi, bj = math.inf, 0, min(1, n - 1)
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
+            d = math.sqrt(dx * dx + dy * dy)
+            if d < best:
+                best, bi, bj = d, i, j
+    return best, bi, bj
+
+
+@numba.njit(cache=True)
+def step_unicycles(x: np.ndarray, v: np.ndarray, omega: np.ndarray, wheel_base: np.ndarray,
+                   wheel_max: float, dt: float) -> np.ndarray:
+    """The world's step (unicycle.limit_wheel_speeds then integrate_unicycle, IV.17) per robot."""
+    n = x.shape[0]
+    new = np.empty_like(x)
+    for k in range(n):
+        vk, wk = v[k], omega[k]
+        half = 0.5 * wheel_base[k] * wk
+        right, left = vk + half, vk - half
+        peak = max(abs(right), abs(left))
+        if peak > wheel_max:
+            s = wheel_max / peak
+            vk, wk = vk * s, wk * s
+        px, py, th = x[k, 0], x[k, 1], x[k, 2]
+        if abs(wk) < 1e-9:
+            c, s = math.cos(th), math.sin(th)
+            new[k, 0], new[k, 1] = px + vk * dt * c, py + vk * dt * s
+            new[k, 2] = _wrap(th + wk * dt)
+        else:
+            th1 = th + wk * dt
+            rad = vk / wk
+            new[k, 0] = px + rad * (math.sin(th1) - math.sin(th))
+            new[k, 1] = py - rad * (math.cos(th1) - math.cos(th))
+            new[k, 2] = _wrap(th1)
+    return new
+
+
 def warm() -> float:
     """Compile (or load from the cache) every kernel with the argument types the tick uses.
 
@@ -380,4 +444,9 @@ def warm() -> float:
                yes, yes, yes, yes, np.zeros((1, 2)), one, True, True,
                0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12, 1.0, 1.0, 0.3, 1.0, 1.0)
     view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
+    stamp = np.zeros((1, 3), dtype=np.int64)
+    merge_delivered(np.zeros((1, 3, 2)), stamp, np.zeros((1, 3, 2)), stamp.copy(),
+                    np.ones((1, 1), dtype=np.bool_))
+    min_distance(np.zeros((3, 2)))
+    step_unicycles(np.zeros((2, 3)), np.ones(2), np.ones(2), np.ones(2), 0.5, 0.01)
     return time.perf_counter() - t0
