@@ -20,16 +20,14 @@ from typing import Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import LAMBDA2_SPLIT, AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.graph import bump, det_reduced_laplacian, laplacian, pairwise_distances
 from fiedler.agent.core.linkstate import (
-    UNKNOWN,
     LinkView,
     empty_views,
     fresh_entries,
-    merge_views,
     view_lambda2,
-    with_own_pose,
 )
 from fiedler.agent.core.tick import (
     HEALTH_DISCONNECTED,
@@ -44,7 +42,6 @@ from fiedler.agent.core.tick import (
     health_event,
     initial_agent_state,
 )
-from fiedler.agent.core.unicycle import integrate_unicycle, limit_wheel_speeds
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -83,20 +80,20 @@ def fleet_metrics(
     xy: FloatArray, ids: list[int], rho1: float, rho2: float, *, with_det: bool = True
 ) -> FleetMetrics:
     """True λ2, det M (NaN unless with_det) and the closest pair of xy (N, 2) [m]."""
-    dist = pairwise_distances(xy)
+    xy = np.ascontiguousarray(xy, dtype=np.float64)
     n = xy.shape[0]
-    w = bump(dist, rho1, rho2)
-    np.einsum("ii->i", w)[...] = 0.0
-    lap = laplacian(w)
-    eig = np.linalg.eigvalsh(lap)
-    np.einsum("ii->i", dist)[...] = np.inf
-    flat = int(np.argmin(dist))
-    i, j = divmod(flat, n)
+    lam2 = float(kernels.view_lambda2(xy[None], np.ones((1, n), dtype=np.bool_), rho1, rho2)[0])
+    det_m = float("nan")
+    if with_det:
+        w = bump(pairwise_distances(xy), rho1, rho2)
+        np.einsum("ii->i", w)[...] = 0.0
+        det_m = det_reduced_laplacian(laplacian(w))
+    d_min, i, j = kernels.min_distance(xy)
     return FleetMetrics(
-        lambda2=float(eig[1]),
-        det_m=det_reduced_laplacian(lap) if with_det else float("nan"),
-        d_min=float(dist[i, j]),
-        d_min_pair=(ids[min(i, j)], ids[max(i, j)]),
+        lambda2=lam2,
+        det_m=det_m,
+        d_min=float(d_min),
+        d_min_pair=(ids[i], ids[j]),
     )
 
 
@@ -191,7 +188,7 @@ def simulate(
     depth = 2 + sim.delay_ticks + sim.jitter_ticks
     ring_pos = np.zeros((depth, n, 2))
     ring_pos_tick = np.full(depth, -1, dtype=np.int64)
-    ring_view = [views] * depth
+    ring_view = [empty_views(n, n) for _ in range(depth)]
     ring_msgs: list[list[PeerMessage]] = [[] for _ in range(depth)]
     arrive = np.full((depth, n, n), -1, dtype=np.int64)
     max_age = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
@@ -242,7 +239,8 @@ def simulate(
         peer_xy = rx_xy[rows, others]
         peer_valid = fresh[rows, others]
         if vectorized:
-            views = with_own_pose(views, own_idx, measured[:, :2], step)
+            views.xy[own_idx, own_idx] = measured[:, :2]  # linkstate.with_own_pose, in place
+            views.stamp[own_idx, own_idx] = step
             estimate = _linkstate_estimates(views, step, settings, p, state.released)
         else:
             parts = [
@@ -305,7 +303,7 @@ def simulate(
         ring_pos[slot] = measured[:, :2]
         ring_pos_tick[slot] = step
         if vectorized:
-            ring_view[slot] = views
+            ring_view[slot] = LinkView(views.xy.copy(), views.stamp.copy())  # what was sent
         else:
             ring_msgs[slot] = [
                 stages[k].message(step, (float(measured[k, 0]), float(measured[k, 1])),
@@ -341,12 +339,13 @@ def simulate(
 
 
 def _merge_delivered(views: LinkView, sent: LinkView, mask: npt.NDArray[np.bool_]) -> LinkView:
-    """Receiver i merges the views of every sender j with mask[i, j] (newest stamp wins)."""
-    stamp = np.where(mask[:, :, None], sent.stamp[None, :, :], UNKNOWN)  # (recv, send, robot)
-    best = np.argmax(stamp, axis=1)  # (recv, robot): the sender with the newest entry
-    best_stamp = np.take_along_axis(stamp, best[:, None, :], axis=1)[:, 0, :]
-    best_xy = sent.xy[best, np.arange(sent.xy.shape[1])[None, :]]
-    return merge_views(views, best_xy, best_stamp)
+    """Receiver i merges the views of every sender j with mask[i, j] (newest stamp wins).
+
+    In place (the views are the simulator's own; a sent view is a copy in the ring).
+    """
+    kernels.merge_delivered(views.xy, views.stamp, sent.xy, sent.stamp,
+                            np.ascontiguousarray(mask, dtype=np.bool_))
+    return views
 
 
 def _linkstate_estimates(views: LinkView, frame: int, settings: StageSettings, p: TickParams,
@@ -389,17 +388,17 @@ def _step_world(
     dt: float,
 ) -> FloatArray:
     """Advance the true poses one step: unicycles under the Create's wheel limit, or IV.1."""
-    new = x.copy()
     if cfg.sim.dynamics == "single_integrator":
+        new = x.copy()
         new[:, :2] += tau * dt
         moving = np.hypot(tau[:, 0], tau[:, 1]) > 0
         new[moving, 2] = np.arctan2(tau[moving, 1], tau[moving, 0])
         return new
-    # The loopback bridge runs these very functions: a lockstep run stays bit-identical.
-    for k in range(x.shape[0]):
-        vk, wk = limit_wheel_speeds(float(v[k]), float(omega[k]), float(wheel_base[k]), wheel_max)
-        new[k] = integrate_unicycle(float(x[k, 0]), float(x[k, 1]), float(x[k, 2]), vk, wk, dt)
-    return new
+    # The loopback bridge runs unicycle.limit_wheel_speeds and integrate_unicycle; this is
+    # their arithmetic compiled (tests/test_kernels.py), so a lockstep run stays equal.
+    return kernels.step_unicycles(x, np.ascontiguousarray(v, dtype=np.float64),
+                                  np.ascontiguousarray(omega, dtype=np.float64), wheel_base,
+                                  float(wheel_max), float(dt))
 
 
 def _log_tick(

@@ -121,3 +121,38 @@ def test_view_lambda2_equals_eigvalsh(n):
 def test_warm_reports_its_time():
     assert kernels.warm() >= 0.0
     assert kernels.CACHE_DIR.name == "numba"
+
+
+def test_compiled_world_step_equals_the_loopback_bridge_functions():
+    from fiedler.agent.core.unicycle import integrate_unicycle, limit_wheel_speeds
+
+    rng = np.random.default_rng(5)
+    n = 64
+    x = np.column_stack([rng.uniform(-3, 3, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
+    v = rng.uniform(-0.6, 0.6, n)
+    omega = np.where(rng.random(n) < 0.2, 0.0, rng.uniform(-3, 3, n))
+    omega[:4] = [1e-10, -1e-10, 0.0, np.pi]  # straight-line branch and a wrap
+    base = rng.uniform(0.2, 0.3, n)
+    got = kernels.step_unicycles(x, v, omega, base, 0.5, 0.01)
+    for k in range(n):
+        vk, wk = limit_wheel_speeds(float(v[k]), float(omega[k]), float(base[k]), 0.5)
+        want = integrate_unicycle(float(x[k, 0]), float(x[k, 1]), float(x[k, 2]), vk, wk, 0.01)
+        np.testing.assert_allclose(got[k], want, rtol=0, atol=1e-15)
+
+
+def test_compiled_view_merge_equals_merge_views():
+    from fiedler.agent.core.linkstate import LinkView, merge_views
+
+    rng = np.random.default_rng(6)
+    n = 9
+    view = LinkView(rng.uniform(0, 5, (n, n, 2)), rng.integers(-1, 20, (n, n)))
+    sent = LinkView(rng.uniform(0, 5, (n, n, 2)), rng.integers(-1, 20, (n, n)))
+    mask = rng.random((n, n)) < 0.5
+    want = view
+    for j in range(n):  # one sender at a time, as the reference merge does
+        stamp = np.where(mask[:, j:j + 1], sent.stamp[j][None, :], -1)
+        want = merge_views(want, np.broadcast_to(sent.xy[j], (n, n, 2)), stamp)
+    xy, st = view.xy.copy(), view.stamp.copy()
+    kernels.merge_delivered(xy, st, sent.xy, sent.stamp, mask)
+    np.testing.assert_array_equal(st, want.stamp)
+    np.testing.assert_array_equal(xy, want.xy)
