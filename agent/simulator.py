@@ -24,6 +24,7 @@ from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import LAMBDA2_SPLIT, AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.graph import bump, det_reduced_laplacian, laplacian, pairwise_distances
 from fiedler.agent.core.linkstate import (
+    UNKNOWN,
     LinkView,
     empty_views,
     fresh_entries,
@@ -188,9 +189,11 @@ def simulate(
     depth = 2 + sim.delay_ticks + sim.jitter_ticks
     ring_pos = np.zeros((depth, n, 2))
     ring_pos_tick = np.full(depth, -1, dtype=np.int64)
-    ring_view = [empty_views(n, n) for _ in range(depth)]
+    ring_vxy = np.zeros((depth, n, n, 2))  # the link-state views sent at those ticks
+    ring_vstamp = np.full((depth, n, n), UNKNOWN, dtype=np.int64)
     ring_msgs: list[list[PeerMessage]] = [[] for _ in range(depth)]
     arrive = np.full((depth, n, n), -1, dtype=np.int64)
+    lat_base = np.full((n, n), 1 + sim.delay_ticks, dtype=np.int64)
     max_age = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
 
     t_arr = np.arange(steps) * dt
@@ -219,21 +222,12 @@ def simulate(
 
         # Deliver what arrives now, oldest publication first. A copy is used only from a
         # sender within reach (its own position in the message): the same rule as receive().
-        for slot in sorted(range(depth), key=lambda sl: int(ring_pos_tick[sl])):
-            mask = arrive[slot] == step
-            if not mask.any():
-                continue
-            sender_xy = ring_pos[slot]
-            if not vectorized:  # receive() applies the reach rule (and notes who is far)
-                for i, j in zip(*np.nonzero(mask), strict=True):
+        if not vectorized:  # receive() applies the reach rule (and notes who is far)
+            for slot in sorted(range(depth), key=lambda sl: int(ring_pos_tick[sl])):
+                for i, j in zip(*np.nonzero(arrive[slot] == step), strict=True):
                     stages[i].receive(ring_msgs[slot][j], (measured[i, 0], measured[i, 1]))
-            gap = sender_xy[None, :, :] - measured[:, None, :2]
-            mask &= (gap * gap).sum(-1) < reach * reach
-            newer = mask & (int(ring_pos_tick[slot]) > rx_frame)
-            rx_xy[newer] = np.broadcast_to(sender_xy, (n, n, 2))[newer]
-            rx_frame[newer] = int(ring_pos_tick[slot])
-            if vectorized:
-                views = _merge_delivered(views, ring_view[slot], mask)
+        kernels.deliver(step, arrive, ring_pos_tick, ring_pos, measured, reach * reach, rx_xy,
+                        rx_frame, vectorized, views.xy, views.stamp, ring_vxy, ring_vstamp)
 
         fresh = (rx_frame >= 0) & (step - 1 - rx_frame < max_age)
         peer_xy = rx_xy[rows, others]
@@ -303,21 +297,21 @@ def simulate(
         ring_pos[slot] = measured[:, :2]
         ring_pos_tick[slot] = step
         if vectorized:
-            ring_view[slot] = LinkView(views.xy.copy(), views.stamp.copy())  # what was sent
+            ring_vxy[slot] = views.xy  # what was sent
+            ring_vstamp[slot] = views.stamp
         else:
             ring_msgs[slot] = [
                 stages[k].message(step, (float(measured[k, 0]), float(measured[k, 1])),
                                   float(lam_hat[k]), bool(released[k]))
                 for k in range(n)
             ]
-        lat = 1 + sim.delay_ticks
-        lat_arr = np.full((n, n), lat, dtype=np.int64)
+        due = arrive[slot]
+        np.add(lat_base, step, out=due)
         if sim.jitter_ticks > 0:
-            lat_arr += rng_loss.integers(0, sim.jitter_ticks + 1, (n, n))
-        sent = ~np.eye(n, dtype=bool)
+            due += rng_loss.integers(0, sim.jitter_ticks + 1, (n, n))
+        due[own_idx, own_idx] = -1  # nobody receives its own copy
         if sim.loss_probability > 0.0:
-            sent &= rng_loss.random((n, n)) >= sim.loss_probability
-        arrive[slot] = np.where(sent, step + lat_arr, -1)
+            due[rng_loss.random((n, n)) < sim.loss_probability] = -1
 
         x = _step_world(cfg, x, v, omega, tau, wheel_base, wheel_max, dt)
         if progress is not None:
@@ -336,16 +330,6 @@ def simulate(
         health=health_hist,
         final_pose=x,
     )
-
-
-def _merge_delivered(views: LinkView, sent: LinkView, mask: npt.NDArray[np.bool_]) -> LinkView:
-    """Receiver i merges the views of every sender j with mask[i, j] (newest stamp wins).
-
-    In place (the views are the simulator's own; a sent view is a copy in the ring).
-    """
-    kernels.merge_delivered(views.xy, views.stamp, sent.xy, sent.stamp,
-                            np.ascontiguousarray(mask, dtype=np.bool_))
-    return views
 
 
 def _linkstate_estimates(views: LinkView, frame: int, settings: StageSettings, p: TickParams,

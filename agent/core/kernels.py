@@ -428,6 +428,46 @@ def step_unicycles(x: np.ndarray, v: np.ndarray, omega: np.ndarray, wheel_base: 
     return new
 
 
+@numba.njit(cache=True)
+def deliver(step: int, arrive: np.ndarray, ring_tick: np.ndarray, ring_pos: np.ndarray,
+            measured: np.ndarray, reach2: float, rx_xy: np.ndarray, rx_frame: np.ndarray,
+            merge: bool, view_xy: np.ndarray, view_stamp: np.ndarray, ring_vxy: np.ndarray,
+            ring_vstamp: np.ndarray) -> None:
+    """The simulator's message delivery of one tick, in place, oldest publication first.
+
+    arrive (D, N, N): tick at which receiver i gets sender j's copy of ring slot d. A copy is
+    used only from a sender within reach (reach2 = reach² [m²], its position in the message,
+    the rule of AgentEstimator.receive): then the receiver keeps the sender's position if
+    newer (rx_xy, rx_frame) and, with `merge`, merges the sender's link-state view
+    (ring_vxy, ring_vstamp) into its own robot by robot, newest stamp first (merge_views).
+    """
+    depth, n, _ = arrive.shape
+    n_rob = view_stamp.shape[1]
+    order = np.argsort(ring_tick, kind="mergesort")
+    for o in range(depth):
+        slot = order[o]
+        tick = ring_tick[slot]
+        for i in range(n):
+            mx, my = measured[i, 0], measured[i, 1]
+            for j in range(n):
+                if arrive[slot, i, j] != step:
+                    continue
+                gx, gy = ring_pos[slot, j, 0] - mx, ring_pos[slot, j, 1] - my
+                if not gx * gx + gy * gy < reach2:
+                    continue
+                if tick > rx_frame[i, j]:
+                    rx_frame[i, j] = tick
+                    rx_xy[i, j, 0] = ring_pos[slot, j, 0]
+                    rx_xy[i, j, 1] = ring_pos[slot, j, 1]
+                if merge:
+                    for r in range(n_rob):
+                        st = ring_vstamp[slot, j, r]
+                        if st > view_stamp[i, r]:
+                            view_stamp[i, r] = st
+                            view_xy[i, r, 0] = ring_vxy[slot, j, r, 0]
+                            view_xy[i, r, 1] = ring_vxy[slot, j, r, 1]
+
+
 def warm() -> float:
     """Compile (or load from the cache) every kernel with the argument types the tick uses.
 
@@ -448,5 +488,10 @@ def warm() -> float:
     merge_delivered(np.zeros((1, 3, 2)), stamp, np.zeros((1, 3, 2)), stamp.copy(),
                     np.ones((1, 1), dtype=np.bool_))
     min_distance(np.zeros((3, 2)))
+    ar = np.full((2, 2, 2), -1, dtype=np.int64)
+    deliver(0, ar, np.zeros(2, dtype=np.int64), np.zeros((2, 2, 2)), np.zeros((2, 3)), 1.0,
+            np.zeros((2, 2, 2)), np.zeros((2, 2), dtype=np.int64), True, np.zeros((2, 2, 2)),
+            np.zeros((2, 2), dtype=np.int64), np.zeros((2, 2, 2, 2)),
+            np.zeros((2, 2, 2), dtype=np.int64))
     step_unicycles(np.zeros((2, 3)), np.ones(2), np.ones(2), np.ones(2), 0.5, 0.01)
     return time.perf_counter() - t0
