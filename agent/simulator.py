@@ -204,7 +204,7 @@ def simulate(
     rel_hist = np.empty((steps, n), dtype=bool)
     cmd_hist = np.empty((steps, n, 2))
     health_hist = np.zeros((steps, n), dtype=np.int64)
-    metrics = fleet_metrics(x[:, :2], ids, rho1, rho2)
+    metrics = fleet_metrics(x[:, :2], ids, rho1, rho2, with_det=log is not None)
     alive = [frozenset(ids) - {rid} for rid in ids]
 
     for step in range(steps):

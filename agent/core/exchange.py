@@ -96,6 +96,8 @@ class AgentEstimator:
         self.view = LinkView(np.zeros((1, n, 2)), np.full((1, n), UNKNOWN, dtype=np.int64))
         self._stamps: list[int] = [UNKNOWN] * n  # view.stamp[0] as a list (receive's compares)
         self._view_index: dict[tuple[int, ...], list[int]] = {}  # view_ids → view rows
+        # Yang without the audit uses nothing of the view: neither merge nor λ2 of it.
+        self.needs_view = params.kind == "linkstate" or params.audit
         self.book = RoundBook()
         self.round = 0
         self.est = np.asarray(est0, dtype=float).reshape(1, 5)
@@ -117,7 +119,7 @@ class AgentEstimator:
         if own_xy is not None and np.hypot(msg.x - own_xy[0], msg.y - own_xy[1]) >= self.reach:
             self.book.saw(msg.robot_id, msg.x, msg.y)  # known, and not a neighbour to wait for
             return False
-        if msg.view_ids:
+        if msg.view_ids and self.needs_view:
             idx = self._view_index.get(msg.view_ids)
             if idx is None:
                 if len(self._view_index) > 64:  # ids of messages from another fleet config
@@ -154,9 +156,10 @@ class AgentEstimator:
         self.view.xy[0, k] = own_xy
         self.view.stamp[0, k] = frame
         self._stamps = self.view.stamp[0].tolist()
-        fresh = fresh_entries(self.view, frame, self.s.max_age_frames)
-        self.complete = bool(fresh.all())
-        self.lam_view = float(view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2)[0])
+        if self.needs_view:
+            fresh = fresh_entries(self.view, frame, self.s.max_age_frames)
+            self.complete = bool(fresh.all())
+            self.lam_view = float(view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2)[0])
         health = 0
         if self.p.kind == "linkstate":
             if not self.complete and not released:
