@@ -357,7 +357,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     # that all compiled at once would race on numba's cache (runtime-facts.md §6).
     from fiedler.agent.core import kernels
 
-    warm_s = kernels.warm()
+    warm_s = kernels.warm(simulator=False)
     if warm_s > 2.0:
         console.print(f"compiled the tick in {warm_s:.1f} s (once; cached in {kernels.CACHE_DIR})")
     fleet = Fleet(children)

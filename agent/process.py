@@ -226,7 +226,7 @@ class AgentLoop:
         self.wall = wall
         self.known = frozenset(cfg.robot_ids)
         cfg.robot(robot_id)  # raises ConfigError for an unknown id
-        kernels.warm()  # the compiled tick from the cache (fiedler run compiled it already)
+        kernels.warm(simulator=False)  # the compiled tick, from the cache fiedler run filled
         self.params = TickParams.from_config(cfg, robot_id)
         self.state = initial_agent_state(self.params, seed=cfg.seed)
         self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep,

@@ -147,9 +147,9 @@ def bench_latency() -> None:
                          timeout=300)
     res = json.loads(out.stdout.strip().splitlines()[-1])
     f = res["frame_to_command"]
-    row("frame → command, 6 robots, p50", "≤ 1 ms", f"{f['p50']:.2f} ms", f["p50"] <= 1.0,
+    row("frame → command, 6 robots, p50", "≤ 1 ms", f"{f['p50_ms']:.2f} ms", f["p50_ms"] <= 1.0,
         "bench/latency.py --robots 6 --seconds 15")
-    row("frame → command, 6 robots, p99", "≤ 5 ms", f"{f['p99']:.2f} ms", f["p99"] <= 5.0,
+    row("frame → command, 6 robots, p99", "≤ 5 ms", f"{f['p99_ms']:.2f} ms", f["p99_ms"] <= 5.0,
         "bench/latency.py --robots 6 --seconds 15")
 
 
@@ -216,14 +216,14 @@ def bench_start() -> None:
 
 def bench_compile() -> None:
     """First-ever compile of the kernels (empty cache), and the cached load afterwards."""
-    code = "from fiedler.agent.core import kernels; print(kernels.warm())"
+    code = "from fiedler.agent.core import kernels; print(kernels.warm(simulator=False))"
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "NUMBA_CACHE_DIR": tmp}
         cold = float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                                     text=True, check=True).stdout)
         warm = float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                                     text=True, check=True).stdout)
-    row("numba: first-ever compile / cached load", "once, before the agents",
+    row("numba, agent kernels: first-ever compile / cached load", "once, before the agents",
         f"{cold:.1f} s / {warm:.2f} s", None, "kernels.warm() with an empty NUMBA_CACHE_DIR")
 
 

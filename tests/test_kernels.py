@@ -53,6 +53,8 @@ def _assert_same(a, b) -> None:
     np.testing.assert_allclose(a.state.est, b.state.est, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(a.state.released, b.state.released)
     for f in dataclasses.fields(a.diag):
+        if f.name == "packed":  # the compiled tick's rows behind the fields (none in the reference)
+            continue
         x, y = getattr(a.diag, f.name), getattr(b.diag, f.name)
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12, err_msg=f.name)
 

@@ -468,10 +468,11 @@ def deliver(step: int, arrive: np.ndarray, ring_tick: np.ndarray, ring_pos: np.n
                             view_xy[i, r, 1] = ring_vxy[slot, j, r, 1]
 
 
-def warm() -> float:
-    """Compile (or load from the cache) every kernel with the argument types the tick uses.
+def warm(simulator: bool = True) -> float:
+    """Compile (or load from the cache) the kernels with the argument types the tick uses.
 
-    Returns the seconds it took: the first-ever compile, or the cache load afterwards.
+    simulator=False: only those an agent needs (tick, λ2 of a view). Returns the seconds it
+    took: the first-ever compile, or the cache load afterwards.
     """
     t0 = time.perf_counter()
     own = np.zeros((1, 3))
@@ -484,6 +485,8 @@ def warm() -> float:
                yes, yes, yes, yes, np.zeros((1, 2)), one, True, True,
                0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12, 1.0, 1.0, 0.3, 1.0, 1.0)
     view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
+    if not simulator:
+        return time.perf_counter() - t0
     stamp = np.zeros((1, 3), dtype=np.int64)
     merge_delivered(np.zeros((1, 3, 2)), stamp, np.zeros((1, 3, 2)), stamp.copy(),
                     np.ones((1, 1), dtype=np.bool_))

@@ -242,6 +242,7 @@ class FleetDiagnostics:
     estimator_reset: BoolArray  # (B,) the estimator diverged this tick and was restarted
     trusted: BoolArray  # (B,) the estimate may be acted on (else the robot holds)
     health: npt.NDArray[np.int64]  # (B,) bit set of HEALTH_* reasons (0: healthy)
+    packed: FloatArray | None = None  # (B, kernels.N_OUT): the rows the fields above slice
 
 
 HEALTH_STALE = 1  # no new estimate for too long (round stalled, or the view went stale)
@@ -444,7 +445,7 @@ def _fleet_tick(
     lam_used = lam_hat if lambda2_override is None else np.asarray(lambda2_override, float)
 
     ticks = state.ticks + 1
-    if state.released.all():
+    if (bool(state.released[0]) if n_b == 1 else bool(state.released.all())):
         released, hist = state.released, state.hist
     else:
         with np.errstate(invalid="ignore"):
@@ -492,6 +493,7 @@ def _fleet_tick(
         estimator_reset=est_reset,
         trusted=trusted,
         health=health,
+        packed=out,
     )
     return FleetOutput(
         v=v, omega=omega, tau=out[:, kernels.TAU_SAT : kernels.TAU_SAT + 2], state=new_state,
@@ -588,20 +590,31 @@ def _pair(a: FloatArray) -> tuple[float, float]:
 
 def agent_diagnostics(diag: FleetDiagnostics, b: int) -> Diagnostics:
     """Row b of a batched diagnostics record."""
+    if diag.packed is None:
+        tau_c, tau_f = _pair(diag.tau_c[b]), _pair(diag.tau_f[b])
+        tau_a, tau = _pair(diag.tau_a[b]), _pair(diag.tau[b])
+        beta2, e_theta = float(diag.beta2[b]), float(diag.e_theta[b])
+        v, omega = float(diag.v[b]), float(diag.omega[b])
+    else:  # one conversion of the kernel's row instead of a dozen numpy scalars
+        r = diag.packed[b].tolist()
+        K = kernels
+        tau_c, tau_f = (r[K.TAU_C], r[K.TAU_C + 1]), (r[K.TAU_F], r[K.TAU_F + 1])
+        tau_a, tau = (r[K.TAU_A], r[K.TAU_A + 1]), (r[K.TAU], r[K.TAU + 1])
+        beta2, e_theta, v, omega = r[K.BETA2], r[K.E_THETA], r[K.V], r[K.OMEGA]
     return Diagnostics(
         lambda2_hat=float(diag.lambda2_hat[b]),
         lambda2_used=float(diag.lambda2_used[b]),
-        beta2=float(diag.beta2[b]),
+        beta2=beta2,
         n_neighbors=int(diag.n_neighbors[b]),
         released=bool(diag.released[b]),
         pose_ok=bool(diag.pose_ok[b]),
-        tau_c=_pair(diag.tau_c[b]),
-        tau_f=_pair(diag.tau_f[b]),
-        tau_a=_pair(diag.tau_a[b]),
-        tau=_pair(diag.tau[b]),
-        e_theta=float(diag.e_theta[b]),
-        v=float(diag.v[b]),
-        omega=float(diag.omega[b]),
+        tau_c=tau_c,
+        tau_f=tau_f,
+        tau_a=tau_a,
+        tau=tau,
+        e_theta=e_theta,
+        v=v,
+        omega=omega,
         estimator_reset=bool(diag.estimator_reset[b]),
         trusted=bool(diag.trusted[b]),
         health=int(diag.health[b]),
@@ -645,10 +658,11 @@ def agent_tick(
         None if obstacle_xy is None else np.asarray(obstacle_xy, dtype=float).reshape(1, -1, 2),
         estimate,
     )
+    diag = agent_diagnostics(out.diag, 0)
     return TickOutput(
-        v=float(out.v[0]),
-        omega=float(out.omega[0]),
+        v=diag.v,
+        omega=diag.omega,
         est=out.state.est[0].copy(),
         state=out.state,
-        diag=agent_diagnostics(out.diag, 0),
+        diag=diag,
     )
