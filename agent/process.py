@@ -592,10 +592,10 @@ class AgentLoop:
 
 def _peer_message(st: wire.AgentState) -> PeerMessage:
     """The estimator stage's view of a decoded AgentState record."""
+    ids, stamps, xs, ys = zip(*st.view, strict=True) if st.view else ((), (), (), ())
     return PeerMessage(
         robot_id=st.robot_id, frame=st.frame, x=st.x, y=st.y, lambda2_hat=st.lambda2_hat,
         released=st.released, round=st.round, round_xy=st.round_xy, round_est=st.round_est,
         prev_xy=st.prev_xy, prev_est=st.prev_est,
-        view_ids=tuple(e[0] for e in st.view), view_xy=tuple((e[2], e[3]) for e in st.view),
-        view_stamp=tuple(e[1] for e in st.view),
+        view_ids=ids, view_xy=tuple(zip(xs, ys, strict=True)), view_stamp=stamps,
     )

@@ -36,6 +36,8 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
 
+import numpy as np
+
 MAGIC = b"FD"
 VERSION = 1
 HEADER = struct.Struct("<2sBB")
@@ -165,6 +167,10 @@ _MOCAP = struct.Struct("<HBQdd3d")
 _STATE = struct.Struct("<HBQQdd3d5dd")
 _ROUND = struct.Struct("<Q2d5d2d5dH")  # round, x(r), s(r), x(r−1), s(r−1), view entries
 _VIEW = struct.Struct("<Hqdd")  # robot id, stamp (mocap frame), x, y
+# The same entry as a numpy record, to read a whole view in one call (no per-entry Python).
+_VIEW_DTYPE = np.dtype({"names": ["id", "stamp", "x", "y"], "formats": ["<u2", "<i8", "<f8", "<f8"],
+                        "offsets": [0, 2, 10, 18], "itemsize": _VIEW.size})
+_VIEW_PACK: dict[int, struct.Struct] = {}  # entry count → a Struct packing that many at once
 MAX_VIEW = 999
 _CMD = struct.Struct("<HBQQdddd")
 _TRUTH = struct.Struct("<HQd3ddd")
@@ -220,16 +226,22 @@ def encode(rec: Record) -> bytes:
         if not _finite(*vals):
             raise ValueError(f"non-finite agent state for robot {rec.robot_id}: {vals}")
         rnd = (*rec.round_xy, *rec.round_est, *rec.prev_xy, *rec.prev_est)
-        view_vals = [v for entry in rec.view for v in entry[2:]]
-        if not _finite(*rnd, *view_vals):
+        count = len(rec.view)
+        flat = [v for entry in rec.view for v in entry]
+        if not _finite(*rnd) or (count and not np.isfinite(
+                np.array(flat, dtype=float).reshape(count, 4)[:, 2:]).all()):
             raise ValueError(f"non-finite round or view data for robot {rec.robot_id}")
-        if len(rec.view) > MAX_VIEW:
-            raise ValueError(f"view of robot {rec.robot_id} has {len(rec.view)} > {MAX_VIEW}")
+        if count > MAX_VIEW:
+            raise ValueError(f"view of robot {rec.robot_id} has {count} > {MAX_VIEW}")
         body = _STATE.pack(
             rec.robot_id, _F_RELEASED if rec.released else 0, rec.seq, rec.frame,
             rec.t_capture, rec.t_pub, *vals,
         ) + _ROUND.pack(rec.round, *rnd, len(rec.view))
-        body += b"".join(_VIEW.pack(*entry) for entry in rec.view)
+        if count:
+            packer = _VIEW_PACK.get(count)
+            if packer is None:
+                packer = _VIEW_PACK[count] = struct.Struct("<" + "Hqdd" * count)
+            body += packer.pack(*flat)
         return _head(MsgType.AGENT_STATE) + body
     if isinstance(rec, Command):
         if not _finite(rec.v, rec.omega):
@@ -434,11 +446,12 @@ def decode(
             return None, "nonfinite"
         if not _finite(*rnd[1:-1]):
             return None, "nonfinite"
-        view = tuple(_VIEW.unpack_from(body, head + i * _VIEW.size) for i in range(count))
-        if not all(_finite(e[2], e[3]) for e in view):
+        entries = np.frombuffer(body, dtype=_VIEW_DTYPE, count=count, offset=head)
+        if count and not (np.isfinite(entries["x"]).all() and np.isfinite(entries["y"]).all()):
             return None, "nonfinite"
-        if known_ids is not None and any(e[0] not in known_ids for e in view):
+        if known_ids is not None and not frozenset(known_ids).issuperset(entries["id"].tolist()):
             return None, "unknown_id"
+        view = tuple(entries.tolist())
         x, y, th = vals[6:9]
         est = tuple(vals[9:14])
         return AgentState(
