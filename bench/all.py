@@ -168,10 +168,16 @@ def bench_capacity(ns: list[int], seconds: float) -> None:
             "< 1 % missed ticks", f"{r['missed_max_pct']:.1f} % missed (rc {r['rc']})",
             bool(r["holds"]), f"bench/capacity.py --robots 20 --seconds {seconds:.0f}")
     if 6 in by_n and 20 in by_n and by_n[6]["agent_cpu_pct"] and by_n[20]["agent_cpu_pct"]:
-        a6, a20 = by_n[6]["agent_cpu_pct"] * 0.1, by_n[20]["agent_cpu_pct"] * 0.1  # ms/frame
-        row("per-agent CPU per frame, N = 6 → 20", "flat (≤ 1.3×)",
-            f"{a6:.2f} → {a20:.2f} ms (×{a20 / a6:.2f})", a20 / a6 <= 1.3,
-            "bench/capacity.py --robots 6 20")
+        # CPU per frame actually ticked: a starved agent ticks fewer frames (missed ticks)
+        def per_frame(r: dict) -> float:
+            return r["agent_cpu_pct"] * 10.0 / (100.0 * max(1e-3, 1 - r["missed_max_pct"] / 100))
+
+        a6, a20 = per_frame(by_n[6]), per_frame(by_n[20])
+        starved = max(by_n[6]["missed_max_pct"], by_n[20]["missed_max_pct"]) > 5.0
+        row("per-agent CPU per ticked frame, N = 6 → 20", "flat (≤ 1.3×)",
+            f"{a6:.2f} → {a20:.2f} ms (×{a20 / a6:.2f})"
+            + (" — agents starved, not a measurement" if starved else ""),
+            None if starved else a20 / a6 <= 1.3, "bench/capacity.py --robots 6 20")
     if len(results) > 2:
         curve = ", ".join(f"{r['n']}: {r['missed_max_pct']:.0f} %" for r in results)
         row("missed ticks against fleet size", "curve to 50", curve, None,
