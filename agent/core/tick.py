@@ -96,6 +96,8 @@ class TickParams:
     fgain: FloatArray = field(init=False)  # (B,) formation_gain as a flat array
     all_ok: BoolArray = field(init=False)  # (B,) True, read-only: every own pose usable
     no_reset: BoolArray = field(init=False)  # (B,) False, read-only: no estimator restarted
+    no_obstacles: FloatArray = field(init=False)  # (B, 0, 2)
+    all_valid: dict[int, BoolArray] = field(init=False)  # cache of agent_tick's valid masks
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "formation_gain", np.where(self.has_goal, -self.k_f, 0.0)[:, None])
@@ -119,6 +121,8 @@ class TickParams:
         no_reset = np.zeros(len(self.robot_ids), dtype=bool)
         no_reset.flags.writeable = False
         object.__setattr__(self, "no_reset", no_reset)
+        object.__setattr__(self, "no_obstacles", np.zeros((len(self.robot_ids), 0, 2)))
+        object.__setattr__(self, "all_valid", {})  # peer count → read-only (B, m) True
         object.__setattr__(self, "goals", np.ascontiguousarray(self.goals, dtype=np.float64))
 
     @classmethod
@@ -425,7 +429,8 @@ def _fleet_tick(
         advanced = own_ok
         health = np.zeros(n_b, dtype=np.int64)
     else:
-        est, advanced, health = estimate.est, estimate.advanced & own_ok, estimate.health
+        est, health = estimate.est, estimate.health
+        advanced = estimate.advanced if own_ok is p.all_ok else estimate.advanced & own_ok
     est_reset = p.no_reset
     if not kernels.all_finite(est, est, est):
         # A diverged estimator (e.g. far too much message delay, algorithm.md §1.5) must not
@@ -465,7 +470,7 @@ def _fleet_tick(
         np.ascontiguousarray(own, dtype=np.float64),
         np.ascontiguousarray(peer_xy, dtype=np.float64),
         np.ascontiguousarray(valid, dtype=np.bool_),
-        np.zeros((n_b, 0, 2)) if obstacle_xy is None
+        p.no_obstacles if obstacle_xy is None
         else np.ascontiguousarray(obstacle_xy, dtype=np.float64),
         np.ascontiguousarray(lam_used, dtype=np.float64),
         p.goals, p.fgain, released, own_ok, p.movable, trusted, tau_c_in, beta_in,
@@ -639,19 +644,23 @@ def agent_tick(
     publish, the new AgentState and Diagnostics. obstacle_xy (K, 2): last known positions of
     robots whose data is gone (left or stale); they only repel.
     """
-    ids = np.asarray(peer_ids)
+    n_ids = len(peer_ids)
     xy = np.asarray(peer_xy, dtype=float).reshape(1, -1, 2)
     est = np.asarray(peer_est, dtype=float).reshape(1, -1, 5)
-    if ids.shape[0] != xy.shape[1] or ids.shape[0] != est.shape[1]:
-        raise ValueError(
-            f"peer arrays disagree: {ids.shape[0]} ids, {xy.shape[1]} xy, {est.shape[1]} est"
-        )
+    m = xy.shape[1]
+    if n_ids != m or n_ids != est.shape[1]:
+        raise ValueError(f"peer arrays disagree: {n_ids} ids, {m} xy, {est.shape[1]} est")
+    valid = params.all_valid.get(m)
+    if valid is None:
+        valid = np.ones((1, m), dtype=bool)
+        valid.flags.writeable = False
+        params.all_valid[m] = valid
     override = None if lambda2_override is None else np.array([lambda2_override], float)
     out = fleet_tick(
         np.asarray(own_pose, dtype=float).reshape(1, 3),
         xy,
         est,
-        np.ones((1, xy.shape[1]), dtype=bool),
+        valid,
         params,
         state,
         override,
