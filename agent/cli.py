@@ -9,9 +9,23 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from fiedler.agent.config import ConfigError, config_json_schema, load_config
+from fiedler.agent.cli_support import (
+    LogLevelOpt,
+    QuietOpt,
+    VerboseOpt,
+    load_experiment,
+    out_dir,
+    out_file,
+    overrides,
+    preflight,
+    setup_logging,
+    shipped_configs,
+)
+from fiedler.agent.cli_support import log_level as effective_level
+from fiedler.agent.config import ConfigError, config_json_schema
 from fiedler.agent.core.estimator import EstimatorGainError
 from fiedler.agent.runtime_cli import register as register_runtime
+from fiedler.agent.verdict import EXIT_FAILED
 
 app = typer.Typer(
     name="fiedler",
@@ -20,9 +34,75 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Plain help: rich markup would eat every bracketed unit and default ("[s]", "[default: …]").
+    rich_markup_mode=None,
 )
-config_app = typer.Typer(help="Inspect experiment configuration files.", no_args_is_help=True)
+config_app = typer.Typer(help="List, show, check and describe experiment configuration files.",
+                         no_args_is_help=True)
 app.add_typer(config_app, name="config")
+ConfigArg = Annotated[str, typer.Argument(
+    help="Experiment YAML file, or the name of a shipped config (`fiedler config list`).",
+    show_default=False, metavar="CONFIG")]
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            typer.echo(f"fiedler {version('fiedler')}")
+        except PackageNotFoundError:  # pragma: no cover - run from a tree without metadata
+            typer.echo("fiedler (not installed)")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option(
+        "--version", callback=_version, is_eager=True, help="Print the version and exit.")]
+    = False,
+) -> None:
+    """Decentralized connectivity-preserving formation control for iRobot Creates
+    (Poonawala, Satici, Eckert, Spong) over Zenoh peer-to-peer."""
+
+
+log_app = typer.Typer(help="Inspect and repair MCAP experiment logs.", no_args_is_help=True)
+app.add_typer(log_app, name="log")
+
+
+@log_app.command("repair")
+def log_repair(
+    src: Annotated[Path, typer.Argument(help="Damaged or cut-short MCAP file.")],
+    dst: Annotated[Path, typer.Argument(help="Repaired MCAP file to write.")],
+    verbose: VerboseOpt = 0,
+    quiet: QuietOpt = False,
+) -> None:
+    """Copy every readable chunk of SRC into a complete MCAP file DST (like `mcap recover`).
+
+    A recorder killed mid-run leaves no summary or footer, which stock MCAP readers refuse;
+    a flipped byte spoils one chunk. DST holds every message, channel, schema and metadata
+    record that could be read, with a fresh index, plus a `repair` metadata record naming
+    what was lost. Exit code 1 when something was lost, 0 when SRC was only missing its end.
+    """
+    from fiedler.agent.mcap_recover import repair
+
+    if not src.is_file():
+        raise ConfigError(f"{src}: no such file")
+    if src.resolve() == dst.resolve():
+        raise ConfigError("repair writes a new file: DST must differ from SRC")
+    setup_logging(effective_level(None, verbose, quiet), quiet)
+    s = repair(src, dst)
+    typer.echo(f"repaired {src} -> {dst}: {len(s.messages)} messages from {s.chunks_read} "
+               f"chunks ({'footer found' if s.footer else 'no footer: cut short'})")
+    for r in s.lost:
+        d = r.as_dict()
+        when = "" if d["t_start_s"] is None else f", t {d['t_start_s']:.2f}-{d['t_end_s']:.2f} s"
+        typer.echo(f"  lost: offset {r.offset} ({r.length} B): {r.reason}{when}")
+    if s.orphan_messages:
+        typer.echo(f"  lost: {s.orphan_messages} messages whose channel record was damaged")
+    lost_data = [r for r in s.lost if not r.reason.startswith("file ends")]
+    if lost_data or s.orphan_messages:
+        raise typer.Exit(EXIT_FAILED)
 
 
 @config_app.command("schema")
@@ -31,26 +111,65 @@ def config_schema() -> None:
     typer.echo(json.dumps(config_json_schema(), indent=2))
 
 
+@config_app.command("list")
+def config_list() -> None:
+    """List the example experiments that ship with fiedler (usable by name everywhere)."""
+    for name, path in shipped_configs().items():
+        _, cfg = load_experiment(path)
+        what = cfg.description.strip().splitlines()[0] if cfg.description.strip() else ""
+        typer.echo(f"{name:<22} {len(cfg.robots)} robots, {cfg.duration_s:g} s  {what}")
+
+
+@config_app.command("show")
+def config_show(name: ConfigArg) -> None:
+    """Print a config file (a shipped one by name) as it is; copy it to start your own."""
+    path, _cfg = load_experiment(name)
+    typer.echo(path.read_text(encoding="utf-8"), nl=False)
+
+
+@config_app.command("validate")
+def config_validate(
+    config: Annotated[list[str], typer.Argument(help="Experiment YAML files or shipped names.",
+                                                show_default=False, metavar="CONFIG")],
+) -> None:
+    """Check config files as every command would (fields, bounds, relations, estimator gains);
+    exit 0 when all are fine, 2 at the first that is not."""
+    for arg in config:
+        path, cfg = load_experiment(arg)
+        preflight(cfg, path)
+        typer.echo(f"{path}: ok ({cfg.name}: {len(cfg.robots)} robots, {cfg.duration_s:g} s at "
+                   f"{cfg.rate_hz:g} Hz, {cfg.n_ticks} ticks)")
+
+
 @app.command()
 def simulate(
-    config: Annotated[Path, typer.Argument(help="Experiment YAML file (see configs/).")],
+    config: ConfigArg,
     out: Annotated[
         Path | None,
-        typer.Option("--out", "-o", help="MCAP log to write [default: out/<name>.mcap]."),
+        typer.Option("--out", "-o", help="MCAP log to write [default: out/<name>.mcap; its "
+                     "folder is created]."),
     ] = None,
     oracle: Annotated[
         bool, typer.Option("--oracle", help="Feed the true λ2 to every robot instead of λ̂2.")
     ] = False,
-    seed: Annotated[int | None, typer.Option(help="Override the config's random seed.")] = None,
+    seed: Annotated[int | None, typer.Option(
+        help="Override the config's random seed (>= 0).")] = None,
     duration: Annotated[
-        float | None, typer.Option(help="Override the duration [s].", min=0.01)
+        float | None, typer.Option(help="Override the duration [s], in (0, 86400].")
     ] = None,
     report: Annotated[
-        bool, typer.Option("--report/--no-report", help="Write PNG plots and metrics.json.")
+        bool,
+        typer.Option(
+            "--report/--no-report",
+            help="Write the report (index.html, PNG plots, animation.gif, metrics.json).",
+        ),
     ] = True,
     log_every: Annotated[
         int | None, typer.Option(help="Log every n-th tick (default: sim.log_every).", min=1)
     ] = None,
+    log_level: LogLevelOpt = None,
+    verbose: VerboseOpt = 0,
+    quiet: QuietOpt = False,
 ) -> None:
     """Run an experiment in the in-process reference simulator (no network, deterministic).
 
@@ -63,7 +182,8 @@ def simulate(
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    cfg = load_config(config)
+    setup_logging(effective_level(log_level, verbose, quiet), quiet)
+    path, cfg = load_experiment(config)
     sim_over: dict[str, object] = {}
     if oracle:
         sim_over["oracle"] = True
@@ -76,11 +196,13 @@ def simulate(
         over["seed"] = seed
     if duration is not None:
         over["duration_s"] = duration
-    if over:
-        cfg = cfg.with_overrides(**over)
-    out = out or Path("out") / f"{cfg.name}.mcap"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    console = Console(stderr=True)
+    flags = {"--seed": seed, "--duration": duration, "--log-every": log_every}
+    cfg = overrides(cfg, path, flags, **over)
+    preflight(cfg, path)
+    out = out_file(out or Path("out") / f"{cfg.name}.mcap", "--out")
+    if report:
+        out_dir(out.with_name(out.stem + "_report"), "--out (its report folder)")
+    console = Console(stderr=True, quiet=quiet)
     t0 = time.perf_counter()
     with (
         LogWriter(out, cfg, source="simulate") as log,
@@ -99,71 +221,95 @@ def simulate(
             if done % 50 == 0 or done == total:
                 bar.update(task, completed=done, sim_t=done * cfg.dt)
 
+        log.event(
+            0.0, "start", f"simulate {cfg.name}: {len(cfg.robots)} robots, {cfg.duration_s:g} s"
+        )
         result = run_simulation(cfg, log=log, progress=progress)
+        _log_sim_events(log, result)
     wall = time.perf_counter() - t0
-    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s")
-    _print_sim_summary(console, result, wall)
+    console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s", markup=False)
+    # The summary is computed from the log just written, by the same code as `fiedler report`.
+    from fiedler.agent.recording import read_log
+    from fiedler.agent.report import compute_metrics, print_summary, write_report
+
+    data = read_log(out)
     if report:
-        from fiedler.agent.report import write_report
-
         report_dir = out.with_name(out.stem + "_report")
-        write_report(out, report_dir)
-        console.print(f"report: {report_dir}/ (PNG plots, metrics.json)")
+        metrics = write_report(data, report_dir)
+    else:
+        metrics = compute_metrics(data)
+    print_summary(console, metrics, f"{cfg.name}: {cfg.duration_s:g} s simulated in {wall:.1f} s")
+    if report:
+        console.print(
+            f"report: {report_dir}/index.html (plots, animation.gif, metrics.json)", markup=False
+        )
+    failed = metrics.get("verdict", {}).get("failed", [])
+    if failed:
+        console.print(f"verdict: NOT a clean result, failed: {', '.join(failed)}",
+                      style="red", markup=False)
+        raise typer.Exit(EXIT_FAILED)
 
 
-def _print_sim_summary(console: object, result: object, wall: float) -> None:
-    """The closing table of `fiedler simulate`: per robot, then the paper's fleet checks."""
+def _log_sim_events(log: object, result: object) -> None:
+    """`/events` of a simulated run (Foxglove's Log panel): each robot's release, the end."""
     import numpy as np
-    from rich.table import Table
 
-    cfg = result.config  # type: ignore[attr-defined]
-    errors = result.formation_errors()  # type: ignore[attr-defined]
-    table = Table(title=f"{cfg.name}: {cfg.duration_s:.0f} s simulated in {wall:.1f} s")
-    for col in ("robot", "released at [s]", "final λ̂2", "goal error [m]", "path [m]"):
-        table.add_column(col, justify="right")
+    t = result.t  # type: ignore[attr-defined]
     for k, rid in enumerate(result.ids):  # type: ignore[attr-defined]
         rel = result.released[:, k]  # type: ignore[attr-defined]
-        rel_t = f"{result.t[np.argmax(rel)]:.2f}" if rel.any() else "never"  # type: ignore[attr-defined]
-        xy = result.pose[:, k, :2]  # type: ignore[attr-defined]
-        path = float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
-        err = f"{errors[rid]:.3f}" if rid in errors else "-"
-        lam = f"{result.lambda2_hat[-1, k]:.3f}"  # type: ignore[attr-defined]
-        table.add_row(str(rid), rel_t, lam, err, f"{path:.2f}")
-    console.print(table)  # type: ignore[attr-defined]
-    lam2 = result.lambda2  # type: ignore[attr-defined]
-    d_min = float(np.nanmin(result.d_min))  # type: ignore[attr-defined]
-    ok_conn = bool(np.nanmin(lam2) > 0)
-    ok_coll = d_min > cfg.control.r
-    console.print(  # type: ignore[attr-defined]
-        f"true λ2: min {np.nanmin(lam2):.3f}, final {lam2[-1]:.3f} "
-        f"({'connected throughout' if ok_conn else 'DISCONNECTED'}); "
-        f"closest pair {d_min:.3f} m vs r = {cfg.control.r} m "
-        f"({'no collision' if ok_coll else 'COLLISION'})"
-    )
+        if rel.any():
+            t_rel = float(t[int(np.argmax(rel))])
+            log.event(t_rel, "release", f"robot {rid} released", robot_id=rid)  # type: ignore[attr-defined]
+    if len(t):
+        log.event(float(t[-1]), "stop", "simulation finished")  # type: ignore[attr-defined]
 
 
 @app.command()
 def report(
     log: Annotated[Path, typer.Argument(help="MCAP file written by simulate, run or record.")],
-    out_dir: Annotated[
-        Path | None, typer.Option("--out", "-o", help="Directory [default: <log>_report/].")
+    report_dir: Annotated[
+        Path | None, typer.Option("--out", "-o", help="Directory [default: <log>_report/; "
+                                  "created].")
     ] = None,
+    log_level: LogLevelOpt = None,
+    verbose: VerboseOpt = 0,
+    quiet: QuietOpt = False,
 ) -> None:
-    """Write PNG plots and metrics.json from an MCAP log (reads nothing but the MCAP file)."""
+    """Write the report (index.html, PNG plots, animation.gif, metrics.json) from an MCAP log
+    and print the same summary table as `simulate` (reads nothing but the MCAP file)."""
     from fiedler.agent.recording import LogFormatError
     from fiedler.agent.report import write_report
+    from fiedler.agent.verdict import completeness_lines
 
+    setup_logging(effective_level(log_level, verbose, quiet), quiet)
+    if log.is_dir():
+        raise ConfigError(f"{log}: is a directory, not an MCAP file")
     if not log.is_file():
         raise ConfigError(f"{log}: no such file")
-    out_dir = out_dir or log.with_name(log.stem + "_report")
+    dest = out_dir(report_dir or log.with_name(log.stem + "_report"), "--out")
     try:
-        metrics = write_report(log, out_dir)
+        metrics = write_report(log, dest)
     except LogFormatError as err:
         raise ConfigError(f"{log}: not a fiedler MCAP log ({err})") from None
     checks = metrics.get("checks", {})
-    typer.echo(f"report: {out_dir}/")
+    if quiet:
+        return
+    from fiedler.agent.report import print_summary
+    from rich.console import Console
+
+    console = Console()
+    title = f"{metrics['experiment']}: {metrics['t_end_s']:.1f} s logged ({metrics['source']})"
+    print_summary(console, metrics, title)
+    typer.echo(f"report: {dest}/index.html")
+    for line in completeness_lines(metrics.get("completeness")):
+        typer.echo(line)
     for name, value in checks.items():
         typer.echo(f"  {name}: {value}")
+    failed = metrics.get("verdict", {}).get("failed", [])
+    if failed:
+        typer.secho(f"verdict: NOT a clean result, failed: {', '.join(failed)}", fg="red",
+                    err=True)
+        raise typer.Exit(EXIT_FAILED)
 
 
 # --- command registration -------------------------------------------------------------------
@@ -173,16 +319,46 @@ register_runtime(app)  # agent, bridge, mocap, record, run, router, virtual-crea
 # --- end of command registration ------------------------------------------------------------
 
 
+def one_line(msg: str) -> str:
+    """A list-shaped message ("gains rejected:\n  - a\n  - b") as one line ("...: a; b")."""
+    return " ".join(msg.replace(":\n  - ", ": ").replace("\n  - ", "; ").split())
+
+
 def main() -> None:
-    """Console-script entry point: config errors end in a clear message, not a traceback."""
+    """Console-script entry point: bad input ends in one line and exit code 2, not a traceback.
+
+    Usage errors (an unknown option, a value outside the choices) are one line too, naming the
+    command and the flag, instead of click's framed box.
+    """
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError, UsageError
+
     try:
-        app()
+        code = app(standalone_mode=False)
+    except NoArgsIsHelpError as err:
+        from typer import rich_utils
+
+        rich_utils.rich_format_error(err)
+        sys.exit(err.exit_code)
+    except UsageError as err:
+        cmd = err.ctx.command_path if err.ctx is not None else "fiedler"
+        msg = " ".join(err.format_message().replace("Value error, ", "").split())
+        typer.secho(f"error: {cmd}: {msg} (see {cmd} --help)", fg=typer.colors.RED, err=True)
+        sys.exit(err.exit_code)
+    except ClickException as err:
+        typer.secho(f"error: {' '.join(err.format_message().split())}", fg=typer.colors.RED,
+                    err=True)
+        sys.exit(err.exit_code)
     except (ConfigError, EstimatorGainError) as err:
-        typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
+        typer.secho(f"error: {one_line(str(err))}", fg=typer.colors.RED, err=True)
         sys.exit(2)
+    except OSError as err:  # a file or device the checks could not foresee: one line
+        where = f"{err.filename}: " if err.filename else ""
+        typer.secho(f"error: {where}{err.strerror or err}", fg=typer.colors.RED, err=True)
+        sys.exit(1)
     except KeyboardInterrupt:
         typer.secho("interrupted", fg=typer.colors.YELLOW, err=True)
         sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,8 @@ those bytes first), the mocap adapter and the Vicon emulator, last the recorder 
 finalized). Ctrl-C/SIGTERM on `fiedler run` does
 the same with short deadlines (every child gone within 3 s). Afterwards the report is written
 (agent.report) and the exit code is 0 only if no process died, every process stopped cleanly
-and the safety checks passed.
+and the verdict is clean (agent/verdict.py: connectivity, collisions, releases and a complete
+log, stream by stream).
 """
 
 from __future__ import annotations
@@ -47,12 +48,13 @@ from typing import Any
 
 import yaml
 import zenoh
-from fiedler.agent import wire
+from fiedler.agent import verdict, wire
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.status_view import status_table
 from fiedler.agent.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 from rich.console import Console
 from rich.live import Live
+from rich.markup import escape
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +91,7 @@ class RunOptions:
     python: str = sys.executable
     connect: tuple[str, ...] = ()  # extra endpoints every process connects to (tools, tests)
     faults: dict[str, float] | None = None  # runtime.faults overrides (--net-delay, ...)
+    live: str | None = None  # [HOST:]PORT: the recorder serves a Foxglove live view
 
 
 @dataclass
@@ -137,8 +140,9 @@ class Watch:
             return dict(self.statuses), {k: now - v for k, v in self.stamps.items()}
 
 
-def _default_out(cfg: ExperimentConfig) -> Path:
-    return Path("runs") / f"{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+def default_out(cfg: ExperimentConfig) -> Path:
+    """Where a run's MCAP goes without --out: out/<name>.mcap, as `fiedler simulate`."""
+    return Path("out") / f"{cfg.name}.mcap"
 
 
 def free_udp_port(host: str = "127.0.0.1") -> int:
@@ -180,7 +184,9 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
     cfg_path = str(opts.config_path)
     children = [
         Child("recorder", "recorder",
-              [*base, "record", cfg_path, "--out", str(out), *common, *zargs(0)],
+              [*base, "record", cfg_path, "--out", str(out), *common, *zargs(0),
+               *(["--duration", repr(opts.duration_s)] if opts.duration_s is not None else []),
+               *(["--live", opts.live] if opts.live else [])],
               log_dir / "recorder.log"),
     ]
     mocap_args = [*base, "mocap", cfg_path, "--source", opts.mocap, "--wait-recorder", *common,
@@ -209,7 +215,7 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
             links[rid] = link_dir / f"create{rid}"
             children.append(Child(
                 f"vcreate-{rid}", "vcreate",
-                [*base, "virtual-create", "--config", cfg_path, "--id", str(rid),
+                [*base, "virtual-create", cfg_path, "--id", str(rid),
                  "--link", str(links[rid]), *no_clock, *zargs(i)],
                 log_dir / f"vcreate-{rid}.log"))
             i += 1
@@ -332,9 +338,9 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     console = Console(stderr=True)
     problem = check_options(opts)
     if problem:
-        console.print(f"[red]error:[/] {problem}")
+        console.print(f"[red]error:[/] {escape(problem)}")
         return 2
-    out = opts.out or _default_out(cfg)
+    out = opts.out or default_out(cfg)
     out.parent.mkdir(parents=True, exist_ok=True)
     report_dir = opts.report_dir or out.with_name(out.stem + "_report")
     log_dir = report_dir / "logs"
@@ -383,7 +389,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         try:
             fleet.start(interrupted)
         except StartError as err:
-            console.print(f"[red]the fleet did not start: {err}[/]")
+            console.print(f"[red]the fleet did not start: {escape(str(err))}[/]")
             outcome = "start-failed"
         else:
             outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console)
@@ -417,8 +423,13 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
             summary["report_error"] = str(err)
     checks = (metrics or {}).get("checks", {})
     summary["checks"] = checks
-    safety_failed = [k for k in ("lambda2_positive", "no_collision") if checks.get(k) is False]
+    # The verdict (agent/verdict.py): safety checks and log completeness; a check that could
+    # not be computed fails it too. Without a report (--no-report) only the processes judge.
+    safety_failed = list((metrics or {}).get("verdict", {}).get("failed", []))
+    if opts.report and metrics is None:
+        safety_failed.append("report")
     summary["safety_failed"] = safety_failed
+    summary["completeness"] = (metrics or {}).get("completeness")
     report_dir.mkdir(parents=True, exist_ok=True)
     (report_dir / "run.json").write_text(json.dumps(wire.json_clean(summary), indent=2) + "\n")
     _print_summary(console, summary, report_dir)
@@ -463,7 +474,7 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
             for c in fleet.check():
                 deaths.append({"process": c.name, "rc": c.rc, "mocap_frame": last_frame})
                 console.print(f"[red]process {c.name} died (exit code {c.rc}); "
-                              f"log: {c.log_path}[/]")
+                              f"log: {escape(str(c.log_path))}[/]")
                 if c.role in VITAL_ROLES:
                     return "vital-process-died"
             statuses, ages = watch.snapshot()
@@ -494,13 +505,17 @@ def _supervise(cfg: ExperimentConfig, opts: RunOptions, fleet: Fleet, watch: Wat
 
 def _print_summary(console: Console, summary: dict[str, Any], report_dir: Path) -> None:
     console.print(f"run {summary['outcome']} in {summary['wall_s']:.1f} s; "
-                  f"log {summary['mcap']}; report {report_dir}")
+                  f"log {summary['mcap']}; report {report_dir}", markup=False)
     for d in summary["died"]:
         console.print(f"[red]  died: {d['process']} (exit code {d['rc']})[/]")
     for name in summary["unclean_stop"]:
         console.print(f"[red]  did not stop cleanly: {name}[/]")
+    for line in verdict.completeness_lines(summary.get("completeness")):
+        console.print(line, markup=False, highlight=False)
     for k in summary["safety_failed"]:
-        console.print(f"[red]  safety check failed: {k}[/]")
+        console.print(f"[red]  check failed: {k}[/]")
     checks = summary.get("checks") or {}
     if checks:
-        console.print("  checks: " + ", ".join(f"{k}={v}" for k, v in checks.items()))
+        console.print("  checks: " + ", ".join(f"{k}={v}" for k, v in checks.items()),
+                      markup=False)
+

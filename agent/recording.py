@@ -16,25 +16,28 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import io
+import functools
 import json
 import logging
 import math
+import platform
 import re
-import struct
+import socket
+import subprocess
+import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from importlib import metadata as importlib_metadata
+from importlib import resources
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import numpy as np
 from fiedler.agent.config import ExperimentConfig, parse_config
-from mcap.exceptions import McapError
-from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, Footer, Message, Metadata
-from mcap.stream_reader import StreamReader, breakup_chunk
+from fiedler.agent.core.graph import weight_matrix
+from fiedler.agent.mcap_recover import scan
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -48,30 +51,29 @@ DEFAULT_CHUNK_SIZE = 256 * 1024
 bounds what a killed writer loses."""
 
 METADATA_NAME = "experiment"
+END_METADATA_NAME = "experiment_end"
+"""Metadata record written by `close()`: wall-clock time the log was finished."""
+TIME_ZERO_METADATA_NAME = "time_zero"
+"""Metadata record `LogWriter.time_zero` writes: the wall clock of t = 0 (runs)."""
+COMPLETENESS_NAME = "completeness"
+"""Metadata record the recorder writes at close: what arrived of every published stream."""
 WORLD_FRAME = "world"
+
+GRAPH_PERIOD_S = 0.1
+"""[s of experiment time] the communication graph on `/scene/graph` is drawn at most this often
+(10 Hz is smooth in Foxglove and keeps it a small share of the file)."""
+_GRAPH_PERIOD_NS = round(GRAPH_PERIOD_S * 1e9)
+
+LOG_LEVEL_INFO = 2
+LOG_LEVELS = {"debug": 1, "warning": 3, "estop": 3, "leave": 3, "error": 4, "collision": 4}
+"""foxglove.Log level per event kind (1 DEBUG, 2 INFO, 3 WARNING, 4 ERROR, 5 FATAL); any other
+kind is INFO."""
 
 _NS_PER_S = 1_000_000_000
 _SCENE_CIRCLE_POINTS = 32  # per circle: smooth enough on screen, small enough for the file
 
 _ROBOT_TOPIC = re.compile(r"/robots/(\d+)/(pose|true_pose|estimator|command|diagnostics)")
 _STATUS_TOPIC = re.compile(r"/processes/(.+)/status")
-
-# Everything a damaged (truncated, half-written) file can make the mcap reader raise. zstandard
-# and lz4 report corrupt frames as ZstdError (an Exception subclass) and RuntimeError.
-try:  # pragma: no cover - zstandard is a hard dependency of mcap
-    from zstandard import ZstdError as _ZstdError
-except ImportError:  # pragma: no cover
-    _ZstdError = McapError
-_DAMAGED_FILE_ERRORS: tuple[type[BaseException], ...] = (
-    McapError,
-    struct.error,
-    EOFError,
-    ValueError,
-    RuntimeError,
-    UnicodeDecodeError,
-    _ZstdError,
-)
-
 
 # --------------------------------------------------------------------------------------------
 # JSON helpers
@@ -107,6 +109,46 @@ def json_safe(value: Any) -> Any:
     return str(value)
 
 
+def _num(x: float) -> str:
+    """One JSON number exactly as json.dumps writes it (float repr); non-finite → null."""
+    f = float(x)
+    return repr(f) if f - f == 0.0 else "null"  # inf − inf and nan − nan are nan
+
+
+def _fast_json(value: Any) -> str | None:
+    """Compact JSON of a flat mapping of numbers, bools, strings, None and short numeric
+    sequences, byte-identical to `_dumps`; None when the value needs the general path."""
+    parts = []
+    keys = _JSON_KEYS
+    for k, v in value.items():
+        key = keys.get(k)
+        if key is None:
+            if not isinstance(k, str):
+                return None
+            key = keys[k] = json.dumps(k) + ":"
+        if v is True:
+            s = "true"
+        elif v is False:
+            s = "false"
+        elif v is None:
+            s = "null"
+        elif type(v) is float or isinstance(v, np.floating):
+            s = _num(v)
+        elif type(v) is int:
+            s = str(v)
+        elif isinstance(v, tuple | list | np.ndarray) and all(
+            type(e) is float or isinstance(e, np.floating) for e in v
+        ):
+            s = "[" + ",".join(_num(e) for e in v) + "]"
+        else:
+            return None
+        parts.append(key + s)
+    return "{" + ",".join(parts) + "}"
+
+
+_JSON_KEYS: dict[str, str] = {}  # key → its JSON text and ":" (diagnostics field names)
+
+
 def _dumps(value: Any) -> bytes:
     # allow_nan=False: after json_safe there is nothing non-finite left; fail loudly otherwise.
     return json.dumps(json_safe(value), allow_nan=False, separators=(",", ":")).encode("utf-8")
@@ -117,6 +159,62 @@ def _fiedler_version() -> str:
         return importlib_metadata.version("fiedler")
     except importlib_metadata.PackageNotFoundError:
         return "unknown"
+
+
+def _wall_clock(prefix: str) -> dict[str, str]:
+    now_ns = time.time_ns()
+    stamp = datetime.fromtimestamp(now_ns / 1e9, tz=UTC).isoformat(timespec="microseconds")
+    return {
+        f"{prefix}_time_utc": stamp.replace("+00:00", "Z"),
+        f"{prefix}_time_unix_ns": str(now_ns),
+    }
+
+
+@functools.cache
+def _git_revision() -> tuple[str, str]:
+    """(commit, dirty) of the git checkout this module runs from, or ("unknown", "unknown").
+
+    Only a checkout whose `agent/recording.py` is this very file counts (an installed copy
+    inside some other repository must not report that repository). Never raises.
+    """
+    here = Path(__file__).resolve()
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(
+                ["git", "-C", str(here.parent), *args],
+                capture_output=True,
+                text=True,
+                timeout=5.0,
+                check=False,
+            )
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    top = git("rev-parse", "--show-toplevel")
+    if not top or Path(top, "agent", "recording.py").resolve() != here:
+        return "unknown", "unknown"
+    rev = git("rev-parse", "HEAD")
+    if not rev:
+        return "unknown", "unknown"
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return rev, "unknown" if status is None else ("true" if status else "false")
+
+
+def provenance() -> dict[str, str]:
+    """Where and when a log is written, for lining it up with video or a VICON capture:
+    wall-clock start (UTC ISO 8601 and Unix ns), host, fiedler version, git revision and
+    whether the checkout had uncommitted changes ("unknown" without git), Python version."""
+    rev, dirty = _git_revision()
+    return {
+        **_wall_clock("start"),
+        "host": socket.gethostname(),
+        "fiedler_version": _fiedler_version(),
+        "git_revision": rev,
+        "git_dirty": dirty,
+        "python_version": platform.python_version(),
+    }
 
 
 def seconds_to_ns(t: float) -> int:
@@ -147,99 +245,33 @@ def _quaternion_yaw(q: Mapping[str, Any]) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# JSON Schemas. Foxglove recognises its types by name only; these minimal schemas document the
-# fields we write. The fiedler.* schemas use "null" alongside "number" because NaN/inf are null.
+# JSON Schemas. The foxglove.* schemas are Foxglove's official ones, vendored unmodified from
+# @foxglove/schemas (agent/foxglove_schemas/PROVENANCE.md) and registered as they are, so what
+# we write can be checked against what Foxglove defines. The fiedler.* schemas are our own; they
+# use "null" alongside "number" because NaN/inf are written as null.
+
+FOXGLOVE_SCHEMAS = ("PoseInFrame", "FrameTransforms", "SceneUpdate", "Log")
+"""Foxglove well-known types this log uses; `foxglove.<name>` is the schema name Foxglove
+recognises (schema encoding jsonschema, message encoding json)."""
+
+
+@functools.cache
+def _foxglove_schema_text(name: str) -> str:
+    if name not in FOXGLOVE_SCHEMAS:
+        raise KeyError(f"no vendored Foxglove schema {name!r}; have {FOXGLOVE_SCHEMAS}")
+    path = resources.files("fiedler.agent").joinpath(f"foxglove_schemas/{name}.json")
+    return path.read_text(encoding="utf-8")
+
+
+def foxglove_schema(name: str) -> dict[str, Any]:
+    """Foxglove's official JSON Schema of `foxglove.<name>` (vendored @foxglove/schemas 2.1.0),
+    a fresh dict on every call."""
+    schema: dict[str, Any] = json.loads(_foxglove_schema_text(name))
+    return schema
 
 
 def _schemas() -> dict[str, dict[str, Any]]:
-    num = {"type": "number"}
     nnum = {"type": ["number", "null"]}
-    time = {
-        "type": "object",
-        "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
-    }
-    vec3 = {"type": "object", "properties": {"x": nnum, "y": nnum, "z": nnum}}
-    quat = {"type": "object", "properties": {"x": nnum, "y": nnum, "z": nnum, "w": nnum}}
-    pose = {
-        "type": "object",
-        "properties": {
-            "position": {"$ref": "#/$defs/Vector3"},
-            "orientation": {"$ref": "#/$defs/Quaternion"},
-        },
-    }
-    color = {"type": "object", "properties": {"r": num, "g": num, "b": num, "a": num}}
-    defs = {"Time": time, "Vector3": vec3, "Quaternion": quat, "Pose": pose, "Color": color}
-
-    def obj(title: str, props: dict[str, Any], **extra: Any) -> dict[str, Any]:
-        return {"title": title, "type": "object", "properties": props, "$defs": defs, **extra}
-
-    ref = {k: {"$ref": f"#/$defs/{k}"} for k in defs}
-    pose_in_frame = obj(
-        "foxglove.PoseInFrame",
-        {"timestamp": ref["Time"], "frame_id": {"type": "string"}, "pose": ref["Pose"]},
-    )
-    frame_transform = {
-        "type": "object",
-        "properties": {
-            "timestamp": ref["Time"],
-            "parent_frame_id": {"type": "string"},
-            "child_frame_id": {"type": "string"},
-            "translation": ref["Vector3"],
-            "rotation": ref["Quaternion"],
-        },
-    }
-    frame_transforms = obj(
-        "foxglove.FrameTransforms", {"transforms": {"type": "array", "items": frame_transform}}
-    )
-    sphere = {
-        "type": "object",
-        "properties": {"pose": ref["Pose"], "size": ref["Vector3"], "color": ref["Color"]},
-    }
-    line = {
-        "type": "object",
-        "properties": {
-            "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
-            "pose": ref["Pose"],
-            "thickness": num,
-            "scale_invariant": {"type": "boolean"},
-            "points": {"type": "array", "items": ref["Vector3"]},
-            "color": ref["Color"],
-            "colors": {"type": "array", "items": ref["Color"]},
-            "indices": {"type": "array", "items": {"type": "integer"}},
-        },
-    }
-    text = {
-        "type": "object",
-        "properties": {
-            "pose": ref["Pose"],
-            "billboard": {"type": "boolean"},
-            "font_size": num,
-            "scale_invariant": {"type": "boolean"},
-            "color": ref["Color"],
-            "text": {"type": "string"},
-        },
-    }
-    entity = {
-        "type": "object",
-        "properties": {
-            "timestamp": ref["Time"],
-            "frame_id": {"type": "string"},
-            "id": {"type": "string"},
-            "lifetime": {"type": "object", "properties": time["properties"]},
-            "frame_locked": {"type": "boolean"},
-            "metadata": {"type": "array", "items": {"type": "object"}},
-            "spheres": {"type": "array", "items": sphere},
-            "lines": {"type": "array", "items": line},
-            "texts": {"type": "array", "items": text},
-        },
-    }
-    scene_update = obj(
-        "foxglove.SceneUpdate",
-        {
-            "deletions": {"type": "array", "items": {"type": "object"}},
-            "entities": {"type": "array", "items": entity},
-        },
-    )
 
     def own(title: str, description: str, props: dict[str, Any], **extra: Any) -> dict[str, Any]:
         return {
@@ -305,41 +337,29 @@ def _schemas() -> dict[str, dict[str, Any]]:
         {"process": {"type": "string"}},
         additionalProperties=True,
     )
-    event = own(
-        "fiedler.Event",
-        "Something that happened: kind (e.g. release, stop, error), message, robot id or null.",
-        {
-            "kind": {"type": "string"},
-            "message": {"type": "string"},
-            "robot_id": {"type": ["integer", "null"]},
-        },
-    )
-    return {
+    own_schemas = {
         s["title"]: s
         for s in (
-            pose_in_frame,
-            frame_transforms,
-            scene_update,
             estimator,
             command,
             diagnostics,
             fleet,
             status,
-            event,
         )
     }
+    return {**{f"foxglove.{n}": foxglove_schema(n) for n in FOXGLOVE_SCHEMAS}, **own_schemas}
 
 
 SCHEMA_NAMES = (
     "foxglove.PoseInFrame",
     "foxglove.FrameTransforms",
     "foxglove.SceneUpdate",
+    "foxglove.Log",
     "fiedler.EstimatorState",
     "fiedler.Command",
     "fiedler.Diagnostics",
     "fiedler.FleetConnectivity",
     "fiedler.ProcessStatus",
-    "fiedler.Event",
 )
 
 
@@ -365,6 +385,7 @@ class LogWriter:
         source: str,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         compression: str = "zstd",
+        live: Any = None,
     ) -> None:
         try:
             ctype = {
@@ -381,9 +402,11 @@ class LogWriter:
         self.path = Path(path)
         self.config = config
         self.source = source
+        self.live = live  # agent.live.LiveView (or any .publish(topic, schema, data, ns, msg))
         self._closed = False
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
+        self._next_graph_ns = 0  # log time [ns] from which the next /scene/graph is due
         self._file = self.path.open("wb")
         try:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=ctype)
@@ -396,13 +419,15 @@ class LogWriter:
                     "source": source,
                     "fiedler_version": version,
                     "log_format_version": LOG_FORMAT_VERSION,
+                    **provenance(),
                 },
             )
+            self._schema_json = {name: _dumps(schema) for name, schema in _schemas().items()}
             self._schema_ids = {
                 name: self._writer.register_schema(
-                    name=name, encoding=SchemaEncoding.JSONSchema, data=_dumps(schema)
+                    name=name, encoding=SchemaEncoding.JSONSchema, data=data
                 )
-                for name, schema in _schemas().items()
+                for name, data in self._schema_json.items()
             }
             self._write_scene()
         except BaseException:
@@ -440,9 +465,28 @@ class LogWriter:
             return
         self._closed = True
         try:
+            self._writer.add_metadata(END_METADATA_NAME, _wall_clock("end"))
             self._writer.finish()
         finally:
             self._file.close()
+
+    def time_zero(self, wall_time_s: float, how: str) -> None:
+        """Metadata record `time_zero`: the wall clock [Unix s] at experiment time t = 0, for
+        lining the log up with video or a VICON capture (`how` says where it came from)."""
+        self._check_open()
+        if not math.isfinite(float(wall_time_s)) or float(wall_time_s) <= 0.0:
+            logger.warning("time_zero: no usable wall-clock time (%r); not written", wall_time_s)
+            return
+        ns = round(float(wall_time_s) * 1e9)
+        stamp = datetime.fromtimestamp(ns / 1e9, tz=UTC).isoformat(timespec="microseconds")
+        self._writer.add_metadata(
+            TIME_ZERO_METADATA_NAME,
+            {
+                "t0_time_utc": stamp.replace("+00:00", "Z"),
+                "t0_time_unix_ns": str(ns),
+                "t0_how": str(how),
+            },
+        )
 
     # -- channels -------------------------------------------------------------------------
 
@@ -457,28 +501,22 @@ class LogWriter:
         """
         ns = seconds_to_ns(t)
         rid = int(robot_id)
-        q = _yaw_quaternion(theta)
-        position = {"x": float(x), "y": float(y), "z": 0.0}
-        msg = {
-            "timestamp": _stamp(ns),
-            "frame_id": WORLD_FRAME,
-            "pose": {"position": position, "orientation": q},
-        }
+        # Written as text, not through json_safe: the shape is fixed and this is the hottest
+        # path of the writer (two messages per robot and frame). Same bytes as _dumps(msg).
+        half = 0.5 * float(theta)
+        sec, nsec = divmod(ns, _NS_PER_S)
+        stamp = f'{{"sec":{sec},"nsec":{nsec}}}'
+        position = f'{{"x":{_num(x)},"y":{_num(y)},"z":0.0}}'
+        quat = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(half))},"w":{_num(math.cos(half))}}}'
+        msg = (f'{{"timestamp":{stamp},"frame_id":"{WORLD_FRAME}","pose":{{"position":'
+               f'{position},"orientation":{quat}}}}}')
         kind = "true_pose" if truth else "pose"
-        self._write(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns, msg, rid)
+        self._write_raw(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns, msg.encode(), rid)
         if not truth:
-            tf = {
-                "transforms": [
-                    {
-                        "timestamp": _stamp(ns),
-                        "parent_frame_id": WORLD_FRAME,
-                        "child_frame_id": f"robot_{rid}",
-                        "translation": position,
-                        "rotation": q,
-                    }
-                ]
-            }
-            self._write("/tf", "foxglove.FrameTransforms", ns, tf)
+            tf = (f'{{"transforms":[{{"timestamp":{stamp},"parent_frame_id":"{WORLD_FRAME}",'
+                  f'"child_frame_id":"robot_{rid}","translation":{position},'
+                  f'"rotation":{quat}}}]}}')
+            self._write_raw("/tf", "foxglove.FrameTransforms", ns, tf.encode())
 
     def estimator(
         self,
@@ -489,24 +527,25 @@ class LogWriter:
         released: bool,
     ) -> None:
         """Estimator state est = [y, z1, z2, w1, w2], its λ2 estimate [-] and the release flag."""
-        values = [float(v) for v in est]
+        values = [_num(v) for v in est]
         if len(values) != 5:
             raise ValueError(
                 f"estimator state must have 5 entries [y,z1,z2,w1,w2], got {len(values)}"
             )
-        msg = dict(zip(("y", "z1", "z2", "w1", "w2"), values, strict=True))
-        msg["lambda2_hat"] = float(lambda2_hat)
-        msg["released"] = bool(released)
+        y, z1, z2, w1, w2 = values
+        msg = (f'{{"y":{y},"z1":{z1},"z2":{z2},"w1":{w1},"w2":{w2},'
+               f'"lambda2_hat":{_num(lambda2_hat)},"released":{"true" if released else "false"}}}')
         rid = int(robot_id)
-        self._write(
-            f"/robots/{rid}/estimator", "fiedler.EstimatorState", seconds_to_ns(t), msg, rid
+        self._write_raw(
+            f"/robots/{rid}/estimator", "fiedler.EstimatorState", seconds_to_ns(t), msg.encode(),
+            rid,
         )
 
     def command(self, t: float, robot_id: int, v: float, omega: float) -> None:
         """Command sent to the robot: v [m/s], omega [rad/s] (after saturation)."""
         rid = int(robot_id)
-        msg = {"v": float(v), "omega": float(omega)}
-        self._write(f"/robots/{rid}/command", "fiedler.Command", seconds_to_ns(t), msg, rid)
+        msg = f'{{"v":{_num(v)},"omega":{_num(omega)}}}'.encode()
+        self._write_raw(f"/robots/{rid}/command", "fiedler.Command", seconds_to_ns(t), msg, rid)
 
     def diagnostics(self, t: float, robot_id: int, diag: Mapping[str, Any] | Any) -> None:
         """Per-tick diagnostics: any mapping (or dataclass) of JSON-able values, written as is.
@@ -514,15 +553,21 @@ class LogWriter:
         Typical fields: lambda2_hat, beta2, n_neighbors, released, tau_c, tau_f, tau_a, tau
         ([x, y] in m/s), e_theta [rad], v [m/s], omega [rad/s]. NaN/inf are written as null.
         """
+        ns = seconds_to_ns(t)
+        rid = int(robot_id)
+        if dataclasses.is_dataclass(diag) and not isinstance(diag, type):
+            diag = {f.name: getattr(diag, f.name) for f in dataclasses.fields(diag)}
+        fast = _fast_json(diag) if isinstance(diag, Mapping) else None
+        if fast is not None:
+            self._write_raw(f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", ns,
+                            fast.encode(), rid)
+            return
         data = json_safe(diag)
         if not isinstance(data, dict):
             raise TypeError(
                 f"diagnostics must be a mapping or dataclass, got {type(diag).__name__}"
             )
-        rid = int(robot_id)
-        self._write(
-            f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", seconds_to_ns(t), data, rid
-        )
+        self._write(f"/robots/{rid}/diagnostics", "fiedler.Diagnostics", ns, data, rid)
 
     def fleet(
         self,
@@ -531,25 +576,44 @@ class LogWriter:
         det_m: float,
         d_min: float,
         d_min_pair: Sequence[int] | None,
+        *,
+        positions: Mapping[int, Sequence[float]] | None = None,
     ) -> None:
-        """Ground truth over all robots: λ2 [-], det M [-], min distance d_min [m], its id pair."""
-        pair = None if d_min_pair is None else [int(i) for i in d_min_pair]
-        msg = {
-            "lambda2": float(lambda2),
-            "det_m": float(det_m),
-            "d_min": float(d_min),
-            "d_min_pair": pair,
-        }
-        self._write("/fleet/connectivity", "fiedler.FleetConnectivity", seconds_to_ns(t), msg)
+        """Ground truth over all robots: λ2 [-], det M [-], min distance d_min [m], its id pair.
+
+        With `positions` ({robot id: (x, y) [m]}, the poses λ2 was computed from) the
+        communication graph is also drawn on `/scene/graph`, at most every GRAPH_PERIOD_S of
+        experiment time.
+        """
+        ns = seconds_to_ns(t)
+        pair = "null" if d_min_pair is None else \
+            "[" + ",".join(str(int(i)) for i in d_min_pair) + "]"
+        msg = (f'{{"lambda2":{_num(lambda2)},"det_m":{_num(det_m)},"d_min":{_num(d_min)},'
+               f'"d_min_pair":{pair}}}')
+        self._write_raw("/fleet/connectivity", "fiedler.FleetConnectivity", ns, msg.encode())
+        if positions is not None and ns >= self._next_graph_ns:
+            self._next_graph_ns = ns + _GRAPH_PERIOD_NS
+            self._write_graph(ns, positions, float(lambda2))
 
     def event(self, t: float, kind: str, message: str, robot_id: int | None = None) -> None:
-        """A discrete event on `/events` (kind e.g. "release", "stop", "error")."""
+        """A discrete event on `/events` as a `foxglove.Log` (Foxglove's Log panel shows it).
+
+        kind (e.g. "release", "stop", "error") sets the level (LOG_LEVELS) and is kept in the
+        extra field `kind`; `name` is "robot_<id>" or "fleet", `robot_id` is kept as well.
+        """
+        ns = seconds_to_ns(t)
+        rid = None if robot_id is None else int(robot_id)
         msg = {
-            "kind": str(kind),
+            "timestamp": _stamp(ns),
+            "level": LOG_LEVELS.get(str(kind), LOG_LEVEL_INFO),
             "message": str(message),
-            "robot_id": None if robot_id is None else int(robot_id),
+            "name": "fleet" if rid is None else f"robot_{rid}",
+            "file": "",
+            "line": 0,
+            "kind": str(kind),
+            "robot_id": rid,
         }
-        self._write("/events", "fiedler.Event", seconds_to_ns(t), msg)
+        self._write("/events", "foxglove.Log", ns, msg)
 
     def status(self, t: float, process: str, mapping: Mapping[str, Any]) -> None:
         """Status of a runtime process on `/processes/<process>/status` (free-form fields)."""
@@ -560,6 +624,12 @@ class LogWriter:
             raise ValueError("status mapping may not contain a different 'process' key")
         msg = {"process": str(process), **fields}
         self._write(f"/processes/{process}/status", "fiedler.ProcessStatus", seconds_to_ns(t), msg)
+
+    def completeness(self, summary: Mapping[str, Any]) -> None:
+        """The `completeness` metadata record (docs/log_format.md, "Completeness"): per
+        published stream expected / recorded / recovered / missing, by sequence numbers."""
+        self._check_open()
+        self._writer.add_metadata(COMPLETENESS_NAME, {"json": _dumps(summary).decode()})
 
     # -- internals ------------------------------------------------------------------------
 
@@ -584,54 +654,122 @@ class LogWriter:
     def _write(
         self, topic: str, schema: str, ns: int, msg: Mapping[str, Any], robot_id: int | None = None
     ) -> None:
-        self._check_open()
-        cid = self._channel(topic, schema, robot_id)
+        self._write_raw(topic, schema, ns, _dumps(msg), robot_id)
+
+    def _write_raw(
+        self, topic: str, schema: str, ns: int, data: bytes, robot_id: int | None = None
+    ) -> None:
+        """Write one already-encoded JSON message (the fast channel methods)."""
+        if self._closed:
+            self._check_open()
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._channel(topic, schema, robot_id)
         seq = self._sequence[cid]
         self._sequence[cid] = seq + 1
         self._writer.add_message(
-            channel_id=cid, log_time=ns, publish_time=ns, data=_dumps(msg), sequence=seq
+            channel_id=cid, log_time=ns, publish_time=ns, data=data, sequence=seq
         )
+        if self.live is not None:
+            self.live.publish(topic, schema, self._schema_json[schema], ns, data)
 
     def _write_scene(self) -> None:
+        """`/scene` at t = 0, lifetime 0 (stays): goal spheres in `world`; per robot the r and R
+        circles and its id, frame-locked to `robot_<id>` so they move with the robot's /tf frame."""
         cfg = self.config
         stamp = _stamp(0)
-        identity = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": _yaw_quaternion(0.0)}
         entities: list[dict[str, Any]] = []
-        goals = [r for r in cfg.robots if r.goal is not None]
+        goals = [r.goal for r in cfg.robots if r.goal is not None]
         if goals:
             spheres = [
                 {
-                    "pose": {
-                        "position": {"x": r.goal[0], "y": r.goal[1], "z": 0.0},
-                        "orientation": _yaw_quaternion(0.0),
-                    },
+                    "pose": _pose(g[0], g[1]),
                     "size": {"x": 0.1, "y": 0.1, "z": 0.1},
                     "color": {"r": 0.1, "g": 0.7, "b": 0.2, "a": 0.9},
                 }
-                for r in goals
-                if r.goal is not None
+                for g in goals
             ]
-            entities.append(_entity("goals", stamp, spheres=spheres))
+            entities.append(_entity("goals", WORLD_FRAME, stamp, spheres=spheres))
         for robot in cfg.robots:
-            cx, cy = robot.start.x, robot.start.y
             lines = [
-                {
-                    "type": 1,  # LINE_LOOP
-                    "pose": identity,
-                    "thickness": 0.01,
-                    "scale_invariant": False,
-                    "points": _circle(cx, cy, radius),
-                    "color": color,
-                    "colors": [],
-                    "indices": [],
-                }
+                _line(1, _circle(0.0, 0.0, radius), 0.01, color)  # 1: LINE_LOOP
                 for radius, color in (
                     (cfg.control.r, {"r": 0.9, "g": 0.1, "b": 0.1, "a": 0.8}),
                     (cfg.control.R, {"r": 0.9, "g": 0.6, "b": 0.1, "a": 0.6}),
                 )
             ]
-            entities.append(_entity(f"robot_{robot.id}_start", stamp, lines=lines))
+            label = {
+                "pose": _pose(0.0, 0.0, 0.3),
+                "billboard": True,
+                "font_size": 0.15,
+                "scale_invariant": False,
+                "color": {"r": 1.0, "g": 1.0, "b": 1.0, "a": 1.0},
+                "text": str(robot.id),
+            }
+            entities.append(
+                _entity(
+                    f"robot_{robot.id}",
+                    f"robot_{robot.id}",
+                    stamp,
+                    frame_locked=True,
+                    lines=lines,
+                    texts=[label],
+                )
+            )
         self._write("/scene", "foxglove.SceneUpdate", 0, {"deletions": [], "entities": entities})
+
+    def _write_graph(
+        self, ns: int, positions: Mapping[int, Sequence[float]], lambda2: float
+    ) -> None:
+        """`/scene/graph`: one line per edge of the communication graph, thickness and opacity
+        growing with its weight ψ(d_ij) (II.1); replaces the previous graph (same entity id)."""
+        c = self.config.control
+        ids = sorted(positions)
+        xy = np.array([[float(positions[i][0]), float(positions[i][1])] for i in ids])
+        if len(ids) >= 2 and np.isfinite(xy).all():
+            w = weight_matrix(xy, c.rho1, c.rho2)
+        else:
+            w = np.zeros((len(ids), len(ids)))
+        lines = []
+        for a in range(len(ids)):
+            for b in range(a + 1, len(ids)):
+                psi = float(w[a, b])
+                if psi <= 0.0:
+                    continue
+                pts = [{"x": xy[k, 0], "y": xy[k, 1], "z": 0.02} for k in (a, b)]
+                color = {"r": 0.2, "g": 0.5, "b": 1.0, "a": 0.25 + 0.75 * min(psi, 1.0)}
+                lines.append(_line(0, pts, 0.005 + 0.03 * min(psi, 1.0), color))  # LINE_STRIP
+        meta = [
+            {"key": "lambda2", "value": f"{lambda2:.6g}"},
+            {"key": "edges", "value": str(len(lines))},
+        ]
+        entity = _entity("graph", WORLD_FRAME, _stamp(ns), lines=lines, metadata=meta)
+        self._write(
+            "/scene/graph", "foxglove.SceneUpdate", ns, {"deletions": [], "entities": [entity]}
+        )
+
+
+def _pose(x: float, y: float, z: float = 0.0) -> dict[str, Any]:
+    return {
+        "position": {"x": float(x), "y": float(y), "z": float(z)},
+        "orientation": _yaw_quaternion(0.0),
+    }
+
+
+def _line(
+    kind: int, points: list[dict[str, float]], thickness: float, color: dict[str, float]
+) -> dict[str, Any]:
+    """A foxglove.LinePrimitive (kind 0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST) in metres."""
+    return {
+        "type": kind,
+        "pose": _pose(0.0, 0.0),
+        "thickness": thickness,
+        "scale_invariant": False,
+        "points": points,
+        "color": color,
+        "colors": [],
+        "indices": [],
+    }
 
 
 def _circle(cx: float, cy: float, radius: float) -> list[dict[str, float]]:
@@ -641,15 +779,30 @@ def _circle(cx: float, cy: float, radius: float) -> list[dict[str, float]]:
     ]
 
 
-def _entity(eid: str, stamp: dict[str, int], **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+_PRIMITIVES = ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models")
+
+
+def _entity(
+    eid: str,
+    frame_id: str,
+    stamp: dict[str, int],
+    *,
+    frame_locked: bool = False,
+    metadata: list[dict[str, str]] | None = None,
+    **primitives: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """A foxglove.SceneEntity with every primitive array the schema requires (empty if unused)."""
+    unknown = set(primitives) - set(_PRIMITIVES)
+    if unknown:
+        raise ValueError(f"unknown scene primitives {sorted(unknown)}")
     return {
         "timestamp": stamp,
-        "frame_id": WORLD_FRAME,
+        "frame_id": frame_id,
         "id": eid,
         "lifetime": {"sec": 0, "nsec": 0},  # zero: stays until replaced
-        "frame_locked": False,
-        "metadata": [],
-        **primitives,
+        "frame_locked": frame_locked,
+        "metadata": metadata or [],
+        **{k: primitives.get(k, []) for k in _PRIMITIVES},
     }
 
 
@@ -777,6 +930,11 @@ class LogData:
     truncated: bool
     message_count: int
     topic_counts: dict[str, int] = field(default_factory=dict)
+    completeness: dict[str, Any] | None = None
+    """The recorder's stream accounting (None: in-process log, or a recorder that never
+    closed the file)."""
+    damage: dict[str, Any] | None = None
+    """What a damaged file lost (agent/mcap_recover.py); None for an undamaged file."""
 
     def robot(self, robot_id: int) -> RobotLog:
         return self.robots[robot_id]
@@ -802,72 +960,34 @@ _Raw = tuple[str, int, bytes]  # topic, log_time [ns], JSON payload
 def read_log(path: str | Path) -> LogData:
     """Read an experiment log written by `LogWriter`, from the MCAP file alone.
 
-    A complete file is read through its index, in log-time order. A file without a valid
-    summary (a writer killed mid-run) is read as a stream up to the first broken record; what
-    was read is returned, sorted by log time, with `truncated=True`.
+    Every chunk is read and CRC-checked on its own (agent/mcap_recover.py): a damaged chunk
+    costs its own messages only (`damage` names it, with its time range), a damaged record
+    length is skipped by the chunk index or a forward scan, and a file without a footer (a
+    writer killed mid-run) yields every complete chunk, with `truncated=True`. Messages are
+    returned in log-time order.
 
     Raises FileNotFoundError, LogFormatError (no `experiment` metadata) and ConfigError (the
     stored config does not validate).
     """
     p = Path(path)
     data = p.read_bytes()  # logs are tens of MB at most; one read makes both passes cheap
-    try:
-        metadata, raw = _read_indexed(data)
-        truncated = False
-    except _DAMAGED_FILE_ERRORS as err:
-        logger.warning("%s: no usable index (%s); reading it as a stream", p, err)
-        metadata, raw, truncated = _read_stream(data)
-        if truncated:
-            logger.warning(
-                "%s: truncated; read %d messages up to the first broken record", p, len(raw)
-            )
-    return _assemble(p, metadata, raw, truncated)
-
-
-def _read_indexed(data: bytes) -> tuple[dict[str, dict[str, str]], list[_Raw]]:
-    reader = SeekingReader(io.BytesIO(data))
-    # Raises on a file without a footer (killed writer); a complete file without a summary is
-    # read linearly by mcap itself.
-    reader.get_summary()
-    metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-    raw = [
-        (channel.topic, message.log_time, message.data)
-        for _, channel, message in reader.iter_messages(log_time_order=True)
-    ]
-    return metadata, raw
-
-
-def _read_stream(data: bytes) -> tuple[dict[str, dict[str, str]], list[_Raw], bool]:
-    metadata: dict[str, dict[str, str]] = {}
-    channels: dict[int, Channel] = {}
-    raw: list[_Raw] = []
-
-    def take(record: object) -> None:
-        if isinstance(record, Channel):
-            channels[record.id] = record
-        elif isinstance(record, Message):
-            ch = channels.get(record.channel_id)
-            if ch is not None:
-                raw.append((ch.topic, record.log_time, record.data))
-        elif isinstance(record, Metadata):
-            metadata[record.name] = dict(record.metadata)
-
-    reader = StreamReader(io.BytesIO(data), emit_chunks=True)
-    complete = False
-    try:
-        for record in reader.records:
-            if isinstance(record, Chunk):
-                # All-or-nothing per chunk: a cut chunk fails to decompress or its CRC mismatches.
-                for inner in breakup_chunk(record, validate_crc=True):
-                    take(inner)
-            else:
-                take(record)
-            if isinstance(record, Footer):
-                complete = True
-    except _DAMAGED_FILE_ERRORS as err:
-        logger.debug("stream read stopped: %r", err)
-    raw.sort(key=lambda r: r[1])  # stable: ties keep file order, as the indexed reader does
-    return metadata, raw, not complete
+    s = scan(data)
+    metadata = {m.name: dict(m.metadata) for m in s.metadata}
+    raw = [(s.channels[m.channel_id].topic, m.log_time, m.data) for m in s.messages]
+    raw.sort(key=lambda r: r[1])  # stable: ties keep file order
+    truncated = not s.footer
+    if s.damaged or truncated:
+        lost = [r for r in s.lost if r.reason.startswith("chunk")]
+        logger.warning(
+            "%s: %s; read %d messages from %d chunks, %d damaged chunks skipped%s", p,
+            "damaged" if s.damaged else "truncated (no footer)", len(raw), s.chunks_read,
+            len(lost), "".join(
+                f"; lost {r.t_start_ns / 1e9:.2f}-{r.t_end_ns / 1e9:.2f} s"
+                for r in lost[:5] if r.t_start_ns is not None and r.t_end_ns is not None))
+    log = _assemble(p, metadata, raw, truncated)
+    if s.damaged:
+        log = dataclasses.replace(log, damage=s.damage())
+    return log
 
 
 def _assemble(
@@ -895,7 +1015,7 @@ def _assemble(
 
     for topic, ns, payload in raw:
         counts[topic] = counts.get(topic, 0) + 1
-        if topic in ("/tf", "/scene"):
+        if topic in ("/tf", "/scene", "/scene/graph"):
             continue
         t = ns / _NS_PER_S
         try:
@@ -930,13 +1050,14 @@ def _assemble(
                 (t, msg.get("lambda2"), msg.get("det_m"), msg.get("d_min"), msg.get("d_min_pair"))
             )
         elif topic == "/events":
+            # foxglove.Log with the extra fields kind and robot_id (fiedler.Event before).
             rid = msg.get("robot_id")
             events.append(
                 Event(
                     t,
-                    str(msg.get("kind", "")),
+                    str(msg.get("kind", msg.get("name", ""))),
                     str(msg.get("message", "")),
-                    None if rid is None else int(rid),
+                    rid if isinstance(rid, int) and not isinstance(rid, bool) else None,
                 )
             )
         else:
@@ -973,7 +1094,12 @@ def _assemble(
         config=config,
         source=exp.get("source", ""),
         fiedler_version=exp.get("fiedler_version", "unknown"),
-        metadata=dict(exp),
+        # The experiment record, plus the wall-clock records written later (distinct keys).
+        metadata={
+            **metadata.get(TIME_ZERO_METADATA_NAME, {}),
+            **metadata.get(END_METADATA_NAME, {}),
+            **exp,
+        },
         robots=robots,
         fleet=FleetSeries(
             t=_f(r[0] for r in fleet),
@@ -987,7 +1113,19 @@ def _assemble(
         truncated=truncated,
         message_count=len(raw),
         topic_counts=counts,
+        completeness=_completeness_record(metadata),
     )
+
+
+def _completeness_record(metadata: Mapping[str, Mapping[str, str]]) -> dict[str, Any] | None:
+    rec = metadata.get(COMPLETENESS_NAME)
+    if rec is None or "json" not in rec:
+        return None
+    try:
+        obj = json.loads(rec["json"])
+    except json.JSONDecodeError:
+        return None
+    return obj if isinstance(obj, dict) else None
 
 
 def _pose_series(rows: list[tuple[float, Any, Any, float]]) -> PoseSeries:

@@ -65,7 +65,16 @@ def write_log(path: Path, d_dip: float = 0.6, n_frames: int = 101) -> None:
                 w.pose(t, rid, x + 0.01, y, 0.0)
                 w.estimator(t, rid, [0.0, 0.0, 0.0, 0.0, 0.0], hat[rid], released)
                 w.command(t, rid, v[rid], 0.0)
-                w.diagnostics(t, rid, {"lambda2_hat": hat[rid], "released": released})
+                w.diagnostics(
+                    t,
+                    rid,
+                    {
+                        "lambda2_hat": hat[rid],
+                        "released": released,
+                        "beta2": -0.1 * rid * lam,
+                        "n_neighbors": 2 if n < 50 else 1,
+                    },
+                )
             w.fleet(t, lam, 5.0, d_dip if n == 30 else 1.0, (1, 2))
 
 
@@ -91,6 +100,8 @@ def test_metrics_lambda2_and_distance(report: tuple[Path, dict[str, Any]]) -> No
     assert m["checks"] == {
         "lambda2_positive": True,
         "no_collision": True,
+        "released": True,
+        "log_complete": True,  # in-process writer, covers duration_s
         "estimator_overestimate_within_2s": False,  # robot 3: 3 s with λ̂ > ᾱ ≥ λ2
         "truncated": False,
     }
@@ -161,8 +172,13 @@ def test_pngs_and_metrics_json(report: tuple[Path, dict[str, Any]]) -> None:
     expected = [
         "trajectories.png",
         "lambda2.png",
+        "estimator_error.png",
         "min_distance.png",
         "formation_error.png",
+        "commands.png",
+        "beta2_neighbors.png",
+        "graph_snapshots.png",
+        "health.png",
         "no_goal_robot_3.png",
     ]
     assert m["plots"] == expected
@@ -179,7 +195,8 @@ def test_collision_and_truncated_flags(tmp_path: Path) -> None:
     path = tmp_path / "crash.mcap"
     write_log(path, d_dip=0.3)
     data = path.read_bytes()
-    (tmp_path / "cut.mcap").write_bytes(data[: int(len(data) * 0.7)])
+    # Cut inside the data (the summary repeats the ~25 kB of official schemas at the end).
+    (tmp_path / "cut.mcap").write_bytes(data[: int(len(data) * 0.5)])
     log = read_log(tmp_path / "cut.mcap")
     assert log.truncated
     m = write_report(log, tmp_path / "out")
