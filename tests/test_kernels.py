@@ -23,8 +23,8 @@ from tests.reference_tick import reference_fleet_tick, reference_view_lambda2
 
 
 def _fleet(n: int, rng: np.random.Generator, **control) -> TickParams:
-    robots = [
-        {"id": i + 1, "start": {"x": 0.0, "y": 0.0}, "goal": list(rng.uniform(-2, 2, 2))}
+    robots = [  # a connected line, 1 m apart (the config refuses colliding or split starts)
+        {"id": i + 1, "start": {"x": 1.0 * i, "y": 0.0}, "goal": list(rng.uniform(-2, 2, 2))}
         for i in range(n)
     ]
     robots[1].pop("goal")
