@@ -27,8 +27,6 @@ from fiedler.agent.core.linkstate import (
     UNKNOWN,
     LinkView,
     empty_views,
-    fresh_entries,
-    view_lambda2,
 )
 from fiedler.agent.core.tick import (
     HEALTH_DISCONNECTED,
@@ -341,15 +339,14 @@ def simulate(
 
 def _linkstate_estimates(views: LinkView, frame: int, settings: StageSettings, p: TickParams,
                          released: npt.NDArray[np.bool_]) -> EstimateInput:
-    """`AgentEstimator.step` of kind linkstate for the whole fleet at once."""
-    fresh = fresh_entries(views, frame, settings.max_age_frames)
-    complete = fresh.all(-1)
-    lam = view_lambda2(views.xy, fresh, p.rho1, p.rho2)
-    health = np.where(~complete & ~released, HEALTH_INCOMPLETE, 0)
-    health |= np.where(lam <= LAMBDA2_SPLIT, HEALTH_DISCONNECTED, 0)
+    """`AgentEstimator.step` of kind linkstate for the whole fleet at once (one kernel)."""
+    lam, complete, health = kernels.linkstate_estimate(
+        views.xy, views.stamp, frame, settings.max_age_frames, p.rho1, p.rho2,
+        np.ascontiguousarray(released, dtype=np.bool_), LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
+        HEALTH_DISCONNECTED)
     n = lam.shape[0]
     return EstimateInput(est=np.zeros((n, 5)), lam_hat=lam, advanced=np.ones(n, bool),
-                         agree=complete, health=health.astype(np.int64), settle=False)
+                         agree=complete, health=health, settle=False)
 
 
 def _stack_estimates(parts: list[EstimateInput]) -> EstimateInput:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from fiedler.agent.core import kernels
 from fiedler.agent.core.linkstate import UNKNOWN, LinkView, fresh_entries, view_lambda2
 from fiedler.agent.core.rounds import RoundBook, RoundData
 from fiedler.agent.core.tick import (
@@ -156,21 +157,20 @@ class AgentEstimator:
         self.view.xy[0, k] = own_xy
         self.view.stamp[0, k] = frame
         self._stamps = self.view.stamp[0].tolist()
-        if self.needs_view:
+        if self.p.kind == "linkstate":
+            lam, complete, health = kernels.linkstate_estimate(
+                self.view.xy, self.view.stamp, frame, self.s.max_age_frames, self.p.rho1,
+                self.p.rho2, np.array([released]), LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
+                HEALTH_DISCONNECTED)
+            self.lam_view, self.complete = float(lam[0]), bool(complete[0])
+            return EstimateInput(
+                est=self.est, lam_hat=lam, advanced=np.ones(1, bool), agree=complete,
+                health=health, settle=False,
+            )
+        if self.needs_view:  # the audit's reference
             fresh = fresh_entries(self.view, frame, self.s.max_age_frames)
             self.complete = bool(fresh.all())
             self.lam_view = float(view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2)[0])
-        health = 0
-        if self.p.kind == "linkstate":
-            if not self.complete and not released:
-                health |= HEALTH_INCOMPLETE
-            if self.lam_view <= LAMBDA2_SPLIT:
-                health |= HEALTH_DISCONNECTED
-            return EstimateInput(
-                est=self.est, lam_hat=np.array([self.lam_view]), advanced=np.ones(1, bool),
-                agree=np.array([self.complete]), health=np.array([health], dtype=np.int64),
-                settle=False,
-            )
         return self._yang_step(own_xy, alive)
 
     def _yang_step(self, own_xy: tuple[float, float], alive: set[int] | frozenset[int]

@@ -365,6 +365,36 @@ def view_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: float) 
 
 
 @numba.njit(cache=True)
+def linkstate_estimate(xy: np.ndarray, stamp: np.ndarray, frame: int, max_age: int,
+                       rho1: float, rho2: float, released: np.ndarray, split: float,
+                       bit_incomplete: int, bit_disconnected: int
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The link-state estimator stage of B agents (exchange.AgentEstimator.step, linkstate).
+
+    Entries known (stamp ≥ 0) and at most max_age frames old are the graph; returns λ2 of it
+    (view_lambda2), whether the view is complete, and the health bits: incomplete before the
+    first release, disconnected when λ2 ≤ split.
+    """
+    n_b, n = stamp.shape
+    include = np.empty((n_b, n), dtype=np.bool_)
+    complete = np.ones(n_b, dtype=np.bool_)
+    for b in range(n_b):
+        for i in range(n):
+            ok = stamp[b, i] != -1 and frame - stamp[b, i] <= max_age
+            include[b, i] = ok
+            if not ok:
+                complete[b] = False
+    lam = view_lambda2(xy, include, rho1, rho2)
+    health = np.zeros(n_b, dtype=np.int64)
+    for b in range(n_b):
+        if not complete[b] and not released[b]:
+            health[b] |= bit_incomplete
+        if lam[b] <= split:
+            health[b] |= bit_disconnected
+    return lam, complete, health
+
+
+@numba.njit(cache=True)
 def merge_delivered(view_xy: np.ndarray, view_stamp: np.ndarray, sent_xy: np.ndarray,
                     sent_stamp: np.ndarray, mask: np.ndarray) -> None:
     """In place: receiver i keeps, robot by robot, the newest entry of its view and of the
@@ -485,6 +515,8 @@ def warm(simulator: bool = True) -> float:
                yes, yes, yes, yes, np.zeros((1, 2)), one, True, True,
                0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12, 1.0, 1.0, 0.3, 1.0, 1.0)
     view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
+    linkstate_estimate(np.zeros((1, 3, 2)), np.zeros((1, 3), dtype=np.int64), 0, 1, 0.7, 2.3,
+                       np.zeros(1, dtype=np.bool_), 1e-6, 16, 32)
     if not simulator:
         return time.perf_counter() - t0
     stamp = np.zeros((1, 3), dtype=np.int64)
