@@ -32,6 +32,7 @@ import numpy as np
 import zenoh
 from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.tick import TickParams, agent_tick, health_names, initial_agent_state
 from fiedler.agent.recording import json_safe
@@ -228,6 +229,7 @@ class AgentLoop:
         self.wall = wall
         self.known = frozenset(cfg.robot_ids)
         cfg.robot(robot_id)  # raises ConfigError for an unknown id
+        kernels.warm(simulator=False)  # the compiled tick, from the cache fiedler run filled
         self.params = TickParams.from_config(cfg, robot_id)
         self.state = initial_agent_state(self.params, seed=cfg.seed)
         self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep,
@@ -272,8 +274,11 @@ class AgentLoop:
         direct = zenoh.handlers.Callback
         self._declared.append(s.declare_subscriber(
             k.mocap(self.rid), direct(self.inbox.on_mocap, indirect=False)))
+        # allowed_origin REMOTE: not our own state back (each agent has its own session), which
+        # was one callback and one key.peer reject per frame.
         self._declared.append(s.declare_subscriber(
-            f"{k.ns}/agent/*/state", direct(self.inbox.on_peer_state, indirect=False)))
+            f"{k.ns}/agent/*/state", direct(self.inbox.on_peer_state, indirect=False),
+            allowed_origin=zenoh.Locality.REMOTE))
         self._declared.append(
             s.liveliness().declare_subscriber(
                 k.alive_all("agent"), self.inbox.on_liveliness, history=True
@@ -619,10 +624,10 @@ class AgentLoop:
 
 def _peer_message(st: wire.AgentState) -> PeerMessage:
     """The estimator stage's view of a decoded AgentState record."""
+    ids, stamps, xs, ys = zip(*st.view, strict=True) if st.view else ((), (), (), ())
     return PeerMessage(
         robot_id=st.robot_id, frame=st.frame, x=st.x, y=st.y, lambda2_hat=st.lambda2_hat,
         released=st.released, round=st.round, round_xy=st.round_xy, round_est=st.round_est,
         prev_xy=st.prev_xy, prev_est=st.prev_est,
-        view_ids=tuple(e[0] for e in st.view), view_xy=tuple((e[2], e[3]) for e in st.view),
-        view_stamp=tuple(e[1] for e in st.view),
+        view_ids=ids, view_xy=tuple(zip(xs, ys, strict=True)), view_stamp=stamps,
     )

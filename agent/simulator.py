@@ -20,16 +20,13 @@ from typing import Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import LAMBDA2_SPLIT, AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.graph import bump, det_reduced_laplacian, laplacian, pairwise_distances
 from fiedler.agent.core.linkstate import (
     UNKNOWN,
     LinkView,
     empty_views,
-    fresh_entries,
-    merge_views,
-    view_lambda2,
-    with_own_pose,
 )
 from fiedler.agent.core.tick import (
     HEALTH_DISCONNECTED,
@@ -44,7 +41,6 @@ from fiedler.agent.core.tick import (
     health_event,
     initial_agent_state,
 )
-from fiedler.agent.core.unicycle import integrate_unicycle, limit_wheel_speeds
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -90,20 +86,20 @@ def fleet_metrics(
     xy: FloatArray, ids: list[int], rho1: float, rho2: float, *, with_det: bool = True
 ) -> FleetMetrics:
     """True λ2, det M (NaN unless with_det) and the closest pair of xy (N, 2) [m]."""
-    dist = pairwise_distances(xy)
+    xy = np.ascontiguousarray(xy, dtype=np.float64)
     n = xy.shape[0]
-    w = bump(dist, rho1, rho2)
-    np.einsum("ii->i", w)[...] = 0.0
-    lap = laplacian(w)
-    eig = np.linalg.eigvalsh(lap)
-    np.einsum("ii->i", dist)[...] = np.inf
-    flat = int(np.argmin(dist))
-    i, j = divmod(flat, n)
+    lam2 = float(kernels.view_lambda2(xy[None], np.ones((1, n), dtype=np.bool_), rho1, rho2)[0])
+    det_m = float("nan")
+    if with_det:
+        w = bump(pairwise_distances(xy), rho1, rho2)
+        np.einsum("ii->i", w)[...] = 0.0
+        det_m = det_reduced_laplacian(laplacian(w))
+    d_min, i, j = kernels.min_distance(xy)
     return FleetMetrics(
-        lambda2=float(eig[1]),
-        det_m=det_reduced_laplacian(lap) if with_det else float("nan"),
-        d_min=float(dist[i, j]),
-        d_min_pair=(ids[min(i, j)], ids[max(i, j)]),
+        lambda2=lam2,
+        det_m=det_m,
+        d_min=float(d_min),
+        d_min_pair=(ids[i], ids[j]),
     )
 
 
@@ -198,9 +194,11 @@ def simulate(
     depth = 2 + sim.delay_ticks + sim.jitter_ticks
     ring_pos = np.zeros((depth, n, 2))
     ring_pos_tick = np.full(depth, -1, dtype=np.int64)
-    ring_view = [views] * depth
+    ring_vxy = np.zeros((depth, n, n, 2))  # the link-state views sent at those ticks
+    ring_vstamp = np.full((depth, n, n), UNKNOWN, dtype=np.int64)
     ring_msgs: list[list[PeerMessage]] = [[] for _ in range(depth)]
     arrive = np.full((depth, n, n), -1, dtype=np.int64)
+    lat_base = np.full((n, n), 1 + sim.delay_ticks, dtype=np.int64)
     max_age = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
 
     t_arr = np.arange(steps) * dt
@@ -211,7 +209,7 @@ def simulate(
     rel_hist = np.empty((steps, n), dtype=bool)
     cmd_hist = np.empty((steps, n, 2))
     health_hist = np.zeros((steps, n), dtype=np.int64)
-    metrics = fleet_metrics(x[:, :2], ids, rho1, rho2)
+    metrics = fleet_metrics(x[:, :2], ids, rho1, rho2, with_det=log is not None)
     alive = [frozenset(ids) - {rid} for rid in ids]
 
     for step in range(steps):
@@ -229,27 +227,19 @@ def simulate(
 
         # Deliver what arrives now, oldest publication first. A copy is used only from a
         # sender within reach (its own position in the message): the same rule as receive().
-        for slot in sorted(range(depth), key=lambda sl: int(ring_pos_tick[sl])):
-            mask = arrive[slot] == step
-            if not mask.any():
-                continue
-            sender_xy = ring_pos[slot]
-            if not vectorized:  # receive() applies the reach rule (and notes who is far)
-                for i, j in zip(*np.nonzero(mask), strict=True):
+        if not vectorized:  # receive() applies the reach rule (and notes who is far)
+            for slot in sorted(range(depth), key=lambda sl: int(ring_pos_tick[sl])):
+                for i, j in zip(*np.nonzero(arrive[slot] == step), strict=True):
                     stages[i].receive(ring_msgs[slot][j], (measured[i, 0], measured[i, 1]))
-            gap = sender_xy[None, :, :] - measured[:, None, :2]
-            mask &= (gap * gap).sum(-1) < reach * reach
-            newer = mask & (int(ring_pos_tick[slot]) > rx_frame)
-            rx_xy[newer] = np.broadcast_to(sender_xy, (n, n, 2))[newer]
-            rx_frame[newer] = int(ring_pos_tick[slot])
-            if vectorized:
-                views = _merge_delivered(views, ring_view[slot], mask)
+        kernels.deliver(step, arrive, ring_pos_tick, ring_pos, measured, reach * reach, rx_xy,
+                        rx_frame, vectorized, views.xy, views.stamp, ring_vxy, ring_vstamp)
 
         fresh = (rx_frame >= 0) & (step - 1 - rx_frame < max_age)
         peer_xy = rx_xy[rows, others]
         peer_valid = fresh[rows, others]
         if vectorized:
-            views = with_own_pose(views, own_idx, measured[:, :2], step)
+            views.xy[own_idx, own_idx] = measured[:, :2]  # linkstate.with_own_pose, in place
+            views.stamp[own_idx, own_idx] = step
             estimate = _linkstate_estimates(views, step, settings, p, state.released)
         else:
             parts = [
@@ -312,21 +302,21 @@ def simulate(
         ring_pos[slot] = measured[:, :2]
         ring_pos_tick[slot] = step
         if vectorized:
-            ring_view[slot] = views
+            ring_vxy[slot] = views.xy  # what was sent
+            ring_vstamp[slot] = views.stamp
         else:
             ring_msgs[slot] = [
                 stages[k].message(step, (float(measured[k, 0]), float(measured[k, 1])),
                                   float(lam_hat[k]), bool(released[k]))
                 for k in range(n)
             ]
-        lat = 1 + sim.delay_ticks
-        lat_arr = np.full((n, n), lat, dtype=np.int64)
+        due = arrive[slot]
+        np.add(lat_base, step, out=due)
         if sim.jitter_ticks > 0:
-            lat_arr += rng_loss.integers(0, sim.jitter_ticks + 1, (n, n))
-        sent = ~np.eye(n, dtype=bool)
+            due += rng_loss.integers(0, sim.jitter_ticks + 1, (n, n))
+        due[own_idx, own_idx] = -1  # nobody receives its own copy
         if sim.loss_probability > 0.0:
-            sent &= rng_loss.random((n, n)) >= sim.loss_probability
-        arrive[slot] = np.where(sent, step + lat_arr, -1)
+            due[rng_loss.random((n, n)) < sim.loss_probability] = -1
 
         x = _step_world(cfg, x, v, omega, tau, wheel_base, wheel_max, dt)
         if progress is not None:
@@ -347,26 +337,16 @@ def simulate(
     )
 
 
-def _merge_delivered(views: LinkView, sent: LinkView, mask: npt.NDArray[np.bool_]) -> LinkView:
-    """Receiver i merges the views of every sender j with mask[i, j] (newest stamp wins)."""
-    stamp = np.where(mask[:, :, None], sent.stamp[None, :, :], UNKNOWN)  # (recv, send, robot)
-    best = np.argmax(stamp, axis=1)  # (recv, robot): the sender with the newest entry
-    best_stamp = np.take_along_axis(stamp, best[:, None, :], axis=1)[:, 0, :]
-    best_xy = sent.xy[best, np.arange(sent.xy.shape[1])[None, :]]
-    return merge_views(views, best_xy, best_stamp)
-
-
 def _linkstate_estimates(views: LinkView, frame: int, settings: StageSettings, p: TickParams,
                          released: npt.NDArray[np.bool_]) -> EstimateInput:
-    """`AgentEstimator.step` of kind linkstate for the whole fleet at once."""
-    fresh = fresh_entries(views, frame, settings.max_age_frames)
-    complete = fresh.all(-1)
-    lam = view_lambda2(views.xy, fresh, p.rho1, p.rho2)
-    health = np.where(~complete & ~released, HEALTH_INCOMPLETE, 0)
-    health |= np.where(lam <= LAMBDA2_SPLIT, HEALTH_DISCONNECTED, 0)
+    """`AgentEstimator.step` of kind linkstate for the whole fleet at once (one kernel)."""
+    lam, complete, health = kernels.linkstate_estimate(
+        views.xy, views.stamp, frame, settings.max_age_frames, p.rho1, p.rho2,
+        np.ascontiguousarray(released, dtype=np.bool_), LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
+        HEALTH_DISCONNECTED)
     n = lam.shape[0]
     return EstimateInput(est=np.zeros((n, 5)), lam_hat=lam, advanced=np.ones(n, bool),
-                         agree=complete, health=health.astype(np.int64), settle=False)
+                         agree=complete, health=health, settle=False)
 
 
 def _stack_estimates(parts: list[EstimateInput]) -> EstimateInput:
@@ -396,17 +376,17 @@ def _step_world(
     dt: float,
 ) -> FloatArray:
     """Advance the true poses one step: unicycles under the Create's wheel limit, or IV.1."""
-    new = x.copy()
     if cfg.sim.dynamics == "single_integrator":
+        new = x.copy()
         new[:, :2] += tau * dt
         moving = np.hypot(tau[:, 0], tau[:, 1]) > 0
         new[moving, 2] = np.arctan2(tau[moving, 1], tau[moving, 0])
         return new
-    # The loopback bridge runs these very functions: a lockstep run stays bit-identical.
-    for k in range(x.shape[0]):
-        vk, wk = limit_wheel_speeds(float(v[k]), float(omega[k]), float(wheel_base[k]), wheel_max)
-        new[k] = integrate_unicycle(float(x[k, 0]), float(x[k, 1]), float(x[k, 2]), vk, wk, dt)
-    return new
+    # The loopback bridge runs unicycle.limit_wheel_speeds and integrate_unicycle; this is
+    # their arithmetic compiled (tests/test_kernels.py), so a lockstep run stays equal.
+    return kernels.step_unicycles(x, np.ascontiguousarray(v, dtype=np.float64),
+                                  np.ascontiguousarray(omega, dtype=np.float64), wheel_base,
+                                  float(wheel_max), float(dt))
 
 
 def _log_tick(

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from fiedler.agent.core import kernels
 from fiedler.agent.core.linkstate import UNKNOWN, LinkView, fresh_entries, view_lambda2
 from fiedler.agent.core.rounds import RoundBook, RoundData
 from fiedler.agent.core.tick import (
@@ -94,6 +95,10 @@ class AgentEstimator:
         self.reach = max(params.rho2, params.R) + settings.margin
         n = len(self.ids)
         self.view = LinkView(np.zeros((1, n, 2)), np.full((1, n), UNKNOWN, dtype=np.int64))
+        self._stamps: list[int] = [UNKNOWN] * n  # view.stamp[0] as a list (receive's compares)
+        self._view_index: dict[tuple[int, ...], list[int]] = {}  # view_ids → view rows
+        # Yang without the audit uses nothing of the view: neither merge nor λ2 of it.
+        self.needs_view = params.kind == "linkstate" or params.audit
         self.book = RoundBook()
         self.round = 0
         self.est = np.asarray(est0, dtype=float).reshape(1, 5)
@@ -115,16 +120,20 @@ class AgentEstimator:
         if own_xy is not None and np.hypot(msg.x - own_xy[0], msg.y - own_xy[1]) >= self.reach:
             self.book.saw(msg.robot_id, msg.x, msg.y)  # known, and not a neighbour to wait for
             return False
-        if msg.view_ids:
-            idx = np.array([self.index.get(i, -1) for i in msg.view_ids])
-            ok = idx >= 0
-            stamp = np.asarray(msg.view_stamp, dtype=np.int64)[ok]
-            xy = np.asarray(msg.view_xy, dtype=float).reshape(-1, 2)[ok]
-            idx = idx[ok]
-            newer = stamp > self.view.stamp[0, idx]
-            if newer.any():
-                self.view.stamp[0, idx[newer]] = stamp[newer]
-                self.view.xy[0, idx[newer]] = xy[newer]
+        if msg.view_ids and self.needs_view:
+            idx = self._view_index.get(msg.view_ids)
+            if idx is None:
+                if len(self._view_index) > 64:  # ids of messages from another fleet config
+                    self._view_index.clear()
+                idx = self._view_index[msg.view_ids] = [self.index.get(i, -1)
+                                                        for i in msg.view_ids]
+            known = self._stamps  # a list mirror of view.stamp[0]: cheap compares per entry
+            vxy, vst = self.view.xy[0], self.view.stamp[0]
+            for i, stamp, xy in zip(idx, msg.view_stamp, msg.view_xy, strict=True):
+                if i >= 0 and stamp > known[i]:
+                    known[i] = stamp
+                    vst[i] = stamp
+                    vxy[i] = xy
         if self.p.kind == "yang":
             r = msg.round
             self.book.add(msg.robot_id, r, RoundData(*msg.round_xy, msg.round_est))
@@ -147,20 +156,21 @@ class AgentEstimator:
         k = self.index[self.rid]
         self.view.xy[0, k] = own_xy
         self.view.stamp[0, k] = frame
-        fresh = fresh_entries(self.view, frame, self.s.max_age_frames)
-        self.complete = bool(fresh.all())
-        self.lam_view = float(view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2)[0])
-        health = 0
+        self._stamps = self.view.stamp[0].tolist()
         if self.p.kind == "linkstate":
-            if not self.complete and not released:
-                health |= HEALTH_INCOMPLETE
-            if self.lam_view <= LAMBDA2_SPLIT:
-                health |= HEALTH_DISCONNECTED
+            lam, complete, health = kernels.linkstate_estimate(
+                self.view.xy, self.view.stamp, frame, self.s.max_age_frames, self.p.rho1,
+                self.p.rho2, np.array([released]), LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
+                HEALTH_DISCONNECTED)
+            self.lam_view, self.complete = float(lam[0]), bool(complete[0])
             return EstimateInput(
-                est=self.est, lam_hat=np.array([self.lam_view]), advanced=np.ones(1, bool),
-                agree=np.array([self.complete]), health=np.array([health], dtype=np.int64),
-                settle=False,
+                est=self.est, lam_hat=lam, advanced=np.ones(1, bool), agree=complete,
+                health=health, settle=False,
             )
+        if self.needs_view:  # the audit's reference
+            fresh = fresh_entries(self.view, frame, self.s.max_age_frames)
+            self.complete = bool(fresh.all())
+            self.lam_view = float(view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2)[0])
         return self._yang_step(own_xy, alive)
 
     def _yang_step(self, own_xy: tuple[float, float], alive: set[int] | frozenset[int]
@@ -219,17 +229,20 @@ class AgentEstimator:
     def message(self, frame: int, own_xy: tuple[float, float], lam_hat: float,
                 released: bool) -> PeerMessage:
         """What to send after this tick."""
-        known = np.flatnonzero(self.view.stamp[0] != UNKNOWN)
+        stamps = self.view.stamp[0].tolist()
+        known = [i for i, st in enumerate(stamps) if st != UNKNOWN]
         rxy = self.round_xy if self.round_xy is not None else own_xy
         pxy = self.prev_xy if self.prev_xy is not None else rxy
+        vxy = self.view.xy[0].tolist()
+        ids = self.ids
         return PeerMessage(
             robot_id=self.rid, frame=frame, x=own_xy[0], y=own_xy[1],
             lambda2_hat=lam_hat, released=released, round=self.round,
             round_xy=(float(rxy[0]), float(rxy[1])),
-            round_est=tuple(float(v) for v in self.est[0]),  # type: ignore[arg-type]
+            round_est=tuple(self.est[0].tolist()),  # type: ignore[arg-type]
             prev_xy=(float(pxy[0]), float(pxy[1])),
-            prev_est=tuple(float(v) for v in self.prev_est[0]),  # type: ignore[arg-type]
-            view_ids=tuple(self.ids[i] for i in known),
-            view_xy=tuple((float(a), float(b)) for a, b in self.view.xy[0, known]),
-            view_stamp=tuple(int(s) for s in self.view.stamp[0, known]),
+            prev_est=tuple(self.prev_est[0].tolist()),  # type: ignore[arg-type]
+            view_ids=tuple(ids[i] for i in known),
+            view_xy=tuple((vxy[i][0], vxy[i][1]) for i in known),
+            view_stamp=tuple(stamps[i] for i in known),
         )

@@ -15,20 +15,14 @@ once, the agent process passes B = 1 through `agent_tick`. Both run the very sam
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
 from fiedler.agent.config import ExperimentConfig
-from fiedler.agent.core.connectivity import (
-    connectivity_gain,
-    det_gain,
-    global_logdet_gradient,
-    gradient_coefficients,
-    local_leverage,
-)
+from fiedler.agent.core import kernels
+from fiedler.agent.core.connectivity import det_gain, global_logdet_gradient
 from fiedler.agent.core.estimator import (
     EstimatorGains,
     consensus_weights,
@@ -39,9 +33,7 @@ from fiedler.agent.core.estimator import (
     lambda2_estimate,
     validate_gains,
 )
-from fiedler.agent.core.graph import bump_terms, bump_value
-from fiedler.agent.core.potentials import avoidance_coefficients
-from fiedler.agent.core.unicycle import unicycle_command
+from fiedler.agent.core.graph import bump_value
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -98,6 +90,14 @@ class TickParams:
     movable: BoolArray = field(init=False)  # (B,): not pinned
     est_matrices: tuple[FloatArray, FloatArray] = field(init=False)
     est_restart: FloatArray = field(init=False)  # (B, 5): where a diverged estimator restarts
+    kernel_args: tuple[float, ...] = field(init=False)  # scalars of kernels.tick_terms
+    no_tau_c: FloatArray = field(init=False)  # (B, 2) zeros: τ_c input of the decentralized law
+    no_beta: FloatArray = field(init=False)  # (B,) zeros
+    fgain: FloatArray = field(init=False)  # (B,) formation_gain as a flat array
+    all_ok: BoolArray = field(init=False)  # (B,) True, read-only: every own pose usable
+    no_reset: BoolArray = field(init=False)  # (B,) False, read-only: no estimator restarted
+    no_obstacles: FloatArray = field(init=False)  # (B, 0, 2)
+    all_valid: dict[int, BoolArray] = field(init=False)  # cache of agent_tick's valid masks
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "formation_gain", np.where(self.has_goal, -self.k_f, 0.0)[:, None])
@@ -108,6 +108,22 @@ class TickParams:
         restart = np.zeros((len(self.robot_ids), 5))
         restart[:, 0], restart[:, 1], restart[:, 2] = y0, y0, y0 * y0
         object.__setattr__(self, "est_restart", restart)
+        object.__setattr__(self, "kernel_args", tuple(float(v) for v in (
+            self.rho1, self.rho2, self.r, self.R, self.k_c, self.k_a, self.alpha_bar,
+            self.lambda_floor, self.weight_floor, self.k_p, self.K_theta, self.v_max,
+            self.omega_max, self.v_sign)))
+        object.__setattr__(self, "no_tau_c", np.zeros((len(self.robot_ids), 2)))
+        object.__setattr__(self, "no_beta", np.zeros(len(self.robot_ids)))
+        object.__setattr__(self, "fgain", np.ascontiguousarray(self.formation_gain[:, 0]))
+        all_ok = np.ones(len(self.robot_ids), dtype=bool)
+        all_ok.flags.writeable = False
+        object.__setattr__(self, "all_ok", all_ok)
+        no_reset = np.zeros(len(self.robot_ids), dtype=bool)
+        no_reset.flags.writeable = False
+        object.__setattr__(self, "no_reset", no_reset)
+        object.__setattr__(self, "no_obstacles", np.zeros((len(self.robot_ids), 0, 2)))
+        object.__setattr__(self, "all_valid", {})  # peer count → read-only (B, m) True
+        object.__setattr__(self, "goals", np.ascontiguousarray(self.goals, dtype=np.float64))
 
     @classmethod
     def for_robots(cls, cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
@@ -230,6 +246,7 @@ class FleetDiagnostics:
     estimator_reset: BoolArray  # (B,) the estimator diverged this tick and was restarted
     trusted: BoolArray  # (B,) the estimate may be acted on (else the robot holds)
     health: npt.NDArray[np.int64]  # (B,) bit set of HEALTH_* reasons (0: healthy)
+    packed: FloatArray | None = None  # (B, kernels.N_OUT): the rows the fields above slice
 
 
 HEALTH_STALE = 1  # no new estimate for too long (round stalled, or the view went stale)
@@ -337,11 +354,10 @@ def fleet_tick(
     (`yang_round` behind the round synchronizer, or the link-state view); without it the tick
     runs one Yang step on peer_est itself (the synchronous iteration).
     """
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        return _fleet_tick(
-            own_pose, peer_xy, peer_est, peer_valid, params, state, lambda2_override, obstacle_xy,
-            estimate,
-        )
+    return _fleet_tick(
+        own_pose, peer_xy, peer_est, peer_valid, params, state, lambda2_override, obstacle_xy,
+        estimate,
+    )
 
 
 def yang_round(
@@ -371,42 +387,6 @@ def yang_round(
         return estimator_step(est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
 
 
-def _obstacle_push(own: FloatArray, obstacle_xy: FloatArray, p: TickParams) -> FloatArray:
-    """−k_a ∇V_a (IV.15) of static obstacles (B, K, 2) on every agent; NaN rows ignored."""
-    rel = own[:, None, :2] - obstacle_xy
-    d2 = (rel * rel).sum(-1)
-    coef = -p.k_a * avoidance_coefficients(d2, np.isfinite(d2), p.r, p.R)
-    return (np.where(np.isfinite(rel), rel, 0.0) * coef[..., None]).sum(-2)
-
-
-def _unicycle(
-    p: TickParams, tau: FloatArray, own: FloatArray, move: BoolArray
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """IV.18–IV.20 per moving agent; zero for the others. Also τ saturated to v_max."""
-    n_b = tau.shape[0]
-    v = np.zeros(n_b)
-    omega = np.zeros(n_b)
-    e_theta = np.zeros(n_b)
-    tau_sat = np.zeros((n_b, 2))
-    for b in np.flatnonzero(move):
-        tx, ty = float(tau[b, 0]), float(tau[b, 1])
-        v[b], omega[b], e_theta[b] = unicycle_command(
-            tx,
-            ty,
-            float(own[b, 2]),
-            k_p=p.k_p,
-            K_theta=p.K_theta,
-            v_max=p.v_max,
-            omega_max=p.omega_max,
-            v_sign=p.v_sign,
-        )
-        norm = math.hypot(tx, ty)
-        scale = p.v_max / norm if norm > p.v_max else 1.0
-        if math.isfinite(norm):
-            tau_sat[b] = (tx * scale, ty * scale)
-    return v, omega, e_theta, tau_sat
-
-
 def _fleet_tick(
     own_pose: FloatArray,
     peer_xy: FloatArray,
@@ -418,8 +398,8 @@ def _fleet_tick(
     obstacle_xy: FloatArray | None,
     estimate: EstimateInput | None,
 ) -> FleetOutput:
-    if np.isfinite(own_pose.sum() + peer_xy.sum() + peer_est.sum()):  # the usual case
-        own_ok = np.ones(own_pose.shape[0], dtype=bool)
+    if kernels.all_finite(own_pose, peer_xy, peer_est):  # the usual case
+        own_ok = p.all_ok
         valid, own = peer_valid, own_pose
     else:
         own_ok = np.isfinite(own_pose.sum(-1))
@@ -427,48 +407,37 @@ def _fleet_tick(
         own = np.where(own_ok[:, None], own_pose, 0.0)
         peer_xy = np.where(valid[..., None], peer_xy, FAR)
         peer_est = np.where(valid[..., None], peer_est, 0.0)
-    peer_xy, peer_est, valid = _nearby_peers(own[:, :2], peer_xy, peer_est, valid, max(p.rho2, p.R))
-    n_b, n_m = valid.shape
-    all_valid = bool(valid.all())
-
-    # Every distance among {k} ∪ peers, and the bump terms of all of them, in one pass.
-    nodes = np.empty((n_b, n_m + 1, 2))
-    nodes[:, 0] = own[:, :2]
-    nodes[:, 1:] = peer_xy if all_valid else np.where(valid[..., None], peer_xy, FAR)
-    diff = nodes[:, :, None, :] - nodes[:, None, :, :]
-    dist = np.sqrt((diff * diff).sum(-1))
-    d = dist[:, 0, 1:]
-    if dist.size <= SPLIT_BUMP_ABOVE:  # one call: cheapest for a single agent
-        psi, log_slope_all = bump_terms(dist, p.rho1, p.rho2)
-        log_slope = log_slope_all[:, 0, 1:]
-    else:  # ψ'/ψ is only needed on the k–j row: half the exp() work for large fleets
-        psi = bump_value(dist, p.rho1, p.rho2)
-        log_slope = bump_terms(d, p.rho1, p.rho2)[1]
-    rel = diff[:, 0, 1:, :]  # x_k − x_j
-    nb = valid & (d < p.rho2)
-    pest = peer_est if all_valid else np.where(valid[..., None], peer_est, 0.0)
+    n_b = own.shape[0]
 
     # λ2 estimate: from an estimator stage, or one synchronous Yang step on peer_est here.
+    nb = pest = None
     if estimate is None:
-        a = psi[:, 0, 1:] * nb
-        if p.consensus == "smooth":
-            c = bump_value(d, p.consensus_rho1, p.rho2) * nb
-        else:
-            c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
-        est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            rel = own[:, None, :2] - peer_xy
+            d = np.sqrt((rel * rel).sum(-1))
+            nb = valid & (d < p.rho2)
+            pest = np.where(valid[..., None], peer_est, 0.0)
+            a = bump_value(d, p.rho1, p.rho2) * nb
+            if p.consensus == "smooth":
+                c = bump_value(d, p.consensus_rho1, p.rho2) * nb
+            else:
+                c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
+            est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps,
+                                 p.est_matrices)
         if not own_ok.all():
             est = np.where(own_ok[:, None], est, state.est)
         advanced = own_ok
         health = np.zeros(n_b, dtype=np.int64)
     else:
-        est, advanced, health = estimate.est, estimate.advanced & own_ok, estimate.health.copy()
-    est_reset = np.zeros(n_b, dtype=bool)
-    if not np.isfinite(est.sum()):
+        est, health = estimate.est, estimate.health
+        advanced = estimate.advanced if own_ok is p.all_ok else estimate.advanced & own_ok
+    est_reset = p.no_reset
+    if not kernels.all_finite(est, est, est):
         # A diverged estimator (e.g. far too much message delay, algorithm.md §1.5) must not
         # leave the robot stuck: restart it from a non-zero state and hold until it re-settles.
         est_reset = ~np.all(np.isfinite(est), axis=-1)
         est = np.where(est_reset[:, None], p.est_restart, est)
-        health |= np.where(est_reset, HEALTH_RESET, 0)
+        health = health | np.where(est_reset, HEALTH_RESET, 0)
         state = replace(
             state,
             released=state.released & ~est_reset,
@@ -481,37 +450,33 @@ def _fleet_tick(
     lam_used = lam_hat if lambda2_override is None else np.asarray(lambda2_override, float)
 
     ticks = state.ticks + 1
-    if state.released.all():
+    if (bool(state.released[0]) if n_b == 1 else bool(state.released.all())):
         released, hist = state.released, state.hist
     else:
-        released, hist = _release_test(
-            p, state, ticks, lam_hat, pest, nb, own_ok, lambda2_override, estimate, advanced
-        )
-    trusted = (health == 0) | (lambda2_override is not None)
+        with np.errstate(invalid="ignore"):
+            released, hist = _release_test(
+                p, state, ticks, lam_hat, pest, nb, own_ok, lambda2_override, estimate, advanced
+            )
+    trusted = health == 0 if lambda2_override is None else p.all_ok
 
-    # Connectivity (IV.3a/b or IV.2 / Section III) and avoidance (IV.15) as weights on x_k − x_j.
-    if p.mode == "decentralized":
-        lev = local_leverage(
-            psi[:, 0, 1:],
-            psi[:, 1:, 1:],
-            nb,
-            local_graph=p.local_graph,
-            weight_floor=p.weight_floor,
-        )
-        beta2 = connectivity_gain(lam_used, p.alpha_bar, p.lambda_floor)
-        coef_c = (-p.k_c * beta2)[:, None] * gradient_coefficients(lev, log_slope, d)
-        tau_c = (coef_c[..., None] * rel).sum(-2)
+    # Connectivity (IV.3a/b or IV.2 / Section III), avoidance (IV.15), formation (IV.14) and
+    # the unicycle map (IV.18–IV.20): one compiled loop over the agents.
+    decentralized = p.mode == "decentralized"
+    if decentralized:
+        tau_c_in, beta_in = p.no_tau_c, p.no_beta
     else:
-        beta2, tau_c = _centralized_terms(p, nodes, valid)
-    coef_a = -p.k_a * avoidance_coefficients(d * d, valid, p.r, p.R)
-    tau_a = (coef_a[..., None] * rel).sum(-2)
-    if obstacle_xy is not None and obstacle_xy.shape[1] > 0:
-        tau_a = tau_a + _obstacle_push(own, obstacle_xy, p)
-    tau_f = p.formation_gain * (own[:, :2] - p.goals)
-    tau = tau_c + tau_f + tau_a
-
-    move = released & own_ok & p.movable & trusted
-    v, omega, e_theta, tau_sat = _unicycle(p, tau, own, move)
+        beta_in, tau_c_in = _centralized_terms(p, own, peer_xy, peer_est, valid)
+    out = kernels.tick_terms(
+        np.ascontiguousarray(own, dtype=np.float64),
+        np.ascontiguousarray(peer_xy, dtype=np.float64),
+        np.ascontiguousarray(valid, dtype=np.bool_),
+        p.no_obstacles if obstacle_xy is None
+        else np.ascontiguousarray(obstacle_xy, dtype=np.float64),
+        np.ascontiguousarray(lam_used, dtype=np.float64),
+        p.goals, p.fgain, released, own_ok, p.movable, trusted, tau_c_in, beta_in,
+        decentralized, p.local_graph == "induced", *p.kernel_args,
+    )
+    v, omega = out[:, kernels.V], out[:, kernels.OMEGA]
 
     new_state = AgentState(
         est=est, released=released, hist=hist, ticks=ticks, n_new=state.n_new + advanced
@@ -519,22 +484,26 @@ def _fleet_tick(
     diag = FleetDiagnostics(
         lambda2_hat=lam_hat,
         lambda2_used=lam_used,
-        beta2=beta2,
-        n_neighbors=nb.sum(-1),
+        beta2=out[:, kernels.BETA2],
+        n_neighbors=out[:, kernels.N_NB].astype(np.int64),
         released=released,
         pose_ok=own_ok,
-        tau_c=tau_c,
-        tau_f=tau_f,
-        tau_a=tau_a,
-        tau=tau,
-        e_theta=e_theta,
+        tau_c=out[:, kernels.TAU_C : kernels.TAU_C + 2],
+        tau_f=out[:, kernels.TAU_F : kernels.TAU_F + 2],
+        tau_a=out[:, kernels.TAU_A : kernels.TAU_A + 2],
+        tau=out[:, kernels.TAU : kernels.TAU + 2],
+        e_theta=out[:, kernels.E_THETA],
         v=v,
         omega=omega,
         estimator_reset=est_reset,
         trusted=trusted,
         health=health,
+        packed=out,
     )
-    return FleetOutput(v=v, omega=omega, tau=tau_sat, state=new_state, diag=diag)
+    return FleetOutput(
+        v=v, omega=omega, tau=out[:, kernels.TAU_SAT : kernels.TAU_SAT + 2], state=new_state,
+        diag=diag,
+    )
 
 
 def _nearby_peers(
@@ -604,15 +573,16 @@ def _release_test(
 
 
 def _centralized_terms(
-    p: TickParams, nodes: FloatArray, valid: BoolArray
+    p: TickParams, own: FloatArray, peer_xy: FloatArray, peer_est: FloatArray, valid: BoolArray
 ) -> tuple[FloatArray, FloatArray]:
     """IV.2 (β(det M) with det M thresholds) or Section III (always ascend log det M)."""
-    n_b = nodes.shape[0]
+    peer_xy, _, valid = _nearby_peers(own[:, :2], peer_xy, peer_est, valid, max(p.rho2, p.R))
+    n_b = own.shape[0]
     beta = np.zeros(n_b)
     tau_c = np.zeros((n_b, 2))
     for b in range(n_b):
         g_b, det_m = global_logdet_gradient(
-            nodes[b, 0], nodes[b, 1:][valid[b]], p.rho1, p.rho2, weight_floor=p.weight_floor
+            own[b, :2], peer_xy[b][valid[b]], p.rho1, p.rho2, weight_floor=p.weight_floor
         )
         beta[b] = -1.0 if p.mode == "logdet" else det_gain(det_m, p.alpha_bar_det, p.alpha_lower)
         tau_c[b] = -p.k_c * beta[b] * g_b
@@ -625,20 +595,31 @@ def _pair(a: FloatArray) -> tuple[float, float]:
 
 def agent_diagnostics(diag: FleetDiagnostics, b: int) -> Diagnostics:
     """Row b of a batched diagnostics record."""
+    if diag.packed is None:
+        tau_c, tau_f = _pair(diag.tau_c[b]), _pair(diag.tau_f[b])
+        tau_a, tau = _pair(diag.tau_a[b]), _pair(diag.tau[b])
+        beta2, e_theta = float(diag.beta2[b]), float(diag.e_theta[b])
+        v, omega = float(diag.v[b]), float(diag.omega[b])
+    else:  # one conversion of the kernel's row instead of a dozen numpy scalars
+        r = diag.packed[b].tolist()
+        K = kernels
+        tau_c, tau_f = (r[K.TAU_C], r[K.TAU_C + 1]), (r[K.TAU_F], r[K.TAU_F + 1])
+        tau_a, tau = (r[K.TAU_A], r[K.TAU_A + 1]), (r[K.TAU], r[K.TAU + 1])
+        beta2, e_theta, v, omega = r[K.BETA2], r[K.E_THETA], r[K.V], r[K.OMEGA]
     return Diagnostics(
         lambda2_hat=float(diag.lambda2_hat[b]),
         lambda2_used=float(diag.lambda2_used[b]),
-        beta2=float(diag.beta2[b]),
+        beta2=beta2,
         n_neighbors=int(diag.n_neighbors[b]),
         released=bool(diag.released[b]),
         pose_ok=bool(diag.pose_ok[b]),
-        tau_c=_pair(diag.tau_c[b]),
-        tau_f=_pair(diag.tau_f[b]),
-        tau_a=_pair(diag.tau_a[b]),
-        tau=_pair(diag.tau[b]),
-        e_theta=float(diag.e_theta[b]),
-        v=float(diag.v[b]),
-        omega=float(diag.omega[b]),
+        tau_c=tau_c,
+        tau_f=tau_f,
+        tau_a=tau_a,
+        tau=tau,
+        e_theta=e_theta,
+        v=v,
+        omega=omega,
         estimator_reset=bool(diag.estimator_reset[b]),
         trusted=bool(diag.trusted[b]),
         health=int(diag.health[b]),
@@ -663,29 +644,34 @@ def agent_tick(
     publish, the new AgentState and Diagnostics. obstacle_xy (K, 2): last known positions of
     robots whose data is gone (left or stale); they only repel.
     """
-    ids = np.asarray(peer_ids)
+    n_ids = len(peer_ids)
     xy = np.asarray(peer_xy, dtype=float).reshape(1, -1, 2)
     est = np.asarray(peer_est, dtype=float).reshape(1, -1, 5)
-    if ids.shape[0] != xy.shape[1] or ids.shape[0] != est.shape[1]:
-        raise ValueError(
-            f"peer arrays disagree: {ids.shape[0]} ids, {xy.shape[1]} xy, {est.shape[1]} est"
-        )
+    m = xy.shape[1]
+    if n_ids != m or n_ids != est.shape[1]:
+        raise ValueError(f"peer arrays disagree: {n_ids} ids, {m} xy, {est.shape[1]} est")
+    valid = params.all_valid.get(m)
+    if valid is None:
+        valid = np.ones((1, m), dtype=bool)
+        valid.flags.writeable = False
+        params.all_valid[m] = valid
     override = None if lambda2_override is None else np.array([lambda2_override], float)
     out = fleet_tick(
         np.asarray(own_pose, dtype=float).reshape(1, 3),
         xy,
         est,
-        np.ones((1, xy.shape[1]), dtype=bool),
+        valid,
         params,
         state,
         override,
         None if obstacle_xy is None else np.asarray(obstacle_xy, dtype=float).reshape(1, -1, 2),
         estimate,
     )
+    diag = agent_diagnostics(out.diag, 0)
     return TickOutput(
-        v=float(out.v[0]),
-        omega=float(out.omega[0]),
+        v=diag.v,
+        omega=diag.omega,
         est=out.state.est[0].copy(),
         state=out.state,
-        diag=agent_diagnostics(out.diag, 0),
+        diag=diag,
     )

@@ -1,0 +1,532 @@
+"""Compiled kernels of the tick's hot path (numba): the per-agent control terms and λ2 of a view.
+
+A tick of one agent is ~100 numpy calls on 6×6 arrays, so call overhead, not arithmetic, sets
+its cost (runtime-facts.md §6). These kernels do the same arithmetic as the numpy formulas of
+agent.core.graph / connectivity / potentials / unicycle, element by element in one compiled
+loop per agent. They are the production path of `fleet_tick` (and so of `fiedler agent` and
+`fiedler simulate`); tests/reference_tick.py keeps the numpy implementation and
+tests/test_kernels.py checks both agree to ~1e-12.
+
+Compilation: `cache=True` into NUMBA_CACHE_DIR, which this module sets (unless the user did)
+to a directory the project controls, ~/.cache/fiedler/numba. Several processes compiling the
+same cache at once race (numba #4807, #10128), so `fiedler run` calls `warm()` once before it
+spawns agents; every later process loads the cache (~0.3 s). Every argument is passed on each
+call (omitted defaults cost ~70 µs of dispatch, runtime-facts.md §6).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+
+CACHE_DIR = Path(
+    os.environ.get("FIEDLER_NUMBA_CACHE_DIR")
+    or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "fiedler" / "numba"
+)
+os.environ.setdefault("NUMBA_CACHE_DIR", str(CACHE_DIR))
+
+import numba  # noqa: E402  (NUMBA_CACHE_DIR must be set before numba reads its config)
+import numpy as np  # noqa: E402
+
+_TINY = 1e-150  # as agent.core.graph._TINY
+R2_CLAMP = 1.0001  # as agent.core.potentials.R2_CLAMP
+TAU_EPS = 1e-9  # as agent.core.unicycle.TAU_EPS
+
+
+@numba.njit(cache=True, inline="always")
+def _bump(d: float, rho1: float, rho2: float) -> float:
+    """ψ(d) (II.1), the logistic form of graph.bump_value."""
+    s = 1.0 / max(d - rho1, _TINY) - 1.0 / max(rho2 - d, _TINY)
+    return 1.0 / (1.0 + math.exp(-s))
+
+
+@numba.njit(cache=True, inline="always")
+def _log_slope(d: float, rho1: float, rho2: float) -> float:
+    """ψ'/ψ (d) as graph.bump_terms: −(1 − ψ)(1/a² + 1/b²)."""
+    ia = 1.0 / max(d - rho1, _TINY)
+    ib = 1.0 / max(rho2 - d, _TINY)
+    one_minus_psi = 1.0 / (1.0 + math.exp(ia - ib))
+    return -one_minus_psi * (ia * ia + ib * ib)
+
+
+@numba.njit(cache=True)
+def _inverse_diagonal(a: np.ndarray, m: int, out: np.ndarray) -> None:
+    """out[:m] = diag(A⁻¹) of the SPD m×m block of A (Cholesky A = LLᵀ, diag = Σ (L⁻¹)²)."""
+    for j in range(m):
+        s = a[j, j]
+        for k in range(j):
+            s -= a[j, k] * a[j, k]
+        ljj = math.sqrt(s)
+        a[j, j] = ljj
+        for i in range(j + 1, m):
+            t = a[i, j]
+            for k in range(j):
+                t -= a[i, k] * a[j, k]
+            a[i, j] = t / ljj
+    # L⁻¹ column by column (forward substitution), accumulating squares per row of L⁻ᵀ
+    col = np.empty(m)
+    for j in range(m):
+        out[j] = 0.0
+    for c in range(m):
+        for i in range(m):
+            col[i] = 0.0
+        col[c] = 1.0 / a[c, c]
+        for i in range(c + 1, m):
+            t = 0.0
+            for k in range(c, i):
+                t -= a[i, k] * col[k]
+            col[i] = t / a[i, i]
+        # (A⁻¹)_cc = Σ_i (L⁻¹)_ic²
+        s = 0.0
+        for i in range(c, m):
+            s += col[i] * col[i]
+        out[c] = s
+
+
+@numba.njit(cache=True)
+def all_finite(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
+    """Every entry of the three arrays finite (the tick's usual case), without a warning."""
+    s = 0.0  # x·0 is NaN for ±inf and NaN: one non-finite entry makes the sum NaN
+    for x in a.ravel():
+        s += x * 0.0
+    for x in b.ravel():
+        s += x * 0.0
+    for x in c.ravel():
+        s += x * 0.0
+    return s == 0.0
+
+
+# Columns of tick_terms' packed output, one row per agent.
+V, OMEGA, E_THETA, TAU_SAT, TAU_C, TAU_A, TAU_F, TAU, BETA2, N_NB = 0, 1, 2, 3, 5, 7, 9, 11, 13, 14
+N_OUT = 15
+
+
+@numba.njit(cache=True, inline="always")
+def _avoid(dx: float, dy: float, d2: float, k_a: float, rr: float, big_rr: float,
+           clamp: float) -> tuple[float, float]:
+    """−k_a a_kj (x_k − x_j) of IV.15 (potentials.avoidance_coefficients) for one pair."""
+    if not d2 < big_rr:
+        return 0.0, 0.0
+    d2c = max(d2, clamp)
+    coef = -k_a * (4.0 * (big_rr - rr) * (d2c - big_rr) / (d2c - rr) ** 3)
+    return coef * dx, coef * dy
+
+
+@numba.njit(cache=True)
+def tick_terms(
+    own: np.ndarray,  # (B, 3) [m, m, rad]
+    peer_xy: np.ndarray,  # (B, M, 2)
+    valid: np.ndarray,  # (B, M) bool
+    obstacles: np.ndarray,  # (B, K, 2), non-finite rows ignored
+    lam_used: np.ndarray,  # (B,) λ2 the law uses
+    goals: np.ndarray,  # (B, 2)
+    formation_gain: np.ndarray,  # (B,) −k_f where a goal exists, else 0
+    released: np.ndarray,  # (B,) bool
+    own_ok: np.ndarray,  # (B,) bool: own pose usable
+    movable: np.ndarray,  # (B,) bool: not pinned
+    trusted: np.ndarray,  # (B,) bool: the estimate may be acted on
+    tau_c_in: np.ndarray,  # (B, 2) τ_c of the centralized laws (used unless decentralized)
+    beta_in: np.ndarray,  # (B,)
+    decentralized: bool,
+    induced: bool,
+    rho1: float,
+    rho2: float,
+    r: float,
+    R: float,
+    k_c: float,
+    k_a: float,
+    alpha_bar: float,
+    lambda_floor: float,
+    weight_floor: float,
+    k_p: float,
+    K_theta: float,
+    v_max: float,
+    omega_max: float,
+    v_sign: float,
+) -> np.ndarray:
+    """The control step of B agents after the estimate (IV.3, IV.7–IV.9, IV.14–IV.20).
+
+    τ_k = −k_c β2(λ2) g_k − k_f (x_k − x_kd) − k_a ∇V_a, then (v, ω). Only valid peers with
+    d_kj < ρ2 are neighbours, and G_k is grounded at k over them (induced) or a star. Returns
+    (B, N_OUT): v, ω, e_θ, τ saturated to v_max (zero unless moving), τ_c, τ_a, τ_f, τ, β2, |N_k|.
+    """
+    n_b, n_m = valid.shape
+    n_k = obstacles.shape[1]
+    out = np.zeros((n_b, N_OUT))
+    nbr = np.empty(n_m, dtype=np.int64)
+    dk = np.empty(n_m)
+    lap = np.empty((n_m, n_m))
+    inv_diag = np.empty(n_m)
+    w_k = np.empty(n_m)
+    rr, big_rr = r * r, R * R
+    clamp = R2_CLAMP * rr
+    for b in range(n_b):
+        ox, oy = own[b, 0], own[b, 1]
+        ax, ay = 0.0, 0.0
+        m = 0
+        for j in range(n_m):
+            if not valid[b, j]:
+                continue
+            dx, dy = ox - peer_xy[b, j, 0], oy - peer_xy[b, j, 1]
+            d2 = dx * dx + dy * dy
+            px, py = _avoid(dx, dy, d2, k_a, rr, big_rr, clamp)
+            ax += px
+            ay += py
+            d = math.sqrt(d2)
+            if d < rho2:
+                nbr[m] = j
+                dk[m] = d
+                m += 1
+        for q in range(n_k):
+            dx, dy = ox - obstacles[b, q, 0], oy - obstacles[b, q, 1]
+            d2 = dx * dx + dy * dy
+            if math.isfinite(d2):
+                px, py = _avoid(dx, dy, d2, k_a, rr, big_rr, clamp)
+                ax += px
+                ay += py
+        cx, cy = tau_c_in[b, 0], tau_c_in[b, 1]
+        g = beta_in[b]
+        if decentralized:
+            lam = max(lam_used[b], lambda_floor)
+            g = min(1.0 - (alpha_bar * alpha_bar) / (lam * lam), 0.0)
+            cx, cy = 0.0, 0.0
+            if induced and m > 0:
+                # L grounded at k: diag(w_k + W_nn·1) − W_nn over the neighbours (IV.8–IV.9)
+                for i in range(m):
+                    w_k[i] = max(_bump(dk[i], rho1, rho2), weight_floor)
+                for i in range(m):
+                    xi, yi = peer_xy[b, nbr[i], 0], peer_xy[b, nbr[i], 1]
+                    for j in range(i + 1, m):
+                        ex, ey = xi - peer_xy[b, nbr[j], 0], yi - peer_xy[b, nbr[j], 1]
+                        w = _bump(math.sqrt(ex * ex + ey * ey), rho1, rho2)
+                        lap[i, j] = -w
+                        lap[j, i] = -w
+                for i in range(m):
+                    s = w_k[i]
+                    for j in range(m):
+                        if j != i:
+                            s -= lap[i, j]
+                    lap[i, i] = s
+                _inverse_diagonal(lap, m, inv_diag)
+            for i in range(m):
+                lev = w_k[i] * inv_diag[i] if induced else 1.0
+                if lev > 0.0:
+                    j = nbr[i]
+                    c = (-k_c * g) * (lev * _log_slope(dk[i], rho1, rho2) / max(dk[i], 1e-12))
+                    cx += c * (ox - peer_xy[b, j, 0])
+                    cy += c * (oy - peer_xy[b, j, 1])
+        fx = formation_gain[b] * (ox - goals[b, 0])
+        fy = formation_gain[b] * (oy - goals[b, 1])
+        tx, ty = cx + fx + ax, cy + fy + ay
+        row = out[b]
+        row[TAU_C], row[TAU_C + 1] = cx, cy
+        row[TAU_A], row[TAU_A + 1] = ax, ay
+        row[TAU_F], row[TAU_F + 1] = fx, fy
+        row[TAU], row[TAU + 1] = tx, ty
+        row[BETA2] = g
+        row[N_NB] = m
+        if not (released[b] and own_ok[b] and movable[b] and trusted[b]):
+            continue  # holds still
+        norm = math.hypot(tx, ty)  # IV.18–IV.20 (unicycle.unicycle_command)
+        if norm > TAU_EPS:
+            e = _wrap(own[b, 2] - math.atan2(ty, tx))
+            row[V] = max(-v_max, min(v_max, v_sign * k_p * math.cos(e) * norm))
+            row[OMEGA] = max(-omega_max, min(omega_max, -K_theta * e))
+            row[E_THETA] = e
+        if math.isfinite(norm):
+            scale = v_max / norm if norm > v_max else 1.0
+            row[TAU_SAT], row[TAU_SAT + 1] = tx * scale, ty * scale
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _wrap(a: float) -> float:
+    w = math.atan2(math.sin(a), math.cos(a))
+    return math.pi if w == -math.pi else w
+
+
+@numba.njit(cache=True)
+def _second_smallest_tridiagonal(diag: np.ndarray, off: np.ndarray, n: int) -> float:
+    """λ2 of the symmetric tridiagonal (diag, off) by Sturm-count bisection to full precision."""
+    lo, hi = math.inf, -math.inf
+    for i in range(n):  # Gershgorin: every eigenvalue lies in [lo, hi]
+        rad = (abs(off[i - 1]) if i > 0 else 0.0) + (abs(off[i]) if i < n - 1 else 0.0)
+        lo = min(lo, diag[i] - rad)
+        hi = max(hi, diag[i] + rad)
+    lo -= 1e-300 + 1e-15 * abs(lo)
+    hi += 1e-300 + 1e-15 * abs(hi)
+    scale = max(abs(lo), abs(hi), 1e-300)
+    pivmin = 1e-300
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi or hi - lo <= 4e-16 * scale:
+            break
+        # number of eigenvalues < mid (LDLᵀ pivots of T − mid I)
+        count = 0
+        q = diag[0] - mid
+        if abs(q) < pivmin:
+            q = -pivmin
+        if q < 0.0:
+            count += 1
+        for i in range(1, n):
+            q = diag[i] - mid - off[i - 1] * off[i - 1] / q
+            if abs(q) < pivmin:
+                q = -pivmin
+            if q < 0.0:
+                count += 1
+        if count >= 2:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+@numba.njit(cache=True)
+def view_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: float) -> np.ndarray:
+    """λ2 of the bump-weighted Laplacian (II.1–II.2) of each agent's included nodes, (B,).
+
+    xy (B, N, 2), include (B, N). Householder tridiagonalisation of the included nodes'
+    Laplacian, then bisection: λ2 to ~1e-15·‖L‖. Fewer than two included nodes: 0.
+    """
+    n_b, n = include.shape
+    out = np.zeros(n_b)
+    a = np.empty((n, n))
+    idx = np.empty(n, dtype=np.int64)
+    v = np.empty(n)
+    p = np.empty(n)
+    d = np.empty(n)
+    e = np.empty(n)
+    for b in range(n_b):
+        m = 0
+        for i in range(n):
+            if include[b, i]:
+                idx[m] = i
+                m += 1
+        if m < 2:
+            continue
+        for i in range(m):
+            a[i, i] = 0.0
+        for i in range(m):
+            xi, yi = xy[b, idx[i], 0], xy[b, idx[i], 1]
+            for j in range(i + 1, m):
+                ex, ey = xi - xy[b, idx[j], 0], yi - xy[b, idx[j], 1]
+                w = _bump(math.sqrt(ex * ex + ey * ey), rho1, rho2)
+                a[i, j] = -w
+                a[j, i] = -w
+                a[i, i] += w
+                a[j, j] += w
+        # Householder reduction to tridiagonal form (A ← HAH, lower part)
+        for k in range(m - 2):
+            alpha = 0.0
+            for i in range(k + 1, m):
+                alpha += a[i, k] * a[i, k]
+            alpha = math.sqrt(alpha)
+            if alpha == 0.0:
+                e[k] = 0.0
+                d[k] = a[k, k]
+                continue
+            if a[k + 1, k] > 0.0:
+                alpha = -alpha
+            for i in range(k + 1, m):
+                v[i] = a[i, k]
+            v[k + 1] -= alpha
+            vnorm2 = 0.0
+            for i in range(k + 1, m):
+                vnorm2 += v[i] * v[i]
+            if vnorm2 == 0.0:
+                d[k] = a[k, k]
+                e[k] = a[k + 1, k]
+                continue
+            beta = 2.0 / vnorm2
+            # p = β A v, K = β vᵀp / 2, q = p − K v; A ← A − v qᵀ − q vᵀ
+            for i in range(k + 1, m):
+                s = 0.0
+                for j in range(k + 1, m):
+                    s += a[i, j] * v[j]
+                p[i] = beta * s
+            kk = 0.0
+            for i in range(k + 1, m):
+                kk += v[i] * p[i]
+            kk *= 0.5 * beta
+            for i in range(k + 1, m):
+                p[i] -= kk * v[i]
+            for i in range(k + 1, m):
+                for j in range(k + 1, m):
+                    a[i, j] -= v[i] * p[j] + p[i] * v[j]
+            d[k] = a[k, k]
+            e[k] = alpha
+        d[m - 2] = a[m - 2, m - 2]
+        e[m - 2] = a[m - 1, m - 2]
+        d[m - 1] = a[m - 1, m - 1]
+        out[b] = _second_smallest_tridiagonal(d, e, m)
+    return out
+
+
+@numba.njit(cache=True)
+def linkstate_estimate(xy: np.ndarray, stamp: np.ndarray, frame: int, max_age: int,
+                       rho1: float, rho2: float, released: np.ndarray, split: float,
+                       bit_incomplete: int, bit_disconnected: int
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The link-state estimator stage of B agents (exchange.AgentEstimator.step, linkstate).
+
+    Entries known (stamp ≥ 0) and at most max_age frames old are the graph; returns λ2 of it
+    (view_lambda2), whether the view is complete, and the health bits: incomplete before the
+    first release, disconnected when λ2 ≤ split.
+    """
+    n_b, n = stamp.shape
+    include = np.empty((n_b, n), dtype=np.bool_)
+    complete = np.ones(n_b, dtype=np.bool_)
+    for b in range(n_b):
+        for i in range(n):
+            ok = stamp[b, i] != -1 and frame - stamp[b, i] <= max_age
+            include[b, i] = ok
+            if not ok:
+                complete[b] = False
+    lam = view_lambda2(xy, include, rho1, rho2)
+    health = np.zeros(n_b, dtype=np.int64)
+    for b in range(n_b):
+        if not complete[b] and not released[b]:
+            health[b] |= bit_incomplete
+        if lam[b] <= split:
+            health[b] |= bit_disconnected
+    return lam, complete, health
+
+
+@numba.njit(cache=True)
+def merge_delivered(view_xy: np.ndarray, view_stamp: np.ndarray, sent_xy: np.ndarray,
+                    sent_stamp: np.ndarray, mask: np.ndarray) -> None:
+    """In place: receiver i keeps, robot by robot, the newest entry of its view and of the
+    views sent by every j with mask[i, j] (linkstate.merge_views; ties keep the older holder).
+
+    view_xy (N, R, 2), view_stamp (N, R); sent_xy (S, R, 2), sent_stamp (S, R); mask (N, S).
+    """
+    n_recv, n_send = mask.shape
+    n_rob = view_stamp.shape[1]
+    for i in range(n_recv):
+        for r in range(n_rob):
+            best, best_j = view_stamp[i, r], -1
+            for j in range(n_send):
+                if mask[i, j] and sent_stamp[j, r] > best:
+                    best, best_j = sent_stamp[j, r], j
+            if best_j >= 0:
+                view_stamp[i, r] = best
+                view_xy[i, r, 0] = sent_xy[best_j, r, 0]
+                view_xy[i, r, 1] = sent_xy[best_j, r, 1]
+
+
+@numba.njit(cache=True)
+def min_distance(xy: np.ndarray) -> tuple[float, int, int]:
+    """Closest pair of xy (N, 2): (distance, i, j) with i < j."""
+    n = xy.shape[0]
+    best, bi, bj = math.inf, 0, min(1, n - 1)
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
+            d = math.sqrt(dx * dx + dy * dy)
+            if d < best:
+                best, bi, bj = d, i, j
+    return best, bi, bj
+
+
+@numba.njit(cache=True)
+def step_unicycles(x: np.ndarray, v: np.ndarray, omega: np.ndarray, wheel_base: np.ndarray,
+                   wheel_max: float, dt: float) -> np.ndarray:
+    """The world's step (unicycle.limit_wheel_speeds then integrate_unicycle, IV.17) per robot."""
+    n = x.shape[0]
+    new = np.empty_like(x)
+    for k in range(n):
+        vk, wk = v[k], omega[k]
+        half = 0.5 * wheel_base[k] * wk
+        right, left = vk + half, vk - half
+        peak = max(abs(right), abs(left))
+        if peak > wheel_max:
+            s = wheel_max / peak
+            vk, wk = vk * s, wk * s
+        px, py, th = x[k, 0], x[k, 1], x[k, 2]
+        if abs(wk) < 1e-9:
+            c, s = math.cos(th), math.sin(th)
+            new[k, 0], new[k, 1] = px + vk * dt * c, py + vk * dt * s
+            new[k, 2] = _wrap(th + wk * dt)
+        else:
+            th1 = th + wk * dt
+            rad = vk / wk
+            new[k, 0] = px + rad * (math.sin(th1) - math.sin(th))
+            new[k, 1] = py - rad * (math.cos(th1) - math.cos(th))
+            new[k, 2] = _wrap(th1)
+    return new
+
+
+@numba.njit(cache=True)
+def deliver(step: int, arrive: np.ndarray, ring_tick: np.ndarray, ring_pos: np.ndarray,
+            measured: np.ndarray, reach2: float, rx_xy: np.ndarray, rx_frame: np.ndarray,
+            merge: bool, view_xy: np.ndarray, view_stamp: np.ndarray, ring_vxy: np.ndarray,
+            ring_vstamp: np.ndarray) -> None:
+    """The simulator's message delivery of one tick, in place, oldest publication first.
+
+    arrive (D, N, N): tick at which receiver i gets sender j's copy of ring slot d. A copy is
+    used only from a sender within reach (reach2 = reach² [m²], its position in the message,
+    the rule of AgentEstimator.receive): then the receiver keeps the sender's position if
+    newer (rx_xy, rx_frame) and, with `merge`, merges the sender's link-state view
+    (ring_vxy, ring_vstamp) into its own robot by robot, newest stamp first (merge_views).
+    """
+    depth, n, _ = arrive.shape
+    n_rob = view_stamp.shape[1]
+    order = np.argsort(ring_tick, kind="mergesort")
+    for o in range(depth):
+        slot = order[o]
+        tick = ring_tick[slot]
+        for i in range(n):
+            mx, my = measured[i, 0], measured[i, 1]
+            for j in range(n):
+                if arrive[slot, i, j] != step:
+                    continue
+                gx, gy = ring_pos[slot, j, 0] - mx, ring_pos[slot, j, 1] - my
+                if not gx * gx + gy * gy < reach2:
+                    continue
+                if tick > rx_frame[i, j]:
+                    rx_frame[i, j] = tick
+                    rx_xy[i, j, 0] = ring_pos[slot, j, 0]
+                    rx_xy[i, j, 1] = ring_pos[slot, j, 1]
+                if merge:
+                    for r in range(n_rob):
+                        st = ring_vstamp[slot, j, r]
+                        if st > view_stamp[i, r]:
+                            view_stamp[i, r] = st
+                            view_xy[i, r, 0] = ring_vxy[slot, j, r, 0]
+                            view_xy[i, r, 1] = ring_vxy[slot, j, r, 1]
+
+
+def warm(simulator: bool = True) -> float:
+    """Compile (or load from the cache) the kernels with the argument types the tick uses.
+
+    simulator=False: only those an agent needs (tick, λ2 of a view). Returns the seconds it
+    took: the first-ever compile, or the cache load afterwards.
+    """
+    t0 = time.perf_counter()
+    own = np.zeros((1, 3))
+    xy = np.array([[[0.5, 0.0], [0.0, 0.5]]])
+    ok = np.ones((1, 2), dtype=np.bool_)
+    one = np.ones(1)
+    yes = np.ones(1, dtype=np.bool_)
+    all_finite(own, xy, own)
+    tick_terms(own, xy, ok, np.zeros((1, 0, 2)), one, np.zeros((1, 2)), one,
+               yes, yes, yes, yes, np.zeros((1, 2)), one, True, True,
+               0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12, 1.0, 1.0, 0.3, 1.0, 1.0)
+    view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
+    linkstate_estimate(np.zeros((1, 3, 2)), np.zeros((1, 3), dtype=np.int64), 0, 1, 0.7, 2.3,
+                       np.zeros(1, dtype=np.bool_), 1e-6, 16, 32)
+    if not simulator:
+        return time.perf_counter() - t0
+    stamp = np.zeros((1, 3), dtype=np.int64)
+    merge_delivered(np.zeros((1, 3, 2)), stamp, np.zeros((1, 3, 2)), stamp.copy(),
+                    np.ones((1, 1), dtype=np.bool_))
+    min_distance(np.zeros((3, 2)))
+    ar = np.full((2, 2, 2), -1, dtype=np.int64)
+    deliver(0, ar, np.zeros(2, dtype=np.int64), np.zeros((2, 2, 2)), np.zeros((2, 3)), 1.0,
+            np.zeros((2, 2, 2)), np.zeros((2, 2), dtype=np.int64), True, np.zeros((2, 2, 2)),
+            np.zeros((2, 2), dtype=np.int64), np.zeros((2, 2, 2, 2)),
+            np.zeros((2, 2, 2), dtype=np.int64))
+    step_unicycles(np.zeros((2, 3)), np.ones(2), np.ones(2), np.ones(2), 0.5, 0.01)
+    return time.perf_counter() - t0
