@@ -480,8 +480,9 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     # Compile the tick once here (or load it from the cache) before any agent starts: agents
     # that all compiled at once would race on numba's cache (runtime-facts.md §6).
     from fiedler.agent.core import kernels
+    from fiedler.agent.process import warm_up
 
-    warm_s = kernels.warm(simulator=False)
+    warm_s = warm_up(cfg)
     if warm_s > 2.0:
         console.print(f"compiled the tick in {warm_s:.1f} s (once; cached in {kernels.CACHE_DIR})")
     emergency = Emergency()

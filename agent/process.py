@@ -201,6 +201,34 @@ class PeerBook:
         return max(slot, key=lambda s: s.frame) if slot else None
 
 
+def warm_up(cfg: ExperimentConfig) -> float:
+    """Compile (or load from numba's cache) everything an agent's tick calls; seconds taken.
+
+    `kernels.warm` compiles the kernels for the types it tries; an agent's first real ticks
+    (estimator stage, no peers yet, then peers and an obstacle) specialise a few more. Run once
+    by `fiedler run` before it spawns anything, so no agent compiles at its first frame: six
+    agents doing so at once on a fresh clone stalled for 8 s and released 8 s late.
+    """
+    t0 = time.perf_counter()
+    kernels.warm(simulator=False)
+    rid = cfg.robot_ids[0]
+    params = TickParams.from_config(cfg, rid)
+    state = initial_agent_state(params, seed=cfg.seed)
+    stage = AgentEstimator(params, cfg.robot_ids, StageSettings.from_config(cfg), state.est)
+    start = cfg.robot(rid).start
+    pose = np.array([start.x, start.y, start.theta])
+    peers = frozenset(cfg.robot_ids) - {rid}
+    none_ids, none_xy, none_est = np.zeros(0, dtype=int), np.zeros((0, 2)), np.zeros((0, 5))
+    for frame in range(2):
+        est = stage.step(frame, (start.x, start.y), peers, False)
+        out = agent_tick(pose, none_ids, none_xy, none_est, params, state, estimate=est)
+        stage.message(frame, (start.x, start.y), 0.0, False)
+        near = np.array([[start.x + 1.0, start.y]])
+        out = agent_tick(pose, np.array([max(peers, default=rid)]), near, np.zeros((1, 5)),
+                         params, out.state, estimate=est, obstacle_xy=near + 1.0)
+    return time.perf_counter() - t0
+
+
 class AgentLoop:
     """One agent: owns its publishers and runs the tick on the calling thread."""
 
@@ -229,7 +257,7 @@ class AgentLoop:
         self.wall = wall
         self.known = frozenset(cfg.robot_ids)
         cfg.robot(robot_id)  # raises ConfigError for an unknown id
-        kernels.warm(simulator=False)  # the compiled tick, from the cache fiedler run filled
+        warm_up(cfg)  # the compiled tick, from the cache fiedler run filled
         self.params = TickParams.from_config(cfg, robot_id)
         self.state = initial_agent_state(self.params, seed=cfg.seed)
         self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep,
