@@ -27,7 +27,9 @@ ORPHAN_BOUND_S = 3.0  # [s] issue 10: no child of a dead `fiedler run` survives 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP], ids=["SIGKILL", "SIGHUP"])
 def test_no_child_outlives_fiedler_run(tmp_path: Path, sig: signal.Signals) -> None:
-    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "60")
+    # --no-report: this is about orphans; the report (plots, animation) can take tens of
+    # seconds on a loaded machine after the children are gone
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "60", "--no-report")
     try:
         mon, run = next(gen)
         wait_for(lambda: mon.status("agent-1").get("state") == "released"
@@ -39,7 +41,7 @@ def test_no_child_outlives_fiedler_run(tmp_path: Path, sig: signal.Signals) -> N
         wait_for(lambda: not fleet_pids(run.fleet), ORPHAN_BOUND_S,
                  f"every child of the {sig.name}ed run to be gone")
         gone = time.monotonic() - t0
-        rc = finish(run, 30)
+        rc = finish(run, 60)
         # the robots were zeroed on the way out: the last applied wheels of every bridge
         final = {p: mon.status(p) for p in ("bridge-1", "bridge-2", "bridge-3")}
     finally:
