@@ -58,6 +58,7 @@ import zenoh
 from fiedler.agent import verdict, wire
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.estop import EstopSender
+from fiedler.agent.signals import DUMP_SIGNAL, signal_event
 from fiedler.agent.status_view import status_table
 from fiedler.agent.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 from rich.console import Console
@@ -73,6 +74,7 @@ EXIT_INTERRUPTED = 130
 BACKENDS = ("loopback", "virtual-create")
 MOCAPS = ("sim", "vicon-udp")
 VITAL_ROLES = ("mocap", "recorder", "emulator")  # the run cannot go on without these
+DUMP_WAIT_S = 0.3  # [s] for a stuck child to write its stacks before the SIGKILL
 # stop order; roles in one tuple are stopped together
 STOP_ORDER: tuple[tuple[str, ...], ...] = (
     ("agent",), ("bridge",), ("vcreate", "mocap", "emulator"), ("recorder",))
@@ -425,7 +427,12 @@ class Fleet:
             try:
                 c.proc.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within %.1f s: SIGKILL", c.name, timeout)
+                log.warning("%s did not stop within %.1f s: stacks in its log, then SIGKILL",
+                            c.name, timeout)
+                with contextlib.suppress(ProcessLookupError):
+                    c.proc.send_signal(DUMP_SIGNAL)  # faulthandler: where it hangs
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    c.proc.wait(DUMP_WAIT_S)
                 c.killed = True
                 c.proc.kill()
                 c.proc.wait(1.0)
@@ -487,15 +494,10 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         console.print(f"compiled the tick in {warm_s:.1f} s (once; cached in {kernels.CACHE_DIR})")
     emergency = Emergency()
     fleet = Fleet(children, on_bridge_death=emergency.on_bridge_death)
-    interrupted = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        interrupted.set()
-
     # SIGHUP: the terminal of `fiedler run` closed; the children are in their own process
     # group (no SIGHUP for them), so the run stops them in order as for Ctrl-C.
-    old = {s: signal.signal(s, on_signal)
-           for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    signals = signal_event((signal.SIGINT, signal.SIGTERM, signal.SIGHUP))
+    interrupted = signals.__enter__()
     watch = Watch()
     keys = wire.KeySpace(opts.fleet)
     zc = zenoh_config(cfg.runtime, listen=[tcp_endpoint(ports[2], tls=tls)],
@@ -534,8 +536,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         for e in ents:
             e.undeclare()
         close_session(session)
-        for s, h in old.items():
-            signal.signal(s, h)
+        signals.__exit__(None, None, None)
         if link_dir is not None:
             shutil.rmtree(link_dir, ignore_errors=True)
     wall = time.monotonic() - t_start

@@ -11,6 +11,7 @@ mocap/service.py, agent/recorder.py and agent/orchestrator.py.
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import logging
 import math
 import os
@@ -52,6 +53,7 @@ from fiedler.agent.cli_support import (
 from fiedler.agent.config import ConfigError, ExperimentConfig
 from fiedler.agent.core.state import Pose2D
 from fiedler.agent.ports import DriveBackend, PoseSource
+from fiedler.agent.signals import dump_stacks_on, signal_event
 from fiedler.agent.transport import open_session, zenoh_config
 
 log = logging.getLogger(__name__)
@@ -135,34 +137,29 @@ ORPHAN_DEADLINE_S = 2.0  # [s] the same for a child whose `fiedler run` died (is
 def _hard_exit(signum: int) -> None:
     # no logging here: the stuck thread may hold a handler's lock
     os.write(2, f"did not stop in time after signal {signum}: exiting now\n".encode())
+    with contextlib.suppress(Exception):
+        faulthandler.dump_traceback(all_threads=True)  # where it hung, for the log
     os._exit(128 + signum)
 
 
 @contextmanager
 def stop_on_signals() -> Iterator[threading.Event]:
     """A stop flag set by SIGINT or SIGTERM (the service loops poll it)."""
-    stop = threading.Event()
     parent = os.getppid()
 
-    def handler(signum: int, _frame: object) -> None:
-        log.info("signal %d: stopping", signum)
-        if not stop.is_set():
-            # A stop that hangs is still a stop. An orphan (its `fiedler run` died: the signal
-            # is PR_SET_PDEATHSIG's, and nobody escalates to SIGKILL) has ORPHAN_DEADLINE_S to
-            # zero its robot and leave; anything else STOP_DEADLINE_S.
-            orphan = os.getppid() != parent
-            t = threading.Timer(ORPHAN_DEADLINE_S if orphan else STOP_DEADLINE_S, _hard_exit,
-                                (signum,))
-            t.daemon = True
-            t.start()
-        stop.set()
+    def first(signum: int) -> None:
+        # A stop that hangs is still a stop. An orphan (its `fiedler run` died: the signal is
+        # PR_SET_PDEATHSIG's, and nobody escalates to SIGKILL) has ORPHAN_DEADLINE_S to zero
+        # its robot and leave; anything else STOP_DEADLINE_S.
+        orphan = os.getppid() != parent
+        t = threading.Timer(ORPHAN_DEADLINE_S if orphan else STOP_DEADLINE_S, _hard_exit,
+                            (signum,))
+        t.daemon = True
+        t.start()
 
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    dump_stacks_on()  # `fiedler run` asks a child that misses its deadline where it hangs
+    with signal_event((signal.SIGINT, signal.SIGTERM), on_first=first) as stop:
         yield stop
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
 
 
 def _fast_exit(code: int) -> None:

@@ -99,6 +99,14 @@ def load_note(out: Path) -> str:
     return "; ".join(parts)
 
 
+def emulator_stale(out: Path) -> int:
+    """Subject-frames the Vicon emulator left out for stale truth: its exit line, a warning
+    when there were any (at the default log level none is printed for zero)."""
+    log = (out.with_name(out.stem + "_report") / "logs" / "vicon-emulator.log").read_text()
+    found = re.findall(r"(\d+) subject-frames left out for stale truth", log)
+    return int(found[-1]) if found else 0
+
+
 def vcreate_exit_line(out: Path, rid: int) -> str:
     log = (out.with_name(out.stem + "_report") / "logs" / f"vcreate-{rid}.log").read_text()
     lines = [ln for ln in log.splitlines() if ln.startswith("virtual create stopped:")]
@@ -161,8 +169,15 @@ def test_formation_over_serial_and_vicon_udp_meets_the_loopback_checks(
     mocap = summary["final_status"]["mocap"]
     # the poses came through the Tracker datagram parser, and none was malformed
     assert mocap["source"]["datagrams"] >= n_frames and mocap["source"]["malformed"] == 0
-    assert mocap["gate"]["published"] >= 0.9 * n_frames * len(cfg.robots)
-    assert mocap["gate"]["jump_rejected"] == 0 and mocap["gate"]["acquire_rejected"] == 0
+    gate = mocap["gate"]
+    assert gate["jump_rejected"] == 0 and gate["acquire_rejected"] == 0
+    # Every subject of every frame the gate saw was published or reported occluded, and an
+    # occluded one is a subject the emulator left out because its truth was older than 0.1 s
+    # (a loaded machine: a real Tracker never reports a pose it has not measured). How many
+    # that is depends on the load; the goal checks above say the robots got enough poses.
+    frames_used = gate["frames"] - gate["frames_out_of_order"]
+    assert gate["published"] + gate["occluded"] == frames_used * len(cfg.robots), gate
+    assert gate["occluded"] <= emulator_stale(out), gate
     for r in cfg.robots:
         backend = summary["final_status"][f"bridge-{r.id}"]["backend"]
         assert backend["counters"]["frames"] > 0  # OI sensor stream parsed over the pty

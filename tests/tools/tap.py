@@ -18,6 +18,7 @@ import time
 
 import zenoh
 from fiedler.agent import wire
+from fiedler.agent.signals import signal_event
 
 
 def main() -> None:
@@ -37,10 +38,8 @@ def main() -> None:
         c.insert_json5("mode", '"peer"')
         c.insert_json5("connect/endpoints", json.dumps([endpoint]))
         c.insert_json5("scouting/multicast/enabled", "false")
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     lock = threading.Lock()
-    with open(out, "w") as f:
+    with signal_event([signal.SIGTERM]) as stop, open(out, "w") as f:
         def on(sample: zenoh.Sample) -> None:
             t = time.monotonic()
             rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.TRUE_POSE, rid)
