@@ -69,3 +69,13 @@ def test_report_prints_the_same_summary_table_as_simulate(tmp_path: Path) -> Non
     assert sorted(k for k in kinds if k[0] == "release") == [("release", i) for i in (1, 2, 3)]
     checked, errors, _ = foxglove_messages(out)
     assert errors == [] and checked["foxglove.Log"] == 5
+
+
+def test_live_status_table_keeps_its_units() -> None:
+    from fiedler.agent.status_view import status_table
+    from rich.console import Console
+
+    console = Console(width=200, record=True, file=open(os.devnull, "w"))  # noqa: SIM115
+    console.print(status_table([1], {}, {}, title="fleet [demo]"))
+    text = console.export_text()
+    assert "age [fr]" in text
