@@ -1,18 +1,26 @@
-"""Experiment report: PNG plots and metrics.json, computed from the MCAP log alone.
+"""Experiment report: index.html, PNG plots, an animation and metrics.json, from the MCAP log alone.
 
 `write_report(log_or_path, out_dir)` reads the log (agent.recording.read_log) unless given a
 LogData, writes
 
-    trajectories.png          paths in the arena, start/goal markers, r/R/ρ1/ρ2 circles at the end
+    index.html                everything below on one page, with the summary table and checks
+    trajectories.png          paths, start/final/goal markers, r at the final poses, final graph
     lambda2.png               true λ2 against every robot's estimate, ᾱ and release times
+    estimator_error.png       |λ̂2 − λ2| per robot, log scale
     min_distance.png          minimum pairwise distance against r (and R)
     formation_error.png       ‖x_k − x_kd‖ per robot with a goal (linear and log scale)
+    commands.png              v and ω per robot against ±v_max, ±ω_max (IV.20)
+    beta2_neighbors.png       β2 (IV.3b) and the neighbour count per robot
+    graph_snapshots.png       the ψ-weighted graph at start, release, min λ2 and end
+    health.png                frames recorded per robot and channel; agents' latency figures
     no_goal_robot_<id>.png    for each robot without a goal: displacement from its start and λ2
+    animation.gif             the run, ≤ ANIMATION_MAX_FRAMES frames
     metrics.json              the numbers below (see `compute_metrics`)
 
 and returns the metrics dict. Times are seconds of experiment time (t = 0 at frame 0), lengths
 metres. What the numbers check is algorithm.md §7 (C1 λ2 > 0, C2 d_min > r, C3 formation errors,
-C5 the dragged robot, C7 estimator tracking).
+C5 the dragged robot, C7 estimator tracking). `print_summary` prints the summary table that
+`fiedler simulate` and `fiedler report` share.
 """
 
 from __future__ import annotations
@@ -1363,5 +1371,13 @@ def render_html(metrics: dict[str, Any], log: LogData | None = None) -> str:
         parts.append("</table>")
         if len(log.events) > 500:
             parts.append(f"<p>… and {len(log.events) - 500} more.</p>")
+    parts.append(
+        "<h2>Open the log in Foxglove</h2><p>3D panel: <code>/tf</code> (a frame per robot), "
+        "<code>/scene</code> (goals; each robot's r and R circles ride on its frame), "
+        "<code>/scene/graph</code> (the communication graph, edge width ∝ ψ). Log panel: "
+        "<code>/events</code>. Plot panel: <code>/robots/&lt;id&gt;/estimator.lambda2_hat</code> "
+        "against <code>/fleet/connectivity.lambda2</code>. Field by field: docs/log_format.md."
+        "</p>"
+    )
     parts.append("</body></html>\n")
     return "\n".join(parts)
