@@ -40,6 +40,7 @@ from fiedler.agent.streams import declare_logged_publisher
 
 log = logging.getLogger(__name__)
 
+VIEW_SKIP_MARGIN_M = 0.25  # [m] beyond the stage's reach before a peer's view goes unparsed
 PEER_HISTORY = 8  # states kept per peer (lockstep needs n−1 while n may already be in)
 MOCAP_QUEUE = 16  # own mocap frames kept when the tick falls behind (oldest dropped)
 IDLE_WAIT_S = 0.05  # [s] wake-up period without mocap frames (status, stop flag, pose age)
@@ -164,6 +165,8 @@ class AgentCounters:
     untrusted_ticks: int = 0
     late_rounds: int = 0
     stale_frames: int = 0  # own mocap frames older than frame_max_age_s: zero command
+    views_skipped: int = 0  # peer views not parsed: the sender stood out of reach
+    views_redecoded: int = 0  # ... and parsed after all: we had moved into its reach
     frame_age_max_s: float = 0.0
     tick_ms_max: float = 0.0
 
@@ -264,7 +267,9 @@ class AgentLoop:
                            faults=cfg.runtime.faults)
         self.stage = AgentEstimator(self.params, cfg.robot_ids, StageSettings.from_config(cfg),
                                     self.state.est)
-        self.pending: list[wire.AgentState] = []  # decoded, not yet handed to the stage
+        # decoded, not yet handed to the stage; with the payload when its view was skipped
+        self.pending: list[tuple[wire.AgentState, bytes | None]] = []
+        self.own_xy: tuple[float, float] | None = None  # at the last frame ticked
         self.health = 0
         self.rejects = wire.RejectCounter()
         self.counters = AgentCounters()
@@ -393,14 +398,22 @@ class AgentLoop:
                 self.stage.forget(rid)
                 self.counters.peers_left += 1
                 log.info("agent %d: peer %d left", self.rid, rid)
+        # A sender this far from where we stood at the last frame is out of the stage's reach
+        # at the next one too (unless we moved VIEW_SKIP_MARGIN_M in between: re-decoded then),
+        # so its view, most of a large fleet's message, is not parsed (issue 9).
+        near = None if self.own_xy is None else \
+            (*self.own_xy, self.stage.reach + VIEW_SKIP_MARGIN_M)
         for rid, payloads in peers.items():
             for data in payloads:
-                rec, reason = wire.decode(data, wire.MsgType.AGENT_STATE, rid, self.known)
+                rec, reason = wire.decode(data, wire.MsgType.AGENT_STATE, rid, self.known, near)
                 if rec is None:
                     self.rejects.add("agent_state", reason or "unknown")
                 elif rid in self.peers.alive:
-                    self.peers.add(rec)  # type: ignore[arg-type]
-                    self.pending.append(rec)  # type: ignore[arg-type]
+                    assert isinstance(rec, wire.AgentState)
+                    self.peers.add(rec)
+                    skipped = near is not None and not rec.view and _has_view(data)
+                    self.counters.views_skipped += skipped
+                    self.pending.append((rec, data if skipped else None))
 
     def _on_frame(self, data: bytes, t_recv: float) -> None:
         rec, reason = wire.decode(data, wire.MsgType.MOCAP_POSE, self.rid, self.known)
@@ -584,13 +597,24 @@ class AgentLoop:
         Lockstep: only states of frames before n, which is what the simulator's agents have
         (a fast peer's frame-n state waits for our frame n + 1). Real time: all of them.
         """
-        keep: list[wire.AgentState] = []
-        for st in self.pending:
+        keep: list[tuple[wire.AgentState, bytes | None]] = []
+        for st, raw in self.pending:
             if self.lockstep and st.frame >= n:
-                keep.append(st)
+                keep.append((st, raw))
                 continue
+            if raw is not None and \
+                    math.hypot(st.x - own_xy[0], st.y - own_xy[1]) < self.stage.reach:
+                full, reason = wire.decode(raw, wire.MsgType.AGENT_STATE, st.robot_id,
+                                           self.known)
+                if full is None:  # its view is bad: reject it as a whole decode would have
+                    self.rejects.add("agent_state", reason or "unknown")
+                    continue
+                assert isinstance(full, wire.AgentState)
+                st = full
+                self.counters.views_redecoded += 1
             self.stage.receive(_peer_message(st), own_xy)
         self.pending = keep
+        self.own_xy = own_xy
 
     def _check_pose_age(self) -> None:
         # Lockstep: the world moves only with mocap frames, so a pause is no stale pose; a zero
@@ -648,6 +672,11 @@ class AgentLoop:
             self.pub_status.put(wire.encode(wire.Status(f"agent-{self.rid}", self.status_body())))
         except ValueError as err:
             log.warning("status not published: %s", err)
+
+
+def _has_view(payload: bytes) -> bool:
+    """Whether an AgentState payload carries view entries (its count field is not zero)."""
+    return wire.state_view_count(payload) > 0
 
 
 def _peer_message(st: wire.AgentState) -> PeerMessage:

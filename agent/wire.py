@@ -406,17 +406,29 @@ def _reject_constant(name: str) -> Any:
     raise ValueError(f"non-finite JSON constant {name}")
 
 
+def state_view_count(payload: bytes) -> int:
+    """The number of view entries an AgentState payload says it carries (0 if it is none)."""
+    at = HEADER.size + _STATE.size + _ROUND.size
+    if len(payload) < at:
+        return 0
+    return int(_ROUND.unpack_from(payload, HEADER.size + _STATE.size)[-1])
+
+
 def decode(
     payload: bytes,
     expected: MsgType,
     key_id: int | str | None = None,
     known_ids: frozenset[int] | None = None,
+    view_within: tuple[float, float, float] | None = None,
 ) -> tuple[Record | None, str | None]:
     """Validate and decode one payload received on a key that carries `expected` records.
 
     key_id: the robot id (int) or process name (str) parsed from the key; the body must
-    agree. known_ids: the fleet's robot ids. Returns (record, None) or (None, reason) where
-    reason is a short counter name: size, magic, version, type, json, id, unknown_id, nonfinite.
+    agree. known_ids: the fleet's robot ids. view_within = (x, y, d): an AgentState whose
+    sender stands d [m] or farther from (x, y) comes with an empty view, neither parsed nor
+    checked (its receiver ignores the view of a sender that far: decisions §21). Returns
+    (record, None) or (None, reason) where reason is a short counter name: size, magic,
+    version, type, json, id, unknown_id, nonfinite.
     """
     n = len(payload)
     if n < HEADER.size or n > MAX_PAYLOAD_BYTES:
@@ -471,13 +483,16 @@ def decode(
             return None, "nonfinite"
         if not _finite(*rnd[1:-1]):
             return None, "nonfinite"
+        x, y, th = vals[6:9]
+        if count and view_within is not None and \
+                math.hypot(x - view_within[0], y - view_within[1]) >= view_within[2]:
+            count = 0
         entries = np.frombuffer(body, dtype=_VIEW_DTYPE, count=count, offset=head)
         if count and not (np.isfinite(entries["x"]).all() and np.isfinite(entries["y"]).all()):
             return None, "nonfinite"
         if known_ids is not None and not frozenset(known_ids).issuperset(entries["id"].tolist()):
             return None, "unknown_id"
-        view = tuple(entries.tolist())
-        x, y, th = vals[6:9]
+        view = tuple(entries.tolist()) if count else ()
         est = tuple(vals[9:14])
         return AgentState(
             rid, seq, frame, t_cap, t_pub, x, y, th, est, vals[14],  # type: ignore[arg-type]

@@ -190,3 +190,34 @@ def test_ctrl_c_stops_every_child_within_3_s_with_robots_zeroed(tmp_path: Path) 
         cmd = log.robots[rid].command
         assert cmd.v[-1] == 0.0 and cmd.omega[-1] == 0.0
         assert summary["final_status"][f"bridge-{rid}"]["applied"] == [0.0, 0.0]
+
+
+def test_lockstep_with_robots_out_of_reach_skips_their_views_and_equals_the_simulator(
+    tmp_path: Path
+) -> None:
+    """A line of four, 1.6 m apart (ends 4.8 m): robot 1 stands beyond its reach
+    max(ρ2, R) + 0.5 m = 2.8 m (+ 0.25 m) of robots 3 and 4, so its agent leaves their link-state
+    views unparsed (issue 9), and the run still equals `simulate` to 1e-9."""
+    import json
+
+    import yaml
+
+    robots = [{"id": i + 1, "start": {"x": 1.6 * i, "y": 0.0, "theta_deg": 90.0},
+               "goal": [1.6 * i, 0.3]} for i in range(4)]
+    data = {"name": "line_reach", "description": "four in a line, ends out of reach",
+            "robots": robots, "rate_hz": 100, "duration_s": 4, "seed": 5,
+            "release": {"hold_s": 1.0, "window_s": 1.0}}
+    config = tmp_path / "line_reach.yaml"
+    config.write_text(yaml.safe_dump(data, sort_keys=False))
+    run = start_run(tmp_path, config, "--clock", "lockstep")
+    rc = finish(run, 120)
+    assert rc == 0, run.output()
+    cfg = load_config(config)
+    log = read_log(run.out)
+    assert lockstep_deviation(log, cfg) < 1e-9
+    status = json.loads((run.report_dir / "run.json").read_text())["final_status"]
+    skipped = {r: status[f"agent-{r}"]["counters"]["views_skipped"] for r in (1, 2, 3, 4)}
+    # At the start the ends have two peers out of reach (1: robots 3 and 4), the middle ones
+    # one (2: robot 4); the connectivity term then draws the line together, so fewer later.
+    assert skipped[1] > 0.5 * cfg.n_ticks and skipped[4] > 0.5 * cfg.n_ticks, skipped
+    assert skipped[2] > 0 and skipped[3] > 0, skipped

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 
@@ -150,3 +151,45 @@ def test_mutated_records_never_raise_and_never_carry_non_finite_poses(
         assert all(math.isfinite(v) for v in (got.x, got.y, got.theta))
     if isinstance(got, wire.Command):
         assert math.isfinite(got.v) and math.isfinite(got.omega)
+
+
+def _state_with_view(x: float, y: float, view: tuple[tuple[int, int, float, float], ...]
+                     ) -> wire.AgentState:
+    return wire.AgentState(3, 9, 17, 0.17, 1.7e9, x, y, -0.3, (1.0, 2.0, 3.0, 4.0, 5.0), 0.8,
+                           True, view=view)
+
+
+@settings(max_examples=200, deadline=None)
+@given(x=st.floats(-20, 20), y=st.floats(-20, 20), d=st.floats(0.0, 30.0),
+       n=st.integers(0, 3))
+def test_a_far_senders_view_is_left_unparsed_and_everything_else_is_the_same(
+    x: float, y: float, d: float, n: int
+) -> None:
+    """decode(view_within=(0, 0, d)): the same record as a full decode, with an empty view
+    exactly when the sender stands d or farther from (0, 0) (issue 9: the agent's intake)."""
+    view = tuple((i, 100 + i, 0.5 * i, -0.5 * i) for i in sorted(KNOWN)[:n])
+    raw = wire.encode(_state_with_view(x, y, view))
+    full, _ = wire.decode(raw, wire.MsgType.AGENT_STATE, 3, KNOWN)
+    lazy, _ = wire.decode(raw, wire.MsgType.AGENT_STATE, 3, KNOWN, (0.0, 0.0, d))
+    assert isinstance(full, wire.AgentState) and isinstance(lazy, wire.AgentState)
+    far = math.hypot(x, y) >= d
+    assert lazy.view == (() if far else full.view)
+    assert dataclasses.replace(lazy, view=full.view) == full
+    assert wire.state_view_count(raw) == n
+
+
+def test_a_bad_view_is_rejected_only_where_it_is_read() -> None:
+    """A non-finite view entry rejects the record from a near sender; from a far one the
+    view is not read, the rest of the record is checked as always."""
+    good = wire.encode(_state_with_view(5.0, 0.0, ((1, 1, 7.25, 0.0),)))
+    marker = struct.pack("<d", 7.25)
+    assert good.count(marker) == 1  # the view entry's x, nowhere else
+    bad = good.replace(marker, struct.pack("<d", math.nan))  # encode() refuses to write it
+    assert wire.decode(bad, wire.MsgType.AGENT_STATE, 3, KNOWN, (0.0, 0.0, 10.0)) \
+        == (None, "nonfinite")
+    rec, _ = wire.decode(bad, wire.MsgType.AGENT_STATE, 3, KNOWN, (0.0, 0.0, 3.0))
+    assert isinstance(rec, wire.AgentState) and rec.view == ()
+    nan_pose = good.replace(struct.pack("<d", 5.0), struct.pack("<d", math.nan), 1)
+    assert wire.decode(nan_pose, wire.MsgType.AGENT_STATE, 3, KNOWN, (0.0, 0.0, 3.0)) \
+        == (None, "nonfinite")
+    assert wire.state_view_count(b"\x00" * 3) == 0
