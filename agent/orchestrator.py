@@ -352,14 +352,19 @@ class Fleet:
         self.on_bridge_death = on_bridge_death
         self.watchdogs: list[threading.Thread] = []
 
-    def start(self, stop: threading.Event | None = None) -> None:
-        """Start every child in order; a child with `needs` waits for that path first.
+    def start(self, stop: threading.Event | None = None,
+              before_agents: Callable[[], None] | None = None) -> None:
+        """Start every child in order; a child with `needs` waits for that path first, and
+        `before_agents()` runs once before the first agent (while the others import).
 
         Raises StartError when the path does not appear within LINK_TIMEOUT_S or its
         producer died (the message names the log to read).
         """
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         for c in self.children:
+            if c.role == "agent" and before_agents is not None:
+                before_agents()
+                before_agents = None
             if c.needs is not None:
                 self._wait_path(c.needs, stop)
             c.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -489,9 +494,14 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     from fiedler.agent.core import kernels
     from fiedler.agent.process import warm_up
 
-    warm_s = warm_up(cfg)
-    if warm_s > 2.0:
-        console.print(f"compiled the tick in {warm_s:.1f} s (once; cached in {kernels.CACHE_DIR})")
+    def warm() -> None:
+        # After the recorder, mocap and bridges are spawned (they import meanwhile), before
+        # any agent: agents load what this compiled instead of compiling it all at once.
+        warm_s = warm_up(cfg)
+        if warm_s > 2.0:
+            console.print(f"compiled the tick in {warm_s:.1f} s (once; cached in "
+                          f"{kernels.CACHE_DIR})")
+
     emergency = Emergency()
     fleet = Fleet(children, on_bridge_death=emergency.on_bridge_death)
     # SIGHUP: the terminal of `fiedler run` closed; the children are in their own process
@@ -522,7 +532,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     t_start = time.monotonic()
     try:
         try:
-            fleet.start(interrupted)
+            fleet.start(interrupted, before_agents=warm)
         except StartError as err:
             console.print(f"[red]the fleet did not start: {escape(str(err))}[/]")
             outcome = "start-failed"
