@@ -188,11 +188,12 @@ def _tap_rows(path: Path) -> np.ndarray:
 
 
 @needs_netns
-@pytest.mark.parametrize("topology", ["peers", "router", "secure-peers"])
+@pytest.mark.parametrize("topology", ["peers", "router", "secure-peers", "secure-router"])
 def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp_path: Path,
                                                                    topology: str) -> None:
     """secure-peers: the lab set-up of docs/security.md (credentials from `keys init`, tls/
-    endpoints, every process with its own certificate and the fleet's rules)."""
+    endpoints, every process with its own certificate and the fleet's rules); secure-router:
+    the same behind a router that holds the rules (it is the sender, runtime-facts §3)."""
     config = CONFIG
     fleet = f"n{uuid.uuid4().hex[:8]}"
     secure = topology.startswith("secure")
@@ -207,10 +208,12 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
     py = [sys.executable, "-m", "fiedler.agent.cli"]
     common = ["--fleet", fleet, "--clock", "realtime", "--log-level", "info"]
     rec_ep, mocap_ep = lab.ep("base", 7447), lab.ep("base", 7448)
-    if topology == "router":
+    if topology.endswith("router"):
         router_ep = lab.ep("base", 7446)
         lab.start("base", "router", [*py, "router", "--listen", router_ep,
-                                     "--log-level", "warning"])
+                                     "--log-level", "warning",
+                                     *(["--config", str(config), "--fleet", fleet]
+                                       if secure else [])])
         rendezvous = [router_ep]
     else:
         rendezvous = [rec_ep, mocap_ep]
@@ -260,6 +263,7 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         lab.link("r1", up=False)
         time.sleep(CUT_S)  # the partition under test (nothing is waited on here)
         t_up = time.monotonic()
+        frame_up = int(watch.status("mocap").get("frame") or 0)  # status at 4 Hz
         lab.link("r1", up=True)
         wait_for(lambda: watch.status("mocap").get("state") == "done", 60, "the run's end")
         lab.stop(("agent",))
@@ -292,6 +296,21 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
     assert not log.truncated
     assert np.all(log.fleet.lambda2 > 0.0), f"min true λ2 {np.nanmin(log.fleet.lambda2)}"
     assert np.nanmin(log.fleet.d_min) > cfg.control.r
+    # Rejoined safely: robot 1 moved only while its estimate was trusted, before the cut and
+    # after it (on its return, TCP delivers part of the backlog of frames and states, so the
+    # cut is no clean gap in the log). A health change is published at once (not at
+    # diag_hz), so the latest diagnostic at or before a command's frame is the health that
+    # command was computed with.
+    r1 = log.robots[1]
+    trusted = r1.diagnostics["trusted"].astype(bool)
+    half = 0.5 / cfg.rate_hz
+    moved = r1.command.t[np.abs(r1.command.v) > 1e-3]
+    at = np.searchsorted(r1.diagnostics_t, moved + half, side="right") - 1
+    assert len(moved) and np.all(at >= 0)
+    assert np.all(trusted[at]), \
+        f"robot 1 moved on an untrusted estimate at t = {moved[~trusted[at]][:5]}"
+    t_up_exp = frame_up / cfg.rate_hz  # the link's return on the experiment clock (± 0.3 s)
+    assert (moved > t_up_exp).any(), "no motion of robot 1 logged after the link returned"
     for r in cfg.robots:  # the formation completes, robot 1 included (it rejoined)
         tp = log.robots[r.id].true_pose
         err = float(np.hypot(tp.x[-1] - r.goal[0], tp.y[-1] - r.goal[1]))
