@@ -212,9 +212,10 @@ def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: P
           f"on {1e3 * worst:.0f} ms; stale frames dropped {counters['stale_frames']}, "
           f"largest frame age {counters['frame_age_max_s']:.2f} s")
     assert counters["stale_frames"] > 0, "the freeze left no queued frame: the test saw nothing"
-    # frames far beyond the limit were queued (how many of the 2 s survive the sender's drop
-    # policy varies: 1.47–2.0 s seen), so the rule below was really exercised
-    assert counters["frame_age_max_s"] > 2 * limit
+    # frames beyond the limit were queued, so the rule below was really exercised. How old the
+    # oldest survivor is depends on what the sender's drop policy kept of the 2 s: 1.47–2.0 s
+    # on a quiet machine, 0.49 s once with one core busy; past the limit is what the rule needs.
+    assert counters["frame_age_max_s"] > limit
     # the age is checked before the tick: the command leaves up to one tick (the agent's own
     # worst, counters.tick_ms_max) and its encoding (< 10 ms) later
     margin = counters["tick_ms_max"] / 1e3 + 0.01

@@ -151,10 +151,13 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
     rate = int(sent) / float(secs)
     acked_ms.sort()
     stop_ms.sort()
-    print(f"\nflood {rate:.0f} records/s; {landed}/{ENGAGEMENTS} landed; all-acked p50 "
-          f"{acked_ms[len(acked_ms) // 2]:.1f} ms, max {acked_ms[-1]:.1f} ms; wheels zero "
-          f"after send p50 {stop_ms[len(stop_ms) // 2]:.1f} ms, max {stop_ms[-1]:.1f} ms")
-    assert landed == ENGAGEMENTS, failures
+
+    def p50_max(xs: list[float]) -> str:
+        return f"p50 {xs[len(xs) // 2]:.1f} ms, max {xs[-1]:.1f} ms" if xs else "none"
+
+    print(f"\nflood {rate:.0f} records/s; {landed}/{ENGAGEMENTS} landed; all-acked "
+          f"{p50_max(acked_ms)}; wheels zero after send {p50_max(stop_ms)}")
+    assert landed == ENGAGEMENTS, failures[:10]
     # the flood was real: most of it went out (the rate is the test's load, not a speed claim)
     assert rate > 0.5 * FLOOD_RATE, flood_out
 
