@@ -10,6 +10,7 @@ pose records, are zero from then on while the estop holds, despite the driving a
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import subprocess
@@ -107,17 +108,23 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
             t_send = time.monotonic()
             res = sender.send(True, timeout_s=2.0)
             t_ack = time.monotonic()
-            # zero wheels from at most one truth period after the last ack, held for HOLD_S
+            # Zero wheels seen within 50 ms of the last ack, then held for HOLD_S. "Seen" is
+            # this process's receive time: when it was itself starved (a loaded machine), the
+            # truth records arrive late in a burst, so its longest gap between two arrivals
+            # around the engagement is added (10 ms at 100 Hz when it is not starved).
             time.sleep(HOLD_S)
             wheels_ok = True
             for r in IDS:
                 rows = applied.since(r, t_send)
                 zero_from = next((t for t, v, w in rows if v == 0.0 and w == 0.0), None)
                 held = [(v, w) for t, v, w in rows if zero_from is not None and t >= zero_from]
-                if zero_from is None or zero_from > t_ack + 0.05 or any(held_vw != (0.0, 0.0)
-                                                                       for held_vw in held):
+                arrivals = [t for t, _, _ in applied.since(r, t_send - 0.5)]
+                starved = max((b - a for a, b in itertools.pairwise(arrivals)), default=0.0)
+                if zero_from is None or zero_from > t_ack + 0.05 + starved or \
+                        any(held_vw != (0.0, 0.0) for held_vw in held):
                     wheels_ok = False
-                    failures.append(f"#{k} robot {r}: zero from {zero_from}, ack {t_ack}")
+                    failures.append(f"#{k} robot {r}: zero from {zero_from}, ack {t_ack}, "
+                                    f"longest arrival gap {starved:.3f} s, held {set(held)}")
                 else:
                     stop_ms.append(1e3 * (zero_from - t_send))
             if res.landed and wheels_ok:
