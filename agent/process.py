@@ -411,7 +411,7 @@ class AgentLoop:
                 elif rid in self.peers.alive:
                     assert isinstance(rec, wire.AgentState)
                     self.peers.add(rec)
-                    skipped = near is not None and not rec.view and _has_view(data)
+                    skipped = near is not None and not rec.view and wire.state_view_count(data) > 0
                     self.counters.views_skipped += skipped
                     self.pending.append((rec, data if skipped else None))
 
@@ -672,11 +672,6 @@ class AgentLoop:
             self.pub_status.put(wire.encode(wire.Status(f"agent-{self.rid}", self.status_body())))
         except ValueError as err:
             log.warning("status not published: %s", err)
-
-
-def _has_view(payload: bytes) -> bool:
-    """Whether an AgentState payload carries view entries (its count field is not zero)."""
-    return wire.state_view_count(payload) > 0
 
 
 def _peer_message(st: wire.AgentState) -> PeerMessage:
