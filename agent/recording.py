@@ -38,8 +38,8 @@ import numpy as np
 from fiedler.agent.config import ExperimentConfig, parse_config
 from fiedler.agent.core.graph import weight_matrix
 from fiedler.agent.mcap_recover import scan
+from fiedler.agent.mcap_writer import COMPRESSIONS, ChunkedWriter
 from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
 
 logger = logging.getLogger(__name__)
 
@@ -387,16 +387,8 @@ class LogWriter:
         compression: str = "zstd",
         live: Any = None,
     ) -> None:
-        try:
-            ctype = {
-                "zstd": CompressionType.ZSTD,
-                "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE,
-            }[compression]
-        except KeyError:
-            raise ValueError(
-                f"compression must be zstd, lz4 or none, got {compression!r}"
-            ) from None
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be zstd, lz4 or none, got {compression!r}")
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be > 0 bytes, got {chunk_size}")
         self.path = Path(path)
@@ -409,7 +401,7 @@ class LogWriter:
         self._next_graph_ns = 0  # log time [ns] from which the next /scene/graph is due
         self._file = self.path.open("wb")
         try:
-            self._writer = Writer(self._file, chunk_size=chunk_size, compression=ctype)
+            self._writer = ChunkedWriter(self._file, chunk_size=chunk_size, compression=compression)
             version = _fiedler_version()
             self._writer.start(profile="", library=f"fiedler {version}")
             self._writer.add_metadata(
