@@ -115,6 +115,16 @@ def _num(x: float) -> str:
     return repr(f) if f - f == 0.0 else "null"  # inf − inf and nan − nan are nan
 
 
+def _sin(a: float) -> float:
+    """math.sin, NaN for a non-finite angle (math.sin(inf) raises): a bad heading is logged
+    as null, never crashes the writer."""
+    return math.sin(a) if a - a == 0.0 else math.nan
+
+
+def _cos(a: float) -> float:
+    return math.cos(a) if a - a == 0.0 else math.nan
+
+
 def _fast_json(value: Any) -> str | None:
     """Compact JSON of a flat mapping of numbers, bools, strings, None and short numeric
     sequences, byte-identical to `_dumps`; None when the value needs the general path."""
@@ -367,6 +377,43 @@ SCHEMA_NAMES = (
 # Writer
 
 
+def _texts(a: np.ndarray) -> list[str]:
+    """Each entry of `a`, flattened, as `_dumps` writes it: floats as repr (non-finite: null),
+    integers in decimal, bools as true/false; a trailing axis of length 2 as [a,b]."""
+    if a.ndim == 3:
+        first, second = _texts(a[..., 0]), _texts(a[..., 1])
+        return [f"[{x},{y}]" for x, y in zip(first, second, strict=True)]
+    flat = a.ravel()
+    if flat.dtype.kind == "b":
+        return ["true" if b else "false" for b in flat.tolist()]
+    if flat.dtype.kind in "iu":
+        return list(map(str, flat.tolist()))
+    out = list(map(repr, flat.astype(float).tolist()))
+    for i in np.flatnonzero(~np.isfinite(flat)).tolist():
+        out[i] = "null"
+    return out
+
+
+@dataclass(frozen=True)
+class TickBlock:
+    """T consecutive logged ticks of a fleet of N robots, for `LogWriter.ticks`."""
+
+    t: np.ndarray  # (T,) experiment time [s]
+    ids: Sequence[int]  # (N,) robot ids
+    pose: np.ndarray  # (T, N, 3) the pose each agent used (mocap) [m, m, rad]
+    true_pose: np.ndarray  # (T, N, 3) the simulated true pose
+    est: np.ndarray  # (T, N, 5) estimator state [y, z1, z2, w1, w2]
+    lambda2_hat: np.ndarray  # (T, N)
+    released: np.ndarray  # (T, N) bool
+    v: np.ndarray  # (T, N) [m/s] command after saturation
+    omega: np.ndarray  # (T, N) [rad/s]
+    diagnostics: Mapping[str, np.ndarray]  # field → (T, N) or (T, N, 2), in message order
+    lambda2: np.ndarray  # (T,) true λ2 of the fleet
+    det_m: np.ndarray  # (T,)
+    d_min: np.ndarray  # (T,) [m]
+    d_min_pair: np.ndarray  # (T, 2) robot ids of the closest pair (−1: none)
+
+
 class LogWriter:
     """Write one experiment to an MCAP file (layout: docs/log_format.md).
 
@@ -398,6 +445,7 @@ class LogWriter:
         self._closed = False
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
+        self._channel_schema: dict[int, str] = {}
         self._next_graph_ns = 0  # log time [ns] from which the next /scene/graph is due
         self._file = self.path.open("wb")
         try:
@@ -499,7 +547,7 @@ class LogWriter:
         sec, nsec = divmod(ns, _NS_PER_S)
         stamp = f'{{"sec":{sec},"nsec":{nsec}}}'
         position = f'{{"x":{_num(x)},"y":{_num(y)},"z":0.0}}'
-        quat = f'{{"x":0.0,"y":0.0,"z":{_num(math.sin(half))},"w":{_num(math.cos(half))}}}'
+        quat = f'{{"x":0.0,"y":0.0,"z":{_num(_sin(half))},"w":{_num(_cos(half))}}}'
         msg = (f'{{"timestamp":{stamp},"frame_id":"{WORLD_FRAME}","pose":{{"position":'
                f'{position},"orientation":{quat}}}}}')
         kind = "true_pose" if truth else "pose"
@@ -623,6 +671,94 @@ class LogWriter:
         self._check_open()
         self._writer.add_metadata(COMPLETENESS_NAME, {"json": _dumps(summary).decode()})
 
+    def ticks(self, block: TickBlock) -> None:
+        """Every per-tick channel of a block of ticks of the whole fleet, in one call.
+
+        The same messages, bytes and order within each tick as calling pose (mocap and
+        truth), estimator, command and diagnostics per robot and then fleet (with the true
+        positions) for every tick, but each channel is encoded for the whole block at once:
+        the simulator's full-rate log costs ~1 µs a message instead of ~12
+        (tests/test_recording.py compares both ways).
+        """
+        self._check_open()
+        n_t, ids = len(block.t), [int(i) for i in block.ids]
+        if n_t == 0:
+            return
+        ns = [seconds_to_ns(t) for t in block.t.tolist()]
+        stamps = [f'{{"sec":{a},"nsec":{b}}}' for a, b in (divmod(x, _NS_PER_S) for x in ns)]
+        half_theta = (0.5 * block.pose[:, :, 2]).ravel().tolist()
+        px, py = _texts(block.pose[:, :, 0]), _texts(block.pose[:, :, 1])
+        qz = _texts(np.array(list(map(_sin, half_theta))))
+        qw = _texts(np.array(list(map(_cos, half_theta))))
+        half_true = (0.5 * block.true_pose[:, :, 2]).ravel().tolist()
+        tx, ty = _texts(block.true_pose[:, :, 0]), _texts(block.true_pose[:, :, 1])
+        tz = _texts(np.array(list(map(_sin, half_true))))
+        tw = _texts(np.array(list(map(_cos, half_true))))
+        est = [_texts(block.est[:, :, c]) for c in range(5)]
+        lam, rel = _texts(block.lambda2_hat), _texts(block.released)
+        v, om = _texts(block.v), _texts(block.omega)
+        diag_keys = list(block.diagnostics)
+        diag_cols = [_texts(block.diagnostics[k]) for k in diag_keys]
+        diag_tmpl = "{" + ",".join(f"{json.dumps(k)}:%s" for k in diag_keys) + "}"
+        pose_tmpl = ('{"timestamp":%s,"frame_id":"' + WORLD_FRAME + '","pose":{"position":'
+                     '{"x":%s,"y":%s,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}}')
+        tf_tmpl = ('{"transforms":[{"timestamp":%s,"parent_frame_id":"' + WORLD_FRAME + '",'
+                   '"child_frame_id":"robot_%d","translation":{"x":%s,"y":%s,"z":0.0},'
+                   '"rotation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}]}')
+        est_tmpl = '{"y":%s,"z1":%s,"z2":%s,"w1":%s,"w2":%s,"lambda2_hat":%s,"released":%s}'
+        chan = self._channel
+        c_pose = [chan(f"/robots/{r}/pose", "foxglove.PoseInFrame", r) for r in ids]
+        c_tf = chan("/tf", "foxglove.FrameTransforms", None)
+        c_true = [chan(f"/robots/{r}/true_pose", "foxglove.PoseInFrame", r) for r in ids]
+        c_est = [chan(f"/robots/{r}/estimator", "fiedler.EstimatorState", r) for r in ids]
+        c_cmd = [chan(f"/robots/{r}/command", "fiedler.Command", r) for r in ids]
+        c_diag = [chan(f"/robots/{r}/diagnostics", "fiedler.Diagnostics", r) for r in ids] \
+            if diag_keys else []
+        c_fleet = chan("/fleet/connectivity", "fiedler.FleetConnectivity", None)
+        l2, dm, dmin = _texts(block.lambda2), _texts(block.det_m), _texts(block.d_min)
+        pairs = ["null" if a < 0 else f"[{a},{b}]" for a, b in block.d_min_pair.tolist()]
+        n = len(ids)
+        stamp_j = [st for st in stamps for _ in range(n)]  # message j = tick i, robot k
+        rid_j = ids * n_t
+        pose_m = list(map(pose_tmpl.__mod__, zip(stamp_j, px, py, qz, qw, strict=True)))
+        tf_m = list(map(tf_tmpl.__mod__, zip(stamp_j, rid_j, px, py, qz, qw, strict=True)))
+        true_m = list(map(pose_tmpl.__mod__, zip(stamp_j, tx, ty, tz, tw, strict=True)))
+        est_m = list(map(est_tmpl.__mod__, zip(*est, lam, rel, strict=True)))
+        cmd_m = [f'{{"v":{a},"omega":{b}}}' for a, b in zip(v, om, strict=True)]
+        diag_m = list(map(diag_tmpl.__mod__, zip(*diag_cols, strict=True))) if diag_keys \
+            else []
+        fleet_m = [f'{{"lambda2":{a},"det_m":{b},"d_min":{c},"d_min_pair":{d}}}'
+                   for a, b, c, d in zip(l2, dm, dmin, pairs, strict=True)]
+        per_robot = [(c_pose, pose_m), (None, tf_m), (c_true, true_m), (c_est, est_m),
+                     (c_cmd, cmd_m)] + ([(c_diag, diag_m)] if diag_keys else [])
+        seq = self._sequence
+        out: list[tuple[int, int, int, bytes]] = []
+        add = out.append
+        for i in range(n_t):
+            t_ns = ns[i]
+            for k in range(n):
+                j = i * n + k
+                for cids, msgs in per_robot:
+                    cid = c_tf if cids is None else cids[k]
+                    add((cid, seq[cid], t_ns, msgs[j].encode()))
+                    seq[cid] += 1
+            add((c_fleet, seq[c_fleet], t_ns, fleet_m[i].encode()))
+            seq[c_fleet] += 1
+            if t_ns >= self._next_graph_ns:
+                self._next_graph_ns = t_ns + _GRAPH_PERIOD_NS
+                xy = block.true_pose[i, :, :2].tolist()
+                cid = chan("/scene/graph", "foxglove.SceneUpdate", None)
+                add((cid, seq[cid], t_ns, self._graph_message(
+                    t_ns, dict(zip(ids, xy, strict=True)), float(block.lambda2[i]))))
+                seq[cid] += 1
+        self._writer.add_messages(out)
+        if self.live is not None:
+            topics = {cid: (topic, self._channel_schema[cid])
+                      for topic, cid in self._channels.items()}
+            for cid, _, t_ns, data in out:
+                topic, schema = topics[cid]
+                self.live.publish(topic, schema, self._schema_json[schema], t_ns, data)
+
     # -- internals ------------------------------------------------------------------------
 
     def _check_open(self) -> None:
@@ -640,6 +776,7 @@ class LogWriter:
                 metadata=meta,
             )
             self._channels[topic] = cid
+            self._channel_schema[cid] = schema
             self._sequence[cid] = 0
         return cid
 
@@ -713,6 +850,12 @@ class LogWriter:
     def _write_graph(
         self, ns: int, positions: Mapping[int, Sequence[float]], lambda2: float
     ) -> None:
+        self._write_raw("/scene/graph", "foxglove.SceneUpdate", ns,
+                        self._graph_message(ns, positions, lambda2))
+
+    def _graph_message(
+        self, ns: int, positions: Mapping[int, Sequence[float]], lambda2: float
+    ) -> bytes:
         """`/scene/graph`: one line per edge of the communication graph, thickness and opacity
         growing with its weight ψ(d_ij) (II.1); replaces the previous graph (same entity id)."""
         c = self.config.control
@@ -736,9 +879,11 @@ class LogWriter:
             {"key": "edges", "value": str(len(lines))},
         ]
         entity = _entity("graph", WORLD_FRAME, _stamp(ns), lines=lines, metadata=meta)
-        self._write(
-            "/scene/graph", "foxglove.SceneUpdate", ns, {"deletions": [], "entities": [entity]}
-        )
+        msg = {"deletions": [], "entities": [entity]}
+        try:  # every value is already a finite float, int, bool or str: json_safe not needed
+            return json.dumps(msg, allow_nan=False, separators=(",", ":")).encode()
+        except ValueError:
+            return _dumps(msg)
 
 
 def _pose(x: float, y: float, z: float = 0.0) -> dict[str, Any]:

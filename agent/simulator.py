@@ -32,15 +32,17 @@ from fiedler.agent.core.tick import (
     HEALTH_DISCONNECTED,
     HEALTH_INCOMPLETE,
     AgentState,
+    Diagnostics,
     EstimateInput,
+    FleetDiagnostics,
     FleetOutput,
     TickParams,
-    agent_diagnostics,
     agent_tick,
     fleet_tick,
     health_event,
     initial_agent_state,
 )
+from fiedler.agent.recording import TickBlock
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -51,24 +53,7 @@ LOSS_STREAM = 2
 class SimLog(Protocol):
     """What the simulator writes to (agent.recording.LogWriter satisfies it)."""
 
-    def pose(
-        self, t: float, robot_id: int, x: float, y: float, theta: float, *, truth: bool = False
-    ) -> None: ...
-    def estimator(
-        self, t: float, robot_id: int, est: list[float], lambda2_hat: float, released: bool
-    ) -> None: ...
-    def command(self, t: float, robot_id: int, v: float, omega: float) -> None: ...
-    def diagnostics(self, t: float, robot_id: int, diag: dict) -> None: ...
-    def fleet(
-        self,
-        t: float,
-        lambda2: float,
-        det_m: float,
-        d_min: float,
-        d_min_pair: tuple[int, int],
-        *,
-        positions: dict[int, tuple[float, float]] | None = None,
-    ) -> None: ...
+    def ticks(self, block: TickBlock) -> None: ...
     def event(self, t: float, kind: str, message: str, robot_id: int | None = None) -> None: ...
 
 
@@ -211,6 +196,7 @@ def simulate(
     health_hist = np.zeros((steps, n), dtype=np.int64)
     metrics = fleet_metrics(x[:, :2], ids, rho1, rho2, with_det=log is not None)
     alive = [frozenset(ids) - {rid} for rid in ids]
+    logged = None if log is None else _LogBuffer(log, cfg, ids, steps)
 
     for step in range(steps):
         t = step * dt
@@ -259,7 +245,7 @@ def simulate(
             v, omega, tau, est = out.v, out.omega, out.tau, out.state.est
             lam_hat, released = out.diag.lambda2_hat, out.diag.released
             health_hist[step] = out.diag.health
-            diags = [agent_diagnostics(out.diag, k) for k in range(n)] if log is not None else []
+            diags = out.diag
         else:
             v, omega = np.zeros(n), np.zeros(n)
             tau, est = np.zeros((n, 2)), np.zeros((n, 5))
@@ -288,13 +274,15 @@ def simulate(
 
         lam_hat_hist[step], rel_hist[step] = lam_hat, released
         cmd_hist[step, :, 0], cmd_hist[step, :, 1] = v, omega
-        if log is not None and step % sim.log_every == 0:
-            _log_tick(log, t, ids, x, measured, est, lam_hat, released, v, omega, diags, metrics)
-        if log is not None:
+        if logged is not None and step % sim.log_every == 0:
+            logged.add(t, x, measured, est, lam_hat, released, v, omega, _diag_columns(diags),
+                       metrics)
+        if logged is not None:
             prev = health_hist[step - 1] if step > 0 else np.zeros(n, dtype=np.int64)
             for k in np.flatnonzero(health_hist[step] != prev):
                 msg = health_event(int(prev[k]), int(health_hist[step, k]))
                 if msg is not None:
+                    logged.flush()  # the file stays in time order
                     log.event(t, "estimate", msg, ids[k])
 
         # Publish: each copy to each peer arrives 1 + delay (+ jitter) ticks later, or is lost.
@@ -321,6 +309,8 @@ def simulate(
         x = _step_world(cfg, x, v, omega, tau, wheel_base, wheel_max, dt)
         if progress is not None:
             progress(step + 1, steps)
+    if logged is not None:
+        logged.flush()
 
     return SimResult(
         config=cfg,
@@ -389,29 +379,58 @@ def _step_world(
                                   float(wheel_max), float(dt))
 
 
-def _log_tick(
-    log: SimLog,
-    t: float,
-    ids: list[int],
-    x: FloatArray,
-    measured: FloatArray,
-    est: FloatArray,
-    lam_hat: FloatArray,
-    released: npt.NDArray[np.bool_],
-    v: FloatArray,
-    omega: FloatArray,
-    diags: list,
-    metrics: FleetMetrics,
-) -> None:
-    for k, rid in enumerate(ids):
-        log.pose(t, rid, float(measured[k, 0]), float(measured[k, 1]), float(measured[k, 2]))
-        log.pose(t, rid, float(x[k, 0]), float(x[k, 1]), float(x[k, 2]), truth=True)
-        log.estimator(t, rid, [float(e) for e in est[k]], float(lam_hat[k]), bool(released[k]))
-        log.command(t, rid, float(v[k]), float(omega[k]))
-        if diags:
-            d = diags[k]  # its fields as a dict, shallow (asdict deep-copied every tuple)
-            log.diagnostics(t, rid, {f.name: getattr(d, f.name) for f in fields(d)})
-    positions = {rid: (float(x[k, 0]), float(x[k, 1])) for k, rid in enumerate(ids)}
-    log.fleet(
-        t, metrics.lambda2, metrics.det_m, metrics.d_min, metrics.d_min_pair, positions=positions
-    )
+LOG_BLOCK_TICKS = 100  # logged ticks encoded per LogWriter.ticks call
+
+
+class _LogBuffer:
+    """The logged ticks of the fleet, kept in arrays and written a block at a time."""
+
+    def __init__(self, log: SimLog, cfg: ExperimentConfig, ids: list[int], steps: int) -> None:
+        self.log, self.ids, self.cfg = log, ids, cfg
+        b, n = max(1, min(LOG_BLOCK_TICKS, -(-steps // cfg.sim.log_every))), len(ids)
+        self.size, self.used = b, 0
+        self.t = np.zeros(b)
+        self.pose, self.true_pose = np.zeros((b, n, 3)), np.zeros((b, n, 3))
+        self.est = np.zeros((b, n, 5))
+        self.lam_hat, self.released = np.zeros((b, n)), np.zeros((b, n), dtype=bool)
+        self.v, self.omega = np.zeros((b, n)), np.zeros((b, n))
+        self.fleet = np.zeros((b, 3))  # λ2, det M, d_min
+        self.pair = np.zeros((b, 2), dtype=np.int64)
+        self.diag: dict[str, npt.NDArray] = {}
+
+    def add(self, t: float, x: FloatArray, measured: FloatArray, est: FloatArray,
+            lam_hat: FloatArray, released: npt.NDArray[np.bool_], v: FloatArray,
+            omega: FloatArray, diag: dict[str, npt.NDArray], metrics: FleetMetrics) -> None:
+        i = self.used
+        self.t[i] = t
+        self.pose[i], self.true_pose[i], self.est[i] = measured, x, est
+        self.lam_hat[i], self.released[i], self.v[i], self.omega[i] = lam_hat, released, v, omega
+        self.fleet[i] = metrics.lambda2, metrics.det_m, metrics.d_min
+        self.pair[i] = metrics.d_min_pair
+        for name, col in diag.items():
+            if name not in self.diag:
+                self.diag[name] = np.zeros((self.size, *np.shape(col)), dtype=np.asarray(col).dtype)
+            self.diag[name][i] = col
+        self.used = i + 1
+        if self.used == self.size:
+            self.flush()
+
+    def flush(self) -> None:
+        u = self.used
+        if u == 0:
+            return
+        self.log.ticks(TickBlock(
+            t=self.t[:u], ids=self.ids, pose=self.pose[:u], true_pose=self.true_pose[:u],
+            est=self.est[:u], lambda2_hat=self.lam_hat[:u], released=self.released[:u],
+            v=self.v[:u], omega=self.omega[:u],
+            diagnostics={k: a[:u] for k, a in self.diag.items()},
+            lambda2=self.fleet[:u, 0], det_m=self.fleet[:u, 1], d_min=self.fleet[:u, 2],
+            d_min_pair=self.pair[:u]))
+        self.used = 0
+
+
+def _diag_columns(diag: FleetDiagnostics | list[Diagnostics]) -> dict[str, npt.NDArray]:
+    """The per-robot diagnostics of one tick as columns, in `Diagnostics` field order."""
+    if isinstance(diag, list):
+        return {f.name: np.array([getattr(d, f.name) for d in diag]) for f in fields(Diagnostics)}
+    return {f.name: getattr(diag, f.name) for f in fields(Diagnostics)}

@@ -202,14 +202,13 @@ class _DiagLog:
     def __init__(self) -> None:
         self.n_neighbors: dict[tuple[float, int], int] = {}
 
-    def pose(self, *args, **kwargs) -> None: ...
-    def estimator(self, *args, **kwargs) -> None: ...
-    def command(self, *args, **kwargs) -> None: ...
-    def fleet(self, *args, **kwargs) -> None: ...
     def event(self, *args, **kwargs) -> None: ...
 
-    def diagnostics(self, t: float, robot_id: int, diag: dict) -> None:
-        self.n_neighbors[(round(t, 6), robot_id)] = diag["n_neighbors"]
+    def ticks(self, block) -> None:
+        for i, t in enumerate(block.t):
+            for k, rid in enumerate(block.ids):
+                self.n_neighbors[(round(float(t), 6), rid)] = int(
+                    block.diagnostics["n_neighbors"][i, k])
 
 
 def test_neighbour_information_is_one_tick_old():

@@ -299,3 +299,74 @@ def test_diagnostics_accepts_a_dataclass_with_numpy_fields(tmp_path: Path) -> No
     d = read_log(path).robot(2).diagnostics
     assert d["lambda2_hat"][0] == 1.25 and d["released"][0]
     assert d["tau"][0, 0] == 0.1 and np.isnan(d["tau"][0, 1])
+
+
+def _random_block(rng: np.random.Generator, n_t: int, ids: list[int]):
+    """A TickBlock with awkward values: non-finite, −0.0, huge and tiny numbers."""
+    from fiedler.agent.recording import TickBlock
+
+    n = len(ids)
+
+    def floats(*shape):
+        a = rng.normal(0.0, 3.0, shape) * 10.0 ** rng.integers(-8, 8, shape)
+        a.ravel()[rng.random(a.size) < 0.05] = np.nan
+        a.ravel()[rng.random(a.size) < 0.02] = np.inf
+        a.ravel()[rng.random(a.size) < 0.02] = -0.0
+        return a
+
+    pair = rng.choice(ids, (n_t, 2))
+    pair[rng.random(n_t) < 0.2] = -1
+    return TickBlock(
+        t=np.sort(rng.random(n_t) * 50.0), ids=ids, pose=floats(n_t, n, 3),
+        true_pose=floats(n_t, n, 3), est=floats(n_t, n, 5), lambda2_hat=floats(n_t, n),
+        released=rng.random((n_t, n)) < 0.5, v=floats(n_t, n), omega=floats(n_t, n),
+        diagnostics={"lambda2_hat": floats(n_t, n), "n_neighbors": rng.integers(0, 9, (n_t, n)),
+                     "released": rng.random((n_t, n)) < 0.5, "tau": floats(n_t, n, 2),
+                     "health": rng.integers(0, 64, (n_t, n))},
+        lambda2=floats(n_t), det_m=floats(n_t), d_min=np.abs(floats(n_t)), d_min_pair=pair)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_a_block_of_ticks_writes_what_the_per_robot_calls_write(tmp_path: Path, seed) -> None:
+    """LogWriter.ticks (the simulator's batched path) against the per-message methods fed the
+    same values: the same messages, bytes, sequence numbers and order on every channel."""
+    from fiedler.agent.mcap_recover import scan
+
+    rng = np.random.default_rng(seed)
+    cfg = small_config()
+    ids = cfg.robot_ids
+    blocks = [_random_block(rng, int(rng.integers(1, 40)), ids) for _ in range(3)]
+    shift = 0.0
+    for b in blocks:  # consecutive blocks, times increasing
+        b.t[:] += shift
+        shift = float(b.t[-1]) + 0.01
+    with LogWriter(tmp_path / "batch.mcap", cfg, source="simulate", chunk_size=4096) as w:
+        for b in blocks:
+            w.ticks(b)
+    with LogWriter(tmp_path / "calls.mcap", cfg, source="simulate", chunk_size=4096) as w:
+        for b in blocks:
+            for i, t in enumerate(b.t.tolist()):
+                for k, rid in enumerate(ids):
+                    w.pose(t, rid, *b.pose[i, k].tolist())
+                    w.pose(t, rid, *b.true_pose[i, k].tolist(), truth=True)
+                    w.estimator(t, rid, b.est[i, k].tolist(), float(b.lambda2_hat[i, k]),
+                                bool(b.released[i, k]))
+                    w.command(t, rid, float(b.v[i, k]), float(b.omega[i, k]))
+                    w.diagnostics(t, rid, {
+                        key: (tuple(col[i, k].tolist()) if col.ndim == 3 else col[i, k].item())
+                        for key, col in b.diagnostics.items()})
+                pair = None if b.d_min_pair[i, 0] < 0 else tuple(b.d_min_pair[i].tolist())
+                w.fleet(t, float(b.lambda2[i]), float(b.det_m[i]), float(b.d_min[i]), pair,
+                        positions={rid: tuple(b.true_pose[i, k, :2].tolist())
+                                   for k, rid in enumerate(ids)})
+
+    def messages(path):
+        s = scan(path.read_bytes())
+        assert not s.damaged
+        return [(s.channels[m.channel_id].topic, m.log_time, m.sequence, m.data)
+                for m in s.messages]
+
+    batch, calls = messages(tmp_path / "batch.mcap"), messages(tmp_path / "calls.mcap")
+    assert len(batch) == len(calls) > 0
+    assert batch == calls
+    assert any(b"null" in m[3] for m in batch) and any(b"-0.0" in m[3] for m in batch)
