@@ -14,10 +14,13 @@ writer killed mid-run leaves a file that `read_log` reads up to the last complet
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import functools
+import gc
 import json
+import json.scanner
 import logging
 import math
 import platform
@@ -1091,7 +1094,7 @@ class LogFormatError(ValueError):
     """The file is not a fiedler log (no readable `experiment` metadata record)."""
 
 
-_Raw = tuple[str, int, bytes]  # topic, log_time [ns], JSON payload
+_Raw = tuple[int, int, bytes]  # log_time [ns], position in the file, JSON payload
 
 
 def read_log(path: str | Path) -> LogData:
@@ -1108,28 +1111,117 @@ def read_log(path: str | Path) -> LogData:
     """
     p = Path(path)
     data = p.read_bytes()  # logs are tens of MB at most; one read makes both passes cheap
+    with _gc_paused():
+        return _read(p, data)
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Any:
+    """The cyclic collector off while a log is decoded: a million short-lived dicts and lists,
+    with no cycles among them, set off a collection every few thousand messages, which was a
+    third of read_log's time."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def _read(p: Path, data: bytes) -> LogData:
     s = scan(data)
     metadata = {m.name: dict(m.metadata) for m in s.metadata}
-    raw = [(s.channels[m.channel_id].topic, m.log_time, m.data) for m in s.messages]
-    raw.sort(key=lambda r: r[1])  # stable: ties keep file order
+    by_channel: dict[int, list[_Raw]] = {cid: [] for cid in s.channels}
+    for i, m in enumerate(s.messages):
+        by_channel[m.channel_id].append((m.log_time, i, m.data))
+    topics: dict[str, list[_Raw]] = {}
+    for cid, rows in by_channel.items():
+        if rows:
+            topics.setdefault(s.channels[cid].topic, []).extend(rows)
+    for rows in topics.values():
+        rows.sort()  # by time, ties in file order (positions are unique: data never compared)
     truncated = not s.footer
     if s.damaged or truncated:
         lost = [r for r in s.lost if r.reason.startswith("chunk")]
         logger.warning(
             "%s: %s; read %d messages from %d chunks, %d damaged chunks skipped%s", p,
-            "damaged" if s.damaged else "truncated (no footer)", len(raw), s.chunks_read,
-            len(lost), "".join(
+            "damaged" if s.damaged else "truncated (no footer)", len(s.messages),
+            s.chunks_read, len(lost), "".join(
                 f"; lost {r.t_start_ns / 1e9:.2f}-{r.t_end_ns / 1e9:.2f} s"
                 for r in lost[:5] if r.t_start_ns is not None and r.t_end_ns is not None))
-    log = _assemble(p, metadata, raw, truncated)
+    log = _assemble(p, metadata, topics, truncated)
     if s.damaged:
         log = dataclasses.replace(log, damage=s.damage())
     return log
 
 
+_scan_json = json.scanner.make_scanner(json.JSONDecoder())  # the C scanner json.loads uses
+
+
+def _loads(payload: bytes) -> Any:
+    """json.loads(payload), without its per-call layers when the payload is one compact JSON
+    value (what LogWriter writes); anything else goes through json.loads itself."""
+    try:
+        text = payload.decode("utf-8")
+        obj, end = _scan_json(text, 0)
+        if end == len(text):
+            return obj
+    except (UnicodeDecodeError, StopIteration, json.JSONDecodeError):
+        pass
+    return json.loads(payload)
+
+
+def _decode(rows: list[_Raw]) -> tuple[list[float], list[int], list[dict[str, Any]], int]:
+    """(t [s], file positions, JSON objects, how many were not a JSON object) of a topic."""
+    try:
+        objs = [_loads(r[2]) for r in rows]
+        if all(type(o) is dict for o in objs):
+            return [r[0] / _NS_PER_S for r in rows], [r[1] for r in rows], objs, 0
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        pass
+    t: list[float] = []
+    at: list[int] = []
+    good: list[dict[str, Any]] = []
+    for ns, i, payload in rows:
+        try:
+            o = _loads(payload)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if isinstance(o, dict):
+            t.append(ns / _NS_PER_S)
+            at.append(i)
+            good.append(o)
+    return t, at, good, len(rows) - len(good)
+
+
+def _pose_rows(t: list[float], msgs: list[dict[str, Any]]) -> PoseSeries:
+    try:  # the shape LogWriter writes: one pass per field
+        pose = [m["pose"] for m in msgs]
+        pos = [p["position"] for p in pose]
+        ori = [p["orientation"] for p in pose]
+        x, y = _f(p["x"] for p in pos), _f(p["y"] for p in pos)
+        q = [_f(o[k] for o in ori).tolist() for k in ("x", "y", "z", "w")]
+    except (KeyError, TypeError, AttributeError):
+        return _pose_series([(ti, *_pose_fields(m)) for ti, m in zip(t, msgs, strict=True)])
+    qx, qy, qz, qw = q
+    theta = list(map(math.atan2, [2.0 * (w * z + a * b) for a, b, z, w in zip(*q, strict=True)],
+                     [1.0 - 2.0 * (b * b + z * z) for b, z in zip(qy, qz, strict=True)]))
+    del qx, qw
+    return PoseSeries(t=_f(t), x=x, y=y, theta=np.array(theta, dtype=float))
+
+
+def _pose_fields(msg: dict[str, Any]) -> tuple[Any, Any, float]:
+    pose = msg.get("pose") or {}
+    pos = pose.get("position") or {}
+    return pos.get("x"), pos.get("y"), _quaternion_yaw(pose.get("orientation") or {})
+
+
 def _assemble(
-    path: Path, metadata: dict[str, dict[str, str]], raw: list[_Raw], truncated: bool
+    path: Path, metadata: dict[str, dict[str, str]], topics: dict[str, list[_Raw]],
+    truncated: bool
 ) -> LogData:
+    """LogData from each topic's messages (log-time order)."""
     exp = metadata.get(METADATA_NAME)
     if exp is None or "config" not in exp:
         raise LogFormatError(f"{path}: no '{METADATA_NAME}' metadata record with a config")
@@ -1139,85 +1231,75 @@ def _assemble(
         raise LogFormatError(f"{path}: experiment config is not JSON ({err})") from None
     config = parse_config(config_data, f"{path} (experiment metadata)")
 
-    poses: dict[tuple[int, str], list[tuple[float, float, float, float]]] = {}
-    est: dict[int, list[tuple[float, list[Any], Any, bool]]] = {}
-    cmd: dict[int, list[tuple[float, Any, Any]]] = {}
-    diag: dict[int, list[tuple[float, dict[str, Any]]]] = {}
+    poses: dict[tuple[int, str], PoseSeries] = {}
+    est: dict[int, EstimatorSeries] = {}
+    cmd: dict[int, CommandSeries] = {}
+    diag: dict[int, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
     fleet: list[tuple[float, Any, Any, Any, Any]] = []
     events: list[Event] = []
-    statuses: list[StatusRecord] = []
-    counts: dict[str, int] = {}
+    statuses: list[tuple[float, int, StatusRecord]] = []
+    counts = {topic: len(rows) for topic, rows in topics.items()}
     bad = 0
     ids: set[int] = set(config.robot_ids)
 
-    for topic, ns, payload in raw:
-        counts[topic] = counts.get(topic, 0) + 1
+    for topic, rows in topics.items():
         if topic in ("/tf", "/scene", "/scene/graph"):
             continue
-        t = ns / _NS_PER_S
-        try:
-            msg = json.loads(payload)
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            bad += 1
-            continue
-        if not isinstance(msg, dict):
-            bad += 1
+        t, at, msgs, n_bad = _decode(rows)
+        bad += n_bad
+        if not msgs:
             continue
         m = _ROBOT_TOPIC.fullmatch(topic)
         if m:
             rid, kind = int(m.group(1)), m.group(2)
             ids.add(rid)
             if kind in ("pose", "true_pose"):
-                pose = msg.get("pose") or {}
-                pos = pose.get("position") or {}
-                poses.setdefault((rid, kind), []).append(
-                    (t, pos.get("x"), pos.get("y"), _quaternion_yaw(pose.get("orientation") or {}))
-                )
+                poses[(rid, kind)] = _pose_rows(t, msgs)
             elif kind == "estimator":
-                state = [msg.get(k) for k in ("y", "z1", "z2", "w1", "w2")]
-                est.setdefault(rid, []).append(
-                    (t, state, msg.get("lambda2_hat"), bool(msg.get("released")))
-                )
+                state = np.array([[msg.get(k) for k in ("y", "z1", "z2", "w1", "w2")]
+                                  for msg in msgs], dtype=float).reshape(len(msgs), 5)
+                est[rid] = EstimatorSeries(
+                    t=_f(t), state=state, lambda2_hat=_f(msg.get("lambda2_hat") for msg in msgs),
+                    released=np.array([bool(msg.get("released")) for msg in msgs], dtype=bool))
             elif kind == "command":
-                cmd.setdefault(rid, []).append((t, msg.get("v"), msg.get("omega")))
+                cmd[rid] = CommandSeries(t=_f(t), v=_f(msg.get("v") for msg in msgs),
+                                         omega=_f(msg.get("omega") for msg in msgs))
             else:
-                diag.setdefault(rid, []).append((t, msg))
+                diag[rid] = (_f(t), _diag_arrays(msgs))
         elif topic == "/fleet/connectivity":
-            fleet.append(
-                (t, msg.get("lambda2"), msg.get("det_m"), msg.get("d_min"), msg.get("d_min_pair"))
-            )
+            fleet = [(ti, msg.get("lambda2"), msg.get("det_m"), msg.get("d_min"),
+                      msg.get("d_min_pair")) for ti, msg in zip(t, msgs, strict=True)]
         elif topic == "/events":
             # foxglove.Log with the extra fields kind and robot_id (fiedler.Event before).
-            rid = msg.get("robot_id")
-            events.append(
-                Event(
-                    t,
+            for ti, msg in zip(t, msgs, strict=True):
+                rid = msg.get("robot_id")
+                events.append(Event(
+                    ti,
                     str(msg.get("kind", msg.get("name", ""))),
                     str(msg.get("message", "")),
                     rid if isinstance(rid, int) and not isinstance(rid, bool) else None,
-                )
-            )
+                ))
         else:
             sm = _STATUS_TOPIC.fullmatch(topic)
             if sm:
-                fields = {k: v for k, v in msg.items() if k != "process"}
-                statuses.append(StatusRecord(t, str(msg.get("process", sm.group(1))), fields))
+                for ti, i, msg in zip(t, at, msgs, strict=True):
+                    fields = {k: v for k, v in msg.items() if k != "process"}
+                    statuses.append(
+                        (ti, i, StatusRecord(ti, str(msg.get("process", sm.group(1))), fields)))
     if bad:
         logger.warning("%s: skipped %d undecodable messages", path, bad)
+    statuses.sort(key=lambda r: (r[0], r[1]))  # across processes: time, then file order
 
+    empty_pose = _pose_series([])
     robots = {
         rid: RobotLog(
             robot_id=rid,
-            pose=_pose_series(poses.get((rid, "pose"), [])),
-            true_pose=_pose_series(poses.get((rid, "true_pose"), [])),
-            estimator=_estimator_series(est.get(rid, [])),
-            command=CommandSeries(
-                t=_f(c[0] for c in cmd.get(rid, [])),
-                v=_f(c[1] for c in cmd.get(rid, [])),
-                omega=_f(c[2] for c in cmd.get(rid, [])),
-            ),
-            diagnostics_t=_f(d[0] for d in diag.get(rid, [])),
-            diagnostics=_diag_arrays([d[1] for d in diag.get(rid, [])]),
+            pose=poses.get((rid, "pose"), empty_pose),
+            true_pose=poses.get((rid, "true_pose"), empty_pose),
+            estimator=est.get(rid) or _estimator_series([]),
+            command=cmd.get(rid) or CommandSeries(t=_f([]), v=_f([]), omega=_f([])),
+            diagnostics_t=diag[rid][0] if rid in diag else _f([]),
+            diagnostics=diag[rid][1] if rid in diag else _diag_arrays([]),
         )
         for rid in sorted(ids)
     }
@@ -1246,9 +1328,9 @@ def _assemble(
             d_min_pair=pairs,
         ),
         events=events,
-        statuses=statuses,
+        statuses=[r[2] for r in statuses],
         truncated=truncated,
-        message_count=len(raw),
+        message_count=sum(counts.values()),
         topic_counts=counts,
         completeness=_completeness_record(metadata),
     )
@@ -1290,6 +1372,25 @@ def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _uniform_column(values: list[Any]) -> np.ndarray | None:
+    """The column `_diag_arrays` makes when every value has one plain type (all bools, all
+    numbers, all equally long lists of numbers), found by numpy in one pass; else None."""
+    if not values:
+        return None
+    first = type(values[0])
+    if first not in (bool, int, float, list) or not all(type(v) is first for v in values):
+        return None
+    try:
+        arr = np.array(values)
+    except ValueError:  # lists of different lengths
+        return None
+    if first is bool:
+        return arr if arr.dtype.kind == "b" else None
+    if arr.dtype.kind not in "if" or arr.ndim != (2 if first is list else 1):
+        return None  # e.g. lists holding null or bools
+    return arr.astype(float)
+
+
 def _diag_arrays(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
     """Column arrays from diagnostics messages whose keys may vary (missing → NaN/None)."""
     keys: dict[str, None] = {}
@@ -1298,6 +1399,10 @@ def _diag_arrays(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for key in keys:
         values = [row.get(key) for row in rows]
+        fast = _uniform_column(values)
+        if fast is not None:
+            out[key] = fast
+            continue
         present = [v for v in values if v is not None]
         if present and len(present) == len(values) and all(isinstance(v, bool) for v in present):
             out[key] = np.array(values, dtype=bool)

@@ -30,14 +30,15 @@ import json
 import logging
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from fiedler.agent import verdict
 from fiedler.agent.recording import LogData, RobotLog, json_safe, read_log
-from matplotlib.axes import Axes
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
+
+if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn: the summary needs none
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 logger = logging.getLogger(__name__)
 
@@ -536,6 +537,12 @@ def _colors(log: LogData) -> dict[int, Any]:
     return {rid: cmap(i % 10) for i, rid in enumerate(sorted(log.robots))}
 
 
+def _figure(**kwargs: Any) -> Figure:
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
+
+
 def _no_data(ax: Axes, what: str) -> None:
     ax.text(0.5, 0.5, f"no {what} in the log", transform=ax.transAxes, ha="center", va="center")
 
@@ -554,7 +561,7 @@ def _save(fig: Figure, path: Path, log: LogData) -> str:
 def _fig_lambda2(log: LogData, metrics: dict[str, Any]) -> Figure:
     alpha_bar = log.config.control.alpha_bar
     colors = _colors(log)
-    fig = Figure(figsize=(9.0, 5.0), layout="constrained")
+    fig = _figure(figsize=(9.0, 5.0), layout="constrained")
     ax = fig.add_subplot()
     tops = [alpha_bar]
     for rid, robot in log.robots.items():
@@ -596,7 +603,7 @@ def _fig_lambda2(log: LogData, metrics: dict[str, Any]) -> Figure:
 
 def _fig_min_distance(log: LogData, metrics: dict[str, Any]) -> Figure:
     ctl = log.config.control
-    fig = Figure(figsize=(9.0, 4.5), layout="constrained")
+    fig = _figure(figsize=(9.0, 4.5), layout="constrained")
     ax = fig.add_subplot()
     if len(log.fleet):
         ax.plot(log.fleet.t, log.fleet.d_min, color="black", lw=1.6, label="min pairwise distance")
@@ -627,7 +634,7 @@ def _fig_min_distance(log: LogData, metrics: dict[str, Any]) -> Figure:
 def _fig_formation_error(log: LogData) -> Figure:
     cfg = log.config
     colors = _colors(log)
-    fig = Figure(figsize=(9.0, 6.5), layout="constrained")
+    fig = _figure(figsize=(9.0, 6.5), layout="constrained")
     ax_lin, ax_log = fig.subplots(2, 1, sharex=True)
     plotted = False
     for robot_cfg in cfg.robots:
@@ -660,7 +667,7 @@ def _plot_no_goal_robot(log: LogData, rid: int, path: Path, metrics: dict[str, A
     alpha_bar = log.config.control.alpha_bar
     robot = log.robots[rid]
     m = metrics["no_goal_robots"][str(rid)]
-    fig = Figure(figsize=(9.0, 4.8), layout="constrained")
+    fig = _figure(figsize=(9.0, 4.8), layout="constrained")
     ax = fig.add_subplot()
     t, disp = _displacement(robot)
     ax.plot(t, disp, color="tab:blue", lw=1.8, label=f"robot {rid} displacement")
@@ -756,7 +763,7 @@ def _fig_trajectories(log: LogData) -> Figure:
     cfg = log.config
     ctl = cfg.control
     colors = _colors(log)
-    fig = Figure(figsize=(9.5, 6.0), layout="constrained")
+    fig = _figure(figsize=(9.5, 6.0), layout="constrained")
     ax = fig.add_subplot()
     angles = np.linspace(0.0, 2.0 * math.pi, 91)
     finals = {rid: xy for rid, r in log.robots.items() if (xy := _position_at(r, math.inf))}
@@ -813,6 +820,8 @@ def _fig_trajectories(log: LogData) -> Figure:
         )
     if not any_data:
         _no_data(ax, "poses")
+    from matplotlib.lines import Line2D
+
     handles, _ = ax.get_legend_handles_labels()
     handles += [
         Line2D([], [], marker="o", ls="", color="gray", label="start"),
@@ -841,7 +850,7 @@ def _fig_commands(log: LogData) -> Figure:
     """v [m/s] and ω [rad/s] of every robot against ±v_max and ±ω_max (IV.20)."""
     ctl = log.config.limits
     colors = _colors(log)
-    fig = Figure(figsize=(9.0, 6.0), layout="constrained")
+    fig = _figure(figsize=(9.0, 6.0), layout="constrained")
     ax_v, ax_w = fig.subplots(2, 1, sharex=True)
     plotted = False
     for rid, robot in log.robots.items():
@@ -873,7 +882,7 @@ def _fig_commands(log: LogData) -> Figure:
 def _fig_estimator_error(log: LogData, metrics: dict[str, Any]) -> Figure:
     """|λ̂2 − λ2| per robot on a log axis, with release times."""
     colors = _colors(log)
-    fig = Figure(figsize=(9.0, 4.8), layout="constrained")
+    fig = _figure(figsize=(9.0, 4.8), layout="constrained")
     ax = fig.add_subplot()
     plotted = False
     fleet = log.fleet
@@ -910,7 +919,7 @@ def _fig_estimator_error(log: LogData, metrics: dict[str, Any]) -> Figure:
 def _fig_beta2_neighbors(log: LogData) -> Figure:
     """β2 (IV.3b) and the number of neighbours within ρ2, per robot, from the diagnostics."""
     colors = _colors(log)
-    fig = Figure(figsize=(9.0, 6.0), layout="constrained")
+    fig = _figure(figsize=(9.0, 6.0), layout="constrained")
     ax_b, ax_n = fig.subplots(2, 1, sharex=True)
     plotted = False
     for rid, robot in log.robots.items():
@@ -980,7 +989,7 @@ def _fig_graph_snapshots(log: LogData, metrics: dict[str, Any]) -> Figure:
     """The communication graph (edges ψ > 0, width ∝ ψ) at start, min λ2, release and end."""
     colors = _colors(log)
     moments = key_moments(log, metrics)
-    fig = Figure(figsize=(3.2 * len(moments), 3.9), layout="constrained")
+    fig = _figure(figsize=(3.2 * len(moments), 3.9), layout="constrained")
     axes = fig.subplots(1, len(moments), squeeze=False)[0]
     fleet = log.fleet
     for ax, (label, t) in zip(axes, moments, strict=True):
@@ -1004,7 +1013,7 @@ def _fig_graph_snapshots(log: LogData, metrics: dict[str, Any]) -> Figure:
 def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
     """Log completeness per robot and channel, and the agents' latency figures over time."""
     h = metrics["health"]
-    fig = Figure(figsize=(9.0, 7.0), layout="constrained")
+    fig = _figure(figsize=(9.0, 7.0), layout="constrained")
     ax_c, ax_a, ax_t = fig.subplots(3, 1)
     expected = h["expected_frames"]
     if expected:
@@ -1115,7 +1124,7 @@ def _write_animation(log: LogData, path: Path) -> dict[str, Any]:
     # Play in at most ANIMATION_SECONDS (faster than real time for long runs), never above
     # 30 fps (browsers slow down GIF frames shorter than 20 ms).
     fps = int(np.clip(round(n / min(ANIMATION_SECONDS, max(t1 - t0, 1.0))), 1, 30))
-    fig = Figure(figsize=(4.8, 4.8), dpi=64)
+    fig = _figure(figsize=(4.8, 4.8), dpi=64)
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_axes((0.13, 0.1, 0.84, 0.84))
     goals = [r.goal for r in cfg.robots if r.goal is not None]

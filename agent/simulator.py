@@ -22,7 +22,6 @@ import numpy.typing as npt
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import LAMBDA2_SPLIT, AgentEstimator, PeerMessage, StageSettings
-from fiedler.agent.core.graph import bump, det_reduced_laplacian, laplacian, pairwise_distances
 from fiedler.agent.core.linkstate import (
     UNKNOWN,
     LinkView,
@@ -74,11 +73,7 @@ def fleet_metrics(
     xy = np.ascontiguousarray(xy, dtype=np.float64)
     n = xy.shape[0]
     lam2 = float(kernels.view_lambda2(xy[None], np.ones((1, n), dtype=np.bool_), rho1, rho2)[0])
-    det_m = float("nan")
-    if with_det:
-        w = bump(pairwise_distances(xy), rho1, rho2)
-        np.einsum("ii->i", w)[...] = 0.0
-        det_m = det_reduced_laplacian(laplacian(w))
+    det_m = kernels.det_m(xy, rho1, rho2) if with_det else float("nan")
     d_min, i, j = kernels.min_distance(xy)
     return FleetMetrics(
         lambda2=lam2,

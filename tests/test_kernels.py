@@ -158,3 +158,26 @@ def test_compiled_view_merge_equals_merge_views():
     kernels.merge_delivered(xy, st, sent.xy, sent.stamp, mask)
     np.testing.assert_array_equal(st, want.stamp)
     np.testing.assert_array_equal(xy, want.xy)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 6, 12, 30])
+def test_det_m_equals_the_matrix_tree_minor_by_numpy(n):
+    """kernels.det_m (the simulator's logged det M) against graph.det_reduced_laplacian of the
+    numpy Laplacian, over random fleets: connected, sparse and split."""
+    from fiedler.agent.core.graph import det_reduced_laplacian, laplacian, weight_matrix
+
+    rng = np.random.default_rng(n)
+    rho1, rho2 = 0.7, 2.3
+    seen_zero = seen_positive = False
+    for spread in (1.0, 3.0, 10.0) * 20:
+        xy = rng.random((n, 2)) * spread
+        lap = laplacian(weight_matrix(xy, rho1, rho2))
+        want = det_reduced_laplacian(lap) if n > 1 else 0.0
+        got = kernels.det_m(np.ascontiguousarray(xy), rho1, rho2)
+        # Near a split both are rounding noise: compare on the scale of Hadamard's bound.
+        hadamard = n * np.prod(np.linalg.norm(lap[1:, 1:], axis=1)) if n > 1 else 0.0
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12 * hadamard)
+        seen_zero |= got == 0.0
+        seen_positive |= got > 0.0
+    assert seen_positive or n == 1
+    assert seen_zero or n <= 3  # large spreads split the bigger fleets

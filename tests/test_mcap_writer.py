@@ -130,3 +130,25 @@ def test_batch_equals_one_at_a_time():
 def test_unknown_compression_is_refused():
     with pytest.raises(ValueError, match="compression"):
         ChunkedWriter(io.BytesIO(), chunk_size=10, compression="gzip")
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_the_chunk_reader_returns_what_mcaps_breakup_chunk_returns(compression):
+    """agent/mcap_recover.py reads chunks with struct; mcap's own breakup_chunk is the oracle."""
+    from fiedler.agent.mcap_recover import _chunk_records
+    from mcap.stream_reader import breakup_chunk
+
+    rng = random.Random(7)
+    messages = [(rng.randrange(3), rng.randrange(10**9), rng.randrange(2**32),
+                 rng.randbytes(rng.randrange(0, 200))) for _ in range(1500)]
+    out = io.BytesIO()
+    _write(ChunkedWriter(out, chunk_size=3000, compression=compression), messages, 3, set())
+    data = out.getvalue()
+    summary = make_reader(io.BytesIO(data)).get_summary()
+    for ci in summary.chunk_indexes:
+        rec = data[ci.chunk_start_offset + 9: ci.chunk_start_offset + ci.chunk_length]
+        chunk = Chunk.read(ReadDataStream(io.BytesIO(rec)))
+        assert _chunk_records(chunk) == breakup_chunk(chunk, validate_crc=True)
+        damaged = Chunk(**{**chunk.__dict__, "uncompressed_crc": chunk.uncompressed_crc ^ 1})
+        with pytest.raises(ValueError):
+            _chunk_records(damaged)

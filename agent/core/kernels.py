@@ -431,6 +431,45 @@ def min_distance(xy: np.ndarray) -> tuple[float, int, int]:
 
 
 @numba.njit(cache=True)
+def det_m(xy: np.ndarray, rho1: float, rho2: float) -> float:
+    """det M (II.2) of the bump-weighted graph on xy (N, 2): N times the minor L[1:, 1:]
+    (matrix-tree theorem, as graph.det_reduced_laplacian), by LU with partial pivoting.
+    0 when that minor is not positive (a disconnected graph)."""
+    n = xy.shape[0]
+    if n < 2:
+        return 0.0
+    m = n - 1
+    a = np.zeros((m, m))
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
+            w = _bump(math.sqrt(dx * dx + dy * dy), rho1, rho2)
+            if i > 0:
+                a[i - 1, i - 1] += w
+                a[i - 1, j - 1] -= w
+                a[j - 1, i - 1] -= w
+            a[j - 1, j - 1] += w
+    det = 1.0
+    for k in range(m):
+        piv, best = k, abs(a[k, k])
+        for r in range(k + 1, m):
+            if abs(a[r, k]) > best:
+                piv, best = r, abs(a[r, k])
+        if best == 0.0:
+            return 0.0
+        if piv != k:
+            for c in range(m):
+                a[k, c], a[piv, c] = a[piv, c], a[k, c]
+            det = -det
+        det *= a[k, k]
+        for r in range(k + 1, m):
+            f = a[r, k] / a[k, k]
+            for c in range(k + 1, m):
+                a[r, c] -= f * a[k, c]
+    return n * det if det > 0.0 else 0.0
+
+
+@numba.njit(cache=True)
 def step_unicycles(x: np.ndarray, v: np.ndarray, omega: np.ndarray, wheel_base: np.ndarray,
                    wheel_max: float, dt: float) -> np.ndarray:
     """The world's step (unicycle.limit_wheel_speeds then integrate_unicycle, IV.17) per robot."""
@@ -523,6 +562,7 @@ def warm(simulator: bool = True) -> float:
     merge_delivered(np.zeros((1, 3, 2)), stamp, np.zeros((1, 3, 2)), stamp.copy(),
                     np.ones((1, 1), dtype=np.bool_))
     min_distance(np.zeros((3, 2)))
+    det_m(np.zeros((3, 2)), 0.7, 2.3)
     ar = np.full((2, 2, 2), -1, dtype=np.int64)
     deliver(0, ar, np.zeros(2, dtype=np.int64), np.zeros((2, 2, 2)), np.zeros((2, 3)), 1.0,
             np.zeros((2, 2, 2)), np.zeros((2, 2), dtype=np.int64), True, np.zeros((2, 2, 2)),
