@@ -20,7 +20,6 @@ import enum
 import functools
 import gc
 import json
-import json.scanner
 import logging
 import math
 import platform
@@ -38,6 +37,7 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+import orjson
 from fiedler.agent.config import ExperimentConfig, parse_config
 from fiedler.agent.core.graph import weight_matrix
 from fiedler.agent.mcap_recover import scan
@@ -684,9 +684,13 @@ class LogWriter:
         (tests/test_recording.py compares both ways).
         """
         self._check_open()
-        n_t, ids = len(block.t), [int(i) for i in block.ids]
-        if n_t == 0:
+        if len(block.t) == 0:
             return
+        with _gc_paused():  # ~40,000 short-lived acyclic strings, tuples and lists a block
+            self._ticks(block)
+
+    def _ticks(self, block: TickBlock) -> None:
+        n_t, ids = len(block.t), [int(i) for i in block.ids]
         ns = [seconds_to_ns(t) for t in block.t.tolist()]
         stamps = [f'{{"sec":{a},"nsec":{b}}}' for a, b in (divmod(x, _NS_PER_S) for x in ns)]
         half_theta = (0.5 * block.pose[:, :, 2]).ravel().tolist()
@@ -1156,20 +1160,14 @@ def _read(p: Path, data: bytes) -> LogData:
     return log
 
 
-_scan_json = json.scanner.make_scanner(json.JSONDecoder())  # the C scanner json.loads uses
-
-
 def _loads(payload: bytes) -> Any:
-    """json.loads(payload), without its per-call layers when the payload is one compact JSON
-    value (what LogWriter writes); anything else goes through json.loads itself."""
+    """json.loads(payload), by orjson (3× faster on these float-heavy messages); what orjson
+    refuses and json accepts (NaN and Infinity literals) goes through json.loads. One
+    difference stays (docs/decisions.md): an integer beyond 64 bits is read as a float."""
     try:
-        text = payload.decode("utf-8")
-        obj, end = _scan_json(text, 0)
-        if end == len(text):
-            return obj
-    except (UnicodeDecodeError, StopIteration, json.JSONDecodeError):
-        pass
-    return json.loads(payload)
+        return orjson.loads(payload)
+    except orjson.JSONDecodeError:
+        return json.loads(payload)
 
 
 def _decode(rows: list[_Raw]) -> tuple[list[float], list[int], list[dict[str, Any]], int]:

@@ -370,3 +370,33 @@ def test_a_block_of_ticks_writes_what_the_per_robot_calls_write(tmp_path: Path, 
     assert len(batch) == len(calls) > 0
     assert batch == calls
     assert any(b"null" in m[3] for m in batch) and any(b"-0.0" in m[3] for m in batch)
+
+
+@pytest.mark.parametrize("payload", [
+    b'{"a":1.5,"b":[1,2],"c":null,"d":true}', b'{"x":NaN,"y":-Infinity}', b' {"w": 1} ', b"[1,2]", b'"s"', b'{"a":1e-07,"b":-0.0}',
+    b'{"dup":1,"dup":2}'])
+def test_log_json_decoding_equals_json_loads(payload: bytes) -> None:
+    """read_log decodes with orjson and falls back to json for what only json accepts."""
+    from fiedler.agent.recording import _loads
+
+    got, want = _loads(payload), json.loads(payload)
+    assert json.dumps(got) == json.dumps(want)  # NaN-safe equality, types included
+
+
+def test_an_integer_beyond_64_bits_is_read_as_the_nearest_float() -> None:
+    """The one documented difference from json.loads (docs/decisions.md): same value, float."""
+    from fiedler.agent.recording import _loads
+
+    big = 10**30 + 1
+    assert _loads(b'{"n":%d}' % big) == {"n": float(big)}
+    assert _loads(b'{"n":%d}' % (2**63 - 1)) == {"n": 2**63 - 1}  # 64-bit ints stay exact
+
+
+@pytest.mark.parametrize("payload", [b"{", b"\xff\xfe", b"", b'{"a":}', b"1 2"])
+def test_log_json_decoding_refuses_what_json_refuses(payload: bytes) -> None:
+    from fiedler.agent.recording import _loads
+
+    with pytest.raises((json.JSONDecodeError, UnicodeDecodeError)):
+        json.loads(payload)
+    with pytest.raises((json.JSONDecodeError, UnicodeDecodeError)):
+        _loads(payload)
