@@ -373,8 +373,8 @@ def test_a_block_of_ticks_writes_what_the_per_robot_calls_write(tmp_path: Path, 
 
 
 @pytest.mark.parametrize("payload", [
-    b'{"a":1.5,"b":[1,2],"c":null,"d":true}', b'{"x":NaN,"y":-Infinity}', b' {"w": 1} ', b"[1,2]", b'"s"', b'{"a":1e-07,"b":-0.0}',
-    b'{"dup":1,"dup":2}'])
+    b'{"a":1.5,"b":[1,2],"c":null,"d":true}', b'{"x":NaN,"y":-Infinity}', b' {"w": 1} ',
+    b"[1,2]", b'"s"', b'{"a":1e-07,"b":-0.0}', b'{"dup":1,"dup":2}'])
 def test_log_json_decoding_equals_json_loads(payload: bytes) -> None:
     """read_log decodes with orjson and falls back to json for what only json accepts."""
     from fiedler.agent.recording import _loads

@@ -354,10 +354,10 @@ def fleet_tick(
     (`yang_round` behind the round synchronizer, or the link-state view); without it the tick
     runs one Yang step on peer_est itself (the synchronous iteration).
     """
-    return _fleet_tick(
+    return _fleet_output(_fleet_tick(
         own_pose, peer_xy, peer_est, peer_valid, params, state, lambda2_override, obstacle_xy,
         estimate,
-    )
+    ))
 
 
 def yang_round(
@@ -397,7 +397,7 @@ def _fleet_tick(
     lambda2_override: FloatArray | None,
     obstacle_xy: FloatArray | None,
     estimate: EstimateInput | None,
-) -> FleetOutput:
+) -> _TickCore:
     if kernels.all_finite(own_pose, peer_xy, peer_est):  # the usual case
         own_ok = p.all_ok
         valid, own = peer_valid, own_pose
@@ -476,18 +476,36 @@ def _fleet_tick(
         p.goals, p.fgain, released, own_ok, p.movable, trusted, tau_c_in, beta_in,
         decentralized, p.local_graph == "induced", *p.kernel_args,
     )
-    v, omega = out[:, kernels.V], out[:, kernels.OMEGA]
-
     new_state = AgentState(
         est=est, released=released, hist=hist, ticks=ticks, n_new=state.n_new + advanced
     )
+    return _TickCore(out, new_state, lam_hat, lam_used, own_ok, est_reset, trusted, health)
+
+
+@dataclass(frozen=True, slots=True)
+class _TickCore:
+    """What _fleet_tick computes: the kernel's packed rows (B, kernels.N_OUT) and the rest."""
+
+    out: FloatArray
+    state: AgentState
+    lam_hat: FloatArray
+    lam_used: FloatArray
+    own_ok: BoolArray
+    est_reset: BoolArray
+    trusted: BoolArray
+    health: npt.NDArray[np.int64]
+
+
+def _fleet_output(c: _TickCore) -> FleetOutput:
+    out = c.out
+    v, omega = out[:, kernels.V], out[:, kernels.OMEGA]
     diag = FleetDiagnostics(
-        lambda2_hat=lam_hat,
-        lambda2_used=lam_used,
+        lambda2_hat=c.lam_hat,
+        lambda2_used=c.lam_used,
         beta2=out[:, kernels.BETA2],
         n_neighbors=out[:, kernels.N_NB].astype(np.int64),
-        released=released,
-        pose_ok=own_ok,
+        released=c.state.released,
+        pose_ok=c.own_ok,
         tau_c=out[:, kernels.TAU_C : kernels.TAU_C + 2],
         tau_f=out[:, kernels.TAU_F : kernels.TAU_F + 2],
         tau_a=out[:, kernels.TAU_A : kernels.TAU_A + 2],
@@ -495,13 +513,13 @@ def _fleet_tick(
         e_theta=out[:, kernels.E_THETA],
         v=v,
         omega=omega,
-        estimator_reset=est_reset,
-        trusted=trusted,
-        health=health,
+        estimator_reset=c.est_reset,
+        trusted=c.trusted,
+        health=c.health,
         packed=out,
     )
     return FleetOutput(
-        v=v, omega=omega, tau=out[:, kernels.TAU_SAT : kernels.TAU_SAT + 2], state=new_state,
+        v=v, omega=omega, tau=out[:, kernels.TAU_SAT : kernels.TAU_SAT + 2], state=c.state,
         diag=diag,
     )
 
@@ -589,43 +607,6 @@ def _centralized_terms(
     return beta, tau_c
 
 
-def _pair(a: FloatArray) -> tuple[float, float]:
-    return (float(a[0]), float(a[1]))
-
-
-def agent_diagnostics(diag: FleetDiagnostics, b: int) -> Diagnostics:
-    """Row b of a batched diagnostics record."""
-    if diag.packed is None:
-        tau_c, tau_f = _pair(diag.tau_c[b]), _pair(diag.tau_f[b])
-        tau_a, tau = _pair(diag.tau_a[b]), _pair(diag.tau[b])
-        beta2, e_theta = float(diag.beta2[b]), float(diag.e_theta[b])
-        v, omega = float(diag.v[b]), float(diag.omega[b])
-    else:  # one conversion of the kernel's row instead of a dozen numpy scalars
-        r = diag.packed[b].tolist()
-        K = kernels
-        tau_c, tau_f = (r[K.TAU_C], r[K.TAU_C + 1]), (r[K.TAU_F], r[K.TAU_F + 1])
-        tau_a, tau = (r[K.TAU_A], r[K.TAU_A + 1]), (r[K.TAU], r[K.TAU + 1])
-        beta2, e_theta, v, omega = r[K.BETA2], r[K.E_THETA], r[K.V], r[K.OMEGA]
-    return Diagnostics(
-        lambda2_hat=float(diag.lambda2_hat[b]),
-        lambda2_used=float(diag.lambda2_used[b]),
-        beta2=beta2,
-        n_neighbors=int(diag.n_neighbors[b]),
-        released=bool(diag.released[b]),
-        pose_ok=bool(diag.pose_ok[b]),
-        tau_c=tau_c,
-        tau_f=tau_f,
-        tau_a=tau_a,
-        tau=tau,
-        e_theta=e_theta,
-        v=v,
-        omega=omega,
-        estimator_reset=bool(diag.estimator_reset[b]),
-        trusted=bool(diag.trusted[b]),
-        health=int(diag.health[b]),
-    )
-
-
 def agent_tick(
     own_pose: npt.ArrayLike,
     peer_ids: npt.ArrayLike,
@@ -656,7 +637,7 @@ def agent_tick(
         valid.flags.writeable = False
         params.all_valid[m] = valid
     override = None if lambda2_override is None else np.array([lambda2_override], float)
-    out = fleet_tick(
+    c = _fleet_tick(
         np.asarray(own_pose, dtype=float).reshape(1, 3),
         xy,
         est,
@@ -667,11 +648,27 @@ def agent_tick(
         None if obstacle_xy is None else np.asarray(obstacle_xy, dtype=float).reshape(1, -1, 2),
         estimate,
     )
-    diag = agent_diagnostics(out.diag, 0)
-    return TickOutput(
-        v=diag.v,
-        omega=diag.omega,
-        est=out.state.est[0].copy(),
-        state=out.state,
-        diag=diag,
+    # Row 0 straight into Diagnostics: the values FleetDiagnostics would hold, without
+    # slicing a dozen (1, k) views a single agent never reads (a third of its tick).
+    r = c.out[0].tolist()
+    K = kernels
+    diag = Diagnostics(
+        lambda2_hat=float(c.lam_hat[0]),
+        lambda2_used=float(c.lam_used[0]),
+        beta2=r[K.BETA2],
+        n_neighbors=int(r[K.N_NB]),
+        released=bool(c.state.released[0]),
+        pose_ok=bool(c.own_ok[0]),
+        tau_c=(r[K.TAU_C], r[K.TAU_C + 1]),
+        tau_f=(r[K.TAU_F], r[K.TAU_F + 1]),
+        tau_a=(r[K.TAU_A], r[K.TAU_A + 1]),
+        tau=(r[K.TAU], r[K.TAU + 1]),
+        e_theta=r[K.E_THETA],
+        v=r[K.V],
+        omega=r[K.OMEGA],
+        estimator_reset=bool(c.est_reset[0]),
+        trusted=bool(c.trusted[0]),
+        health=int(c.health[0]),
     )
+    return TickOutput(v=diag.v, omega=diag.omega, est=c.state.est[0].copy(), state=c.state,
+                      diag=diag)
