@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -489,18 +490,24 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     udp_port = free_udp_port() if opts.mocap == "vicon-udp" else None
     children, rendezvous = plan_children(cfg, opts, out, log_dir, ports, link_dir=link_dir,
                                          udp_port=udp_port)
-    # Compile the tick once here (or load it from the cache) before any agent starts: agents
-    # that all compiled at once would race on numba's cache (runtime-facts.md §6).
-    from fiedler.agent.core import kernels
-    from fiedler.agent.process import warm_up
+    # Compile the tick once here before any agent starts, unless the cache is known to hold
+    # it already: agents that all compiled at once would race on numba's cache
+    # (runtime-facts.md §6); agents that only load it do not.
+    from fiedler.agent.core import jit_cache
 
     def warm() -> None:
         # After the recorder, mocap and bridges are spawned (they import meanwhile), before
         # any agent: agents load what this compiled instead of compiling it all at once.
+        key = hashlib.sha256(cfg.model_dump_json().encode()).hexdigest()
+        if jit_cache.is_warm(key):
+            return
+        from fiedler.agent.process import warm_up
+
         warm_s = warm_up(cfg)
+        jit_cache.mark_warm(key)
         if warm_s > 2.0:
             console.print(f"compiled the tick in {warm_s:.1f} s (once; cached in "
-                          f"{kernels.CACHE_DIR})")
+                          f"{jit_cache.numba_cache_dir()})")
 
     emergency = Emergency()
     fleet = Fleet(children, on_bridge_death=emergency.on_bridge_death)
@@ -512,6 +519,10 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     keys = wire.KeySpace(opts.fleet)
     zc = zenoh_config(cfg.runtime, listen=[tcp_endpoint(ports[2], tls=tls)],
                       connect=[*rendezvous, *opts.connect], security=security)
+    # Its connect endpoints are the children's, none of them listening yet: Zenoh would wait
+    # scouting/delay (0.5 s) for them on the critical path. It connects when they come up
+    # (retry, and gossip tells them of its own endpoint); it only watches until then.
+    zc.insert_json5("scouting/delay", "0")
     session = zenoh.open(zc)
     sender = EstopSender(session, keys, frozenset(cfg.robot_ids))
 

@@ -36,7 +36,7 @@ from fiedler.agent.core.graph import (
     laplacian,
     weight_matrix,
 )
-from fiedler.agent.core.tick import health_event
+from fiedler.agent.core.health import health_event
 from fiedler.agent.recording import LogWriter
 from fiedler.agent.streams import (
     StreamBook,

@@ -10,7 +10,8 @@ tests/test_kernels.py checks both agree to ~1e-12.
 Compilation: `cache=True` into NUMBA_CACHE_DIR, which this module sets (unless the user did)
 to a directory the project controls, ~/.cache/fiedler/numba. Several processes compiling the
 same cache at once race (numba #4807, #10128), so `fiedler run` calls `warm()` once before it
-spawns agents; every later process loads the cache (~0.3 s). Every argument is passed on each
+spawns agents, unless agent/core/jit_cache.py's marker says the cache already holds this code
+for this config and machine; every later process loads the cache (~0.3 s). Every argument is passed on each
 call (omitted defaults cost ~70 µs of dispatch, runtime-facts.md §6).
 """
 
@@ -19,16 +20,13 @@ from __future__ import annotations
 import math
 import os
 import time
-from pathlib import Path
 
-CACHE_DIR = Path(
-    os.environ.get("FIEDLER_NUMBA_CACHE_DIR")
-    or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "fiedler" / "numba"
-)
+from fiedler.agent.core.jit_cache import CACHE_DIR
+
 os.environ.setdefault("NUMBA_CACHE_DIR", str(CACHE_DIR))
 
-import numba  # noqa: E402  (NUMBA_CACHE_DIR must be set before numba reads its config)
-import numpy as np  # noqa: E402
+import numba
+import numpy as np
 
 _TINY = 1e-150  # as agent.core.graph._TINY
 R2_CLAMP = 1.0001  # as agent.core.potentials.R2_CLAMP

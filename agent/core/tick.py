@@ -34,6 +34,17 @@ from fiedler.agent.core.estimator import (
     validate_gains,
 )
 from fiedler.agent.core.graph import bump_value
+from fiedler.agent.core.health import (  # noqa: F401  (re-exported: tick's public names)
+    HEALTH_AUDIT,
+    HEALTH_DISAGREE,
+    HEALTH_DISCONNECTED,
+    HEALTH_INCOMPLETE,
+    HEALTH_NAMES,
+    HEALTH_RESET,
+    HEALTH_STALE,
+    health_event,
+    health_names,
+)
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -247,32 +258,6 @@ class FleetDiagnostics:
     trusted: BoolArray  # (B,) the estimate may be acted on (else the robot holds)
     health: npt.NDArray[np.int64]  # (B,) bit set of HEALTH_* reasons (0: healthy)
     packed: FloatArray | None = None  # (B, kernels.N_OUT): the rows the fields above slice
-
-
-HEALTH_STALE = 1  # no new estimate for too long (round stalled, or the view went stale)
-HEALTH_DISAGREE = 2  # neighbours' estimates differ by more than health_tolerance
-HEALTH_AUDIT = 4  # the estimate is far from λ2 of the link-state view (e.g. locked on λ3)
-HEALTH_RESET = 8  # the estimator diverged and restarted
-HEALTH_INCOMPLETE = 16  # the view lacks robots (before the first release only)
-HEALTH_DISCONNECTED = 32  # the estimate says the graph is split (λ̂2 ≤ 0)
-HEALTH_NAMES = {
-    HEALTH_STALE: "stale", HEALTH_DISAGREE: "disagree", HEALTH_AUDIT: "audit",
-    HEALTH_RESET: "reset", HEALTH_INCOMPLETE: "incomplete", HEALTH_DISCONNECTED: "disconnected",
-}
-
-
-def health_names(bits: int) -> list[str]:
-    """The reasons in a health bit set, e.g. 6 → ["disagree", "audit"]."""
-    return [name for bit, name in HEALTH_NAMES.items() if bits & bit]
-
-
-def health_event(previous: int, bits: int) -> str | None:
-    """The `/events` message when an estimate's health changes, else None."""
-    if bits == previous:
-        return None
-    if bits == 0:
-        return "estimate trusted again"
-    return "estimate untrusted (" + ", ".join(health_names(bits)) + "): a released robot holds"
 
 
 @dataclass(frozen=True, slots=True)

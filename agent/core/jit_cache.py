@@ -1,0 +1,94 @@
+"""Where numba caches the compiled kernels, and whether that cache is already complete.
+
+No numba import here: `fiedler run` asks `is_warm()` before it spawns the agents, and a fresh
+interpreter importing numba and loading every kernel costs 1.3 s on the run's critical path
+(measured on the 2-core machine with the children importing beside it). The marker is written
+after a successful warm-up and names everything the compiled code depends on, so an edited
+kernel, another numba or Python, or another CPU means "not warm" and the run compiles once
+before any agent starts, as before (numba #4807: processes compiling one cache at once race).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import sys
+from importlib import metadata
+from pathlib import Path
+
+CACHE_DIR = Path(
+    os.environ.get("FIEDLER_NUMBA_CACHE_DIR")
+    or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "fiedler" / "numba"
+)
+MARKER_NAME = "fiedler-warm.json"
+_CORE = Path(__file__).resolve().parent  # agent/core: the kernels and every caller's types
+
+
+def numba_cache_dir() -> Path:
+    """The directory numba writes to (NUMBA_CACHE_DIR wins, as kernels.py leaves it)."""
+    return Path(os.environ.get("NUMBA_CACHE_DIR") or CACHE_DIR)
+
+
+def _cpu() -> str:
+    """The CPU model and feature flags (numba keys its cache on LLVM's view of the same)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+    keep = [line for line in text.splitlines()
+            if line.split(":")[0].strip() in ("model name", "flags", "Features", "CPU part")]
+    return "\n".join(sorted(set(keep)))
+
+
+def fingerprint() -> str:
+    """A hash of what the cached machine code depends on: the core's sources, numba, llvmlite,
+    numpy, Python and the CPU."""
+    h = hashlib.sha256()
+    for part in (sys.version, platform.machine(), _cpu()):
+        h.update(part.encode())
+    for dist in ("numba", "llvmlite", "numpy"):
+        try:
+            h.update(f"{dist}={metadata.version(dist)}".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{dist}=?".encode())
+    for src in sorted(_CORE.glob("*.py")):
+        h.update(src.name.encode())
+        h.update(src.read_bytes())
+    return h.hexdigest()
+
+
+def is_warm(key: str) -> bool:
+    """The cache holds everything the warm-up for `key` (a digest of the experiment config,
+    whose options choose which kernels and argument types the tick uses) compiles, for this
+    code on this machine."""
+    return key in _warmed(fingerprint())
+
+
+def mark_warm(key: str) -> None:
+    """Record that the warm-up for `key` just completed (atomic: no reader sees half a file)."""
+    fp = fingerprint()
+    keys = [*[k for k in _warmed(fp) if k != key][-(MAX_KEYS - 1):], key]
+    d = numba_cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / f".{MARKER_NAME}.{os.getpid()}"
+        tmp.write_text(json.dumps({"fingerprint": fp, "configs": keys}), encoding="utf-8")
+        os.replace(tmp, d / MARKER_NAME)
+    except OSError:
+        pass  # a read-only cache only costs the next run its warm-up
+
+
+MAX_KEYS = 64
+
+
+def _warmed(fp: str) -> list[str]:
+    try:
+        data = json.loads((numba_cache_dir() / MARKER_NAME).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []
+    if not isinstance(data, dict) or data.get("fingerprint") != fp:
+        return []
+    keys = data.get("configs")
+    return [k for k in keys if isinstance(k, str)] if isinstance(keys, list) else []
