@@ -108,7 +108,7 @@ def bench_sim() -> None:
                        check=True, capture_output=True, cwd=ROOT)
         wall = time.perf_counter() - t0
     row("fiedler simulate formation 60 s end to end (logging)", "≤ 0.6 s (≥ 100×)",
-        f"{wall:.1f} s ({60 / wall:.0f}×; log writer: issue8-record)", wall <= 0.6,
+        f"{wall:.1f} s ({60 / wall:.0f}×)", wall <= 0.6,
         "fiedler simulate configs/formation.yaml --duration 60 --no-report")
 
     costs = []
