@@ -11,8 +11,8 @@ Compilation: `cache=True` into NUMBA_CACHE_DIR, which this module sets (unless t
 to a directory the project controls, ~/.cache/fiedler/numba. Several processes compiling the
 same cache at once race (numba #4807, #10128), so `fiedler run` calls `warm()` once before it
 spawns agents, unless agent/core/jit_cache.py's marker says the cache already holds this code
-for this config and machine; every later process loads the cache (~0.3 s). Every argument is passed on each
-call (omitted defaults cost ~70 µs of dispatch, runtime-facts.md §6).
+for this config and machine; every later process loads the cache (~0.3 s). Every argument
+is passed on each call (omitted defaults cost ~70 µs of dispatch, runtime-facts.md §6).
 """
 
 from __future__ import annotations
