@@ -161,7 +161,7 @@ def bench_capacity(ns: list[int], seconds: float) -> None:
         r = run_one(n, 100.0, seconds)
         results.append(r)
         print(f"  capacity {n}: {json.dumps(r)}", file=sys.stderr, flush=True)
-    by_n = {r["n"]: r for r in results}
+    by_n = {r["n"]: r for r in results if r.get("finished", True)}
     if 20 in by_n:
         r = by_n[20]
         row("20 robots at 100 Hz on 2 cores (20 agents, 20 bridges, mocap, recorder)",
@@ -179,7 +179,8 @@ def bench_capacity(ns: list[int], seconds: float) -> None:
             + (" — agents starved, not a measurement" if starved else ""),
             None if starved else a20 / a6 <= 1.3, "bench/capacity.py --robots 6 20")
     if len(results) > 2:
-        curve = ", ".join(f"{r['n']}: {r['missed_max_pct']:.0f} %" for r in results)
+        curve = ", ".join(f"{r['n']}: {r['missed_max_pct']:.0f} %" if r.get("finished", True)
+                          else f"{r['n']}: did not finish" for r in results)
         row("missed ticks against fleet size", "curve to 50", curve, None,
             "bench/capacity.py --robots " + " ".join(map(str, ns)))
 

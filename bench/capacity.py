@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
 import tempfile
@@ -97,10 +98,24 @@ def run_one(n: int, rate: float, seconds: float) -> dict:
     stats: dict[int, dict] = {}
     th = threading.Thread(target=sample, args=(psutil.Process(p.pid), stop, stats), daemon=True)
     th.start()
-    rc = p.wait(seconds + 180)
+    try:
+        rc = p.wait(seconds + 180)
+    except subprocess.TimeoutExpired:
+        # Starved past any deadline: Ctrl-C stops the fleet in order; a SIGKILLed `fiedler
+        # run` still stops every child (PR_SET_PDEATHSIG). Nothing may outlive the benchmark.
+        p.send_signal(signal.SIGINT)
+        try:
+            rc = p.wait(30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            rc = p.wait()
     machine_cpu = psutil.cpu_percent(None)
     stop.set()
     th.join()
+    if not (tmp / "run_report" / "run.json").is_file() or not out.is_file():
+        return {"n": n, "processes": 2 * n, "rc": rc, "finished": False,
+                "wall_s": round(time.monotonic() - t0, 1), "machine_cpu_pct": machine_cpu,
+                "holds": False}
     # Missed ticks from the processes' own final counters (run.json): the mocap's frame
     # numbers run 0..last (it skips numbers when it overruns by > 5 periods) and every agent
     # counts its ticks; a frame an agent never ticked (skipped, or dropped from its 16-frame
