@@ -241,12 +241,8 @@ def scan(data: bytes) -> Scan:
                     out.lost.append(lost)
                 else:
                     out.chunks_read += 1
-                    known, messages = out.channels, out.messages
                     for rec in records:
-                        if type(rec) is Message and rec.channel_id in known:
-                            messages.append(rec)  # _take's common case, inline
-                        else:
-                            _take(out, rec, pending)
+                        _take(out, rec, pending)
             elif op == _OP_SCHEMA:
                 _take(out, Schema.read(ReadDataStream(io.BytesIO(content))), pending)
             elif op == _OP_CHANNEL:

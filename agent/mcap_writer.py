@@ -81,7 +81,6 @@ class ChunkedWriter:
         self._channels: list[Channel] = []
         self._chunk_indexes: list[ChunkIndex] = []
         self._metadata_indexes: list[MetadataIndex] = []
-        self._message_count = 0
         self._channel_counts: dict[int, int] = {}
         self._t_start: int | None = None
         self._t_end = 0
@@ -178,9 +177,7 @@ class ChunkedWriter:
             index_offsets[cid] = at
             at += len(rec)
             parts.append(rec)
-            n = len(self._times[cid])
-            self._channel_counts[cid] += n
-            self._message_count += n
+            self._channel_counts[cid] += len(self._times[cid])
             self._times[cid] = []
             self._offsets[cid] = []
         self._emit(b"".join(parts))
@@ -202,7 +199,7 @@ class ChunkedWriter:
             (Opcode.SCHEMA, b"".join(_record(s) for s in self._schemas)),
             (Opcode.CHANNEL, b"".join(_record(c) for c in self._channels)),
             (Opcode.STATISTICS, _record(Statistics(
-                message_count=self._message_count, schema_count=len(self._schemas),
+                message_count=sum(self._channel_counts.values()), schema_count=len(self._schemas),
                 channel_count=len(self._channels), attachment_count=0,
                 metadata_count=len(self._metadata_indexes),
                 chunk_count=len(self._chunk_indexes),

@@ -397,6 +397,27 @@ def _texts(a: np.ndarray) -> list[str]:
     return out
 
 
+# The fixed-shape messages, written as text (not through json_safe: this is the hottest path
+# of the writer) by the per-robot methods and by `LogWriter.ticks` alike; same bytes as
+# _dumps of the message. Fields: stamp, then x, y, and the yaw quaternion's z and w.
+_STAMP = '{"sec":%d,"nsec":%d}'
+_POSE = ('{"timestamp":%s,"frame_id":"' + WORLD_FRAME + '","pose":{"position":'
+         '{"x":%s,"y":%s,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}}')
+_TF = ('{"transforms":[{"timestamp":%s,"parent_frame_id":"' + WORLD_FRAME + '",'
+       '"child_frame_id":"robot_%d","translation":{"x":%s,"y":%s,"z":0.0},'
+       '"rotation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}]}')
+_ESTIMATOR = '{"y":%s,"z1":%s,"z2":%s,"w1":%s,"w2":%s,"lambda2_hat":%s,"released":%s}'
+_COMMAND = '{"v":%s,"omega":%s}'
+_FLEET = '{"lambda2":%s,"det_m":%s,"d_min":%s,"d_min_pair":%s}'
+
+
+def _pose_texts(pose: np.ndarray) -> tuple[list[str], list[str], list[str], list[str]]:
+    """x, y and the yaw quaternion's z, w of (T, N, 3) poses, flattened, as JSON texts."""
+    half = (0.5 * pose[:, :, 2]).ravel().tolist()
+    return (_texts(pose[:, :, 0]), _texts(pose[:, :, 1]),
+            _texts(np.array(list(map(_sin, half)))), _texts(np.array(list(map(_cos, half)))))
+
+
 @dataclass(frozen=True)
 class TickBlock:
     """T consecutive logged ticks of a fleet of N robots, for `LogWriter.ticks`."""
@@ -544,22 +565,15 @@ class LogWriter:
         """
         ns = seconds_to_ns(t)
         rid = int(robot_id)
-        # Written as text, not through json_safe: the shape is fixed and this is the hottest
-        # path of the writer (two messages per robot and frame). Same bytes as _dumps(msg).
         half = 0.5 * float(theta)
-        sec, nsec = divmod(ns, _NS_PER_S)
-        stamp = f'{{"sec":{sec},"nsec":{nsec}}}'
-        position = f'{{"x":{_num(x)},"y":{_num(y)},"z":0.0}}'
-        quat = f'{{"x":0.0,"y":0.0,"z":{_num(_sin(half))},"w":{_num(_cos(half))}}}'
-        msg = (f'{{"timestamp":{stamp},"frame_id":"{WORLD_FRAME}","pose":{{"position":'
-               f'{position},"orientation":{quat}}}}}')
+        stamp = _STAMP % divmod(ns, _NS_PER_S)
+        xyzw = (_num(x), _num(y), _num(_sin(half)), _num(_cos(half)))
         kind = "true_pose" if truth else "pose"
-        self._write_raw(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns, msg.encode(), rid)
+        self._write_raw(f"/robots/{rid}/{kind}", "foxglove.PoseInFrame", ns,
+                        (_POSE % (stamp, *xyzw)).encode(), rid)
         if not truth:
-            tf = (f'{{"transforms":[{{"timestamp":{stamp},"parent_frame_id":"{WORLD_FRAME}",'
-                  f'"child_frame_id":"robot_{rid}","translation":{position},'
-                  f'"rotation":{quat}}}]}}')
-            self._write_raw("/tf", "foxglove.FrameTransforms", ns, tf.encode())
+            self._write_raw("/tf", "foxglove.FrameTransforms", ns,
+                            (_TF % (stamp, rid, *xyzw)).encode())
 
     def estimator(
         self,
@@ -575,9 +589,7 @@ class LogWriter:
             raise ValueError(
                 f"estimator state must have 5 entries [y,z1,z2,w1,w2], got {len(values)}"
             )
-        y, z1, z2, w1, w2 = values
-        msg = (f'{{"y":{y},"z1":{z1},"z2":{z2},"w1":{w1},"w2":{w2},'
-               f'"lambda2_hat":{_num(lambda2_hat)},"released":{"true" if released else "false"}}}')
+        msg = _ESTIMATOR % (*values, _num(lambda2_hat), "true" if released else "false")
         rid = int(robot_id)
         self._write_raw(
             f"/robots/{rid}/estimator", "fiedler.EstimatorState", seconds_to_ns(t), msg.encode(),
@@ -587,7 +599,7 @@ class LogWriter:
     def command(self, t: float, robot_id: int, v: float, omega: float) -> None:
         """Command sent to the robot: v [m/s], omega [rad/s] (after saturation)."""
         rid = int(robot_id)
-        msg = f'{{"v":{_num(v)},"omega":{_num(omega)}}}'.encode()
+        msg = (_COMMAND % (_num(v), _num(omega))).encode()
         self._write_raw(f"/robots/{rid}/command", "fiedler.Command", seconds_to_ns(t), msg, rid)
 
     def diagnostics(self, t: float, robot_id: int, diag: Mapping[str, Any] | Any) -> None:
@@ -631,8 +643,7 @@ class LogWriter:
         ns = seconds_to_ns(t)
         pair = "null" if d_min_pair is None else \
             "[" + ",".join(str(int(i)) for i in d_min_pair) + "]"
-        msg = (f'{{"lambda2":{_num(lambda2)},"det_m":{_num(det_m)},"d_min":{_num(d_min)},'
-               f'"d_min_pair":{pair}}}')
+        msg = _FLEET % (_num(lambda2), _num(det_m), _num(d_min), pair)
         self._write_raw("/fleet/connectivity", "fiedler.FleetConnectivity", ns, msg.encode())
         if positions is not None and ns >= self._next_graph_ns:
             self._next_graph_ns = ns + _GRAPH_PERIOD_NS
@@ -692,27 +703,15 @@ class LogWriter:
     def _ticks(self, block: TickBlock) -> None:
         n_t, ids = len(block.t), [int(i) for i in block.ids]
         ns = [seconds_to_ns(t) for t in block.t.tolist()]
-        stamps = [f'{{"sec":{a},"nsec":{b}}}' for a, b in (divmod(x, _NS_PER_S) for x in ns)]
-        half_theta = (0.5 * block.pose[:, :, 2]).ravel().tolist()
-        px, py = _texts(block.pose[:, :, 0]), _texts(block.pose[:, :, 1])
-        qz = _texts(np.array(list(map(_sin, half_theta))))
-        qw = _texts(np.array(list(map(_cos, half_theta))))
-        half_true = (0.5 * block.true_pose[:, :, 2]).ravel().tolist()
-        tx, ty = _texts(block.true_pose[:, :, 0]), _texts(block.true_pose[:, :, 1])
-        tz = _texts(np.array(list(map(_sin, half_true))))
-        tw = _texts(np.array(list(map(_cos, half_true))))
+        stamps = [_STAMP % divmod(x, _NS_PER_S) for x in ns]
+        px, py, qz, qw = _pose_texts(block.pose)
+        tx, ty, tz, tw = _pose_texts(block.true_pose)
         est = [_texts(block.est[:, :, c]) for c in range(5)]
         lam, rel = _texts(block.lambda2_hat), _texts(block.released)
         v, om = _texts(block.v), _texts(block.omega)
         diag_keys = list(block.diagnostics)
         diag_cols = [_texts(block.diagnostics[k]) for k in diag_keys]
         diag_tmpl = "{" + ",".join(f"{json.dumps(k)}:%s" for k in diag_keys) + "}"
-        pose_tmpl = ('{"timestamp":%s,"frame_id":"' + WORLD_FRAME + '","pose":{"position":'
-                     '{"x":%s,"y":%s,"z":0.0},"orientation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}}')
-        tf_tmpl = ('{"transforms":[{"timestamp":%s,"parent_frame_id":"' + WORLD_FRAME + '",'
-                   '"child_frame_id":"robot_%d","translation":{"x":%s,"y":%s,"z":0.0},'
-                   '"rotation":{"x":0.0,"y":0.0,"z":%s,"w":%s}}]}')
-        est_tmpl = '{"y":%s,"z1":%s,"z2":%s,"w1":%s,"w2":%s,"lambda2_hat":%s,"released":%s}'
         chan = self._channel
         c_pose = [chan(f"/robots/{r}/pose", "foxglove.PoseInFrame", r) for r in ids]
         c_tf = chan("/tf", "foxglove.FrameTransforms", None)
@@ -727,15 +726,14 @@ class LogWriter:
         n = len(ids)
         stamp_j = [st for st in stamps for _ in range(n)]  # message j = tick i, robot k
         rid_j = ids * n_t
-        pose_m = list(map(pose_tmpl.__mod__, zip(stamp_j, px, py, qz, qw, strict=True)))
-        tf_m = list(map(tf_tmpl.__mod__, zip(stamp_j, rid_j, px, py, qz, qw, strict=True)))
-        true_m = list(map(pose_tmpl.__mod__, zip(stamp_j, tx, ty, tz, tw, strict=True)))
-        est_m = list(map(est_tmpl.__mod__, zip(*est, lam, rel, strict=True)))
-        cmd_m = [f'{{"v":{a},"omega":{b}}}' for a, b in zip(v, om, strict=True)]
+        pose_m = list(map(_POSE.__mod__, zip(stamp_j, px, py, qz, qw, strict=True)))
+        tf_m = list(map(_TF.__mod__, zip(stamp_j, rid_j, px, py, qz, qw, strict=True)))
+        true_m = list(map(_POSE.__mod__, zip(stamp_j, tx, ty, tz, tw, strict=True)))
+        est_m = list(map(_ESTIMATOR.__mod__, zip(*est, lam, rel, strict=True)))
+        cmd_m = list(map(_COMMAND.__mod__, zip(v, om, strict=True)))
         diag_m = list(map(diag_tmpl.__mod__, zip(*diag_cols, strict=True))) if diag_keys \
             else []
-        fleet_m = [f'{{"lambda2":{a},"det_m":{b},"d_min":{c},"d_min_pair":{d}}}'
-                   for a, b, c, d in zip(l2, dm, dmin, pairs, strict=True)]
+        fleet_m = list(map(_FLEET.__mod__, zip(l2, dm, dmin, pairs, strict=True)))
         per_robot = [(c_pose, pose_m), (None, tf_m), (c_true, true_m), (c_est, est_m),
                      (c_cmd, cmd_m)] + ([(c_diag, diag_m)] if diag_keys else [])
         seq = self._sequence
@@ -1202,10 +1200,9 @@ def _pose_rows(t: list[float], msgs: list[dict[str, Any]]) -> PoseSeries:
         q = [_f(o[k] for o in ori).tolist() for k in ("x", "y", "z", "w")]
     except (KeyError, TypeError, AttributeError):
         return _pose_series([(ti, *_pose_fields(m)) for ti, m in zip(t, msgs, strict=True)])
-    qx, qy, qz, qw = q
+    # _quaternion_yaw, one list per component
     theta = list(map(math.atan2, [2.0 * (w * z + a * b) for a, b, z, w in zip(*q, strict=True)],
-                     [1.0 - 2.0 * (b * b + z * z) for b, z in zip(qy, qz, strict=True)]))
-    del qx, qw
+                     [1.0 - 2.0 * (b * b + z * z) for _, b, z, _ in zip(*q, strict=True)]))
     return PoseSeries(t=_f(t), x=x, y=y, theta=np.array(theta, dtype=float))
 
 
@@ -1383,7 +1380,7 @@ def _uniform_column(values: list[Any]) -> np.ndarray | None:
     except ValueError:  # lists of different lengths
         return None
     if first is bool:
-        return arr if arr.dtype.kind == "b" else None
+        return arr
     if arr.dtype.kind not in "if" or arr.ndim != (2 if first is list else 1):
         return None  # e.g. lists holding null or bools
     return arr.astype(float)

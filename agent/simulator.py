@@ -191,7 +191,7 @@ def simulate(
     health_hist = np.zeros((steps, n), dtype=np.int64)
     metrics = fleet_metrics(x[:, :2], ids, rho1, rho2, with_det=log is not None)
     alive = [frozenset(ids) - {rid} for rid in ids]
-    logged = None if log is None else _LogBuffer(log, cfg, ids, steps)
+    logged = None if log is None else _LogBuffer(log, ids, -(-steps // sim.log_every))
 
     for step in range(steps):
         t = step * dt
@@ -269,10 +269,10 @@ def simulate(
 
         lam_hat_hist[step], rel_hist[step] = lam_hat, released
         cmd_hist[step, :, 0], cmd_hist[step, :, 1] = v, omega
-        if logged is not None and step % sim.log_every == 0:
-            logged.add(t, x, measured, est, lam_hat, released, v, omega, _diag_columns(diags),
-                       metrics)
         if logged is not None:
+            if step % sim.log_every == 0:
+                logged.add(t, x, measured, est, lam_hat, released, v, omega,
+                           _diag_columns(diags), metrics)
             prev = health_hist[step - 1] if step > 0 else np.zeros(n, dtype=np.int64)
             for k in np.flatnonzero(health_hist[step] != prev):
                 msg = health_event(int(prev[k]), int(health_hist[step, k]))
@@ -380,9 +380,9 @@ LOG_BLOCK_TICKS = 100  # logged ticks encoded per LogWriter.ticks call
 class _LogBuffer:
     """The logged ticks of the fleet, kept in arrays and written a block at a time."""
 
-    def __init__(self, log: SimLog, cfg: ExperimentConfig, ids: list[int], steps: int) -> None:
-        self.log, self.ids, self.cfg = log, ids, cfg
-        b, n = max(1, min(LOG_BLOCK_TICKS, -(-steps // cfg.sim.log_every))), len(ids)
+    def __init__(self, log: SimLog, ids: list[int], n_logged: int) -> None:
+        self.log, self.ids = log, ids
+        b, n = max(1, min(LOG_BLOCK_TICKS, n_logged)), len(ids)
         self.size, self.used = b, 0
         self.t = np.zeros(b)
         self.pose, self.true_pose = np.zeros((b, n, 3)), np.zeros((b, n, 3))
@@ -424,8 +424,11 @@ class _LogBuffer:
         self.used = 0
 
 
+_DIAG_FIELDS = tuple(f.name for f in fields(Diagnostics))  # the order of a message's keys
+
+
 def _diag_columns(diag: FleetDiagnostics | list[Diagnostics]) -> dict[str, npt.NDArray]:
     """The per-robot diagnostics of one tick as columns, in `Diagnostics` field order."""
     if isinstance(diag, list):
-        return {f.name: np.array([getattr(d, f.name) for d in diag]) for f in fields(Diagnostics)}
-    return {f.name: getattr(diag, f.name) for f in fields(Diagnostics)}
+        return {name: np.array([getattr(d, name) for d in diag]) for name in _DIAG_FIELDS}
+    return {name: getattr(diag, name) for name in _DIAG_FIELDS}
