@@ -37,7 +37,7 @@ from fiedler.agent.core.tick import (  # noqa: E402
     agent_tick,
     initial_agent_state,
 )
-from fiedler.agent.simulator import simulate  # noqa: E402
+from fiedler.agent.sim.simulator import simulate  # noqa: E402
 
 ROWS: list[tuple[str, str, str, str, str]] = []  # target, goal, measured, verdict, command
 
@@ -223,7 +223,8 @@ def bench_start() -> None:
 
 def bench_compile() -> None:
     """First-ever compile of the kernels (empty cache), and the cached load afterwards."""
-    code = "from fiedler.agent.core import kernels; print(kernels.warm(simulator=False))"
+    code = ("import time; t0 = time.perf_counter(); from fiedler.agent.core import kernels; "
+            "kernels.warm(simulator=False); print(time.perf_counter() - t0)")
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "NUMBA_CACHE_DIR": tmp}
         cold = float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,

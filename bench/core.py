@@ -18,7 +18,7 @@ import time
 import numpy as np
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
-from fiedler.agent.simulator import simulate
+from fiedler.agent.sim.simulator import simulate
 
 
 def _fleet_config(n: int, seed: int, spacing: float, duration: float) -> dict:

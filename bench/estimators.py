@@ -20,12 +20,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from fiedler.agent import wire
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.core.exchange import AgentEstimator, StageSettings
 from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
-from fiedler.agent.scenarios import grid_case
-from fiedler.agent.simulator import simulate
+from fiedler.agent.net import wire
+from fiedler.agent.sim.scenarios import grid_case
+from fiedler.agent.sim.simulator import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -82,7 +82,7 @@ def release_time(name: str, kind: str) -> float:
 
 def run_release_time(name: str, kind: str) -> float:
     """Latest robot release [s] of a real-time `fiedler run` of a shipped config."""
-    from fiedler.agent.recording import read_log
+    from fiedler.agent.log.recording import read_log
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg_path = Path(tmp) / f"{name}.yaml"

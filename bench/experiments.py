@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 from fiedler.agent.config import load_config
-from fiedler.agent.simulator import simulate
+from fiedler.agent.sim.simulator import simulate
 
 
 def main() -> None:

@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 import zenoh
-from fiedler.agent import wire
-from fiedler.agent.transport import free_tcp_ports
+from fiedler.agent.net import wire
+from fiedler.agent.net.transport import free_tcp_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,7 +55,7 @@ def fleet_config(n: int, rate: float) -> dict:
 def zconfig(listen: str, connect: list[str], security: tuple | None = None) -> zenoh.Config:
     if security is not None:
         from fiedler.agent.config import RuntimeConfig
-        from fiedler.agent.transport import zenoh_config
+        from fiedler.agent.net.transport import zenoh_config
 
         return zenoh_config(RuntimeConfig(), listen=[listen], connect=connect,
                             security=security)
@@ -153,7 +153,7 @@ def main() -> None:
     me = f"{scheme}/127.0.0.1:{ports[0]}"
     if args.secure:
         from fiedler.agent.config import parse_config
-        from fiedler.agent.security import identities, init_credentials, session_security
+        from fiedler.agent.net.security import identities, init_credentials, session_security
 
         data["security"] = {"credentials": "creds"}
         init_credentials(tmp / "creds", identities(parse_config(data)))

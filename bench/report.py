@@ -13,8 +13,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from fiedler.agent import report
-from fiedler.agent.recording import read_log
+from fiedler.agent.log.recording import read_log
+from fiedler.agent.report import pages as report
 
 
 def main() -> None:

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 from fiedler.agent.config import load_config, parse_config
-from fiedler.agent.scenarios import grid_case, random_case
-from fiedler.agent.simulator import simulate
+from fiedler.agent.sim.scenarios import grid_case, random_case
+from fiedler.agent.sim.simulator import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 DELAYS = (0, 1, 2, 3, 5)

@@ -17,13 +17,13 @@ from pathlib import Path
 
 T_START = time.perf_counter()
 
-from fiedler.agent import cli  # noqa: E402,F401  (what the command imports)
+from fiedler.agent.cli import main as cli  # noqa: E402,F401  (what the command imports)
 from fiedler.agent.config import load_config  # noqa: E402
 from fiedler.agent.core import kernels  # noqa: E402
-from fiedler.agent.mcap_writer import ChunkedWriter  # noqa: E402
-from fiedler.agent.recording import LogWriter, read_log  # noqa: E402
-from fiedler.agent.report import compute_metrics  # noqa: E402
-from fiedler.agent.simulator import simulate  # noqa: E402
+from fiedler.agent.log.mcap_writer import ChunkedWriter  # noqa: E402
+from fiedler.agent.log.recording import LogWriter, read_log  # noqa: E402
+from fiedler.agent.report.pages import compute_metrics  # noqa: E402
+from fiedler.agent.sim.simulator import simulate  # noqa: E402
 from mcap.writer import CompressionType, Writer  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -36,7 +36,7 @@ from typing import Any
 import serial
 from fiedler.agent.config import WHEEL_BASE_M
 from fiedler.agent.core.unicycle import limit_wheel_speeds
-from fiedler.agent.ports import BackendStatus
+from fiedler.agent.interfaces import BackendStatus
 from fiedler.bridge import open_interface as oi
 
 log = logging.getLogger(__name__)

@@ -24,7 +24,7 @@ from fiedler.agent.core.unicycle import (
     limit_wheel_speeds,
     wheel_speeds,
 )
-from fiedler.agent.ports import BackendStatus
+from fiedler.agent.interfaces import BackendStatus
 
 
 class LoopbackCreate:

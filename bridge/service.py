@@ -31,10 +31,10 @@ from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 import zenoh
-from fiedler.agent import wire
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.ports import BackendStatus, DriveBackend
-from fiedler.agent.streams import declare_logged_publisher
+from fiedler.agent.interfaces import BackendStatus, DriveBackend
+from fiedler.agent.net import wire
+from fiedler.agent.net.streams import declare_logged_publisher
 
 log = logging.getLogger(__name__)
 

@@ -30,10 +30,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TypeVar
 
-from fiedler.agent import wire
 from fiedler.agent.config import WHEEL_BASE_M
 from fiedler.agent.core.state import Pose2D
 from fiedler.agent.core.unicycle import body_twist, integrate_unicycle
+from fiedler.agent.net import wire
 from fiedler.bridge import open_interface as oi
 
 log = logging.getLogger(__name__)
@@ -615,7 +615,7 @@ class VirtualCreateShell:
 
 
 class TruePosePublisher:
-    """An `on_pose` hook that publishes the emulated truth as `fiedler.agent.wire.TruePose` records.
+    """An `on_pose` hook that publishes the emulated truth as `wire.TruePose` records.
 
     put: e.g. `session.declare_publisher(keys.truth(robot_id)).put` (the composition root owns
     the Zenoh session). step counts shell ticks; t_sim = step · period [s]; v, ω come from the

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Literal
 
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.agent.interfaces import BodySample, MocapFrame
 from fiedler.mocap.errors import DegenerateHeading, ReplayFormatError
 from fiedler.mocap.vicon_datagram import yaw_from_euler_xyz
 

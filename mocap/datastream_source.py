@@ -24,7 +24,7 @@ from types import ModuleType
 from typing import Any
 
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.agent.interfaces import BodySample, MocapFrame
 from fiedler.mocap.errors import MocapConnectError
 
 log = logging.getLogger(__name__)

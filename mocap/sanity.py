@@ -41,7 +41,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.ports import MocapFrame
+from fiedler.agent.interfaces import MocapFrame
 
 
 @dataclass(frozen=True, slots=True)

@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.ports import BodySample, MocapFrame, PoseSource
-from fiedler.agent.streams import declare_logged_publisher
+from fiedler.agent.interfaces import BodySample, MocapFrame, PoseSource
+from fiedler.agent.net import wire
+from fiedler.agent.net.streams import declare_logged_publisher
 from fiedler.mocap.sanity import GateConfig, SanityGate
 
 log = logging.getLogger(__name__)

@@ -10,7 +10,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from fiedler.agent.config import ExperimentConfig
-from fiedler.agent.ports import PoseSource
+from fiedler.agent.interfaces import PoseSource
 from fiedler.mocap.errors import MocapSourceError
 
 KINDS = ("vicon-udp", "replay", "datastream")

@@ -28,7 +28,7 @@ import socket
 import time
 from collections.abc import Callable, Iterable
 
-from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.agent.interfaces import BodySample, MocapFrame
 from fiedler.mocap.errors import DegenerateHeading, MocapParseError
 from fiedler.mocap.vicon_datagram import ViconFrame, ViconItem, item_pose2d, parse_datagram
 

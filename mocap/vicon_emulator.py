@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.wire import (
+from fiedler.agent.net.wire import (
     KeySpace,
     MsgType,
     RejectCounter,

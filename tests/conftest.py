@@ -15,6 +15,9 @@ settings.load_profile("fiedler")
 def pytest_sessionstart(session):
     """Compile the tick's kernels once before any test spawns agent processes, which then load
     them from the cache instead of compiling (and racing on the cache) all at once."""
+    from fiedler.agent.runtime import jit_cache
+
+    jit_cache.use_project_cache()  # the cache the agents' CLI uses, before numba is imported
     from fiedler.agent.core import kernels
 
     kernels.warm()

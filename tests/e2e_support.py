@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from fiedler.agent import wire
-from fiedler.agent.transport import free_tcp_ports
+from fiedler.agent.net import wire
+from fiedler.agent.net.transport import free_tcp_ports
 
 CONFIGS = Path(__file__).parent / "configs"
 REPO = Path(__file__).resolve().parents[1]
@@ -156,7 +156,7 @@ def lockstep_deviation(log: Any, cfg: Any) -> float:
     """Largest difference between a lockstep run's MCAP and `simulate(cfg, "per-agent")`:
     true poses at every integration step and commands at every frame (≥ 98 % of each must be
     in the log; the recorder's copies are compared at their own frame)."""
-    from fiedler.agent.simulator import simulate
+    from fiedler.agent.sim.simulator import simulate
 
     sim = simulate(cfg, engine="per-agent")
     sim_pose = np.concatenate([sim.pose, sim.final_pose[None]], axis=0)  # steps 0..n

@@ -1,4 +1,4 @@
-"""The agent's intake of peer states (agent/process.py `_absorb` → `_feed_stage`): a sender out
+"""The agent's intake of peer states (agent_loop `_absorb` → `_feed_stage`): a sender out
 of reach has its view left unparsed, and one that turns out to be within reach at the tick
 (we moved, e.g. after a stall) is parsed then, so the stage sees what a full decode gives.
 
@@ -9,11 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from fiedler.agent import wire
 from fiedler.agent.config import load_config
 from fiedler.agent.core.exchange import AgentEstimator, StageSettings
 from fiedler.agent.core.tick import TickParams, initial_agent_state
-from fiedler.agent.process import VIEW_SKIP_MARGIN_M, AgentCounters, AgentLoop, PeerBook
+from fiedler.agent.net import wire
+from fiedler.agent.runtime.agent_loop import VIEW_SKIP_MARGIN_M, AgentCounters, AgentLoop, PeerBook
 
 CFG = load_config(Path(__file__).parent / "configs" / "runtime_three.yaml")
 

@@ -1,7 +1,7 @@
 """Issue 11: every bad input ends in ONE line naming the file (or flag), the field and the rule,
 and exit code 2; never a traceback, never a silent fallback.
 
-Most cases run the real console entry point (`fiedler.agent.cli.main`) in this process with
+Most cases run the real console entry point (`fiedler.agent.cli.main.main`) in this process with
 sys.argv set, so the whole case list stays fast; a few run the installed `fiedler` script in a
 subprocess to prove the same from outside. Every case fails if the old behaviour comes back
 (a traceback, a multi-line dump, exit 0 or 1, or a value silently used).
@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 import pytest
-from fiedler.agent.cli import main
+from fiedler.agent.cli.main import main
 
 REPO = Path(__file__).resolve().parents[1]
 FORMATION = REPO / "configs" / "formation.yaml"
@@ -354,7 +354,7 @@ def test_version_and_config_commands(run_cli) -> None:
 
 def test_every_command_takes_v_and_q_and_lists_its_choices() -> None:
     import typer
-    from fiedler.agent.cli import app
+    from fiedler.agent.cli.main import app
 
     root = typer.main.get_command(app)
     choices = {"clock": "<realtime|lockstep>", "model": "<create1|create2>",
@@ -401,7 +401,7 @@ def test_silence_watch_says_first_silent_and_again_once_each(
         monkeypatch: pytest.MonkeyPatch) -> None:
     import logging
 
-    from fiedler.agent.cli_support import EVENTS, SilenceWatch
+    from fiedler.agent.cli.common import EVENTS, SilenceWatch
 
     msgs: list[str] = []
 

@@ -61,7 +61,7 @@ def test_report_prints_the_same_summary_table_as_simulate(tmp_path: Path) -> Non
     assert "connected throughout" in sim.stderr and "connected throughout" in rep.stdout
     assert (tmp_path / "three_report" / "index.html").is_file()
     # The CLI's log: events for Foxglove's Log panel, and every Foxglove message conformant.
-    from fiedler.agent.recording import read_log
+    from fiedler.agent.log.recording import read_log
     from test_foxglove_conformance import foxglove_messages
 
     kinds = [(e.kind, e.robot_id) for e in read_log(out).events]
@@ -72,7 +72,7 @@ def test_report_prints_the_same_summary_table_as_simulate(tmp_path: Path) -> Non
 
 
 def test_live_status_table_keeps_its_units() -> None:
-    from fiedler.agent.status_view import status_table
+    from fiedler.agent.runtime.status_view import status_table
     from rich.console import Console
 
     console = Console(width=200, record=True, file=open(os.devnull, "w"))  # noqa: SIM115

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 from fiedler.agent.core.unicycle import limit_wheel_speeds, wheel_speeds
-from fiedler.agent.ports import BackendStatus, DriveBackend
+from fiedler.agent.interfaces import BackendStatus, DriveBackend
 from fiedler.bridge import open_interface as oi
 from fiedler.bridge.create_backend import CreateBackend, CreatePortError, describe_open_error
 from fiedler.bridge.virtual_create import VirtualCreate, VirtualCreateShell

@@ -7,8 +7,8 @@ import io
 from pathlib import Path
 
 import pytest
-from fiedler.agent.recording import read_log
-from fiedler.agent.report import compute_metrics
+from fiedler.agent.log.recording import read_log
+from fiedler.agent.report.pages import compute_metrics
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -112,7 +112,7 @@ def test_repair_makes_a_killed_writers_file_open_in_a_stock_reader(
     with cut.open("rb") as f, pytest.raises(Exception):  # noqa: B017 - any mcap error
         list(make_reader(f).iter_messages())
     fixed = tmp_path / "fixed.mcap"
-    from fiedler.agent.cli import app
+    from fiedler.agent.cli.main import app
 
     res = CliRunner().invoke(app, ["log", "repair", str(cut), str(fixed)])
     assert res.exit_code == 0, res.output

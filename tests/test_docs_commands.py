@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 import typer
-from fiedler.agent.cli import app
+from fiedler.agent.cli.main import app
 from typer._click.exceptions import MissingParameter, UsageError
 from typer.core import TyperGroup as Group
 from typer.exceptions import Exit

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 from e2e_support import finish, start_run
-from fiedler.agent.recording import read_log
-from fiedler.agent.verdict import COMPLETENESS_MIN, completeness
+from fiedler.agent.log.recording import read_log
+from fiedler.agent.report.verdict import COMPLETENESS_MIN, completeness
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 

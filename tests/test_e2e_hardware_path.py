@@ -26,7 +26,7 @@ import pytest
 import yaml
 from e2e_support import fleet_pids
 from fiedler.agent.config import ExperimentConfig, load_config, parse_config
-from fiedler.agent.recording import read_log
+from fiedler.agent.log.recording import read_log
 
 pytestmark = pytest.mark.e2e
 
@@ -246,7 +246,7 @@ def test_emulator_leaves_out_a_body_whose_truth_is_stale() -> None:
     """A stalled world must look like an occlusion, not like a fresh pose followed by a jump
     (which the gate would quarantine): the cache drops truths older than max_age_s."""
     from fiedler.agent.core.state import Pose2D
-    from fiedler.agent.wire import TruePose, encode
+    from fiedler.agent.net.wire import TruePose, encode
     from fiedler.mocap.vicon_emulator import TruePoseCache
 
     now = [100.0]

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 from e2e_support import CONFIGS, finish, start_run
-from fiedler.agent.live import parse_address
-from fiedler.agent.transport import free_tcp_ports
+from fiedler.agent.log.live import parse_address
+from fiedler.agent.net.transport import free_tcp_ports
 from websockets.exceptions import WebSocketException
 from websockets.sync.client import connect
 

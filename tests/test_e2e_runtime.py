@@ -24,9 +24,9 @@ from e2e_support import (
     true_xy,
     wait_for,
 )
-from fiedler.agent import wire
 from fiedler.agent.config import load_config
-from fiedler.agent.recording import read_log
+from fiedler.agent.log.recording import read_log
+from fiedler.agent.net import wire
 
 pytestmark = pytest.mark.e2e
 

@@ -22,11 +22,11 @@ import numpy as np
 import pytest
 import zenoh
 from e2e_support import CONFIGS, REPO, finish, fleet_pids, monitor_for_run, start_run, wait_for
-from fiedler.agent import wire
 from fiedler.agent.config import load_config
 from fiedler.agent.core.graph import bump_derivative
-from fiedler.agent.recording import read_log
-from fiedler.agent.transport import free_tcp_ports
+from fiedler.agent.log.recording import read_log
+from fiedler.agent.net import wire
+from fiedler.agent.net.transport import free_tcp_ports
 
 pytestmark = pytest.mark.e2e
 
@@ -92,7 +92,7 @@ class FrameWatch:
 
 
 def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_path: Path) -> None:
-    """Real-time `fiedler run` vs `fiedler.agent.simulator.simulate` on the same config and seed.
+    """Real-time `fiedler run` vs `simulator.simulate` on the same config and seed.
 
     Where the two differ (docs/runtime.md, "Lockstep"): the simulator applies command n over
     exactly [n·dt, (n+1)·dt]; in real time command n starts δ_n later, δ_n = mocap sampling of
@@ -119,7 +119,7 @@ def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_pat
     releases by hold time: the settling test on λ̂2 would make the release depend on message
     timing, which real time does not reproduce.
     """
-    from fiedler.agent.simulator import simulate
+    from fiedler.agent.sim.simulator import simulate
 
     cfg = load_config(RT_COMPARE)
     gen = monitor_for_run(tmp_path, RT_COMPARE, "--no-report")

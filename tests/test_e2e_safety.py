@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 import zenoh
 from e2e_support import CONFIGS, finish, fleet_pids, monitor_for_run, true_xy, wait_for
-from fiedler.agent import wire
 from fiedler.agent.config import load_config
-from fiedler.agent.recording import read_log
+from fiedler.agent.log.recording import read_log
+from fiedler.agent.net import wire
 
 FORMATION = CONFIGS / "runtime_three.yaml"
 ORPHAN_BOUND_S = 3.0  # [s] issue 10: no child of a dead `fiedler run` survives this long

@@ -24,9 +24,9 @@ from pathlib import Path
 import pytest
 import zenoh
 from e2e_support import CONFIGS, REPO, wait_for
-from fiedler.agent import wire
-from fiedler.agent.estop import EstopSender
-from fiedler.agent.transport import free_tcp_ports
+from fiedler.agent.net import wire
+from fiedler.agent.net.estop import EstopSender
+from fiedler.agent.net.transport import free_tcp_ports
 
 pytestmark = pytest.mark.e2e
 
@@ -192,7 +192,7 @@ def test_fiedler_estop_names_the_bridges_that_did_not_answer() -> None:
 
 
 def test_live_table_shows_who_is_estopped() -> None:
-    from fiedler.agent.status_view import status_table
+    from fiedler.agent.runtime.status_view import status_table
     from rich.console import Console
 
     statuses = {"bridge-1": {"state": "estop", "estop": True},

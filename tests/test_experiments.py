@@ -16,8 +16,8 @@ import pytest
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.core.graph import lambda2_of_positions
 from fiedler.agent.core.tick import TickParams
-from fiedler.agent.scenarios import random_case
-from fiedler.agent.simulator import SimResult, simulate
+from fiedler.agent.sim.scenarios import random_case
+from fiedler.agent.sim.simulator import SimResult, simulate
 
 pytestmark = pytest.mark.slow
 

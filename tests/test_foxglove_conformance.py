@@ -1,6 +1,6 @@
 """Every Foxglove-typed message of a log validates against Foxglove's official JSON Schemas.
 
-The schemas are @foxglove/schemas 2.1.0, vendored unmodified in agent/foxglove_schemas/ (see
+The schemas are @foxglove/schemas 2.1.0, vendored unmodified in agent/log/foxglove_schemas/ (see
 PROVENANCE.md there). The MCAP is read with the stock `mcap` reader, not with fiedler's, so
 what is checked is what Foxglove would see: schema name, encodings and every message body.
 """
@@ -21,11 +21,11 @@ import numpy as np
 import pytest
 from fiedler.agent.config import load_config
 from fiedler.agent.core.graph import weight_matrix
-from fiedler.agent.recording import LogWriter, read_log
+from fiedler.agent.log.recording import LogWriter, read_log
 from mcap.reader import make_reader
 
 REPO = Path(__file__).resolve().parents[1]
-OFFICIAL = REPO / "agent" / "foxglove_schemas"
+OFFICIAL = REPO / "agent" / "log" / "foxglove_schemas"
 CONFIGS = Path(__file__).resolve().parent / "configs"
 
 
@@ -87,7 +87,7 @@ def test_the_validator_rejects_what_the_old_writer_wrote() -> None:
 
 
 def _simulated_log(tmp_path: Path) -> Path:
-    from fiedler.agent.simulator import simulate
+    from fiedler.agent.sim.simulator import simulate
 
     cfg = load_config(CONFIGS / "runtime_three.yaml").with_overrides(duration_s=2.0)
     path = tmp_path / "sim.mcap"
@@ -186,7 +186,7 @@ def test_metadata_says_when_where_and_which_code(tmp_path: Path) -> None:
 
 def test_git_revision_is_unknown_without_git(monkeypatch: pytest.MonkeyPatch) -> None:
     """No git on PATH: the log is written anyway and says "unknown"."""
-    from fiedler.agent import recording
+    from fiedler.agent.log import recording
 
     recording._git_revision.cache_clear()
     monkeypatch.setenv("PATH", "/nonexistent")

@@ -1,4 +1,4 @@
-"""agent/core/jit_cache.py: `fiedler run` skips its warm-up only when the numba cache is known
+"""agent/runtime/jit_cache.py: `fiedler run` skips its warm-up only when the numba cache is known
 to hold this code's kernels for this config, on this machine."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from fiedler.agent.core import jit_cache
+from fiedler.agent.runtime import jit_cache
 
 
 @pytest.fixture
@@ -16,7 +16,7 @@ def cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     d = tmp_path / "numba"
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(d))
     core = tmp_path / "core"
-    shutil.copytree(Path(jit_cache.__file__).parent, core,
+    shutil.copytree(jit_cache._CORE, core,
                     ignore=shutil.ignore_patterns("__pycache__"))
     monkeypatch.setattr(jit_cache, "_CORE", core)
     return d

@@ -120,9 +120,10 @@ def test_view_lambda2_equals_eigvalsh(n):
         assert abs(got[1]) < 1e-12
 
 
-def test_warm_reports_its_time():
-    assert kernels.warm() >= 0.0
-    assert kernels.CACHE_DIR.name == "numba"
+def test_warm_compiles_every_kernel_it_names():
+    kernels.warm()
+    for name in ("tick_terms", "view_lambda2", "linkstate_estimate", "deliver", "step_unicycles"):
+        assert getattr(kernels, name).signatures, name  # a compiled (or cache-loaded) signature
 
 
 def test_compiled_world_step_equals_the_loopback_bridge_functions():

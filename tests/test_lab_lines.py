@@ -21,7 +21,7 @@ import tty
 from pathlib import Path
 
 import pytest
-from fiedler.agent.transport import free_tcp_ports
+from fiedler.agent.net.transport import free_tcp_ports
 from fiedler.mocap.vicon_datagram import pack_datagram
 
 pytestmark = pytest.mark.e2e

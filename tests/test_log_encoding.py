@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fiedler.agent.core.tick import Diagnostics
-from fiedler.agent.recording import LogWriter, _dumps, _yaw_quaternion
+from fiedler.agent.log.recording import LogWriter, _dumps, _yaw_quaternion
 from mcap.reader import make_reader
 from test_recording import small_config
 

@@ -1,4 +1,4 @@
-"""agent/mcap_writer.py against the `mcap` package: the stock reader (CRCs checked) must read
+"""agent/log/mcap_writer.py against the `mcap` package: the stock reader (CRCs checked) must read
 back exactly what was written, with the same summary the stock writer produces."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import random
 
 import pytest
 import zstandard
-from fiedler.agent.mcap_recover import scan
-from fiedler.agent.mcap_writer import ChunkedWriter
+from fiedler.agent.log.mcap_recover import scan
+from fiedler.agent.log.mcap_writer import ChunkedWriter
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
@@ -134,8 +134,8 @@ def test_unknown_compression_is_refused():
 
 @pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
 def test_the_chunk_reader_returns_what_mcaps_breakup_chunk_returns(compression):
-    """agent/mcap_recover.py reads chunks with struct; mcap's own breakup_chunk is the oracle."""
-    from fiedler.agent.mcap_recover import _chunk_records
+    """mcap_recover reads chunks with struct; mcap's own breakup_chunk is the oracle."""
+    from fiedler.agent.log.mcap_recover import _chunk_records
     from mcap.stream_reader import breakup_chunk
 
     rng = random.Random(7)

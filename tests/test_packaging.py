@@ -82,7 +82,7 @@ def test_installed_fiedler_simulates_a_shipped_config_from_an_empty_directory(
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
     where = subprocess.run(
         [str(venv / "bin" / "python"), "-c",
-         "import fiedler.agent.cli as c, fiedler.configs as k; print(c.__file__); "
+         "import fiedler.agent.cli.main as c, fiedler.configs as k; print(c.__file__); "
          "print(k.__file__)"],
         cwd=empty, env=env, capture_output=True, text=True, check=True).stdout.split()
     assert all(Path(w).is_relative_to(venv) for w in where), where  # not the checkout

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 from fiedler.agent.core.graph import weight_matrix
-from fiedler.agent.recording import LogWriter, read_log
-from fiedler.agent.report import (
+from fiedler.agent.log.recording import LogWriter, read_log
+from fiedler.agent.report.pages import (
     ANIMATION_MAX_FRAMES,
     SUMMARY_COLUMNS,
     build_figures,

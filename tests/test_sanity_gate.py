@@ -6,7 +6,7 @@ import math
 
 import pytest
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.ports import BodySample, MocapFrame
+from fiedler.agent.interfaces import BodySample, MocapFrame
 from fiedler.mocap.sanity import GateConfig, SanityGate
 
 IDS = {"create1": 1, "create2": 2}

@@ -26,18 +26,18 @@ import pytest
 import yaml
 import zenoh
 from e2e_support import REPO, fleet_pids, wait_for
-from fiedler.agent import wire
 from fiedler.agent.config import load_config, parse_config
-from fiedler.agent.estop import EstopSender
-from fiedler.agent.recording import read_log
-from fiedler.agent.security import (
+from fiedler.agent.log.recording import read_log
+from fiedler.agent.net import wire
+from fiedler.agent.net.estop import EstopSender
+from fiedler.agent.net.security import (
     SecurityError,
     acl_rules,
     init_credentials,
     load_identity,
     tls_config,
 )
-from fiedler.agent.transport import free_tcp_ports
+from fiedler.agent.net.transport import free_tcp_ports
 
 FOUR_HOLD = {
     "name": "secure_hold",

@@ -1,4 +1,4 @@
-"""Stop flags set by signals (agent/signals.py): the handler takes no lock, so a SIGTERM that
+"""Stop flags set by signals (runtime/signals.py): the handler takes no lock, so a SIGTERM that
 lands while the main thread is inside the stop event's own critical section still stops the
 process, where `Event.set()` in the handler deadlocks it (the naive control below)."""
 
@@ -17,7 +17,7 @@ import pytest
 # a thread inside `stop.wait(...)` between taking the condition and sleeping on it.
 CHILD = textwrap.dedent("""
     import os, signal, sys, threading, time
-    from fiedler.agent.signals import signal_event
+    from fiedler.agent.runtime.signals import signal_event
 
     def naive():
         stop = threading.Event()
@@ -77,7 +77,7 @@ def test_control_event_set_in_the_handler_deadlocks_there() -> None:
 def test_previous_handlers_come_back_and_the_relay_thread_ends() -> None:
     import threading
 
-    from fiedler.agent.signals import signal_event
+    from fiedler.agent.runtime.signals import signal_event
 
     before = signal.getsignal(signal.SIGUSR2)
     with signal_event([signal.SIGUSR2]) as stop:
@@ -96,7 +96,7 @@ def test_a_child_that_misses_its_stop_deadline_logs_its_stacks_before_the_kill(t
     (faulthandler) and go on running; the stack names the function it is stuck in."""
     script = textwrap.dedent("""
         import signal, sys, time
-        from fiedler.agent.signals import dump_stacks_on
+        from fiedler.agent.runtime.signals import dump_stacks_on
         dump_stacks_on()
         def stuck_in_teardown():
             print("ready", flush=True)

@@ -20,8 +20,8 @@ from fiedler.agent.core.graph import lambda2_of_positions
 from fiedler.agent.core.linkstate import empty_views, merge_views, view_lambda2
 from fiedler.agent.core.rounds import RoundBook, RoundData
 from fiedler.agent.core.tick import HEALTH_AUDIT, TickParams, initial_agent_state
-from fiedler.agent.scenarios import grid_case, random_case
-from fiedler.agent.simulator import SimResult, simulate
+from fiedler.agent.sim.scenarios import grid_case, random_case
+from fiedler.agent.sim.simulator import SimResult, simulate
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -230,7 +230,7 @@ def test_linkstate_releases_the_formation_on_the_hold_time_alone():
 def test_health_changes_are_events_in_the_log(tmp_path):
     """At the first tick no agent knows the fleet yet (incomplete view): untrusted, then
     trusted once the first messages are in; both land on /events, per robot."""
-    from fiedler.agent.recording import LogWriter, read_log
+    from fiedler.agent.log.recording import LogWriter, read_log
 
     cfg = load_config(CONFIGS / "formation.yaml")
     with LogWriter(tmp_path / "h.mcap", cfg, source="simulate") as log:

@@ -8,7 +8,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from fiedler.agent.ports import MocapFrame
+from fiedler.agent.interfaces import MocapFrame
 from fiedler.mocap.sanity import SanityGate
 from fiedler.mocap.udp_source import ViconUdpSource
 from hypothesis import HealthCheck, given, settings

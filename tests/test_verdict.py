@@ -10,10 +10,10 @@ from typing import Any
 
 import pytest
 import yaml
-from fiedler.agent.cli import app
+from fiedler.agent.cli.main import app
 from fiedler.agent.config import ConfigError, parse_config
-from fiedler.agent.recording import LogWriter, read_log
-from fiedler.agent.report import compute_metrics
+from fiedler.agent.log.recording import LogWriter, read_log
+from fiedler.agent.report.pages import compute_metrics
 from typer.testing import CliRunner
 
 FIEDLER = [sys.executable, "-m", "fiedler.agent.cli"]

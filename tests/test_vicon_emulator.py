@@ -9,8 +9,8 @@ import time
 import pytest
 from fiedler.agent.config import parse_config
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.ports import BodySample, MocapFrame
-from fiedler.agent.wire import TruePose, encode
+from fiedler.agent.interfaces import BodySample, MocapFrame
+from fiedler.agent.net.wire import TruePose, encode
 from fiedler.mocap.sanity import SanityGate
 from fiedler.mocap.udp_source import ViconUdpSource
 from fiedler.mocap.vicon_datagram import item_pose2d, parse_datagram

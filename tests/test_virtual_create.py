@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 
 import pytest
-from fiedler.agent import wire
 from fiedler.agent.core.state import Pose2D
+from fiedler.agent.net import wire
 from fiedler.bridge import open_interface as oi
 from fiedler.bridge.virtual_create import TruePosePublisher, VirtualCreate, VirtualCreateShell
 

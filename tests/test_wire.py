@@ -7,7 +7,7 @@ import math
 import struct
 
 import pytest
-from fiedler.agent import wire
+from fiedler.agent.net import wire
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

@@ -7,10 +7,10 @@ loop per agent. They are the production path of `fleet_tick` (and so of `fiedler
 `fiedler simulate`); tests/reference_tick.py keeps the numpy implementation and
 tests/test_kernels.py checks both agree to ~1e-12.
 
-Compilation: `cache=True` into NUMBA_CACHE_DIR, which this module sets (unless the user did)
-to a directory the project controls, ~/.cache/fiedler/numba. Several processes compiling the
-same cache at once race (numba #4807, #10128), so `fiedler run` calls `warm()` once before it
-spawns agents, unless agent/core/jit_cache.py's marker says the cache already holds this code
+Compilation: `cache=True`, into NUMBA_CACHE_DIR; the CLI sets it (unless the user did) to a
+directory the project controls, ~/.cache/fiedler/numba (agent/runtime/jit_cache.py).
+Several processes compiling the same cache at once race (numba #4807, #10128), so
+`fiedler run` calls `warm()` once before it spawns agents, unless agent/runtime/jit_cache.py's marker says the cache already holds this code
 for this config and machine; every later process loads the cache (~0.3 s). Every argument
 is passed on each call (omitted defaults cost ~70 µs of dispatch, runtime-facts.md §6).
 """
@@ -18,12 +18,6 @@ is passed on each call (omitted defaults cost ~70 µs of dispatch, runtime-facts
 from __future__ import annotations
 
 import math
-import os
-import time
-
-from fiedler.agent.core.jit_cache import CACHE_DIR
-
-os.environ.setdefault("NUMBA_CACHE_DIR", str(CACHE_DIR))
 
 import numba
 import numpy as np
@@ -535,13 +529,11 @@ def deliver(step: int, arrive: np.ndarray, ring_tick: np.ndarray, ring_pos: np.n
                             view_xy[i, r, 1] = ring_vxy[slot, j, r, 1]
 
 
-def warm(simulator: bool = True) -> float:
+def warm(simulator: bool = True) -> None:
     """Compile (or load from the cache) the kernels with the argument types the tick uses.
 
-    simulator=False: only those an agent needs (tick, λ2 of a view). Returns the seconds it
-    took: the first-ever compile, or the cache load afterwards.
+    simulator=False: only those an agent needs (tick, λ2 of a view).
     """
-    t0 = time.perf_counter()
     own = np.zeros((1, 3))
     xy = np.array([[[0.5, 0.0], [0.0, 0.5]]])
     ok = np.ones((1, 2), dtype=np.bool_)
@@ -555,7 +547,7 @@ def warm(simulator: bool = True) -> float:
     linkstate_estimate(np.zeros((1, 3, 2)), np.zeros((1, 3), dtype=np.int64), 0, 1, 0.7, 2.3,
                        np.zeros(1, dtype=np.bool_), 1e-6, 16, 32)
     if not simulator:
-        return time.perf_counter() - t0
+        return
     stamp = np.zeros((1, 3), dtype=np.int64)
     merge_delivered(np.zeros((1, 3, 2)), stamp, np.zeros((1, 3, 2)), stamp.copy(),
                     np.ones((1, 1), dtype=np.bool_))
@@ -567,4 +559,3 @@ def warm(simulator: bool = True) -> float:
             np.zeros((2, 2), dtype=np.int64), np.zeros((2, 2, 2, 2)),
             np.zeros((2, 2, 2), dtype=np.int64))
     step_unicycles(np.zeros((2, 3)), np.ones(2), np.ones(2), np.ones(2), 0.5, 0.01)
-    return time.perf_counter() - t0

@@ -22,7 +22,7 @@ import sys
 import time
 
 import zenoh
-from fiedler.agent import wire
+from fiedler.agent.net import wire
 
 
 def main() -> None:

@@ -17,8 +17,8 @@ import threading
 import time
 
 import zenoh
-from fiedler.agent import wire
-from fiedler.agent.signals import signal_event
+from fiedler.agent.net import wire
+from fiedler.agent.runtime.signals import signal_event
 
 
 def main() -> None:
@@ -27,8 +27,8 @@ def main() -> None:
     keys = wire.KeySpace(fleet)
     if len(sys.argv) > 5:
         from fiedler.agent.config import load_config
-        from fiedler.agent.security import session_security
-        from fiedler.agent.transport import zenoh_config
+        from fiedler.agent.net.security import session_security
+        from fiedler.agent.net.transport import zenoh_config
 
         cfg = load_config(sys.argv[5])
         c = zenoh_config(cfg.runtime, connect=[endpoint],

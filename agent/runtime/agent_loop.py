@@ -30,13 +30,13 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.tick import TickParams, agent_tick, health_names, initial_agent_state
-from fiedler.agent.recording import json_safe
-from fiedler.agent.streams import declare_logged_publisher
+from fiedler.agent.log.recording import json_safe
+from fiedler.agent.net import wire
+from fiedler.agent.net.streams import declare_logged_publisher
 
 log = logging.getLogger(__name__)
 

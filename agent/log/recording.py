@@ -40,8 +40,8 @@ import numpy as np
 import orjson
 from fiedler.agent.config import ExperimentConfig, parse_config
 from fiedler.agent.core.graph import weight_matrix
-from fiedler.agent.mcap_recover import scan
-from fiedler.agent.mcap_writer import COMPRESSIONS, ChunkedWriter
+from fiedler.agent.log.mcap_recover import scan
+from fiedler.agent.log.mcap_writer import COMPRESSIONS, ChunkedWriter
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 logger = logging.getLogger(__name__)
@@ -187,7 +187,7 @@ def _wall_clock(prefix: str) -> dict[str, str]:
 def _git_revision() -> tuple[str, str]:
     """(commit, dirty) of the git checkout this module runs from, or ("unknown", "unknown").
 
-    Only a checkout whose `agent/recording.py` is this very file counts (an installed copy
+    Only a checkout whose `agent/log/recording.py` is this very file counts (an installed copy
     inside some other repository must not report that repository). Never raises.
     """
     here = Path(__file__).resolve()
@@ -206,7 +206,7 @@ def _git_revision() -> tuple[str, str]:
         return out.stdout.strip() if out.returncode == 0 else None
 
     top = git("rev-parse", "--show-toplevel")
-    if not top or Path(top, "agent", "recording.py").resolve() != here:
+    if not top or Path(top, "agent", "log", here.name).resolve() != here:
         return "unknown", "unknown"
     rev = git("rev-parse", "HEAD")
     if not rev:
@@ -259,7 +259,7 @@ def _quaternion_yaw(q: Mapping[str, Any]) -> float:
 
 # --------------------------------------------------------------------------------------------
 # JSON Schemas. The foxglove.* schemas are Foxglove's official ones, vendored unmodified from
-# @foxglove/schemas (agent/foxglove_schemas/PROVENANCE.md) and registered as they are, so what
+# @foxglove/schemas (agent/log/foxglove_schemas/PROVENANCE.md) and registered as they are, so what
 # we write can be checked against what Foxglove defines. The fiedler.* schemas are our own; they
 # use "null" alongside "number" because NaN/inf are written as null.
 
@@ -272,7 +272,7 @@ recognises (schema encoding jsonschema, message encoding json)."""
 def _foxglove_schema_text(name: str) -> str:
     if name not in FOXGLOVE_SCHEMAS:
         raise KeyError(f"no vendored Foxglove schema {name!r}; have {FOXGLOVE_SCHEMAS}")
-    path = resources.files("fiedler.agent").joinpath(f"foxglove_schemas/{name}.json")
+    path = resources.files("fiedler.agent.log").joinpath(f"foxglove_schemas/{name}.json")
     return path.read_text(encoding="utf-8")
 
 
@@ -1076,7 +1076,7 @@ class LogData:
     """The recorder's stream accounting (None: in-process log, or a recorder that never
     closed the file)."""
     damage: dict[str, Any] | None = None
-    """What a damaged file lost (agent/mcap_recover.py); None for an undamaged file."""
+    """What a damaged file lost (agent/log/mcap_recover.py); None for an undamaged file."""
 
     def robot(self, robot_id: int) -> RobotLog:
         return self.robots[robot_id]
@@ -1102,7 +1102,7 @@ _Raw = tuple[int, int, bytes]  # log_time [ns], position in the file, JSON paylo
 def read_log(path: str | Path) -> LogData:
     """Read an experiment log written by `LogWriter`, from the MCAP file alone.
 
-    Every chunk is read and CRC-checked on its own (agent/mcap_recover.py): a damaged chunk
+    Every chunk is read and CRC-checked on its own (agent/log/mcap_recover.py): a damaged chunk
     costs its own messages only (`damage` names it, with its time range), a damaged record
     length is skipped by the chunk index or a forward scan, and a file without a footer (a
     writer killed mid-run) yields every complete chunk, with `truncated=True`. Messages are

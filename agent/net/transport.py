@@ -24,7 +24,7 @@ import zenoh
 from fiedler.agent.config import ConfigError, RuntimeConfig
 
 if TYPE_CHECKING:
-    from fiedler.agent.security import Identity
+    from fiedler.agent.net.security import Identity
 
 Security = tuple["Identity", dict[str, Any]]
 
@@ -78,15 +78,15 @@ def zenoh_config(
         _insert(cfg, "transport/link/tx/lease", rt.lease_ms)
         # Zenoh's default is 2 batches per priority and a drop after 1 ms: a burst of six
         # express mocap poses into the recorder's link on a loaded 2-core machine overflowed
-        # it (17 % of /tf lost). 16 batches absorb a burst; the drop rule stays (agent/streams.py
-        # recovers what is still dropped for the recorder).
+        # it (17 % of /tf lost). 16 batches absorb a burst; the drop rule stays
+        # (agent/net/streams.py recovers what is still dropped for the recorder).
         _insert(cfg, "transport/link/tx/queue/size", dict.fromkeys(_PRIORITIES, TX_QUEUE_BATCHES))
         # Zenoh reassembles messages of up to 1 GiB by default: a flood of huge samples would
         # sit in a process's memory before any fiedler code could reject it. No fiedler
         # record exceeds wire.MAX_PAYLOAD_BYTES (≈ 8 kB).
         _insert(cfg, "transport/link/rx/max_message_size", MAX_MESSAGE_BYTES)
     if security is not None:
-        from fiedler.agent.security import check_endpoints, tls_config
+        from fiedler.agent.net.security import check_endpoints, tls_config
 
         identity, acl = security
         check_endpoints([*listen_eps, *connect_eps])

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from fiedler.agent.cli_support import (
+from fiedler.agent.cli.common import (
     LogLevelOpt,
     QuietOpt,
     VerboseOpt,
@@ -21,12 +21,12 @@ from fiedler.agent.cli_support import (
     setup_logging,
     shipped_configs,
 )
-from fiedler.agent.cli_support import log_level as effective_level
+from fiedler.agent.cli.common import log_level as effective_level
+from fiedler.agent.cli.runtime import register as register_runtime
+from fiedler.agent.cli.security import register as register_keys
 from fiedler.agent.config import ConfigError, config_json_schema
 from fiedler.agent.core.estimator import EstimatorGainError
-from fiedler.agent.runtime_cli import register as register_runtime
-from fiedler.agent.security_cli import register as register_keys
-from fiedler.agent.verdict import EXIT_FAILED
+from fiedler.agent.report.verdict import EXIT_FAILED
 
 app = typer.Typer(
     name="fiedler",
@@ -85,7 +85,7 @@ def log_repair(
     record that could be read, with a fresh index, plus a `repair` metadata record naming
     what was lost. Exit code 1 when something was lost, 0 when SRC was only missing its end.
     """
-    from fiedler.agent.mcap_recover import repair
+    from fiedler.agent.log.mcap_recover import repair
 
     if not src.is_file():
         raise ConfigError(f"{src}: no such file")
@@ -181,8 +181,8 @@ def simulate(
     and the messages its peers published one tick earlier. Writes an MCAP log (open it in
     Foxglove) and, unless --no-report, a report directory next to it.
     """
-    from fiedler.agent.recording import LogWriter
-    from fiedler.agent.simulator import simulate as run_simulation
+    from fiedler.agent.log.recording import LogWriter
+    from fiedler.agent.sim.simulator import simulate as run_simulation
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -233,8 +233,8 @@ def simulate(
     wall = time.perf_counter() - t0
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s", markup=False)
     # The summary is computed from the log just written, by the same code as `fiedler report`.
-    from fiedler.agent.recording import read_log
-    from fiedler.agent.report import compute_metrics, print_summary, write_report
+    from fiedler.agent.log.recording import read_log
+    from fiedler.agent.report.pages import compute_metrics, print_summary, write_report
 
     data = read_log(out)
     if report:
@@ -281,9 +281,9 @@ def report(
 ) -> None:
     """Write the report (index.html, PNG plots, animation.gif, metrics.json) from an MCAP log
     and print the same summary table as `simulate` (reads nothing but the MCAP file)."""
-    from fiedler.agent.recording import LogFormatError
-    from fiedler.agent.report import write_report
-    from fiedler.agent.verdict import completeness_lines
+    from fiedler.agent.log.recording import LogFormatError
+    from fiedler.agent.report.pages import write_report
+    from fiedler.agent.report.verdict import completeness_lines
 
     setup_logging(effective_level(log_level, verbose, quiet), quiet)
     if log.is_dir():
@@ -298,7 +298,7 @@ def report(
     checks = metrics.get("checks", {})
     if quiet:
         return
-    from fiedler.agent.report import print_summary
+    from fiedler.agent.report.pages import print_summary
     from rich.console import Console
 
     console = Console()

@@ -7,7 +7,7 @@ This writer lays out the same records in the same places (MCAP spec: magic, head
 chunks each followed by their message indexes, metadata, data end, a summary with schemas,
 channels, statistics, chunk and metadata indexes, summary offsets, footer, magic), and
 serialises every record but Message with the `mcap` package's own record classes, so the
-stock reader and `agent/mcap_recover.py` read it unchanged (tests/test_mcap_writer.py reads
+stock reader and `agent/log/mcap_recover.py` read it unchanged (tests/test_mcap_writer.py reads
 its files back with `mcap.reader`, CRCs checked).
 """
 

@@ -6,8 +6,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from fiedler.agent.cli_support import QuietOpt, VerboseOpt, load_experiment, setup_logging
-from fiedler.agent.cli_support import log_level as effective_level
+from fiedler.agent.cli.common import QuietOpt, VerboseOpt, load_experiment, setup_logging
+from fiedler.agent.cli.common import log_level as effective_level
 
 keys_app = typer.Typer(help="Fleet credentials: a CA and one certificate per process identity.",
                        no_args_is_help=True)
@@ -37,7 +37,7 @@ def keys_init(
     YAML's folder): every command of that config uses TLS with mutual authentication and the
     fleet's access-control rules, and refuses to start without a valid certificate.
     """
-    from fiedler.agent.security import identities, init_credentials
+    from fiedler.agent.net.security import identities, init_credentials
 
     setup_logging(effective_level(None, verbose, quiet), quiet)
     _path, cfg = load_experiment(config)

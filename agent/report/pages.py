@@ -33,8 +33,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from fiedler.agent import verdict
-from fiedler.agent.recording import LogData, RobotLog, json_safe, read_log
+from fiedler.agent.log.recording import LogData, RobotLog, json_safe, read_log
+from fiedler.agent.report import verdict
 
 if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn: the summary needs none
     from matplotlib.axes import Axes

@@ -29,7 +29,7 @@ the same with short deadlines (every child gone within 3 s). No orphans however 
 orchestrator dies: every child is armed with PR_SET_PDEATHSIG = SIGTERM before exec, so a
 SIGKILLed `fiedler run` still makes each child stop its robot and exit. Afterwards the
 report is written (agent.report) and the exit code is 0 only if no process died, every
-process stopped cleanly and the verdict is clean (agent/verdict.py: connectivity, collisions,
+process stopped cleanly and the verdict is clean (agent/report/verdict.py: connectivity, collisions,
 releases and a complete log, stream by stream).
 """
 
@@ -56,12 +56,13 @@ from typing import Any
 
 import yaml
 import zenoh
-from fiedler.agent import verdict, wire
 from fiedler.agent.config import ExperimentConfig
-from fiedler.agent.estop import EstopSender
-from fiedler.agent.signals import DUMP_SIGNAL, signal_event
-from fiedler.agent.status_view import status_table
-from fiedler.agent.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
+from fiedler.agent.net import wire
+from fiedler.agent.net.estop import EstopSender
+from fiedler.agent.net.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
+from fiedler.agent.report import verdict
+from fiedler.agent.runtime.signals import DUMP_SIGNAL, signal_event
+from fiedler.agent.runtime.status_view import status_table
 from rich.console import Console
 from rich.live import Live
 from rich.markup import escape
@@ -493,7 +494,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     # Compile the tick once here before any agent starts, unless the cache is known to hold
     # it already: agents that all compiled at once would race on numba's cache
     # (runtime-facts.md §6); agents that only load it do not.
-    from fiedler.agent.core import jit_cache
+    from fiedler.agent.runtime import jit_cache
 
     def warm() -> None:
         # After the recorder, mocap and bridges are spawned (they import meanwhile), before
@@ -501,7 +502,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         key = hashlib.sha256(cfg.model_dump_json().encode()).hexdigest()
         if jit_cache.is_warm(key):
             return
-        from fiedler.agent.process import warm_up
+        from fiedler.agent.runtime.agent_loop import warm_up
 
         warm_s = warm_up(cfg)
         jit_cache.mark_warm(key)
@@ -576,7 +577,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     metrics = None
     if opts.report and out.exists():
         try:
-            from fiedler.agent.report import write_report
+            from fiedler.agent.report.pages import write_report
 
             metrics = write_report(out, report_dir)
         except Exception as err:  # a broken report must not hide the run's outcome
@@ -584,7 +585,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
             summary["report_error"] = str(err)
     checks = (metrics or {}).get("checks", {})
     summary["checks"] = checks
-    # The verdict (agent/verdict.py): safety checks and log completeness; a check that could
+    # The verdict (agent/report/verdict.py): safety checks and log completeness; a check that could
     # not be computed fails it too. Without a report (--no-report) only the processes judge.
     safety_failed = list((metrics or {}).get("verdict", {}).get("failed", []))
     if opts.report and metrics is None:
@@ -605,7 +606,7 @@ def _check_credentials(cfg: ExperimentConfig, opts: RunOptions) -> Any:
     """Security on: every child's identity is checked here, so a missing or expired
     certificate stops the run in one line before any process starts; returns the
     orchestrator's own (operator) session security, or None when security is off."""
-    from fiedler.agent.security import credentials_dir, load_identity, session_security
+    from fiedler.agent.net.security import credentials_dir, load_identity, session_security
 
     d = credentials_dir(cfg, opts.config_path)
     if d is None:

@@ -3,7 +3,7 @@
 starts, and the one line that a lab command prints when something appears or goes silent.
 
 Every check here raises ConfigError with one line that names the flag (or file), the value and
-the rule; `fiedler.agent.cli.main` turns it into `error: ...` and exit code 2.
+the rule; `fiedler.agent.cli.main.main` turns it into `error: ...` and exit code 2.
 """
 
 from __future__ import annotations

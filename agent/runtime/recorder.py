@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from fiedler.agent import wire
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core.graph import (
     algebraic_connectivity,
@@ -37,8 +36,9 @@ from fiedler.agent.core.graph import (
     weight_matrix,
 )
 from fiedler.agent.core.health import health_event
-from fiedler.agent.recording import LogWriter
-from fiedler.agent.streams import (
+from fiedler.agent.log.recording import LogWriter
+from fiedler.agent.net import wire
+from fiedler.agent.net.streams import (
     StreamBook,
     declare_logged_publisher,
     declare_recovering_subscriber,
@@ -52,7 +52,7 @@ FIFO_CAPACITY = 8_000
 at 100 Hz. With Zenoh's receive limit (transport.MAX_MESSAGE_BYTES) the queue holds at most
 FIFO_CAPACITY × 64 KiB whatever arrives, and only payloads of at most MAX_PAYLOAD_BYTES are
 copied out: the recorder's memory stays bounded. When the queue is full Zenoh holds back on
-the link; the publishers' caches (agent/streams.py) then cover the gap."""
+the link; the publishers' caches (agent/net/streams.py) then cover the gap."""
 DRAIN_BATCH = 2000
 IDLE_SLEEP_S = 0.002
 STOP_DRAIN_S = 0.5

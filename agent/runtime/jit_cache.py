@@ -6,6 +6,15 @@ interpreter importing numba and loading every kernel costs 1.3 s on the run's cr
 after a successful warm-up and names everything the compiled code depends on, so an edited
 kernel, another numba or Python, or another CPU means "not warm" and the run compiles once
 before any agent starts, as before (numba #4807: processes compiling one cache at once race).
+
+numba keys its cache on the source file's path, and checks the file's modification time and
+size against the index (numba/core/caching.py, `_CacheLocator` and `_index_name`): a second
+checkout of the same revision has the same sources but none of the cache. So the fingerprint
+names the core's directory and each file's mtime and size, not only its bytes.
+
+This is a shell: it reads files and the environment. The core's kernels only say `cache=True`;
+`use_project_cache()` points numba at the project's directory, and the CLI calls it before
+anything imports numba.
 """
 
 from __future__ import annotations
@@ -23,11 +32,17 @@ CACHE_DIR = Path(
     or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "fiedler" / "numba"
 )
 MARKER_NAME = "fiedler-warm.json"
-_CORE = Path(__file__).resolve().parent  # agent/core: the kernels and every caller's types
+_CORE = Path(__file__).resolve().parents[1] / "core"  # the kernels and every caller's types
+
+
+def use_project_cache() -> None:
+    """Point numba's cache at ~/.cache/fiedler/numba unless the user chose NUMBA_CACHE_DIR; must
+    run before numba is imported (numba reads it once, at import)."""
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(CACHE_DIR))
 
 
 def numba_cache_dir() -> Path:
-    """The directory numba writes to (NUMBA_CACHE_DIR wins, as kernels.py leaves it)."""
+    """The directory numba writes to (NUMBA_CACHE_DIR wins over the project's default)."""
     return Path(os.environ.get("NUMBA_CACHE_DIR") or CACHE_DIR)
 
 
@@ -43,8 +58,8 @@ def _cpu() -> str:
 
 
 def fingerprint() -> str:
-    """A hash of what the cached machine code depends on: the core's sources, numba, llvmlite,
-    numpy, Python and the CPU."""
+    """A hash of what the cached machine code depends on: the core's sources where they lie
+    (path, mtime, size and bytes), numba, llvmlite, numpy, Python and the CPU."""
     h = hashlib.sha256()
     for part in (sys.version, platform.machine(), _cpu()):
         h.update(part.encode())
@@ -53,8 +68,10 @@ def fingerprint() -> str:
             h.update(f"{dist}={metadata.version(dist)}".encode())
         except metadata.PackageNotFoundError:
             h.update(f"{dist}=?".encode())
+    h.update(str(_CORE).encode())
     for src in sorted(_CORE.glob("*.py")):
-        h.update(src.name.encode())
+        st = src.stat()
+        h.update(f"{src.name} {st.st_mtime_ns} {st.st_size}".encode())
         h.update(src.read_bytes())
     return h.hexdigest()
 

@@ -12,7 +12,7 @@ A run is a clean result only when every check in `VERDICT_CHECKS` holds:
   long enough that it should have been (release.hold_s + `RELEASE_GRACE_S`).
 * ``log_complete``: the log is not truncated, covers the experiment's duration (to
   `DURATION_TOLERANCE_S`) and every recorded stream holds at least `COMPLETENESS_MIN` of what
-  its publisher sent (by the publishers' sequence numbers, agent/streams.py).
+  its publisher sent (by the publishers' sequence numbers, agent/net/streams.py).
 
 A check that cannot be computed (no fleet data at all) is ``None`` and fails the verdict too:
 a log that cannot show the fleet was safe is not a clean result.
@@ -146,7 +146,7 @@ def finite_min(a: np.ndarray) -> float | None:
 
 
 def completeness_lines(comp: dict[str, Any] | None) -> list[str]:
-    """What `run` and `report` print about the log's completeness (agent/verdict.py)."""
+    """What `run` and `report` print about the log's completeness (agent/report/verdict.py)."""
     if not comp:
         return []
     lines = []

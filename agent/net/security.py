@@ -31,8 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fiedler.agent import wire
 from fiedler.agent.config import ConfigError, ExperimentConfig
+from fiedler.agent.net import wire
 
 CA_CERT = "ca.pem"
 CA_KEY = "ca.key"
@@ -260,7 +260,7 @@ def acl_rules(cfg: ExperimentConfig, keys: wire.KeySpace) -> dict[str, Any]:
          "messages": ["put", "delete", "declare_subscriber", "liveliness_token",
                       "declare_queryable", "query", *LIVELINESS_MSGS],
          "key_exprs": [keys.all]},
-        # The recorder's miss recovery (agent/streams.py): publishers announce their cache
+        # The recorder's miss recovery (agent/net/streams.py): publishers announce their cache
         # (queryable, liveliness, heartbeat puts) under <key>/@adv/**, the recorder queries it.
         {"id": "adv-out", "permission": "allow", "flows": ["egress"],
          "messages": ["declare_queryable", "query", "reply", "put", "liveliness_token",

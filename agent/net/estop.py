@@ -18,7 +18,7 @@ import time
 from dataclasses import dataclass, field
 
 import zenoh
-from fiedler.agent import wire
+from fiedler.agent.net import wire
 
 PERIOD_S = 0.02  # [s] repetition period until acknowledged
 TIMEOUT_S = 2.0  # [s] give up (and say who did not answer) after this

@@ -1,11 +1,11 @@
 """Runtime commands of `fiedler`: agent, bridge, mocap, record, run, estop, router,
 virtual-create, vicon-emulator.
 
-This module is part of the composition root (registered from agent/cli.py): it is where the
+This module is part of the composition root (registered from agent/cli/main.py): it is where the
 agent, bridge and mocap packages are joined, each process gets its Zenoh session
 (agent.transport) and its stop flag (SIGINT/SIGTERM), and backends and pose sources are picked
-by name. The services themselves live in agent/process.py, bridge/service.py,
-mocap/service.py, agent/recorder.py and agent/orchestrator.py.
+by name. The services themselves live in agent/runtime/agent_loop.py, bridge/service.py,
+mocap/service.py, agent/runtime/recorder.py and agent/runtime/orchestrator.py.
 """
 
 from __future__ import annotations
@@ -26,8 +26,7 @@ from typing import Annotated
 
 import typer
 import zenoh
-from fiedler.agent import wire
-from fiedler.agent.cli_support import (
+from fiedler.agent.cli.common import (
     BridgeBackend,
     Clock,
     LogLevelOpt,
@@ -52,9 +51,10 @@ from fiedler.agent.cli_support import (
 )
 from fiedler.agent.config import ConfigError, ExperimentConfig
 from fiedler.agent.core.state import Pose2D
-from fiedler.agent.ports import DriveBackend, PoseSource
-from fiedler.agent.signals import dump_stacks_on, signal_event
-from fiedler.agent.transport import open_session, zenoh_config
+from fiedler.agent.interfaces import DriveBackend, PoseSource
+from fiedler.agent.net import wire
+from fiedler.agent.net.transport import open_session, zenoh_config
+from fiedler.agent.runtime.signals import dump_stacks_on, signal_event
 
 log = logging.getLogger(__name__)
 
@@ -187,7 +187,7 @@ def _serve(
 
     config_path: the experiment file, where a relative `security.credentials` is resolved.
     """
-    from fiedler.agent.security import session_security
+    from fiedler.agent.net.security import session_security
 
     keys = wire.KeySpace(fleet_name(cfg, fleet))
     zc = zenoh_config(cfg.runtime, listen=listen or (), connect=connect or (), mode=mode,
@@ -369,7 +369,7 @@ def _serve_virtual_robot(
     if not (hz > 0 and hz <= rate_hz):
         raise ConfigError(f"--truth-hz must be in (0, --rate-hz = {rate_hz}], got {hz}")
     every = max(1, round(rate_hz / hz))
-    from fiedler.agent.security import session_security
+    from fiedler.agent.net.security import session_security
 
     keys = wire.KeySpace(fleet_name(cfg, fleet))
     name = f"vcreate-{robot_id}"
@@ -386,7 +386,7 @@ def _serve_virtual_robot(
                                         if f.name != "opcodes"}}
 
     with stop_on_signals() as stop, open_session(zc) as session:
-        from fiedler.agent.streams import declare_logged_publisher
+        from fiedler.agent.net.streams import declare_logged_publisher
 
         pub = declare_logged_publisher(session, keys.truth(robot_id), express=True,
                                        rate_hz=rate_hz / max(every, 1))
@@ -450,7 +450,7 @@ def register(app: typer.Typer) -> None:
         SIGTERM publishes a zero command, closes the session and exits 0. Says what it waits
         for, and when a peer, the mocap or its own pose appears or goes silent.
         """
-        from fiedler.agent.process import AgentLoop
+        from fiedler.agent.runtime.agent_loop import AgentLoop
 
         _setup_logging(log_level, verbose, quiet)
         path, cfg = load_experiment(config)
@@ -656,8 +656,8 @@ def register(app: typer.Typer) -> None:
         Every published stream is numbered (zenoh-ext); the log's `completeness` record says
         per stream how many records were expected, recorded, recovered and missing.
         """
-        from fiedler.agent.live import LiveView, parse_address
-        from fiedler.agent.recorder import Recorder
+        from fiedler.agent.log.live import LiveView, parse_address
+        from fiedler.agent.runtime.recorder import Recorder
 
         _setup_logging(log_level, verbose, quiet)
         _path, cfg = load_experiment(config)
@@ -709,7 +709,7 @@ def register(app: typer.Typer) -> None:
         line names the bridges that did not). With security on it needs the operator
         certificate.
         """
-        from fiedler.agent.estop import EstopSender
+        from fiedler.agent.net.estop import EstopSender
 
         _setup_logging(log_level, verbose, quiet)
         path, cfg = load_experiment(config)
@@ -749,7 +749,7 @@ def register(app: typer.Typer) -> None:
         Point every process at it with --connect tcp/<router-host>:7447 (tls/… with security).
         """
         from fiedler.agent.config import RuntimeConfig
-        from fiedler.agent.security import session_security
+        from fiedler.agent.net.security import session_security
 
         _setup_logging(log_level, verbose, quiet, default="info")
         sec = None
@@ -998,8 +998,13 @@ def register(app: typer.Typer) -> None:
         log: README "Exit codes"). Everything each process would refuse is checked before
         the first one starts.
         """
-        from fiedler.agent.live import parse_address
-        from fiedler.agent.orchestrator import RunOptions, check_options, default_out, run_fleet
+        from fiedler.agent.log.live import parse_address
+        from fiedler.agent.runtime.orchestrator import (
+            RunOptions,
+            check_options,
+            default_out,
+            run_fleet,
+        )
 
         level = _setup_logging(log_level, verbose, quiet)
         path, cfg = load_experiment(config)

@@ -41,7 +41,7 @@ from fiedler.agent.core.tick import (
     health_event,
     initial_agent_state,
 )
-from fiedler.agent.recording import TickBlock
+from fiedler.agent.log.recording import TickBlock
 
 FloatArray = npt.NDArray[np.float64]
 
