@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import pytest
@@ -13,11 +12,7 @@ from fiedler.mocap.errors import ReplayFormatError
 REPO = Path(__file__).resolve().parents[1]
 
 
-def fixtures_dir() -> Path | None:
-    """../shared/fixtures from the repo root (or $FIEDLER_FIXTURES), None when absent."""
-    candidates = [Path(os.environ["FIEDLER_FIXTURES"])] if "FIEDLER_FIXTURES" in os.environ else []
-    candidates += [REPO.parent / "shared" / "fixtures", Path("/work/shared/fixtures")]
-    return next((c for c in candidates if c.is_dir()), None)
+FIXTURES = REPO / "tests" / "fixtures"  # real third-party exports: tests/fixtures/PROVENANCE.md
 
 
 # Truth: frame, (x_mm, y_mm, yaw_deg) for create1 and create2; None = occluded.
@@ -181,11 +176,8 @@ def test_paced_replay_waits_on_the_injected_clock(tmp_path: Path) -> None:
      r"section 'Devices' .*2000 Hz, 38 analog device channels in V"),
 ])
 def test_real_nexus_fixtures_are_refused_with_what_was_found(name: str, found: str) -> None:
-    d = fixtures_dir()
-    if d is None or not (d / name).is_file():
-        pytest.skip(f"third-party fixture {name} not found next to the repository")
     with pytest.raises(ReplayFormatError, match=r"no rigid-body section.*" + found):
-        CsvReplaySource(d / name, speed=None)
+        CsvReplaySource(FIXTURES / name, speed=None)
 
 
 def test_sub_frame_rows_and_a_cut_off_last_row() -> None:

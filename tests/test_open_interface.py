@@ -12,15 +12,12 @@ from fiedler.bridge import open_interface as oi
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-# The shared fixtures live next to the repository: <repo>/../shared/fixtures/oi_vectors.json.
-_REPO = Path(__file__).resolve().parents[1]
-VECTORS_PATH = _REPO.parent / "shared" / "fixtures" / "oi_vectors.json"
+# Third-party OI byte vectors, each naming its source: tests/fixtures/PROVENANCE.md.
+VECTORS_PATH = Path(__file__).resolve().parent / "fixtures" / "oi_vectors.json"
 
 
 @pytest.fixture(scope="module")
 def vectors() -> dict[str, dict]:
-    if not VECTORS_PATH.is_file():
-        pytest.skip(f"third-party OI vectors not found at {VECTORS_PATH} (shared/ absent)")
     data = json.loads(VECTORS_PATH.read_text(encoding="utf-8"))
     return {v["id"]: v for v in data["vectors"]} | {"__layout__": data}
 
@@ -123,7 +120,7 @@ def test_bad_command_arguments_raise_oierror_carrying_the_value() -> None:
         oi.sensors(300)
 
 
-# --- third-party vectors (/work/shared/fixtures/oi_vectors.json) ----------------------------
+# --- third-party vectors (tests/fixtures/oi_vectors.json) -----------------------------------
 
 ENCODER_VECTORS = {
     "spec2_drive_reverse_arc": lambda: oi.drive(-200, 500),
