@@ -7,12 +7,17 @@ on (protocols.md §3: peers do not forward between two other peers; gossip lets 
 
 `open_session` is a context manager that always closes the session: an open session with
 callback subscribers hangs interpreter exit, and atexit cannot close it (protocols.md §3).
+Before the process's first session it caps Zenoh's own runtime threads (`LEAN_RUNTIME`) unless
+ZENOH_RUNTIME is set: an agent's CPU per frame fell from 1.76 to 1.15 ms with it, since each
+of Zenoh's default pools (rx, tx, net, acc, app) keeps threads awake for a few messages per
+10 ms (bench/cost.py, docs/runtime.md "What a robot costs").
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 import socket
 from collections.abc import Iterator, Sequence
@@ -29,6 +34,15 @@ if TYPE_CHECKING:
 Security = tuple["Identity", dict[str, Any]]
 
 log = logging.getLogger(__name__)
+
+LEAN_RUNTIME = (
+    "(rx:(handover: app),acc:(handover: app),net:(handover: app),"
+    "app:(worker_threads: 1,max_blocking_threads: 1),"
+    "tx:(worker_threads: 1,max_blocking_threads: 1))"
+)
+"""Zenoh's runtime pools for one robot's process: receive, accept and network work handed to one
+`app` worker, one `tx` worker (zenoh's ZENOH_RUNTIME syntax; read when the first session opens).
+Set ZENOH_RUNTIME (e.g. to "()") to use Zenoh's defaults instead."""
 
 
 def zenoh_config(
@@ -143,6 +157,7 @@ def zenoh_message(err: BaseException) -> str:
 @contextmanager
 def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and close it on every exit path."""
+    os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as err:

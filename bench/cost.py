@@ -1,0 +1,201 @@
+"""What a robot costs: CPU per 10 ms frame, RSS and threads of every process of `fiedler run`.
+
+Runs `fiedler run CONFIG` (real-time clock, loopback bridges, simulated mocap), waits until the
+fleet moves, then reads /proc/<pid>/stat and /proc/<pid>/task/*/stat of every child over a
+window: CPU [ms] per frame (1/rate_hz) per process, summed by role, and per thread name, so the
+share of Zenoh's own threads (rx-*, tx-*, net-*, app-*, acc-*) against the Python thread shows.
+
+    .venv/bin/python bench/cost.py configs/formation.yaml --window 10 --from 11
+    .venv/bin/python bench/cost.py configs/formation.yaml --cpu-quota-us 1000 --period-us 20000
+
+--cpu-quota-us puts every agent, once it runs, in its own cgroup v1 `cpu` group with that quota
+per period (an onboard computer's budget, docs/runtime.md "What a robot costs").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CLK = os.sysconf("SC_CLK_TCK")
+CGROUP = Path("/sys/fs/cgroup/cpu")
+
+
+def _stat(path: str) -> tuple[str, float] | None:
+    """(comm, user+system CPU seconds) of a /proc stat file, None if it is gone."""
+    try:
+        text = Path(path).read_text()
+    except OSError:
+        return None
+    comm = text[text.index("(") + 1:text.rindex(")")]
+    f = text[text.rindex(")") + 2:].split()
+    return comm, (int(f[11]) + int(f[12])) / CLK
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def children(fleet: str) -> dict[int, str]:
+    """pid → role name ("agent-3", "bridge-1", "mocap", "record") of the fleet's processes."""
+    out: dict[int, str] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            argv = Path(f"/proc/{entry}/cmdline").read_bytes().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if "fiedler.agent.cli" not in argv or fleet not in argv:
+            continue
+        role = argv[argv.index("fiedler.agent.cli") + 1]
+        if role == "run":
+            continue
+        rid = argv[argv.index("--id") + 1] if "--id" in argv else ""
+        out[int(entry)] = f"{role}-{rid}" if rid else role
+    return out
+
+
+def snapshot(pids: dict[int, str]) -> dict[int, dict[str, float]]:
+    """pid → {thread name: CPU seconds} (threads of one name summed) and "_total"."""
+    snap: dict[int, dict[str, float]] = {}
+    for pid in pids:
+        threads: dict[str, float] = defaultdict(float)
+        try:
+            tids = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for tid in tids:
+            st = _stat(f"/proc/{pid}/task/{tid}/stat")
+            if st is not None:
+                threads[st[0].rstrip("0123456789-")] += st[1]
+        tot = _stat(f"/proc/{pid}/stat")
+        if tot is not None:
+            threads["_total"] = tot[1]
+            threads["_threads"] = len(tids)
+            snap[pid] = dict(threads)
+    return snap
+
+
+def limit_cpu(pid: int, quota_us: int, period_us: int) -> bool:
+    """Put `pid` in its own cgroup v1 cpu group with quota/period; False where not writable."""
+    g = CGROUP / f"fiedler-bench-{pid}"
+    try:
+        g.mkdir(exist_ok=True)
+        (g / "cpu.cfs_period_us").write_text(str(period_us))
+        (g / "cpu.cfs_quota_us").write_text(str(quota_us))
+        (g / "cgroup.procs").write_text(str(pid))
+        return True
+    except OSError:
+        return False
+
+
+def release_cgroups() -> None:
+    for g in CGROUP.glob("fiedler-bench-*"):
+        try:
+            g.rmdir()
+        except OSError:
+            pass
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "formation.yaml"))
+    ap.add_argument("--from", dest="t_from", type=float, default=11.0,
+                    help="seconds after the first command at which the window opens")
+    ap.add_argument("--window", type=float, default=10.0)
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--cpu-quota-us", type=int, default=0)
+    ap.add_argument("--period-us", type=int, default=20000)
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here too")
+    ap.add_argument("extra", nargs="*", help="more `fiedler run` options (after --)")
+    a = ap.parse_args()
+    import yaml
+
+    rate = float(yaml.safe_load(Path(a.config).read_text()).get("rate_hz", 100.0))
+    frame_s = 1.0 / rate
+    fleet = f"cost{os.getpid()}"
+    duration = a.duration if a.duration is not None else a.t_from + a.window + 5.0
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "cost.mcap"
+        argv = [sys.executable, "-m", "fiedler.agent.cli", "run", a.config, "--fleet", fleet,
+                "--duration", str(duration), "--out", str(out), "--no-report", *a.extra]
+        t_start = time.monotonic()
+        run = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               start_new_session=True)
+        try:
+            pids: dict[int, str] = {}
+            while time.monotonic() - t_start < 60 and len(
+                    [r for r in pids.values() if r.startswith("agent")]) == 0:
+                time.sleep(0.2)
+                pids = children(fleet)
+            time.sleep(1.0)
+            pids = children(fleet)
+            limited = 0
+            if a.cpu_quota_us:
+                limited = sum(limit_cpu(p, a.cpu_quota_us, a.period_us)
+                              for p, r in pids.items() if r.startswith("agent"))
+            time.sleep(max(0.0, a.t_from - 1.0))
+            s0, t0 = snapshot(pids), time.monotonic()
+            time.sleep(a.window)
+            s1, t1 = snapshot(pids), time.monotonic()
+            rss = {p: _rss_mb(p) for p in pids}
+            text, _ = run.communicate(timeout=duration + 120)
+        finally:
+            if run.poll() is None:
+                os.killpg(run.pid, signal.SIGINT)
+                run.wait(30)
+            release_cgroups()
+    frames = (t1 - t0) / frame_s
+    by_role: dict[str, list[dict[str, float]]] = defaultdict(list)
+    for pid, role in sorted(pids.items(), key=lambda kv: kv[1]):
+        if pid not in s0 or pid not in s1:
+            continue
+        d = {k: 1e3 * (s1[pid].get(k, 0.0) - s0[pid].get(k, 0.0)) / frames
+             for k in s1[pid] if not k.startswith("_threads")}
+        d["_threads"] = s1[pid]["_threads"]
+        d["_rss_mb"] = rss[pid]
+        by_role[role.split("-")[0]].append(d)
+    result: dict[str, dict[str, float]] = {}
+    print(f"{Path(a.config).name}: CPU per {1e3 * frame_s:.0f} ms frame over {t1 - t0:.1f} s"
+          + (f", {limited} agents held to {a.cpu_quota_us} µs per {a.period_us} µs"
+             if a.cpu_quota_us else ""))
+    for role, rows in by_role.items():
+        tot = [r["_total"] for r in rows]
+        threads = sorted({k for r in rows for k in r if not k.startswith("_")},
+                         key=lambda k: -sum(r.get(k, 0.0) for r in rows))
+        share = ", ".join(f"{k} {sum(r.get(k, 0.0) for r in rows) / len(rows):.3f}"
+                          for k in threads[:6])
+        result[role] = {"ms_per_frame_mean": sum(tot) / len(tot), "ms_per_frame_max": max(tot),
+                        "rss_mb_max": max(r["_rss_mb"] for r in rows),
+                        "threads": max(r["_threads"] for r in rows), "n": len(rows)}
+        print(f"  {role:8s} ×{len(rows):2d}: {sum(tot) / len(tot):.3f} ms mean, {max(tot):.3f} max;"
+              f" RSS ≤ {result[role]['rss_mb_max']:.0f} MB; {int(result[role]['threads'])} threads;"
+              f" by thread: {share}")
+    total = sum(r["_total"] for rows in by_role.values() for r in rows) * frames / (t1 - t0) / 1e3
+    print(f"  all processes: {total:.2f} cores")
+    tail = [ln for ln in text.splitlines() if "released" in ln or "missed" in ln or "error" in ln]
+    print("\n".join(tail[-12:]))
+    if a.json:
+        a.json.write_text(json.dumps({"config": a.config, "roles": result, "cores": total,
+                                      "quota_us": a.cpu_quota_us, "period_us": a.period_us},
+                                     indent=1))
+
+
+if __name__ == "__main__":
+    main()
