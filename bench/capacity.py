@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import yaml
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -82,7 +82,7 @@ def release_time(name: str, kind: str) -> float:
 
 def run_release_time(name: str, kind: str) -> float:
     """Latest robot release [s] of a real-time `fiedler run` of a shipped config."""
-    from fiedler.agent.log.recording import read_log
+    from fiedler.agent.log.reader import read_log
 
     with tempfile.TemporaryDirectory() as tmp:
         cfg_path = Path(tmp) / f"{name}.yaml"

@@ -13,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 from fiedler.agent.report import pages as report
 
 

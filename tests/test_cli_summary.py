@@ -61,7 +61,7 @@ def test_report_prints_the_same_summary_table_as_simulate(tmp_path: Path) -> Non
     assert "connected throughout" in sim.stderr and "connected throughout" in rep.stdout
     assert (tmp_path / "three_report" / "index.html").is_file()
     # The CLI's log: events for Foxglove's Log panel, and every Foxglove message conformant.
-    from fiedler.agent.log.recording import read_log
+    from fiedler.agent.log.reader import read_log
     from test_foxglove_conformance import foxglove_messages
 
     kinds = [(e.kind, e.robot_id) for e in read_log(out).events]

@@ -7,7 +7,7 @@ import io
 from pathlib import Path
 
 import pytest
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 from fiedler.agent.report.pages import compute_metrics
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message

@@ -5,7 +5,7 @@ ViconUdpSource → sanity gate), as separate OS processes on real Zenoh sessions
 
 Each test has its own fleet namespace (hence its own Zenoh keys) and free ports chosen by
 `fiedler run`, and waits only on process exit with a deadline. Checks come from the recorded
-MCAP (agent.recording.read_log), run.json and the per-process logs.
+MCAP (agent.log.reader.read_log), run.json and the per-process logs.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import pytest
 import yaml
 from e2e_support import fleet_pids
 from fiedler.agent.config import ExperimentConfig, load_config, parse_config
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 
 pytestmark = pytest.mark.e2e
 

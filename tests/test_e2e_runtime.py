@@ -25,7 +25,7 @@ from e2e_support import (
     wait_for,
 )
 from fiedler.agent.config import load_config
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
 
 pytestmark = pytest.mark.e2e

@@ -24,7 +24,7 @@ import zenoh
 from e2e_support import CONFIGS, REPO, finish, fleet_pids, monitor_for_run, start_run, wait_for
 from fiedler.agent.config import load_config
 from fiedler.agent.core.graph import bump_derivative
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
 from fiedler.agent.net.transport import free_tcp_ports
 

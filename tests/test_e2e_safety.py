@@ -18,7 +18,7 @@ import pytest
 import zenoh
 from e2e_support import CONFIGS, finish, fleet_pids, monitor_for_run, true_xy, wait_for
 from fiedler.agent.config import load_config
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
 
 FORMATION = CONFIGS / "runtime_three.yaml"

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from e2e_support import CONFIGS, finish, fleet_pids, lockstep_deviation, monitor_for_run, wait_for
 from fiedler.agent.config import load_config
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 from fiedler.agent.sim.simulator import simulate
 
 pytestmark = pytest.mark.e2e

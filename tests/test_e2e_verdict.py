@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from e2e_support import CONFIGS, finish, start_run
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 from fiedler.agent.config import load_config
 from fiedler.agent.core.graph import weight_matrix
-from fiedler.agent.log.recording import LogWriter, read_log
+from fiedler.agent.log.reader import read_log
+from fiedler.agent.log.writer import LogWriter
 from mcap.reader import make_reader
 
 REPO = Path(__file__).resolve().parents[1]
@@ -186,14 +187,14 @@ def test_metadata_says_when_where_and_which_code(tmp_path: Path) -> None:
 
 def test_git_revision_is_unknown_without_git(monkeypatch: pytest.MonkeyPatch) -> None:
     """No git on PATH: the log is written anyway and says "unknown"."""
-    from fiedler.agent.log import recording
+    from fiedler.agent.log import layout
 
-    recording._git_revision.cache_clear()
+    layout._git_revision.cache_clear()
     monkeypatch.setenv("PATH", "/nonexistent")
     try:
-        prov = recording.provenance()
+        prov = layout.provenance()
     finally:
-        recording._git_revision.cache_clear()
+        layout._git_revision.cache_clear()
     assert prov["git_revision"] == "unknown" and prov["git_dirty"] == "unknown"
 
 

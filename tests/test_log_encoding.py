@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fiedler.agent.core.tick import Diagnostics
-from fiedler.agent.log.recording import LogWriter, _dumps, _yaw_quaternion
+from fiedler.agent.log.layout import yaw_quaternion
+from fiedler.agent.log.writer import LogWriter, _dumps
 from mcap.reader import make_reader
 from test_recording import small_config
 
@@ -45,7 +46,7 @@ def test_fast_encoders_match_the_general_json_path(tmp_path: Path, v: float) -> 
     v = float(v)  # the channel methods take numbers as floats
     ns = 1_250_000_000
     stamp = {"sec": 1, "nsec": 250_000_000}
-    q = _yaw_quaternion(th)
+    q = yaw_quaternion(th)
 
     def pose(x: float, y: float) -> dict[str, object]:
         return {"timestamp": stamp, "frame_id": "world",

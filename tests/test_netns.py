@@ -35,7 +35,7 @@ import yaml
 import zenoh
 from e2e_support import CONFIGS, REPO, wait_for
 from fiedler.agent.config import load_config
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
 from fiedler.agent.net.security import identities, init_credentials, session_security
 from fiedler.agent.net.transport import zenoh_config

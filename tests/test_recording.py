@@ -1,4 +1,4 @@
-"""fiedler.agent.log.recording: the MCAP layout (checked with mcap's own reader) and read_log."""
+"""The log writer and reader: the MCAP layout (checked with mcap's own reader) and read_log."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fiedler.agent.config import ExperimentConfig, parse_config
-from fiedler.agent.log.recording import SCHEMA_NAMES, LogWriter, read_log
+from fiedler.agent.log.layout import SCHEMA_NAMES
+from fiedler.agent.log.reader import read_log
+from fiedler.agent.log.writer import LogWriter
 from mcap.reader import make_reader
 
 RATE_HZ = 20.0
@@ -303,7 +305,7 @@ def test_diagnostics_accepts_a_dataclass_with_numpy_fields(tmp_path: Path) -> No
 
 def _random_block(rng: np.random.Generator, n_t: int, ids: list[int]):
     """A TickBlock with awkward values: non-finite, −0.0, huge and tiny numbers."""
-    from fiedler.agent.log.recording import TickBlock
+    from fiedler.agent.log.writer import TickBlock
 
     n = len(ids)
 
@@ -377,7 +379,7 @@ def test_a_block_of_ticks_writes_what_the_per_robot_calls_write(tmp_path: Path, 
     b"[1,2]", b'"s"', b'{"a":1e-07,"b":-0.0}', b'{"dup":1,"dup":2}'])
 def test_log_json_decoding_equals_json_loads(payload: bytes) -> None:
     """read_log decodes with orjson and falls back to json for what only json accepts."""
-    from fiedler.agent.log.recording import _loads
+    from fiedler.agent.log.reader import _loads
 
     got, want = _loads(payload), json.loads(payload)
     assert json.dumps(got) == json.dumps(want)  # NaN-safe equality, types included
@@ -385,7 +387,7 @@ def test_log_json_decoding_equals_json_loads(payload: bytes) -> None:
 
 def test_an_integer_beyond_64_bits_is_read_as_the_nearest_float() -> None:
     """The one documented difference from json.loads (docs/decisions.md): same value, float."""
-    from fiedler.agent.log.recording import _loads
+    from fiedler.agent.log.reader import _loads
 
     big = 10**30 + 1
     assert _loads(b'{"n":%d}' % big) == {"n": float(big)}
@@ -394,7 +396,7 @@ def test_an_integer_beyond_64_bits_is_read_as_the_nearest_float() -> None:
 
 @pytest.mark.parametrize("payload", [b"{", b"\xff\xfe", b"", b'{"a":}', b"1 2"])
 def test_log_json_decoding_refuses_what_json_refuses(payload: bytes) -> None:
-    from fiedler.agent.log.recording import _loads
+    from fiedler.agent.log.reader import _loads
 
     with pytest.raises((json.JSONDecodeError, UnicodeDecodeError)):
         json.loads(payload)

@@ -20,7 +20,8 @@ from typing import Any
 
 import pytest
 from fiedler.agent.config import ExperimentConfig, parse_config
-from fiedler.agent.log.recording import LogWriter, read_log
+from fiedler.agent.log.reader import read_log
+from fiedler.agent.log.writer import LogWriter
 from fiedler.agent.report.pages import write_report
 
 RATE = 10.0

@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 from fiedler.agent.core.graph import weight_matrix
-from fiedler.agent.log.recording import LogWriter, read_log
+from fiedler.agent.log.reader import read_log
+from fiedler.agent.log.writer import LogWriter
 from fiedler.agent.report.pages import (
     ANIMATION_MAX_FRAMES,
     SUMMARY_COLUMNS,

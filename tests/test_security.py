@@ -27,7 +27,7 @@ import yaml
 import zenoh
 from e2e_support import REPO, fleet_pids, wait_for
 from fiedler.agent.config import load_config, parse_config
-from fiedler.agent.log.recording import read_log
+from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
 from fiedler.agent.net.estop import EstopSender
 from fiedler.agent.net.security import (

@@ -230,7 +230,8 @@ def test_linkstate_releases_the_formation_on_the_hold_time_alone():
 def test_health_changes_are_events_in_the_log(tmp_path):
     """At the first tick no agent knows the fleet yet (incomplete view): untrusted, then
     trusted once the first messages are in; both land on /events, per robot."""
-    from fiedler.agent.log.recording import LogWriter, read_log
+    from fiedler.agent.log.reader import read_log
+    from fiedler.agent.log.writer import LogWriter
 
     cfg = load_config(CONFIGS / "formation.yaml")
     with LogWriter(tmp_path / "h.mcap", cfg, source="simulate") as log:

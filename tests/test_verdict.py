@@ -12,7 +12,8 @@ import pytest
 import yaml
 from fiedler.agent.cli.main import app
 from fiedler.agent.config import ConfigError, parse_config
-from fiedler.agent.log.recording import LogWriter, read_log
+from fiedler.agent.log.reader import read_log
+from fiedler.agent.log.writer import LogWriter
 from fiedler.agent.report.pages import compute_metrics
 from typer.testing import CliRunner
 

@@ -181,7 +181,7 @@ def simulate(
     and the messages its peers published one tick earlier. Writes an MCAP log (open it in
     Foxglove) and, unless --no-report, a report directory next to it.
     """
-    from fiedler.agent.log.recording import LogWriter
+    from fiedler.agent.log.writer import LogWriter
     from fiedler.agent.sim.simulator import simulate as run_simulation
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -233,7 +233,7 @@ def simulate(
     wall = time.perf_counter() - t0
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s", markup=False)
     # The summary is computed from the log just written, by the same code as `fiedler report`.
-    from fiedler.agent.log.recording import read_log
+    from fiedler.agent.log.reader import read_log
     from fiedler.agent.report.pages import compute_metrics, print_summary, write_report
 
     data = read_log(out)
@@ -281,7 +281,7 @@ def report(
 ) -> None:
     """Write the report (index.html, PNG plots, animation.gif, metrics.json) from an MCAP log
     and print the same summary table as `simulate` (reads nothing but the MCAP file)."""
-    from fiedler.agent.log.recording import LogFormatError
+    from fiedler.agent.log.reader import LogFormatError
     from fiedler.agent.report.pages import write_report
     from fiedler.agent.report.verdict import completeness_lines
 

@@ -38,6 +38,7 @@ from enum import IntEnum
 from typing import Any
 
 import numpy as np
+from fiedler.agent.net.plain_json import json_clean
 
 MAGIC = b"FD"
 VERSION = 1
@@ -193,23 +194,6 @@ _DIAG_HEAD = struct.Struct("<HQ")
 
 _F_OCCLUDED = 1
 _F_RELEASED = 1
-
-
-def json_clean(value: Any) -> Any:
-    """Plain JSON types only: non-finite floats → None, tuples → lists, unknown → str."""
-    if value is None or isinstance(value, bool | str | int):
-        return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): json_clean(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_clean(v) for v in value]
-    try:
-        f = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    return f if math.isfinite(f) else None
 
 
 def _head(t: MsgType) -> bytes:

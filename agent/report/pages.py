@@ -1,6 +1,6 @@
 """Experiment report: index.html, PNG plots, an animation and metrics.json, from the MCAP log alone.
 
-`write_report(log_or_path, out_dir)` reads the log (agent.recording.read_log) unless given a
+`write_report(log_or_path, out_dir)` reads the log (agent.log.reader.read_log) unless given a
 LogData, writes
 
     index.html                everything below on one page, with the summary table and checks
@@ -33,7 +33,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from fiedler.agent.log.recording import LogData, RobotLog, json_safe, read_log
+from fiedler.agent.log.reader import LogData, RobotLog, read_log
+from fiedler.agent.net.plain_json import json_clean
 from fiedler.agent.report import verdict
 
 if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn: the summary needs none
@@ -269,7 +270,7 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
         "truncated": log.truncated,
     }
     failed = verdict.failed_checks(checks)
-    return json_safe(
+    return json_clean(
         {
             "experiment": cfg.name,
             "source": log.source,
@@ -319,7 +320,7 @@ PROVENANCE_KEYS = (
     "git_dirty",
     "python_version",
 )
-"""Metadata keys of the log (agent.recording.provenance) the report repeats; None if absent."""
+"""Metadata keys of the log (agent.log.layout.provenance) the report repeats; None if absent."""
 
 
 def _robot_summary(log: LogData, rid: int, t_release: float | None) -> dict[str, Any]:

@@ -34,8 +34,8 @@ from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.tick import TickParams, agent_tick, health_names, initial_agent_state
-from fiedler.agent.log.recording import json_safe
 from fiedler.agent.net import wire
+from fiedler.agent.net.plain_json import json_clean
 from fiedler.agent.net.streams import declare_logged_publisher
 
 log = logging.getLogger(__name__)
@@ -498,7 +498,7 @@ class AgentLoop:
             # encoding them was a large share of an agent's CPU per frame.
             # ...and at once when the estimate's health changes (an /events entry in the log).
             if n % self.diag_every == 0 or diag.estimator_reset or health_changed:
-                body = json_safe(diag)  # a dataclass: its fields, JSON-safe
+                body = json_clean(diag)  # a dataclass: its fields, JSON-safe
                 diag_msg = self._encode_diag(
                     wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
                 if diag_msg is not None:
@@ -654,7 +654,7 @@ class AgentLoop:
             overflow, key_rejects = self.inbox.mocap_overflow, self.inbox.key_rejects
         with self.inbox.cond:
             faults = {"dropped": self.inbox.fault_drops, "delayed": self.inbox.fault_delayed}
-        return json_safe({
+        return json_clean({
             "role": "agent", "robot_id": self.rid, "state": self.phase,
             "estimator": self.params.kind, "faults": faults,
             "peers_alive": sorted(self.peers.alive), **self.view,

@@ -1,6 +1,6 @@
 """The `record` process: the whole fleet namespace into one MCAP file.
 
-Same layout as `fiedler simulate` (agent.recording.LogWriter), source "run", plus the true λ2
+Same layout as `fiedler simulate` (agent.log.writer.LogWriter), source "run", plus the true λ2
 computed from the true poses when the backends publish them, else from the mocap poses
 (`/fleet/connectivity`): when the first record of mocap frame
 n + 1 arrives, frame n is complete and λ2, det M and d_min of the poses of frame n are logged
@@ -36,7 +36,7 @@ from fiedler.agent.core.graph import (
     weight_matrix,
 )
 from fiedler.agent.core.health import health_event
-from fiedler.agent.log.recording import LogWriter
+from fiedler.agent.log.writer import LogWriter
 from fiedler.agent.net import wire
 from fiedler.agent.net.streams import (
     StreamBook,

@@ -41,7 +41,7 @@ from fiedler.agent.core.tick import (
     health_event,
     initial_agent_state,
 )
-from fiedler.agent.log.recording import TickBlock
+from fiedler.agent.log.writer import TickBlock
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -50,7 +50,7 @@ LOSS_STREAM = 2
 
 
 class SimLog(Protocol):
-    """What the simulator writes to (agent.recording.LogWriter satisfies it)."""
+    """What the simulator writes to (agent.log.writer.LogWriter satisfies it)."""
 
     def ticks(self, block: TickBlock) -> None: ...
     def event(self, t: float, kind: str, message: str, robot_id: int | None = None) -> None: ...

@@ -1,0 +1,49 @@
+"""Plain JSON values from whatever a status, a diagnostic or a summary holds.
+
+One conversion for the wire's JSON bodies (Status, Diag), the MCAP log, the report's metrics
+and `run.json`, so that a value is written the same way everywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+
+def json_clean(value: Any) -> Any:
+    """Plain JSON types only; non-finite floats (NaN, ±inf) become None (null).
+
+    Mappings become dicts with string keys; lists, tuples and numpy arrays become lists; numpy
+    scalars become bool, int or float; enums their value; dataclass instances a dict of their
+    fields. Anything else becomes a float if it has one (Decimal, Fraction), else its `str()`,
+    so that one odd field cannot stop a status or a recording.
+    """
+    if value is None or isinstance(value, bool | str):
+        return value
+    if isinstance(value, float | np.floating):  # before int: the common case in these bodies
+        f = float(value)
+        return f if math.isfinite(f) else None
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, int | np.integer):
+        return int(value)
+    if isinstance(value, enum.Enum):
+        return json_clean(value.value)
+    if isinstance(value, Mapping):
+        return {str(k): json_clean(v) for k, v in value.items()}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: json_clean(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, np.ndarray):
+        return json_clean(value.tolist())
+    if isinstance(value, list | tuple):
+        return [json_clean(v) for v in value]
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return f if math.isfinite(f) else None
