@@ -195,6 +195,19 @@ _DIAG_HEAD = struct.Struct("<HQ")
 _F_OCCLUDED = 1
 _F_RELEASED = 1
 
+# Bounds of a plausible record, checked on decode before any field reaches arithmetic, an
+# array or struct.pack downstream: a 64-bit frame number from a mutated packet overflowed the
+# estimator's int64 stamps and killed agents; a stamp before the recorder's frame 0 made a
+# negative log time that struct.pack refused (issue 17).
+MAX_FRAME = 2**40
+"""Largest frame, step, sequence or round number: 348 years at 100 Hz, far inside int64."""
+MAX_TIME_S = 1e10
+"""[s] stamps are Unix time (≈1.8e9 today) or experiment time: 0 ≤ t ≤ MAX_TIME_S."""
+MAX_POSITION_M = 1e4
+"""[m] |x|, |y| of a pose in a lab (and |θ| in rad): larger is a corrupted record."""
+MAX_VALUE = 1e9
+"""|value| of estimator states, λ̂2, velocities: finite is not enough (1e300² is inf)."""
+
 
 def _head(t: MsgType) -> bytes:
     return HEADER.pack(MAGIC, VERSION, int(t))
@@ -202,6 +215,18 @@ def _head(t: MsgType) -> bytes:
 
 def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
+
+
+def _counts_ok(*ns: int) -> bool:
+    return all(0 <= n <= MAX_FRAME for n in ns)
+
+
+def _times_ok(*ts: float) -> bool:
+    return all(0.0 <= t <= MAX_TIME_S for t in ts)
+
+
+def _bounded(limit: float, *xs: float) -> bool:
+    return all(-limit <= x <= limit for x in xs)
 
 
 def encode(rec: Record) -> bytes:
@@ -412,7 +437,7 @@ def decode(
     sender stands d [m] or farther from (x, y) comes with an empty view, neither parsed nor
     checked (its receiver ignores the view of a sender that far: decisions §21). Returns
     (record, None) or (None, reason) where reason is a short counter name: size, magic,
-    version, type, json, id, unknown_id, nonfinite.
+    version, type, json, id, unknown_id, nonfinite, range (a number outside the MAX_* bounds).
     """
     n = len(payload)
     if n < HEADER.size or n > MAX_PAYLOAD_BYTES:
@@ -447,6 +472,9 @@ def decode(
             return None, "nonfinite"
         if not occluded and not _finite(x, y, th):
             return None, "nonfinite"
+        if not (_counts_ok(frame) and _times_ok(t_cap, t_pub)) or (
+                not occluded and not _bounded(MAX_POSITION_M, x, y, th)):
+            return None, "range"
         if occluded:
             x = y = th = math.nan
         return MocapPose(rid, frame, t_cap, t_pub, x, y, th, occluded), None
@@ -468,12 +496,21 @@ def decode(
         if not _finite(*rnd[1:-1]):
             return None, "nonfinite"
         x, y, th = vals[6:9]
+        if not (_counts_ok(seq, frame, rnd[0]) and _times_ok(t_cap, t_pub)
+                and _bounded(MAX_POSITION_M, x, y, th, *rnd[1:3], *rnd[8:10])
+                and _bounded(MAX_VALUE, *vals[9:15], *rnd[3:8], *rnd[10:15])):
+            return None, "range"
         if count and view_within is not None and \
                 math.hypot(x - view_within[0], y - view_within[1]) >= view_within[2]:
             count = 0
         entries = np.frombuffer(body, dtype=_VIEW_DTYPE, count=count, offset=head)
         if count and not (np.isfinite(entries["x"]).all() and np.isfinite(entries["y"]).all()):
             return None, "nonfinite"
+        if count and not (
+                (np.abs(entries["x"]) <= MAX_POSITION_M).all()
+                and (np.abs(entries["y"]) <= MAX_POSITION_M).all()
+                and (entries["stamp"] >= -1).all() and (entries["stamp"] <= MAX_FRAME).all()):
+            return None, "range"
         if known_ids is not None and not frozenset(known_ids).issuperset(entries["id"].tolist()):
             return None, "unknown_id"
         view = tuple(entries.tolist()) if count else ()
@@ -489,6 +526,8 @@ def decode(
             return None, bad
         if not _finite(t_cap, t_pub, v, om):
             return None, "nonfinite"
+        if not (_counts_ok(seq, frame) and _times_ok(t_cap, t_pub) and _bounded(MAX_VALUE, v, om)):
+            return None, "range"
         return Command(rid, seq, frame, t_cap, t_pub, v, om), None
     if expected is MsgType.TRUE_POSE:
         rid, step, t_sim, x, y, th, v, om = _TRUTH.unpack(body)
@@ -496,6 +535,9 @@ def decode(
             return None, bad
         if not _finite(t_sim, x, y, th, v, om):
             return None, "nonfinite"
+        if not (_counts_ok(step) and _times_ok(t_sim) and _bounded(MAX_POSITION_M, x, y, th)
+                and _bounded(MAX_VALUE, v, om)):
+            return None, "range"
         return TruePose(rid, step, t_sim, x, y, th, v, om), None
     if expected is MsgType.ESTOP:
         engaged, t_pub = _ESTOP.unpack(body)
@@ -503,6 +545,8 @@ def decode(
             return None, "flags"
         if not _finite(t_pub):
             return None, "nonfinite"
+        if not _times_ok(t_pub):
+            return None, "range"
         return Estop(bool(engaged), t_pub), None
     if expected is MsgType.ESTOP_ACK:
         rid, engaged, t_id, t_pub = _ESTOP_ACK.unpack(body)
@@ -512,6 +556,8 @@ def decode(
             return None, "flags"
         if not _finite(t_id, t_pub):
             return None, "nonfinite"
+        if not _times_ok(t_id, t_pub):
+            return None, "range"
         return EstopAck(rid, bool(engaged), t_id, t_pub), None
     if expected is MsgType.STATUS:
         obj = _json_object(body)
@@ -527,6 +573,8 @@ def decode(
         rid, frame = _DIAG_HEAD.unpack_from(body)
         if (bad := id_ok(rid)) is not None:
             return None, bad
+        if not _counts_ok(frame):
+            return None, "range"
         obj = _json_object(body[_DIAG_HEAD.size:])
         if obj is None:
             return None, "json"

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import threading
 import time
 from collections import deque
@@ -198,8 +199,17 @@ class Recorder:
             if put:
                 info = sample.source_info
                 self.streams.seen(key, None if info is None else info.source_sn)
-            self._write(writer, key, sample.payload.to_bytes(), False, put)
+            self._write_or_count(writer, key, sample.payload.to_bytes(), put)
         return n
+
+    def _write_or_count(self, w: LogWriter, key: str, data: bytes, put: bool) -> None:
+        """A record the log cannot hold (a valid record with a stamp the file format cannot
+        express) is counted and skipped: one bad packet must not cost the whole log."""
+        try:
+            self._write(w, key, data, False, put)
+        except (struct.error, OverflowError, ValueError) as err:
+            self.rejects.add("sample", "unwritable")
+            log.debug("record on %s not written: %s", key, err)
 
     def _count_direct(self, direct: Any) -> None:
         for _ in range(2 * DRAIN_BATCH):
