@@ -128,7 +128,7 @@ class ControlConfig(_Model):
     k_f: NonNegFloat = 1.0
     k_a: NonNegFloat = 0.1
     K_theta: PositiveFloat = 5.0
-    k_p: PositiveFloat = Field(1.0, description="Missing from Table V.1; algorithm.md §5 uses 1.")
+    k_p: PositiveFloat = Field(1.0, description="Missing from Table V.1; docs/maths.md §5 uses 1.")
     alpha_bar: NonNegFloat = Field(1.0, description="λ2 threshold of IV.3b.")
     alpha_bar_det: NonNegFloat = Field(20.0, description="det M threshold of IV.2.")
     alpha_lower: NonNegFloat = Field(0.0, description="Lower det M bound of IV.2.")
@@ -164,7 +164,7 @@ class EstimatorConfig(_Model):
     """How each agent estimates λ2 (docs/estimators.md compares the kinds).
 
     kind linkstate: every agent floods the freshest position of every robot and computes λ2
-    of the graph it knows exactly. kind yang: the paper's Yang et al. estimator (algorithm.md
+    of the graph it knows exactly. kind yang: the paper's Yang et al. estimator (docs/maths.md
     §1; gains below are the 100 Hz recommended set), in numbered rounds: round r + 1 of an
     agent uses its neighbours' round-r states, so delay stretches time but changes nothing.
     """
@@ -203,7 +203,7 @@ class EstimatorConfig(_Model):
     K_I: PositiveFloat = 15.0
     substeps: Annotated[int, Field(ge=1, le=100)] = 1
     consensus: Literal["smooth", "binary", "weighted"] = Field(
-        "smooth", description="Graph of the PI consensus (algorithm.md §1.6)."
+        "smooth", description="Graph of the PI consensus (docs/maths.md §1.6)."
     )
     consensus_rho1: PositiveFloat | None = Field(
         None, description="Inner knot of the smooth consensus bump; default rho2 - 0.3."

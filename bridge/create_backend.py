@@ -1,6 +1,6 @@
 """CreateBackend: agent.ports.DriveBackend for an iRobot Create 1 or 2 on a serial port.
 
-Open Interface facts (protocols.md §2, Create 2 OI spec "Modes", "Drive Direct", "Stream"):
+Open Interface facts (docs/create.md §9, Create 2 OI spec "Modes", "Drive Direct", "Stream"):
 8N1 at 57600 baud (Create 1) or 115200 (Create 2); Start (128) -> Passive, then Safe (131) or,
 only when asked, Full (132, no cliff/wheel-drop safety); the sensor Stream (148) sends a frame
 every 15 ms; Drive Direct (145) is right wheel first. The OI has NO command watchdog: the last

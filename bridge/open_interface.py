@@ -1,6 +1,6 @@
 """iRobot Create Open Interface (OI) codec: pure bytes in, bytes and values out.
 
-Sources (see /work/shared/reference/protocols.md §2):
+Sources (see docs/create.md §9):
   - *iRobot Create 2 Open Interface (OI) Specification based on the iRobot Roomba 600*
     (2016-08-10), cited below as "Create 2 OI spec" with its section names;
   - *iRobot Create Open Interface v2* (original Create), cited as "Create OI spec";

@@ -2,7 +2,7 @@
 
 `VirtualCreate` is the pure core: host command bytes in (`feed`), physics (`step`), sensor
 stream bytes out (`stream_bytes`). It follows the OI spec's mode rules (Create 2 OI spec,
-"Modes"; protocols.md §2): Start -> Passive; Safe/Full enable actuators; a wheel drop in Safe
+"Modes"; docs/create.md §9.2): Start -> Passive; Safe/Full enable actuators; a wheel drop in Safe
 -> Passive with the motors stopped; actuator commands are ignored in Passive and Off; Stop
 (173, Create 2 only) and Reset -> Off, streams stop. Wheel speeds from Drive Direct (or Drive)
 persist until replaced: the OI has no command watchdog.

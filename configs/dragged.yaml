@@ -3,7 +3,7 @@
 # then it is "dragged" along to keep the network connected. Gains: Table V.1 column "Exp 2"
 # (ᾱ = 1 is quoted in the text; R = 1.0, r = 0.45, k_a = 1).
 # N = 6 (the text says both five and six; docs/experiments.md). Start found by constrained
-# maximisation (algorithm.md §6): λ2 = 4.53 > 4, robot 4 ≥ 1.09 m from everyone (> R).
+# maximisation (docs/maths.md §6): λ2 = 4.53 > 4, robot 4 ≥ 1.09 m from everyone (> R).
 # The goals are infeasible for ᾱ = 1 (five goals 1 m apart on a line have λ2 = 0.445 and at most
 # 0.687 with robot 4 anywhere), so β2 never switches off and errors of ~0.2–0.3 m remain: that is
 # the paper's maths, not a bug.

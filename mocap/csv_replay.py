@@ -1,6 +1,6 @@
 """CsvReplaySource: replay a Vicon Nexus / Tracker CSV rigid-body export as a PoseSource.
 
-Format source: /work/shared/reference/protocols.md §1c (PaulT95/Import_Vicon_Data on sections,
+Format source: docs/vicon.md#csv-exports (PaulT95/Import_Vicon_Data on sections,
 AG6GR/Vicon_CSV for Tracker's "Global Angle <object>" layout, the Nexus `Segments` header
 `Frame,Sub Frame,RX,RY,RZ,TX,TY,TZ`). Each section of the file has a 5-row header:
 

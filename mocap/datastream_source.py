@@ -1,12 +1,12 @@
 """DataStreamSource: an optional PoseSource over the Vicon DataStream SDK (`motioncapture` wheel).
 
-Source: protocols.md §1b. IMRCLab's `motioncapture` (PyPI, binary wheel with the Vicon SDK) is
-used only if it is importable; it is deliberately not a dependency of fiedler. Its API:
+Source: docs/vicon.md#datastream-sdk. IMRCLab's `motioncapture` (PyPI, binary wheel with the
+Vicon SDK) is used only if importable; it is deliberately not a dependency of fiedler. Its API:
 `motioncapture.connect("vicon", {"hostname": host})`, `.waitForNextFrame()`, `.rigidBodies`
 → {name: RigidBody(name, position [m], rotation Quaternion with .w .x .y .z)}. Occluded bodies
 are left out of rigidBodies (libmotioncapture vicon.cpp), so they come out occluded here.
 
-Pitfall (verified in protocols.md): `connect` retries forever when no server answers. Both the
+Pitfall (checked, same section): `connect` retries forever when no server answers. Both the
 connect and the blocking waitForNextFrame therefore run in daemon threads: connect is bounded
 by `connect_timeout_s` (a stuck connect thread is abandoned, it cannot be cancelled), and read
 only waits on a queue. The wheel exposes no latency: t_capture is the receive time.

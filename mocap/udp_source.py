@@ -1,18 +1,18 @@
 """ViconUdpSource: a PoseSource reading Vicon Tracker's UDP Object Stream from a real socket.
 
-Format: mocap/vicon_datagram.py (protocols.md §1a). Tracker sends one datagram per frame to a
-configured IP and port (default 51001). This shell only receives, parses and counts; the
-planar pose conversion is vicon_datagram.item_pose2d and plausibility is mocap/sanity.py.
+Format: mocap/vicon_datagram.py (docs/vicon.md#udp-datagram). Tracker sends one datagram per
+frame to a configured IP and port (default 51001). This shell only receives, parses and counts;
+the planar pose conversion is vicon_datagram.item_pose2d and plausibility is mocap/sanity.py.
 
-Occlusion in the UDP stream is **unverified** (protocols.md §1a: "left out, zeros, or last
-value"). This source treats two things as occluded, i.e. BodySample(name, pose=None):
+Occlusion in the UDP stream is **unverified** (docs/vicon.md#udp-datagram: left out, zeros, or
+last value). This source treats two things as occluded, i.e. BodySample(name, pose=None):
 
 1. an expected subject (`names`) missing from the datagram;
 2. an object whose translation AND rotation are all exactly 0.0. The DataStream SDK, which shares
-   Tracker's engine, reports occluded segments as translation [0,0,0] (protocols.md §1b); a real
-   measurement of a tracked body is never bit-for-bit zero in all six doubles (calibration
-   noise alone sets the low bits), so exact zeros are a sentinel, not a pose. Publishing them
-   would teleport a robot to the world origin.
+   Tracker's engine, reports occluded segments as translation [0,0,0]
+   (docs/vicon.md#datastream-sdk); a real measurement of a tracked body is never bit-for-bit
+   zero in all six doubles (calibration noise alone sets the low bits), so exact zeros are a
+   sentinel, not a pose. Publishing them would teleport a robot to the world origin.
 
 The third possibility (Tracker repeats the last value) cannot be told from a still robot; the
 count of bit-identical consecutive repeats is kept in `counters["identical_repeats"]` so a

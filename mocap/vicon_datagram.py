@@ -1,6 +1,6 @@
 """Vicon Tracker "UDP Object Stream" datagrams: a pure parser, a packer and the planar pose.
 
-Format source: /work/shared/reference/protocols.md §1a, which collates BrainsOnBoard/bob_robotics
+Format source: docs/vicon.md#udp-datagram, which collates BrainsOnBoard/bob_robotics
 (include/vicon/udp.h, packed RawObjectData, `itemDataSize == 72`), yambati03/vicon_ros and
 TheWorkshopByGM/Vicon_UDP_Stream. No official Vicon document was found; byte order is inferred
 (little-endian: Tracker runs on x86 Windows and every public parser reads native x86 order).
@@ -126,8 +126,8 @@ def parse_datagram(data: bytes) -> ViconFrame:
 def yaw_from_euler_xyz(rx: float, ry: float, rz: float, *, min_horizontal: float = 1e-6) -> float:
     """Heading [rad, (-pi, pi]] of the body x-axis projected on the world x-y plane.
 
-    Vicon's EulerXYZ is R = Rx(rx)·Ry(ry)·Rz(rz) (DataStream SDK MatrixToEulerXYZ, protocols.md
-    §1b). The body x-axis in the world is R's first column:
+    Vicon's EulerXYZ is R = Rx(rx)·Ry(ry)·Rz(rz) (DataStream SDK MatrixToEulerXYZ,
+    docs/vicon.md#datastream-sdk). The body x-axis in the world is R's first column:
 
         R[:,0] = (cy·cz,  cx·sz + sx·sy·cz,  sx·sz − cx·sy·cz)
 

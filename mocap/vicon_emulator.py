@@ -5,7 +5,7 @@ t = n / rate_hz and its datagrams are due at t + latency_s. It adds Gaussian noi
 (noise_m on x, y; noise_rad on yaw and on roll/pitch, so the receiver's full Euler XYZ path is
 exercised), drops whole frames with probability dropout_p (the frame number is still used, so
 the receiver sees a gap), hides subjects during occlusion windows and exchanges two subjects'
-names during swap windows. Bytes come from vicon_datagram.pack_datagram (protocols.md §1a).
+names during swap windows. Bytes come from vicon_datagram.pack_datagram (docs/vicon.md).
 
 The shells are thin: `emulate_udp` asks a `get_true_poses()` callable for the world's poses,
 steps the core and sends on a UDP socket at the due times; `run_emulator` feeds it from the

@@ -1,4 +1,4 @@
-"""The decentralized λ2 estimator of Yang et al. (algorithm.md §1; acceptance checks U4, U5)."""
+"""The decentralized λ2 estimator of Yang et al. (docs/maths.md §1; acceptance checks U4, U5)."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ from fiedler.agent.core.graph import (
 )
 
 RHO1, RHO2 = 0.7, 2.3
-RECOMMENDED = EstimatorGains()  # (14, 2, 14 | 20, 25, 15), algorithm.md §1.3
+RECOMMENDED = EstimatorGains()  # (14, 2, 14 | 20, 25, 15), docs/maths.md §1.3
 DT = 0.01
 
 

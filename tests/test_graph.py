@@ -1,6 +1,6 @@
 """Bump weight ψ (II.1), Laplacian, λ2 and the reduced Laplacian M = PᵀLP (II.2).
 
-Reference figures: algorithm.md §2 (values table, log-derivative near ρ2) and §3.1 (P-invariance).
+Reference figures: docs/maths.md §2 (values table, log-derivative near ρ2) and §3.1 (P-invariance).
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ def test_bump_is_monotone_non_increasing():
 @settings(derandomize=True)
 @given(st.floats(min_value=0.0, max_value=10.0))
 def test_bump_is_antisymmetric_about_the_midpoint(d):
-    # ψ(ρ1 + ρ2 − d) = 1 − ψ(d)   (algorithm.md §2: to 4e-16)
+    # ψ(ρ1 + ρ2 − d) = 1 − ψ(d)   (docs/maths.md §2: to 4e-16)
     lhs = float(bump(RHO1 + RHO2 - d, RHO1, RHO2))
     rhs = 1.0 - float(bump(d, RHO1, RHO2))
     assert abs(lhs - rhs) <= 1e-15
@@ -106,7 +106,7 @@ def test_bump_is_antisymmetric_about_the_midpoint(d):
     ],
 )
 def test_bump_matches_the_reference_values_table(d, psi, dpsi):
-    # algorithm.md §2 "Values" (printed with 2–5 significant digits)
+    # docs/maths.md §2 "Values" (printed with 2–5 significant digits)
     assert float(bump(d, RHO1, RHO2)) == pytest.approx(psi, rel=1e-3, abs=5e-5)
     assert float(bump_derivative(d, RHO1, RHO2)) == pytest.approx(dpsi, rel=2e-3, abs=5e-4)
 
@@ -128,7 +128,7 @@ def test_bump_derivative_matches_central_finite_differences():
 
 @pytest.mark.parametrize(("eps", "expected"), [(0.10, -100.0), (0.03, -1.1e3), (0.01, -1.0e4)])
 def test_log_derivative_is_a_barrier_near_rho2(eps, expected):
-    # algorithm.md §2: (ψ'/ψ)(ρ2 − ε) = −100, −1.1e3, −1.0e4 at 10, 3, 1 cm (≈ −1/ε²)
+    # docs/maths.md §2: (ψ'/ψ)(ρ2 − ε) = −100, −1.1e3, −1.0e4 at 10, 3, 1 cm (≈ −1/ε²)
     val = float(bump_log_derivative(RHO2 - eps, RHO1, RHO2))
     assert val == pytest.approx(expected, rel=0.02)
     assert val == pytest.approx(-1.0 / eps**2, rel=0.005)

@@ -18,7 +18,7 @@ DEADLINE_S = 5.0  # generous on a loaded machine; tests return as soon as the co
 
 
 def pack(frame: int, objects: list[tuple[str, tuple[float, ...]]]) -> bytes:
-    """Independent packer: struct per field, written from protocols.md's offset table."""
+    """Independent packer: struct per field, from the table in docs/vicon.md#udp-datagram."""
     out = struct.pack("<I", frame) + struct.pack("<B", len(objects))
     for name, values in objects:
         out += struct.pack("<B", 0) + struct.pack("<H", 72) + name.encode().ljust(24, b"\0")

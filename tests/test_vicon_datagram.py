@@ -1,4 +1,4 @@
-"""Tracker UDP datagram parser: layout, validation, heading, and fuzzing (protocols.md §1a)."""
+"""Tracker UDP datagram parser: layout, checks, heading, fuzzing (docs/vicon.md#udp-datagram)."""
 
 from __future__ import annotations
 

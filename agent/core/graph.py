@@ -1,7 +1,7 @@
 """Weighted proximity graph: bump weights (II.1), Laplacian, λ2 and reduced Laplacian (II.2).
 
 Poonawala, Satici, Eckert, Spong, Section II. Distances in metres. The bump is evaluated in its
-overflow-free logistic form (algorithm.md §2): on (ρ1, ρ2),
+overflow-free logistic form (docs/maths.md §2): on (ρ1, ρ2),
 ψ(d) = expit(s(d)) with s(d) = 1/(d − ρ1) − 1/(ρ2 − d), and with strict inequalities so that
 ψ(ρ1) = 1 and ψ(ρ2) = 0 exactly (the printed closed interval gives ψ(ρ1) = 0 in IEEE arithmetic).
 All functions are pure and accept arrays of any shape.
@@ -57,7 +57,7 @@ def bump_log_derivative(d: npt.ArrayLike, rho1: float, rho2: float) -> FloatArra
     """ψ'/ψ (d) = −(1−ψ)[(d−ρ1)⁻² + (ρ2−d)⁻²] [1/m]: finite for d < ρ2, ≈ −1/(ρ2−d)² near ρ2.
 
     0 for d ≤ ρ1 and −inf for d ≥ ρ2 (no edge). This is the per-edge log barrier that keeps a
-    bridge alive (algorithm.md §3.4).
+    bridge alive (docs/maths.md §3.4).
     """
     d = np.asarray(d, dtype=float)
     with np.errstate(over="ignore"):

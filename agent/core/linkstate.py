@@ -6,7 +6,7 @@ heard of). With its state an agent sends its whole view; a receiver keeps, robot
 the entry with the newer stamp. After about diameter-many exchanges every agent holds the
 graph, and it computes λ2 of the bump-weighted Laplacian (II.1–II.2) itself, exactly. Delay
 and loss only make entries older; entries older than the age limit leave the graph. No
-gains, nothing to destabilise, no message through a central node (runtime-facts.md §2).
+gains, nothing to destabilise, no message through a central node (docs/runtime-facts.md §2).
 
 Everything is batched over agents (leading axis B) like the tick; pure, no I/O, no clock.
 """

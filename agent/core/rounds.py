@@ -1,4 +1,4 @@
-"""Numbered rounds for the Yang et al. estimator (an α-synchronizer, runtime-facts.md §2).
+"""Numbered rounds for the Yang et al. estimator (an α-synchronizer, docs/runtime-facts.md §2).
 
 An agent that has done r rounds holds s(r) and the position x(r) it measured when it finished
 round r; it sends (r, x(r), s(r)) and (r − 1, x(r − 1), s(r − 1)) after every tick. Round r + 1

@@ -1,7 +1,7 @@
 """Live view: the channels of the log, served over the Foxglove WebSocket protocol as written.
 
 `fiedler record --live [HOST:]PORT` (and `fiedler run --live ...`, which passes it to its
-recorder) starts foxglove-sdk's server (runtime-facts.md §5) and hands it every message the
+recorder) starts foxglove-sdk's server (docs/runtime-facts.md §5) and hands it every message the
 recorder writes to the MCAP file: same topic, same JSON bytes, same JSON Schema, same log time
 (experiment time, ns). The Foxglove app shows the robots (`/tf`, `/robots/<id>/pose`, `/scene`),
 λ̂2 against λ2 (`/robots/<id>/estimator`, `/fleet/connectivity`) while the run goes on:

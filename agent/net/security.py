@@ -12,7 +12,7 @@ and anyone who reaches the endpoints can read and publish anything. On:
   SecurityError with one line when a file is missing, a certificate is expired, not yet valid,
   not issued by the fleet CA, or names another identity.
 * `apply_security(zc, identity, acl)` makes the Zenoh config use TLS with mutual
-  authentication (`transport.link.tls`, runtime-facts.md §3) and the access-control rules of
+  authentication (`transport.link.tls`, docs/runtime-facts.md §3) and the access-control rules of
   `acl_rules(cfg, keys)`: default deny; rules keyed on certificate common names (never zids,
   which are not authenticated). Only agent K may publish `cmd/K` and `agent/K/…`, only the
   mocap publishes poses, only bridge K (and virtual Create K) robot K's truth, only the operator

@@ -7,7 +7,7 @@ the last `CACHE_S` seconds of them in a cache and announces its latest number by
 every `HEARTBEAT_S`. Ordinary subscribers (the agents, the bridges) receive exactly what they
 received from a plain publisher and never wait for a retransmission: the control path keeps its
 latency. The recorder subscribes with `declare_recovering_subscriber`: it sees gaps in the
-numbers, asks the publisher's cache for what it missed (runtime-facts.md §4) and hears of what
+numbers, asks the publisher's cache for what it missed (docs/runtime-facts.md §4) and hears of what
 could not be recovered (a sample-miss listener).
 
 Why: Zenoh's default congestion control drops a sample when a link's transmit queue is full for

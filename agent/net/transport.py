@@ -3,10 +3,10 @@
 `zenoh_config` builds a `zenoh.Config` from the experiment's `runtime:` section (optionally
 on top of a Zenoh json5 file passed through), with command-line endpoints taking precedence.
 Defaults work on one machine without multicast: peer mode, multicast scouting off, gossip
-on (protocols.md §3: peers do not forward between two other peers; gossip lets them meet).
+on (docs/libraries.md §1.1: a peer does not forward between two others; gossip lets them meet).
 
 `open_session` is a context manager that always closes the session: an open session with
-callback subscribers hangs interpreter exit, and atexit cannot close it (protocols.md §3).
+callback subscribers hangs interpreter exit, and atexit cannot close it (docs/libraries.md §1.6).
 Before the process's first session it caps Zenoh's own runtime threads (`LEAN_RUNTIME`) unless
 ZENOH_RUNTIME is set: an agent's CPU per frame fell from 1.76 to 1.15 ms with it, since each
 of Zenoh's default pools (rx, tx, net, acc, app) keeps threads awake for a few messages per
