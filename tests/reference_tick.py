@@ -147,7 +147,7 @@ def _fleet_tick(
         est, advanced, health = estimate.est, estimate.advanced & own_ok, estimate.health.copy()
     est_reset = np.zeros(n_b, dtype=bool)
     if not np.isfinite(est.sum()):
-        # A diverged estimator (e.g. far too much message delay, algorithm.md §1.5) must not
+        # A diverged estimator (e.g. far too much message delay, docs/maths.md §1.5) must not
         # leave the robot stuck: restart it from a non-zero state and hold until it re-settles.
         est_reset = ~np.all(np.isfinite(est), axis=-1)
         est = np.where(est_reset[:, None], p.est_restart, est)

@@ -2,7 +2,7 @@
 
 The closed-form gradient g_k = Σ_j ℓ_kj (ψ'/ψ)(d_kj)(x_k − x_j)/d_kj is checked against brute
 force: central finite differences of log det(Pᵀ L_k P) built from scratch here, for three
-different P (algorithm.md §3.3, acceptance check U2/U3).
+different P (docs/maths.md §3.3, acceptance check U2/U3).
 """
 
 from __future__ import annotations
@@ -356,7 +356,7 @@ def test_det_gain_is_negative_inside_thresholds_zero_outside_and_equals_d_dvc_dd
 
 
 def test_det_gain_with_zero_lower_bound_matches_closed_form():
-    # algorithm.md §4: with α_l = 0, β = −4ᾱ²(ᾱ² − D²)/D⁴
+    # docs/maths.md §4: with α_l = 0, β = −4ᾱ²(ᾱ² − D²)/D⁴
     a_bar, d = 20.0, 7.13
     assert det_gain(d, a_bar, 0.0) == pytest.approx(-4 * a_bar**2 * (a_bar**2 - d**2) / d**4)
 

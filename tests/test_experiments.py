@@ -1,4 +1,4 @@
-"""Closed loop: reference simulator, unicycles, estimated λ2 (algorithm.md §7 C1–C8).
+"""Closed loop: reference simulator, unicycles, estimated λ2 (docs/maths.md §7 C1–C8).
 
 Every shipped experiment is simulated once per module (cached) and checked against what the
 paper describes; plus random feasible/infeasible formations, the printed-IV.20-sign negative

@@ -197,7 +197,7 @@ def test_release_is_latched():
 
 
 def test_a_diverged_estimator_restarts_and_the_robot_stops_until_it_resettles():
-    """Too much message delay can blow the estimator up (algorithm.md §1.5): never stay stuck
+    """Too much message delay can blow the estimator up (docs/maths.md §1.5): never stay stuck
     on NaN, never move on it."""
     cfg = make_cfg()
     params, state = released_agent(cfg)

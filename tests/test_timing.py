@@ -203,7 +203,7 @@ def test_rounds_make_the_yang_iteration_independent_of_delay():
 @pytest.mark.slow
 def test_eigenvalue_crossing_raises_the_audit_flag_and_the_robot_holds():
     """Experiment 2 (dragged) with the Yang estimator: λ2 and λ3 cross while the robots move
-    (algorithm.md §1.7), the power iteration stays on the old eigenvalue (now λ3). The audit
+    (docs/maths.md §1.7), the power iteration stays on the old eigenvalue (now λ3). The audit
     against the link-state view flags it; a flagged robot commands zero."""
     base = load_config(CONFIGS / "dragged.yaml").with_overrides(duration_s=30.0)
     off = simulate(with_network(base, "yang", 0, 0.0, 0.0, estimator={"audit": False}))

@@ -69,7 +69,7 @@ def test_printed_iv20_sign_drives_the_robot_away_from_its_goal():
     # paper's v = −k_p cos(e_θ)‖τ‖: the robot faces its goal and reverses away from it
     path, _, t_hit = drive_to_goal((0.0, 0.0, 0.4), (1.0, 0.0), v_sign=-1.0)
     assert t_hit is None
-    assert np.hypot(*(path[-1] - (1.0, 0.0))) > 3.0  # algorithm.md §5: ends ≈ 5.5 m away
+    assert np.hypot(*(path[-1] - (1.0, 0.0))) > 3.0  # docs/maths.md §5: ends ≈ 5.5 m away
 
 
 def test_goal_behind_the_seam_converges_with_little_turning():

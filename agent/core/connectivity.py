@@ -1,7 +1,7 @@
 """Connectivity control: the decentralized law IV.3, the centralized law IV.2, Section III.
 
 Poonawala, Satici, Eckert, Spong, Section IV-A/B. The direction of every law is a gradient of
-log det M = log det(PᵀLP). By (IV.8) its closed form needs no P (algorithm.md §3.2):
+log det M = log det(PᵀLP). By (IV.8) its closed form needs no P (docs/maths.md §3.2):
 
     g_k = tr(M_k⁻¹ ∂M_k/∂x_k) = Σ_{j∈N_k} R_kj ψ'(d_kj) (x_k − x_j)/d_kj,
 
@@ -9,7 +9,7 @@ with R_kj = 2γ_kj the effective resistance between k and j in G_k. Near ρ2 a p
 silently loses the barrier (cond(M) ≈ 1e17; it even flips its sign), so we evaluate each term as
 [w_kj R_kj] · (ψ'/ψ)(d_kj) · (x_k − x_j)/d_kj: the edge leverage w·R ∈ (0, 1] comes from the
 Laplacian grounded at k with the k–j weights clipped at `weight_floor`, and ψ'/ψ is finite and
-exact up to ρ2 (algorithm.md §3.4).
+exact up to ρ2 (docs/maths.md §3.4).
 
 Arrays carry a leading batch axis B (one row per agent) so the simulator evaluates a whole fleet
 in one call; the agent process calls the same functions with B = 1.

@@ -1,6 +1,6 @@
 """Decentralized λ2 estimator of Yang et al. (power iteration + PI average consensus).
 
-Reference [8] of Poonawala et al.; equations and the conditions below are from algorithm.md §1
+Reference [8] of Poonawala et al.; equations and the conditions below are from docs/maths.md §1
 (derived and checked numerically there). Agent i holds s_i = (y_i, z¹_i, z²_i, ω¹_i, ω²_i):
 
     ẏ_i  = −k1 z¹_i − k2 Σ_j a_ij (y_i − y_j) − k3 (z²_i − 1) y_i                 (power iteration)
@@ -34,7 +34,7 @@ class EstimatorGainError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class EstimatorGains:
-    """Gains of the Yang et al. estimator (algorithm.md §1.3 recommended set by default)."""
+    """Gains of the Yang et al. estimator (docs/maths.md §1.3 recommended set by default)."""
 
     k1: float = 14.0
     k2: float = 2.0
@@ -65,7 +65,7 @@ def pi_step_bound(gains: EstimatorGains, mu_max: float, samples: int = 400) -> f
 def validate_gains(
     gains: EstimatorGains, *, dt: float, lambda2_max: float, lambda_max: float
 ) -> None:
-    """Raise EstimatorGainError unless the gains meet the conditions of algorithm.md §1.2/§1.4.
+    """Raise EstimatorGainError unless the gains meet the conditions of docs/maths.md §1.2/§1.4.
 
     lambda2_max bounds λ2 (≤ N for bump weights), lambda_max bounds λ_N of both the Laplacian and
     the consensus graph (≤ N, and ≤ 2·max degree). dt is the estimator's Euler step [s].
@@ -155,7 +155,7 @@ def estimator_step(
     substeps: int = 1,
     matrices: tuple[FloatArray, FloatArray] | None = None,
 ) -> FloatArray:
-    """Forward-Euler update of every agent's estimator state (Yang et al., algorithm.md §1.1).
+    """Forward-Euler update of every agent's estimator state (Yang et al., docs/maths.md §1.1).
 
     s: (B, 5) own states; nb: (B, m, 5) neighbours' last received states (held over substeps);
     a, c: (B, m) power-iteration and consensus weights (0 for non-neighbours); dt [s] is the

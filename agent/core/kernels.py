@@ -1,7 +1,7 @@
 """Compiled kernels of the tick's hot path (numba): the per-agent control terms and λ2 of a view.
 
 A tick of one agent is ~100 numpy calls on 6×6 arrays, so call overhead, not arithmetic, sets
-its cost (runtime-facts.md §6). These kernels do the same arithmetic as the numpy formulas of
+its cost (docs/runtime-facts.md §6). These kernels do the same arithmetic as the numpy formulas of
 agent.core.graph / connectivity / potentials / unicycle, element by element in one compiled
 loop per agent. They are the production path of `fleet_tick` (and so of `fiedler agent` and
 `fiedler simulate`); tests/reference_tick.py keeps the numpy implementation and
@@ -12,7 +12,7 @@ directory the project controls, ~/.cache/fiedler/numba (agent/runtime/jit_cache.
 Several processes compiling the same cache at once race (numba #4807, #10128), so
 `fiedler run` calls `warm()` once before it spawns agents, unless agent/runtime/jit_cache.py's marker says the cache already holds this code
 for this config and machine; every later process loads the cache (~0.3 s). Every argument
-is passed on each call (omitted defaults cost ~70 µs of dispatch, runtime-facts.md §6).
+is passed on each call (omitted defaults cost ~70 µs of dispatch, docs/runtime-facts.md §6).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ runs one step of the Yang et al. λ2 estimator, and computes (Poonawala et al. I
     τ_k = −k_c β2(λ̂2) g_k − k_f (x_k − x_kd) − k_a ∇_{x_k} V_a,
 
 then maps τ_k to unicycle (v, ω) with IV.18–IV.20 (corrected sign). The robot holds still until
-its estimate has settled (release test, algorithm.md §1.3) and while its own pose is unusable.
+its estimate has settled (release test, docs/maths.md §1.3) and while its own pose is unusable.
 
 Everything is batched over agents (leading axis B): the simulator passes the whole fleet at
 once, the agent process passes B = 1 through `agent_tick`. Both run the very same operations.
@@ -353,7 +353,7 @@ def yang_round(
     peer_ok: BoolArray,
     params: TickParams,
 ) -> FloatArray:
-    """One round of the Yang et al. estimator for B agents (algorithm.md §1.1), (B, 5).
+    """One round of the Yang et al. estimator for B agents (docs/maths.md §1.1), (B, 5).
 
     own_xy (B, 2) and peer_xy (B, M, 2) are the positions sent with the round's states, so two
     neighbours weigh their edge with the same ψ(d_ij) and the PI consensus keeps its sums.
@@ -418,7 +418,7 @@ def _fleet_tick(
         advanced = estimate.advanced if own_ok is p.all_ok else estimate.advanced & own_ok
     est_reset = p.no_reset
     if not kernels.all_finite(est, est, est):
-        # A diverged estimator (e.g. far too much message delay, algorithm.md §1.5) must not
+        # A diverged estimator (e.g. far too much message delay, docs/maths.md §1.5) must not
         # leave the robot stuck: restart it from a non-zero state and hold until it re-settles.
         est_reset = ~np.all(np.isfinite(est), axis=-1)
         est = np.where(est_reset[:, None], p.est_restart, est)

@@ -1,6 +1,6 @@
 """Single-integrator velocity to unicycle commands, and unicycle kinematics (Section IV-E).
 
-Poonawala et al., IV.17–IV.20, with the sign of IV.20 corrected (algorithm.md §5): the printed
+Poonawala et al., IV.17–IV.20, with the sign of IV.20 corrected (docs/maths.md §5): the printed
 v = −k_p cos(e_θ)‖τ‖ drives every robot backwards, against τ. We use v = +k_p cos(e_θ)‖τ‖ and
 wrap e_θ into (−π, π]. See docs/decisions.md.
 

@@ -5,7 +5,7 @@ each `python -m fiedler.agent.cli <role> CONFIG ...`, all in one new process gro
 outlives the run (a final `killpg(SIGKILL)` catches stragglers). Zenoh: every process listens
 on its own tcp/127.0.0.1 port and connects to two rendezvous endpoints (the recorder's and the
 mocap's); multicast scouting is off and gossip on, so peers learn of each other and connect
-directly (protocols.md §3). The orchestrator has its own session, used only to watch
+directly (docs/libraries.md §1.1). The orchestrator has its own session, used only to watch
 status records and liveliness: it takes no part in the control loop.
 
 Hardware path on one machine: `--backend virtual-create` adds one `fiedler virtual-create
@@ -493,7 +493,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
                                          udp_port=udp_port)
     # Compile the tick once here before any agent starts, unless the cache is known to hold
     # it already: agents that all compiled at once would race on numba's cache
-    # (runtime-facts.md §6); agents that only load it do not.
+    # (docs/runtime-facts.md §6); agents that only load it do not.
     from fiedler.agent.runtime import jit_cache
 
     def warm() -> None:
