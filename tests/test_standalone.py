@@ -36,9 +36,10 @@ THIRD_PARTY_DOCS: dict[str, str] = {
 NOT_SCANNED = {
     "tests/fixtures/": "third-party bytes, kept unedited (tests/fixtures/PROVENANCE.md)",
     "agent/log/foxglove_schemas/": "Foxglove's schemas, vendored unmodified (its PROVENANCE.md)",
+    "tests/test_standalone.py": "this file: its examples are the bad references it must catch",
 }
-"""Tracked folders whose text is not ours to change, with the reason. Their PROVENANCE.md files
-are ours and are scanned."""
+"""Tracked paths whose text is not scanned, with the reason. The PROVENANCE.md files in them are
+ours and are scanned."""
 
 OUTSIDE = re.compile(
     r"(?:\.\.|/work)[/\\]shared\b"                         # the sibling folder, relative or not
@@ -158,6 +159,13 @@ def missing_sections(where: str, text: str, tracked: set[str],
             problems += [f"{where}:{line}: {doc} has no section {kind}{w}"
                          for w in wanted if w not in have]
     return problems
+
+
+def test_the_scan_covers_code_docs_tests_and_provenance() -> None:
+    wanted = {"README.md", "docs/maths.md", "agent/config.py", "mocap/csv_replay.py",
+              "tests/test_csv_replay.py", "tests/fixtures/PROVENANCE.md",
+              "agent/log/foxglove_schemas/PROVENANCE.md"}
+    assert wanted <= set(scanned_texts())
 
 
 def test_no_tracked_file_points_outside_the_repository() -> None:
