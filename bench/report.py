@@ -14,7 +14,11 @@ import time
 from pathlib import Path
 
 from fiedler.agent.log.reader import read_log
-from fiedler.agent.report import pages as report
+from fiedler.agent.report.animation import write_animation
+from fiedler.agent.report.drawing import save_figure
+from fiedler.agent.report.figures import build_figures
+from fiedler.agent.report.metrics import compute_metrics
+from fiedler.agent.report.page import render_html
 
 
 def main() -> None:
@@ -30,14 +34,14 @@ def main() -> None:
         return out
 
     log = stage("read_log", read_log, args.log)
-    metrics = stage("compute_metrics", report.compute_metrics, log)
-    figs = stage("build figures", report.build_figures, log, metrics)
+    metrics = stage("compute_metrics", compute_metrics, log)
+    figs = stage("build figures", build_figures, log, metrics)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         for name, fig in figs.items():
-            stage(f"save {name}", report._save, fig, out / name, log)
-        anim = stage("animation.gif", report._write_animation, log, out / "animation.gif")
-        stage("index.html", report.render_html, {**metrics, "plots": list(figs)}, log)
+            stage(f"save {name}", save_figure, fig, out / name, log)
+        anim = stage("animation.gif", write_animation, log, out / "animation.gif")
+        stage("index.html", render_html, {**metrics, "plots": list(figs)}, log)
     print(f"{args.log}: {log.message_count} messages; GIF {anim['frames']} frames\n")
     print("| stage | CPU [s] | wall [s] |\n|---|---|---|")
     for name, cpu, wall in rows:

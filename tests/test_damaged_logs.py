@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 from fiedler.agent.log.reader import read_log
-from fiedler.agent.report.pages import compute_metrics
+from fiedler.agent.report.metrics import compute_metrics
 from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk

@@ -1,4 +1,4 @@
-"""fiedler.agent.report.pages: metrics from a synthetic log whose answers are known, and the PNGs.
+"""fiedler.agent.report: metrics from a synthetic log whose answers are known, and the PNGs.
 
 Synthetic run at 10 Hz for 10 s (frames t = n/10, n = 0..100), ᾱ = 1, r = 0.4:
   robot 1: goal (1, 0); x = 0.2 (t − 2) on [2, 7], else clamped → error 1 − 0.2 (t − 2);
@@ -22,7 +22,7 @@ import pytest
 from fiedler.agent.config import ExperimentConfig, parse_config
 from fiedler.agent.log.reader import read_log
 from fiedler.agent.log.writer import LogWriter
-from fiedler.agent.report.pages import write_report
+from fiedler.agent.report.write import write_report
 
 RATE = 10.0
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -19,15 +19,11 @@ import pytest
 from fiedler.agent.core.graph import weight_matrix
 from fiedler.agent.log.reader import read_log
 from fiedler.agent.log.writer import LogWriter
-from fiedler.agent.report.pages import (
-    ANIMATION_MAX_FRAMES,
-    SUMMARY_COLUMNS,
-    build_figures,
-    compute_metrics,
-    key_moments,
-    summary_rows,
-    write_report,
-)
+from fiedler.agent.report.animation import ANIMATION_MAX_FRAMES
+from fiedler.agent.report.figures import build_figures, key_moments
+from fiedler.agent.report.metrics import compute_metrics
+from fiedler.agent.report.summary import SUMMARY_COLUMNS, summary_rows
+from fiedler.agent.report.write import write_report
 from matplotlib.lines import Line2D
 from PIL import Image
 from test_report import config, lambda2, write_log

@@ -14,7 +14,7 @@ from fiedler.agent.cli.main import app
 from fiedler.agent.config import ConfigError, parse_config
 from fiedler.agent.log.reader import read_log
 from fiedler.agent.log.writer import LogWriter
-from fiedler.agent.report.pages import compute_metrics
+from fiedler.agent.report.metrics import compute_metrics
 from typer.testing import CliRunner
 
 FIEDLER = [sys.executable, "-m", "fiedler.agent.cli"]

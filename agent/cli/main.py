@@ -234,7 +234,9 @@ def simulate(
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s", markup=False)
     # The summary is computed from the log just written, by the same code as `fiedler report`.
     from fiedler.agent.log.reader import read_log
-    from fiedler.agent.report.pages import compute_metrics, print_summary, write_report
+    from fiedler.agent.report.metrics import compute_metrics
+    from fiedler.agent.report.summary import print_summary
+    from fiedler.agent.report.write import write_report
 
     data = read_log(out)
     if report:
@@ -282,8 +284,8 @@ def report(
     """Write the report (index.html, PNG plots, animation.gif, metrics.json) from an MCAP log
     and print the same summary table as `simulate` (reads nothing but the MCAP file)."""
     from fiedler.agent.log.reader import LogFormatError
-    from fiedler.agent.report.pages import write_report
     from fiedler.agent.report.verdict import completeness_lines
+    from fiedler.agent.report.write import write_report
 
     setup_logging(effective_level(log_level, verbose, quiet), quiet)
     if log.is_dir():
@@ -298,7 +300,7 @@ def report(
     checks = metrics.get("checks", {})
     if quiet:
         return
-    from fiedler.agent.report.pages import print_summary
+    from fiedler.agent.report.summary import print_summary
     from rich.console import Console
 
     console = Console()

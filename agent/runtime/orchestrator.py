@@ -577,7 +577,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     metrics = None
     if opts.report and out.exists():
         try:
-            from fiedler.agent.report.pages import write_report
+            from fiedler.agent.report.write import write_report
 
             metrics = write_report(out, report_dir)
         except Exception as err:  # a broken report must not hide the run's outcome
