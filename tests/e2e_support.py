@@ -5,6 +5,7 @@ unique fleet, watch its status records on a test-owned Zenoh session, find its p
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -60,13 +61,36 @@ def fleet_pids(fleet: str) -> dict[str, int]:
     return out
 
 
-@dataclass
-class Monitor:
-    """A test-owned Zenoh session that the whole fleet connects to (--connect)."""
+def kill_fleet(fleet: str, proc: subprocess.Popen[bytes] | None = None) -> dict[str, int]:
+    """SIGKILL a run's orchestrator (when given) and every child of its fleet still alive:
+    the clean-up after a test that failed half-way. Returns the children it killed."""
+    if proc is not None:
+        proc.kill()
+    left = fleet_pids(fleet)
+    for pid in left.values():
+        os.kill(pid, signal.SIGKILL)
+    return left
 
-    session: zenoh.Session
-    keys: wire.KeySpace
-    endpoint: str
+
+def plain_config(mode: str = "peer", *, listen: list[str] | None = None,
+                 connect: list[str] | None = None) -> zenoh.Config:
+    """A Zenoh config that meets only the endpoints it is given (no multicast scouting); an
+    endpoint list left None keeps Zenoh's default."""
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    if listen is not None:
+        c.insert_json5("listen/endpoints", json.dumps(listen))
+    if connect is not None:
+        c.insert_json5("connect/endpoints", json.dumps(connect))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    return c
+
+
+@dataclass
+class StatusBoard:
+    """The latest status record of each process, from a test's subscriber on
+    `<ns>/status/*` (callback `on_status`)."""
+
     lock: threading.Lock = field(default_factory=threading.Lock)
     statuses: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -80,6 +104,57 @@ class Monitor:
     def status(self, proc: str) -> dict[str, Any]:
         with self.lock:
             return dict(self.statuses.get(proc, {}))
+
+    def driving(self, rid: int, v_min: float) -> bool:
+        """Agent `rid` is released and commands a speed |v| > v_min (its latest status)."""
+        st = self.status(f"agent-{rid}")
+        return st.get("state") == "released" and abs(st.get("v", 0.0)) > v_min
+
+
+@dataclass(kw_only=True)
+class Monitor(StatusBoard):
+    """A test-owned Zenoh session that the whole fleet connects to (--connect), and the
+    latest status of each of its processes."""
+
+    session: zenoh.Session
+    keys: wire.KeySpace
+    endpoint: str
+
+
+@dataclass
+class RecordTap:
+    """Every record of one type that a test's subscriber hears on `.../<robot id>` keys
+    (callback `on_sample`), stamped with this process's monotonic clock on arrival."""
+
+    expected: wire.MsgType
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    rows: dict[int, list[tuple[float, Any]]] = field(default_factory=dict)
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        t = time.monotonic()
+        rid = int(str(sample.key_expr).rsplit("/", 1)[-1])
+        rec, _ = wire.decode(sample.payload.to_bytes(), self.expected, rid)
+        if rec is not None:
+            with self.lock:
+                self.rows.setdefault(rid, []).append((t, rec))
+
+    def since(self, rid: int, t0: float = -math.inf) -> list[tuple[float, Any]]:
+        """Robot `rid`'s records that arrived at t0 or later: (arrival, record), in order."""
+        with self.lock:
+            return [r for r in self.rows.get(rid, []) if r[0] >= t0]
+
+
+@dataclass
+class TruthTap(RecordTap):
+    """The true poses (`<ns>/sim/truth/*`) as they arrive: what the wheels applied and where
+    the body is."""
+
+    expected: wire.MsgType = wire.MsgType.TRUE_POSE
+
+    def of(self, rid: int, t0: float = -math.inf) -> np.ndarray:
+        """Robot `rid`'s true poses that arrived at t0 or later, a row each: t, v, ω, x, y."""
+        return np.array([(t, p.v, p.omega, p.x, p.y)
+                         for t, p in self.since(rid, t0)]).reshape(-1, 5)
 
 
 @dataclass
@@ -115,9 +190,7 @@ def finish(run: Run, timeout: float) -> int:
     try:
         return run.proc.wait(timeout)
     except subprocess.TimeoutExpired:
-        run.proc.kill()
-        for pid in fleet_pids(run.fleet).values():
-            os.kill(pid, signal.SIGKILL)
+        kill_fleet(run.fleet, run.proc)
         raise AssertionError(f"fiedler run did not end within {timeout} s") from None
 
 
@@ -131,15 +204,11 @@ def monitor_for_run(tmp: Path, config: Path, *args: str) -> Iterator[tuple[Monit
     fleet_run: Run | None = None
     port = free_tcp_ports(1)[0]
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
-    cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(cfg)
+    session = zenoh.open(plain_config(listen=[endpoint]))
     try:
         fleet_run = start_run(tmp, config, *args, connect=endpoint)
-        mon = Monitor(session, wire.KeySpace(fleet_run.fleet), endpoint)
-        sub = session.declare_subscriber(f"{mon.keys.ns}/status/*", mon.on_status)
+        mon = Monitor(session=session, keys=wire.KeySpace(fleet_run.fleet), endpoint=endpoint)
+        sub = session.declare_subscriber(mon.keys.status("*"), mon.on_status)
         try:
             yield mon, fleet_run
         finally:
@@ -147,9 +216,7 @@ def monitor_for_run(tmp: Path, config: Path, *args: str) -> Iterator[tuple[Monit
     finally:
         session.close()
         if fleet_run is not None and fleet_run.proc.poll() is None:
-            fleet_run.proc.kill()
-            for pid in fleet_pids(fleet_run.fleet).values():
-                os.kill(pid, signal.SIGKILL)
+            kill_fleet(fleet_run.fleet, fleet_run.proc)
 
 
 def lockstep_deviation(log: Any, cfg: Any) -> float:

@@ -14,7 +14,6 @@ import json
 import math
 import os
 import re
-import signal
 import subprocess
 import sys
 import uuid
@@ -24,7 +23,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
-from e2e_support import fleet_pids
+from e2e_support import kill_fleet
 from fiedler.agent.config import ExperimentConfig, load_config, parse_config
 from fiedler.agent.log.reader import read_log
 
@@ -67,14 +66,10 @@ def run_fleet(tmp: Path, config: Path, *args: str, timeout: float) -> tuple[int,
     try:
         output, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        for pid in fleet_pids(fleet).values():
-            os.kill(pid, signal.SIGKILL)
+        kill_fleet(fleet, proc)
         proc.communicate()
         pytest.fail(f"fiedler run did not end within {timeout} s")
-    left = fleet_pids(fleet)
-    for pid in left.values():
-        os.kill(pid, signal.SIGKILL)
+    left = kill_fleet(fleet)
     assert not left, f"orphan processes after fiedler run: {left}"
     return proc.returncode, output.decode(errors="replace"), out, fleet
 

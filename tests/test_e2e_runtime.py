@@ -169,8 +169,7 @@ def test_ctrl_c_stops_every_child_within_3_s_with_robots_zeroed(tmp_path: Path) 
     gen = monitor_for_run(tmp_path, FORMATION, "--duration", "60")
     try:
         mon, run = next(gen)
-        wait_for(lambda: mon.status("agent-1").get("state") == "released"
-                 and abs(mon.status("agent-1").get("v", 0.0)) > 1e-3, 40, "robot 1 moving")
+        wait_for(lambda: mon.driving(1, 1e-3), 40, "robot 1 moving")
         children = fleet_pids(run.fleet)
         assert len(children) == 8
         t0 = time.monotonic()

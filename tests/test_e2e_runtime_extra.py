@@ -7,7 +7,6 @@ waits on conditions with deadlines (tests/e2e_support.py).
 
 from __future__ import annotations
 
-import json
 import math
 import signal
 import subprocess
@@ -16,12 +15,24 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
-from e2e_support import CONFIGS, REPO, finish, fleet_pids, monitor_for_run, start_run, wait_for
+from e2e_support import (
+    CONFIGS,
+    REPO,
+    RecordTap,
+    finish,
+    fleet_pids,
+    monitor_for_run,
+    plain_config,
+    start_run,
+    true_xy,
+    wait_for,
+)
 from fiedler.agent.config import load_config
 from fiedler.agent.core.graph import bump_derivative
 from fiedler.agent.log.reader import read_log
@@ -66,29 +77,23 @@ def test_dragged_robot_waits_for_lambda2_below_alpha_bar(tmp_path: Path) -> None
     assert fl.lambda2.min() > 0.5, f"min λ2 {fl.lambda2.min():.3f}"
 
 
-class FrameWatch:
-    """Robot 1's mocap frames seen on the test's own session: (frame, capture stamp)."""
+@dataclass
+class FrameWatch(RecordTap):
+    """Robot 1's mocap frames seen on the test's own session (`keys.mocap(1)`)."""
 
-    def __init__(self) -> None:
-        self.frame = -1
-        self.stamps: dict[int, float] = {}
-        self.lock = threading.Lock()
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.MOCAP_POSE, 1)
-        if isinstance(rec, wire.MocapPose):
-            with self.lock:
-                self.frame = max(self.frame, rec.frame)
-                self.stamps.setdefault(rec.frame, rec.t_capture)
+    expected: wire.MsgType = wire.MsgType.MOCAP_POSE
 
     def now(self) -> int:
-        with self.lock:
-            return self.frame
+        """The latest frame seen so far (-1 before the first)."""
+        return max((p.frame for _, p in self.since(1)), default=-1)
 
     def series(self) -> tuple[np.ndarray, np.ndarray]:
-        with self.lock:
-            fr = np.array(sorted(self.stamps), dtype=float)
-            return fr, np.array([self.stamps[int(f)] for f in fr])
+        """Every frame seen, in order, and its capture stamp (from its first copy)."""
+        stamps: dict[int, float] = {}
+        for _, p in self.since(1):
+            stamps.setdefault(p.frame, p.t_capture)
+        fr = np.array(sorted(stamps), dtype=float)
+        return fr, np.array([stamps[int(f)] for f in fr])
 
 
 def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_path: Path) -> None:
@@ -126,7 +131,7 @@ def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_pat
     try:
         mon, run = next(gen)
         watch = FrameWatch()
-        sub = mon.session.declare_subscriber(mon.keys.mocap(1), watch)
+        sub = mon.session.declare_subscriber(mon.keys.mocap(1), watch.on_sample)
         rc = finish(run, 90)
         sub.undeclare()
     finally:
@@ -219,10 +224,9 @@ def test_estop_stops_every_robot_and_the_run_survives(tmp_path: Path) -> None:
     try:
         mon, run = next(gen)
         watch = FrameWatch()
-        sub = mon.session.declare_subscriber(mon.keys.mocap(1), watch)
-        wait_for(lambda: all(mon.status(f"agent-{i}").get("state") == "released"
-                             and abs(mon.status(f"agent-{i}").get("v", 0.0)) > 0.05
-                             for i in (1, 2, 3)), 40, "all three robots driving")
+        sub = mon.session.declare_subscriber(mon.keys.mocap(1), watch.on_sample)
+        wait_for(lambda: all(mon.driving(i, 0.05) for i in (1, 2, 3)), 40,
+                 "all three robots driving")
         # Releases differ by up to a second or so (message timing): give the last one 0.5 s of
         # driving before the estop, so "moving before" is a fact and not a race.
         f_driving = watch.now()
@@ -254,29 +258,24 @@ def test_estop_stops_every_robot_and_the_run_survives(tmp_path: Path) -> None:
     assert [m for _, m in ev] == ["engaged", "released"], ev
     (t_on, _), (t_off, _) = ev
     for rid in cfg.robot_ids:
-        tp = log.robots[rid].true_pose
-        xy = np.column_stack([tp.x, tp.y])
+        t, xy = true_xy(log, rid)
         # The event stamp can trail the real estop by a few frames (see below): look at the
         # second before it, not at its last 0.1 s.
-        moving = xy[(tp.t > t_on - 1.0) & (tp.t < t_on - 0.1)]
+        moving = xy[(t > t_on - 1.0) & (t < t_on - 0.1)]
         assert np.ptp(moving, axis=0).max() > 0.01, f"robot {rid} was not moving before estop"
         # Events are stamped when the recorder handles them, a few frames late under load.
-        held = xy[(tp.t >= t_on + deadman) & (tp.t <= t_off - 0.1)]
+        held = xy[(t >= t_on + deadman) & (t <= t_off - 0.1)]
         assert len(held) > 40, len(held)
         assert np.ptp(held, axis=0).max() < 1e-9, f"robot {rid} moved under estop"
-        after = xy[(tp.t > t_off) & (tp.t < t_off + 1.0)]
+        after = xy[(t > t_off) & (t < t_off + 1.0)]
         assert np.ptp(after, axis=0).max() > 0.005, f"robot {rid} did not drive again"
     assert t_seen < deadman + 1.0 / cfg.runtime.status_hz + 0.5
 
 
 def _session(mode: str, connect: str) -> zenoh.Session:
-    c = zenoh.Config()
-    c.insert_json5("mode", json.dumps(mode))
-    c.insert_json5("connect/endpoints", json.dumps([connect]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    if mode == "peer":
-        c.insert_json5("listen/endpoints", json.dumps([]))
-    return zenoh.open(c)
+    """A session that meets only the router: a peer listens nowhere."""
+    return zenoh.open(plain_config(mode, connect=[connect],
+                                   listen=[] if mode == "peer" else None))
 
 
 def test_router_relays_between_client_and_peer_and_exits_0_on_sigterm() -> None:

@@ -8,15 +8,22 @@ from __future__ import annotations
 
 import os
 import signal
-import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
-from e2e_support import CONFIGS, finish, fleet_pids, monitor_for_run, true_xy, wait_for
+from e2e_support import (
+    CONFIGS,
+    RecordTap,
+    TruthTap,
+    finish,
+    fleet_pids,
+    kill_fleet,
+    monitor_for_run,
+    true_xy,
+    wait_for,
+)
 from fiedler.agent.config import load_config
 from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
@@ -32,8 +39,7 @@ def test_no_child_outlives_fiedler_run(tmp_path: Path, sig: signal.Signals) -> N
     gen = monitor_for_run(tmp_path, FORMATION, "--duration", "60", "--no-report")
     try:
         mon, run = next(gen)
-        wait_for(lambda: mon.status("agent-1").get("state") == "released"
-                 and abs(mon.status("agent-1").get("v", 0.0)) > 1e-3, 40, "robot 1 moving")
+        wait_for(lambda: mon.driving(1, 1e-3), 40, "robot 1 moving")
         children = fleet_pids(run.fleet)
         assert len(children) == 8, children
         t0 = time.monotonic()
@@ -47,8 +53,7 @@ def test_no_child_outlives_fiedler_run(tmp_path: Path, sig: signal.Signals) -> N
     finally:
         gen.close()
         if "run" in locals():
-            for pid in fleet_pids(run.fleet).values():  # orphans, if the test failed
-                os.kill(pid, signal.SIGKILL)
+            kill_fleet(run.fleet)  # orphans, if the test failed
     assert gone < ORPHAN_BOUND_S
     assert rc == (-signal.SIGKILL if sig == signal.SIGKILL else 130)
     for name, st in final.items():
@@ -77,26 +82,6 @@ def _alive(pid: int) -> bool:
 BRIDGE_WATCHDOG_BOUND_S = 0.25  # [s] docs/runtime.md "Watchdogs": bridge death → wheels zero
 
 
-@dataclass
-class TruthTap:
-    """Every true pose of the run as it arrives at the test's session (monotonic stamp)."""
-
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    rows: list[tuple[float, int, float, float, float, float]] = field(default_factory=list)
-
-    def on_truth(self, sample: zenoh.Sample) -> None:
-        t = time.monotonic()
-        rid = int(str(sample.key_expr).rsplit("/", 1)[-1])
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.TRUE_POSE, rid)
-        if isinstance(rec, wire.TruePose):
-            with self.lock:
-                self.rows.append((t, rid, rec.v, rec.omega, rec.x, rec.y))
-
-    def of(self, rid: int) -> np.ndarray:
-        with self.lock:
-            return np.array([r for r in self.rows if r[1] == rid]).reshape(-1, 6)
-
-
 def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path: Path) -> None:
     """The emulated Create, like a real one, keeps its last Drive Direct when its bridge dies:
     the orchestrator's watchdog must zero the wheels through the serial port within the bound,
@@ -106,10 +91,10 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
     tap = TruthTap()
     try:
         mon, run = next(gen)
-        sub = mon.session.declare_subscriber(f"{mon.keys.ns}/sim/truth/*", tap.on_truth)
+        sub = mon.session.declare_subscriber(mon.keys.truth("*"), tap.on_sample)
 
         def fastest() -> tuple[int, float]:
-            speeds = {rid: abs(tap.of(rid)[-1, 2]) if len(tap.of(rid)) else 0.0
+            speeds = {rid: abs(tap.of(rid)[-1, 1]) if len(tap.of(rid)) else 0.0
                       for rid in (1, 2, 3)}
             rid = max(speeds, key=lambda r: speeds[r])
             return rid, speeds[rid]
@@ -132,7 +117,7 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
     assert estop.startswith("estop engaged: acknowledged by bridges"), estop
     rows = tap.of(victim)
     after = rows[rows[:, 0] > t_kill]
-    zero = after[(after[:, 2] == 0.0) & (after[:, 3] == 0.0)]
+    zero = after[(after[:, 1] == 0.0) & (after[:, 2] == 0.0)]
     assert len(zero), f"robot {victim}'s wheels never stopped after its bridge died"
     stop_s = zero[0, 0] - t_kill
     print(f"bridge-{victim} SIGKILLed at {v_before:.2f} m/s: wheels zero after "
@@ -140,8 +125,8 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
     assert stop_s < BRIDGE_WATCHDOG_BOUND_S
     # and they stay zero: the emulator kept publishing its truth (the body is still there)
     later = after[after[:, 0] >= zero[0, 0]]
-    assert np.all(later[:, 2] == 0.0) and np.all(later[:, 3] == 0.0)
-    assert np.ptp(later[:, 4:6], axis=0).max() < 0.01
+    assert np.all(later[:, 1] == 0.0) and np.all(later[:, 2] == 0.0)
+    assert np.ptp(later[:, 3:5], axis=0).max() < 0.01
     log = read_log(run.out)
     cfg = load_config(FORMATION)
     # every safety check by true poses: the recorder's /fleet uses them when all robots have
@@ -156,26 +141,6 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
 # ----------------------------------------------------------------------------- stale frames
 
 
-@dataclass
-class CommandTap:
-    """Every command of one robot as it arrives here: (monotonic stamp, Command)."""
-
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    rows: list[tuple[float, wire.Command]] = field(default_factory=list)
-
-    def on_cmd(self, sample: zenoh.Sample) -> None:
-        t = time.monotonic()
-        rid = int(str(sample.key_expr).rsplit("/", 1)[-1])
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.COMMAND, rid)
-        if isinstance(rec, wire.Command):
-            with self.lock:
-                self.rows.append((t, rec))
-
-    def since(self, t0: float) -> list[wire.Command]:
-        with self.lock:
-            return [c for t, c in self.rows if t >= t0]
-
-
 def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: Path) -> None:
     """SIGSTOP an agent for 2 s while its robot drives, then SIGCONT: the mocap frames queued
     meanwhile are > 1.5 s old. No command computed from one of them may move the robot; the
@@ -183,19 +148,18 @@ def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: P
     cfg = load_config(FORMATION)
     limit = cfg.runtime.frame_max_age_s
     gen = monitor_for_run(tmp_path, FORMATION, "--duration", "40")
-    tap = CommandTap()
+    tap = RecordTap(wire.MsgType.COMMAND)  # robot 1's commands as they arrive here
     try:
         mon, run = next(gen)
-        sub = mon.session.declare_subscriber(mon.keys.cmd(1), tap.on_cmd)
-        wait_for(lambda: mon.status("agent-1").get("state") == "released"
-                 and abs(mon.status("agent-1").get("v", 0.0)) > 0.05, 40, "robot 1 driving")
+        sub = mon.session.declare_subscriber(mon.keys.cmd(1), tap.on_sample)
+        wait_for(lambda: mon.driving(1, 0.05), 40, "robot 1 driving")
         pid = fleet_pids(run.fleet)["agent-1"]
         os.kill(pid, signal.SIGSTOP)
         time.sleep(2.0)  # the fault under test: a 2 s freeze (nothing is waited on here)
         t_cont = time.monotonic()
         os.kill(pid, signal.SIGCONT)
         wait_for(lambda: mon.status("agent-1").get("counters", {}).get("ticks", 0) > 0
-                 and len(tap.since(t_cont + 1.0)) > 20, 20, "agent 1 ticking again")
+                 and len(tap.since(1, t_cont + 1.0)) > 20, 20, "agent 1 ticking again")
         counters = mon.status("agent-1")["counters"]
         run.proc.send_signal(signal.SIGINT)
         rc = finish(run, 30)
@@ -203,7 +167,7 @@ def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: P
     finally:
         gen.close()
     assert rc == 130
-    after = tap.since(t_cont)
+    after: list[wire.Command] = [c for _, c in tap.since(1, t_cont)]
     assert after, "no command after SIGCONT"
     moving = [c for c in after if c.v != 0.0 or c.omega != 0.0]
     ages = [c.t_pub - c.t_capture for c in moving]

@@ -11,19 +11,17 @@ pose records, are zero from then on while the estop holds, despite the driving a
 from __future__ import annotations
 
 import itertools
-import json
 import signal
 import subprocess
 import sys
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 import zenoh
-from e2e_support import CONFIGS, REPO, wait_for
+from e2e_support import CONFIGS, REPO, TruthTap, plain_config, wait_for
 from fiedler.agent.net import wire
 from fiedler.agent.net.estop import EstopSender
 from fiedler.agent.net.transport import free_tcp_ports
@@ -37,43 +35,17 @@ FLOOD_RATE = 40_000.0  # [records/s] offered by the flood process
 HOLD_S = 0.2  # [s] the wheels must stay zero this long under each engagement
 
 
-@dataclass
-class Applied:
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    rows: dict[int, list[tuple[float, float, float]]] = field(default_factory=dict)
-
-    def on_truth(self, sample: zenoh.Sample) -> None:
-        t = time.monotonic()
-        rid = int(str(sample.key_expr).rsplit("/", 1)[-1])
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.TRUE_POSE, rid)
-        if isinstance(rec, wire.TruePose):
-            with self.lock:
-                self.rows.setdefault(rid, []).append((t, rec.v, rec.omega))
-
-    def since(self, rid: int, t0: float) -> list[tuple[float, float, float]]:
-        with self.lock:
-            return [r for r in self.rows.get(rid, []) if r[0] >= t0]
-
-
-def _session(endpoint: str) -> zenoh.Session:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(c)
-
-
 def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
     fleet = f"f{uuid.uuid4().hex[:10]}"
     keys = wire.KeySpace(fleet)
     ports = free_tcp_ports(1 + len(IDS))
     hub = f"tcp/127.0.0.1:{ports[0]}"
-    session = _session(hub)
+    session = zenoh.open(plain_config(listen=[hub]))
     procs: list[subprocess.Popen[bytes]] = []
-    applied = Applied()
+    applied = TruthTap()  # the wheels' applied (v, ω), from the bridges' true poses
     stop_driving = threading.Event()
     try:
-        sub = session.declare_subscriber(f"{keys.ns}/sim/truth/*", applied.on_truth)
+        sub = session.declare_subscriber(keys.truth("*"), applied.on_sample)
         sender = EstopSender(session, keys, frozenset(IDS))
         for rid, port in zip(IDS, ports[1:], strict=True):
             procs.append(subprocess.Popen(
@@ -81,7 +53,7 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
                  str(rid), "--backend", "loopback", "--clock", "realtime", "--fleet", fleet,
                  "--listen", f"tcp/127.0.0.1:{port}", "--connect", hub],
                 cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        wait_for(lambda: all(applied.since(r, 0.0) for r in IDS), 30, "every bridge's truth")
+        wait_for(lambda: all(applied.since(r) for r in IDS), 30, "every bridge's truth")
         pubs = {r: session.declare_publisher(keys.cmd(r), priority=zenoh.Priority.REAL_TIME,
                                              express=True) for r in IDS}
 
@@ -94,7 +66,7 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
 
         driver = threading.Thread(target=drive, daemon=True)
         driver.start()
-        wait_for(lambda: all(applied.since(r, 0.0)[-1][1] > 0.1 for r in IDS), 10,
+        wait_for(lambda: all(applied.of(r)[-1, 1] > 0.1 for r in IDS), 10,
                  "every robot driving")
         flood = subprocess.Popen(
             [sys.executable, str(REPO / "tests" / "tools" / "flood.py"), hub, fleet,
@@ -115,10 +87,10 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
             time.sleep(HOLD_S)
             wheels_ok = True
             for r in IDS:
-                rows = applied.since(r, t_send)
+                rows = applied.of(r, t_send)[:, :3].tolist()  # t, v, ω
                 zero_from = next((t for t, v, w in rows if v == 0.0 and w == 0.0), None)
                 held = [(v, w) for t, v, w in rows if zero_from is not None and t >= zero_from]
-                arrivals = [t for t, _, _ in applied.since(r, t_send - 0.5)]
+                arrivals = applied.of(r, t_send - 0.5)[:, 0].tolist()
                 starved = max((b - a for a, b in itertools.pairwise(arrivals)), default=0.0)
                 if zero_from is None or zero_from > t_ack + 0.05 + starved or \
                         any(held_vw != (0.0, 0.0) for held_vw in held):
@@ -135,8 +107,8 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
             clear = sender.send(False, timeout_s=2.0)
             assert clear.landed, clear.describe()
             t_clear = time.monotonic()
-            wait_for(lambda t=t_clear: all(any(v > 0.1 for _, v, _ in applied.since(r, t))
-                                           for r in IDS), 5, "every robot driving again")
+            wait_for(lambda t=t_clear: all((applied.of(r, t)[:, 1] > 0.1).any() for r in IDS),
+                     5, "every robot driving again")
         flood.send_signal(signal.SIGTERM)
         flood_out = flood.communicate(timeout=10)[0].decode()
         stop_driving.set()

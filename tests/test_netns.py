@@ -16,13 +16,11 @@ Namespaces and links are always removed by the fixture.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -33,7 +31,7 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
-from e2e_support import CONFIGS, REPO, wait_for
+from e2e_support import CONFIGS, REPO, StatusBoard, plain_config, wait_for
 from fiedler.agent.config import load_config
 from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
@@ -165,23 +163,6 @@ def lab(tmp_path: Path) -> Iterator[Lab]:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
-class Watch:
-    def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.statuses: dict[str, dict] = {}
-
-    def on_status(self, sample: zenoh.Sample) -> None:
-        proc = str(sample.key_expr).rsplit("/", 1)[-1]
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.STATUS, proc)
-        if isinstance(rec, wire.Status):
-            with self.lock:
-                self.statuses[proc] = rec.body
-
-    def status(self, proc: str) -> dict:
-        with self.lock:
-            return dict(self.statuses.get(proc, {}))
-
-
 def _tap_rows(path: Path) -> np.ndarray:
     rows = [ln.split() for ln in path.read_text().splitlines() if ln.count(" ") == 4]
     return np.array(rows, dtype=float).reshape(-1, 5)
@@ -247,14 +228,11 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         c = zenoh_config(cfg.runtime, connect=rendezvous, security=session_security(
             cfg, config, "operator", wire.KeySpace(fleet)))
     else:
-        c = zenoh.Config()
-        c.insert_json5("mode", '"peer"')
-        c.insert_json5("connect/endpoints", json.dumps(rendezvous))
-        c.insert_json5("scouting/multicast/enabled", "false")
+        c = plain_config(connect=rendezvous)
     session = zenoh.open(c)
-    watch = Watch()
+    watch = StatusBoard()
     try:
-        sub = session.declare_subscriber(f"{wire.KeySpace(fleet).ns}/status/*", watch.on_status)
+        sub = session.declare_subscriber(wire.KeySpace(fleet).status("*"), watch.on_status)
         wait_for(lambda: watch.status("mocap").get("state") == "running", 90,
                  "the mocap running on three hosts")
         wait_for(lambda: tap_file.exists() and len(_tap_rows(tap_file))

@@ -13,7 +13,6 @@ import datetime as dt
 import json
 import os
 import re
-import signal
 import stat
 import subprocess
 import sys
@@ -25,7 +24,7 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
-from e2e_support import REPO, fleet_pids, wait_for
+from e2e_support import REPO, StatusBoard, TruthTap, fleet_pids, kill_fleet, plain_config, wait_for
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
@@ -71,11 +70,7 @@ def fleet_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _session(cn: str | None, creds: Path | None, *, connect: list[str], listen: list[str],
              acl: dict | None = None) -> zenoh.Session:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("listen/endpoints", json.dumps(listen))
-    c.insert_json5("connect/endpoints", json.dumps(connect))
+    c = plain_config(listen=listen, connect=connect)
     c.insert_json5("connect/exit_on_failure", "false")
     if creds is not None:
         if cn is None:  # TLS, trusts the fleet CA, but shows no certificate of its own
@@ -168,26 +163,16 @@ def test_acl_is_keyed_on_common_names_never_zids(fleet_dir: Path) -> None:
 # ----------------------------------------------------------------------------- a secured run
 
 
-class Tap:
+class Heard:
+    """How many samples a session's subscriber received (of any key, any payload)."""
+
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.n = 0
-        self.statuses: dict[str, dict] = {}
 
     def on_any(self, sample: zenoh.Sample) -> None:
         with self.lock:
             self.n += 1
-
-    def on_status(self, sample: zenoh.Sample) -> None:
-        proc = str(sample.key_expr).rsplit("/", 1)[-1]
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.STATUS, proc)
-        if isinstance(rec, wire.Status):
-            with self.lock:
-                self.statuses[proc] = rec.body
-
-    def status(self, proc: str) -> dict:
-        with self.lock:
-            return dict(self.statuses.get(proc, {}))
 
 
 def _rendezvous(fleet: str) -> list[str]:
@@ -211,22 +196,16 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
     p_op = free_tcp_ports(1)[0]
     # the test's own session is the operator's: it watches status and sends the real estop
     op = _session("operator", creds, connect=[], listen=[f"tls/127.0.0.1:{p_op}"], acl=acl)
-    tap = Tap()
-    op.declare_subscriber(f"{keys.ns}/status/*", tap.on_status)
-    speeds4: list[float] = []  # robot 4's applied speed, from its true pose records
-
-    def on_truth4(sample: zenoh.Sample) -> None:
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.TRUE_POSE, 4)
-        if isinstance(rec, wire.TruePose):
-            speeds4.append(abs(rec.v))
-
-    op.declare_subscriber(keys.truth(4), on_truth4)
+    tap = StatusBoard()
+    op.declare_subscriber(keys.status("*"), tap.on_status)
+    truth4 = TruthTap()  # robot 4's applied speed, from its true pose records
+    op.declare_subscriber(keys.truth(4), truth4.on_sample)
     out = tmp_path / "run.mcap"
     run = subprocess.Popen(
         [sys.executable, "-m", "fiedler.agent.cli", "run", str(config), "--out", str(out),
          "--fleet", fleet, "--no-status", "--connect", f"tls/127.0.0.1:{p_op}"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    outsiders: list[tuple[str, zenoh.Session, Tap]] = []
+    outsiders: list[tuple[str, zenoh.Session, Heard]] = []
     try:
         wait_for(lambda: tap.status("mocap").get("frame", -1) > 100, 60, "the secured run")
         rdv = _rendezvous(fleet)
@@ -237,15 +216,15 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
                 ("tls, no certificate", _session(None, creds, connect=rdv, listen=[])),
                 ("another CA", _session("agent-3", fleet_dir / "other-ca", connect=rdv,
                                         listen=[]))):
-            t = Tap()
+            t = Heard()
             s.declare_subscriber("**", t.on_any)
             outsiders.append((what, s, t))
         # 2. the insider: robot 3's valid agent certificate, its own config without any ACL
         att = _session("agent-3", creds, connect=rdv, listen=[])
-        seen = Tap()
+        seen = Heard()
         att.declare_subscriber(f"{keys.ns}/**", seen.on_any)
         time.sleep(1.0)  # let the attacker meet the peers (gossip); nothing is waited on
-        n_before = len(speeds4)
+        n_before = len(truth4.since(4))
         t_att = time.monotonic()
         n = 0
         while time.monotonic() - t_att < 3.0:  # 600 forged commands etc., as in issue 10
@@ -277,9 +256,7 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
         for _, s, _ in outsiders:
             s.close()
         if run.poll() is None:
-            run.kill()
-            for pid in fleet_pids(fleet).values():
-                os.kill(pid, signal.SIGKILL)
+            kill_fleet(fleet, run)
         op.close()
     assert connected == {"plain tcp": 0, "tls, no certificate": 0, "another CA": 0}, connected
     assert received == {"plain tcp": 0, "tls, no certificate": 0, "another CA": 0}, received
@@ -295,7 +272,7 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
         assert b["estops"] == 1, (i, b)  # the operator's, never the insider's
     # robot 4 never applied a forged 0.3 m/s, not even for one frame (the holding controller
     # itself commands a few mm/s at most)
-    attacked = speeds4[n_before:]
+    attacked = [abs(p.v) for _, p in truth4.since(4)[n_before:]]
     assert len(attacked) > 100 and max(attacked) < 0.05, max(attacked, default=None)
     log = read_log(out)
     for r in cfg.robots:
