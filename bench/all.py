@@ -33,10 +33,10 @@ from core import _fleet_config  # noqa: E402
 from fiedler.agent.config import load_config, parse_config  # noqa: E402
 from fiedler.agent.core.tick import (  # noqa: E402
     EstimateInput,
-    TickParams,
     agent_tick,
     initial_agent_state,
 )
+from fiedler.agent.params import agent_params  # noqa: E402
 from fiedler.agent.sim.simulator import simulate  # noqa: E402
 
 ROWS: list[tuple[str, str, str, str, str]] = []  # target, goal, measured, verdict, command
@@ -52,7 +52,7 @@ def row(target: str, goal: str, measured: str, ok: bool | None, command: str) ->
 def tick_us(degree: int, reps: int = 40, batch: int = 200) -> float:
     """Median thread-CPU µs of agent_tick as `fiedler agent` calls it (link-state estimate)."""
     cfg = parse_config(_fleet_config(degree + 1, 0, 0.8, 1.0))
-    params = TickParams.from_config(cfg, 1)
+    params = agent_params(cfg, 1)
     state = dataclasses.replace(initial_agent_state(params, 0), released=np.ones(1, bool))
     rng = np.random.default_rng(degree)
     ang, rad = rng.uniform(0, 2 * np.pi, degree), rng.uniform(0.5, 2.0, degree)
@@ -224,7 +224,7 @@ def bench_start() -> None:
 def bench_compile() -> None:
     """First-ever compile of the kernels (empty cache), and the cached load afterwards."""
     code = ("import time; t0 = time.perf_counter(); from fiedler.agent.core import kernels; "
-            "kernels.warm(simulator=False); print(time.perf_counter() - t0)")
+            "kernels.warm(); print(time.perf_counter() - t0)")
     with tempfile.TemporaryDirectory() as tmp:
         env = {**os.environ, "NUMBA_CACHE_DIR": tmp}
         cold = float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,

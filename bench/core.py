@@ -17,7 +17,8 @@ import time
 
 import numpy as np
 from fiedler.agent.config import load_config, parse_config
-from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
+from fiedler.agent.core.tick import agent_tick, initial_agent_state
+from fiedler.agent.params import agent_params
 from fiedler.agent.sim.simulator import simulate
 
 
@@ -50,7 +51,7 @@ def bench_tick(degree: int, reps: int) -> list[float]:
     """Median-ready samples [µs] of one agent_tick with `degree` neighbours (released)."""
     n = degree + 1
     cfg = parse_config(_fleet_config(n, 0, 0.8, 1.0))
-    params = TickParams.from_config(cfg, 1)
+    params = agent_params(cfg, 1)
     state = dataclasses.replace(initial_agent_state(params, 0), released=np.ones(1, bool))
     rng = np.random.default_rng(degree)
     ang = rng.uniform(0, 2 * np.pi, degree)

@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 from fiedler.agent.config import load_config, parse_config
-from fiedler.agent.core.exchange import AgentEstimator, StageSettings
-from fiedler.agent.core.tick import TickParams, agent_tick, initial_agent_state
+from fiedler.agent.core.exchange import AgentEstimator
+from fiedler.agent.core.tick import agent_tick, initial_agent_state
 from fiedler.agent.net import wire
+from fiedler.agent.params import agent_params, stage_settings
 from fiedler.agent.sim.scenarios import grid_case
 from fiedler.agent.sim.simulator import simulate
 
@@ -38,17 +39,17 @@ def tick_cost(n: int, kind: str, reps: int) -> tuple[float, int]:
     data["estimator"]["kind"] = kind
     cfg = parse_config(data)
     rid = cfg.robot_ids[min(n - 1, side + 1)]  # an inner robot: several neighbours
-    params = TickParams.from_config(cfg, rid)
+    params = agent_params(cfg, rid)
     state = initial_agent_state(params, cfg.seed)
-    stage = AgentEstimator(params, cfg.robot_ids, StageSettings.from_config(cfg), state.est)
+    stage = AgentEstimator(params, cfg.robot_ids, stage_settings(cfg), state.est)
     xy = {r.id: (r.start.x, r.start.y) for r in cfg.robots}
     own = xy[rid]
     peers = [r for r in cfg.robot_ids if r != rid]
     # every peer's message once, so the view is full and the round has its inputs
     msgs = {}
     for p in peers:
-        ps = AgentEstimator(TickParams.from_config(cfg, p), cfg.robot_ids,
-                            StageSettings.from_config(cfg), state.est)
+        ps = AgentEstimator(agent_params(cfg, p), cfg.robot_ids,
+                            stage_settings(cfg), state.est)
         for q, pos in xy.items():  # a full view
             ps.view.xy[0, ps.index[q]] = pos
             ps.view.stamp[0, ps.index[q]] = 0

@@ -19,11 +19,11 @@ T_START = time.perf_counter()
 
 from fiedler.agent.cli import main as cli  # noqa: E402,F401  (what the command imports)
 from fiedler.agent.config import load_config  # noqa: E402
-from fiedler.agent.core import kernels  # noqa: E402
 from fiedler.agent.log.mcap_writer import ChunkedWriter  # noqa: E402
 from fiedler.agent.log.reader import read_log  # noqa: E402
 from fiedler.agent.log.writer import LogWriter  # noqa: E402
 from fiedler.agent.report.metrics import compute_metrics  # noqa: E402
+from fiedler.agent.sim import kernels  # noqa: E402
 from fiedler.agent.sim.simulator import simulate  # noqa: E402
 from mcap.writer import CompressionType, Writer  # noqa: E402
 

@@ -18,6 +18,6 @@ def pytest_sessionstart(session):
     from fiedler.agent.runtime import jit_cache
 
     jit_cache.use_project_cache()  # the cache the agents' CLI uses, before numba is imported
-    from fiedler.agent.core import kernels
+    from fiedler.agent.sim import kernels  # the agent's kernels and the simulator's
 
     kernels.warm()

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import numpy as np
 from fiedler.agent.config import load_config
-from fiedler.agent.core.exchange import AgentEstimator, StageSettings
-from fiedler.agent.core.tick import TickParams, initial_agent_state
+from fiedler.agent.core.exchange import AgentEstimator
+from fiedler.agent.core.tick import initial_agent_state
 from fiedler.agent.net import wire
+from fiedler.agent.params import agent_params, stage_settings
 from fiedler.agent.runtime.agent_loop import VIEW_SKIP_MARGIN_M, AgentCounters, AgentLoop, PeerBook
 
 CFG = load_config(Path(__file__).parent / "configs" / "runtime_three.yaml")
@@ -20,11 +21,11 @@ CFG = load_config(Path(__file__).parent / "configs" / "runtime_three.yaml")
 
 def intake(own_xy: tuple[float, float] | None) -> AgentLoop:
     loop = AgentLoop.__new__(AgentLoop)
-    params = TickParams.from_config(CFG, 1)
+    params = agent_params(CFG, 1)
     loop.rid = 1
     loop.known = frozenset(CFG.robot_ids)
     loop.lockstep = False
-    loop.stage = AgentEstimator(params, CFG.robot_ids, StageSettings.from_config(CFG),
+    loop.stage = AgentEstimator(params, CFG.robot_ids, stage_settings(CFG),
                                 initial_agent_state(params, seed=0).est)
     loop.peers = PeerBook(alive={2, 3})
     loop.pending = []

@@ -1,5 +1,8 @@
 """Connectivity terms: decentralized IV.3 (closed form), centralized IV.2, Section III, β2.
 
+The decentralized law and β2 are checked on their numpy reference (tests/reference_law.py),
+which the compiled tick equals (tests/test_kernels.py); IV.2 and Section III are the core's.
+
 The closed-form gradient g_k = Σ_j ℓ_kj (ψ'/ψ)(d_kj)(x_k − x_j)/d_kj is checked against brute
 force: central finite differences of log det(Pᵀ L_k P) built from scratch here, for three
 different P (docs/maths.md §3.3, acceptance check U2/U3).
@@ -9,12 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fiedler.agent.core.connectivity import (
-    connectivity_gain,
-    connectivity_gradient,
-    det_gain,
-    global_logdet_gradient,
-)
+from fiedler.agent.core.connectivity import det_gain, global_logdet_gradient
 from fiedler.agent.core.graph import (
     bump,
     bump_derivative,
@@ -24,6 +22,8 @@ from fiedler.agent.core.graph import (
 )
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+
+from tests.reference_law import connectivity_gain, connectivity_gradient
 
 RHO1, RHO2 = 0.7, 2.3
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.core.graph import lambda2_of_positions
-from fiedler.agent.core.tick import TickParams
+from fiedler.agent.params import fleet_params
 from fiedler.agent.sim.scenarios import random_case
 from fiedler.agent.sim.simulator import SimResult, simulate
 
@@ -121,7 +121,7 @@ def test_remark2_disconnected_goals_never_disconnect_the_team():
 
 def test_printed_iv20_sign_makes_the_formation_experiment_fail():
     cfg = load_config(CONFIGS / "formation.yaml")
-    res = simulate(cfg, params=TickParams.for_fleet(cfg).with_printed_iv20_sign())
+    res = simulate(cfg, params=fleet_params(cfg).with_printed_iv20_sign())
     failed_connectivity = res.lambda2.min() < 1e-3
     collided = res.d_min.min() <= cfg.control.r
     large_error = max(res.formation_errors().values()) > 0.5

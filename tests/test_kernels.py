@@ -18,6 +18,8 @@ from fiedler.agent.config import parse_config
 from fiedler.agent.core import kernels
 from fiedler.agent.core.linkstate import view_lambda2
 from fiedler.agent.core.tick import AgentState, EstimateInput, TickParams, fleet_tick
+from fiedler.agent.params import fleet_params
+from fiedler.agent.sim import kernels as sim_kernels
 
 from tests.reference_tick import reference_fleet_tick, reference_view_lambda2
 
@@ -32,7 +34,7 @@ def _fleet(n: int, rng: np.random.Generator, **control) -> TickParams:
     data = {"name": "kernels", "robots": robots, "release": {"hold_s": 0.1, "window_s": 0.1},
             "control": control, "seed": 3,
             "estimator": {"lambda2_max": 6.5, "lambda_max": 12.0, "substeps": 2}}
-    return TickParams.for_fleet(parse_config(copy.deepcopy(data)))
+    return fleet_params(parse_config(copy.deepcopy(data)))
 
 
 def _inputs(n: int, m: int, rng: np.random.Generator, spread: float, window: int):
@@ -121,9 +123,11 @@ def test_view_lambda2_equals_eigvalsh(n):
 
 
 def test_warm_compiles_every_kernel_it_names():
-    kernels.warm()
-    for name in ("tick_terms", "view_lambda2", "linkstate_estimate", "deliver", "step_unicycles"):
+    sim_kernels.warm()  # the agent's kernels and the simulator's
+    for name in ("all_finite", "tick_terms", "view_lambda2", "linkstate_estimate"):
         assert getattr(kernels, name).signatures, name  # a compiled (or cache-loaded) signature
+    for name in ("deliver", "step_unicycles", "det_m", "min_distance"):
+        assert getattr(sim_kernels, name).signatures, name
 
 
 def test_compiled_world_step_equals_the_loopback_bridge_functions():
@@ -136,34 +140,58 @@ def test_compiled_world_step_equals_the_loopback_bridge_functions():
     omega = np.where(rng.random(n) < 0.2, 0.0, rng.uniform(-3, 3, n))
     omega[:4] = [1e-10, -1e-10, 0.0, np.pi]  # straight-line branch and a wrap
     base = rng.uniform(0.2, 0.3, n)
-    got = kernels.step_unicycles(x, v, omega, base, 0.5, 0.01)
+    got = sim_kernels.step_unicycles(x, v, omega, base, 0.5, 0.01)
     for k in range(n):
         vk, wk = limit_wheel_speeds(float(v[k]), float(omega[k]), float(base[k]), 0.5)
         want = integrate_unicycle(float(x[k, 0]), float(x[k, 1]), float(x[k, 2]), vk, wk, 0.01)
         np.testing.assert_allclose(got[k], want, rtol=0, atol=1e-15)
 
 
-def test_compiled_view_merge_equals_merge_views():
-    from fiedler.agent.core.linkstate import LinkView, merge_views
+def test_delivery_keeps_the_newest_position_and_merges_views_as_merge_views():
+    """sim.kernels.deliver against AgentEstimator.receive's rules written in numpy: copies
+    arriving now from senders within reach, oldest publication first; the newest position per
+    sender, and each view merged entry by entry (linkstate.merge_views, ties keep the own)."""
+    from fiedler.agent.core.linkstate import UNKNOWN, LinkView, merge_views
 
     rng = np.random.default_rng(6)
-    n = 9
+    depth, n, step, reach = 4, 9, 7, 2.0
+    ring_tick = rng.permutation(depth).astype(np.int64) + step - depth
+    ring_pos = rng.uniform(0, 3, (depth, n, 2))
+    measured = np.column_stack([rng.uniform(0, 3, (n, 2)), np.zeros(n)])
+    arrive = np.where(rng.random((depth, n, n)) < 0.6, step, step + 1).astype(np.int64)
+    arrive[rng.random((depth, n, n)) < 0.1] = -1  # lost
+    ring_vxy = rng.uniform(0, 5, (depth, n, n, 2))
+    ring_vstamp = rng.integers(-1, 20, (depth, n, n))
     view = LinkView(rng.uniform(0, 5, (n, n, 2)), rng.integers(-1, 20, (n, n)))
-    sent = LinkView(rng.uniform(0, 5, (n, n, 2)), rng.integers(-1, 20, (n, n)))
-    mask = rng.random((n, n)) < 0.5
-    want = view
-    for j in range(n):  # one sender at a time, as the reference merge does
-        stamp = np.where(mask[:, j:j + 1], sent.stamp[j][None, :], -1)
-        want = merge_views(want, np.broadcast_to(sent.xy[j], (n, n, 2)), stamp)
-    xy, st = view.xy.copy(), view.stamp.copy()
-    kernels.merge_delivered(xy, st, sent.xy, sent.stamp, mask)
-    np.testing.assert_array_equal(st, want.stamp)
-    np.testing.assert_array_equal(xy, want.xy)
+    rx_xy, rx_frame = rng.uniform(0, 3, (n, n, 2)), rng.integers(-1, step, (n, n))
+    frame0 = rx_frame.copy()
+
+    want_view, want_xy, want_frame = view, rx_xy.copy(), rx_frame.copy()
+    for slot in np.argsort(ring_tick, kind="stable"):
+        for j in range(n):
+            near = np.hypot(*(ring_pos[slot, j] - measured[:, :2]).T) < reach
+            got_it = (arrive[slot, :, j] == step) & near  # receivers i of j's copy
+            newer = got_it & (ring_tick[slot] > want_frame[:, j])
+            want_frame[newer, j] = ring_tick[slot]
+            want_xy[newer, j] = ring_pos[slot, j]
+            stamp = np.where(got_it[:, None], ring_vstamp[slot, j][None, :], UNKNOWN)
+            want_view = merge_views(want_view, np.broadcast_to(ring_vxy[slot, j], (n, n, 2)),
+                                    stamp)
+    vxy, vst = view.xy.copy(), view.stamp.copy()
+    sim_kernels.deliver(step, arrive, ring_tick, ring_pos, measured, reach * reach, rx_xy,
+                        rx_frame, True, vxy, vst, ring_vxy, ring_vstamp)
+    np.testing.assert_array_equal(rx_frame, want_frame)
+    np.testing.assert_array_equal(rx_xy, want_xy)
+    np.testing.assert_array_equal(vst, want_view.stamp)
+    np.testing.assert_array_equal(vxy, want_view.xy)
+    # the draw exercises every branch: updates, copies not newer, out of reach, not yet due
+    assert (rx_frame != frame0).any() and (vst != view.stamp).any()
+    assert ((arrive == step) & (ring_tick[:, None, None] <= frame0[None])).any()
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 6, 12, 30])
 def test_det_m_equals_the_matrix_tree_minor_by_numpy(n):
-    """kernels.det_m (the simulator's logged det M) against graph.det_reduced_laplacian of the
+    """sim.kernels.det_m (the simulator's logged det M) against graph.det_reduced_laplacian of the
     numpy Laplacian, over random fleets: connected, sparse and split."""
     from fiedler.agent.core.graph import det_reduced_laplacian, laplacian, weight_matrix
 
@@ -174,7 +202,7 @@ def test_det_m_equals_the_matrix_tree_minor_by_numpy(n):
         xy = rng.random((n, 2)) * spread
         lap = laplacian(weight_matrix(xy, rho1, rho2))
         want = det_reduced_laplacian(lap) if n > 1 else 0.0
-        got = kernels.det_m(np.ascontiguousarray(xy), rho1, rho2)
+        got = sim_kernels.det_m(np.ascontiguousarray(xy), rho1, rho2)
         # Near a split both are rounding noise: compare on the scale of Hadamard's bound.
         hadamard = n * np.prod(np.linalg.norm(lap[1:, 1:], axis=1)) if n > 1 else 0.0
         assert got == pytest.approx(want, rel=1e-9, abs=1e-12 * hadamard)

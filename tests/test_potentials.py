@@ -1,17 +1,21 @@
-"""Formation (IV.14) and collision-avoidance (IV.15–IV.16) potentials and gradients."""
+"""Formation (IV.14) and collision-avoidance (IV.15–IV.16) potentials and gradients.
+
+They are the numpy reference law (tests/reference_law.py); the compiled tick computes the same
+terms and tests/test_kernels.py holds it to them."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from fiedler.agent.core.potentials import (
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tests.reference_law import (
     avoidance_coefficients,
     avoidance_gradient,
     avoidance_potential,
     formation_gradient,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 R_IN, R_OUT = 0.4, 0.7  # Table V.1 r, R
 

@@ -13,11 +13,11 @@ from fiedler.agent.config import ConfigError, load_config, parse_config
 from fiedler.agent.core.estimator import EstimatorGainError
 from fiedler.agent.core.tick import (
     AgentState,
-    TickParams,
     agent_tick,
     fleet_tick,
     initial_agent_state,
 )
+from fiedler.agent.params import agent_params, fleet_params
 
 BASE = {
     "name": "tick-test",
@@ -50,7 +50,7 @@ def start_pose(cfg, rid):
 def lockstep(cfg, n_ticks, *, override=None, poses=None):
     """Every robot runs agent_tick on static poses with the others' one-tick-old estimates."""
     ids = cfg.robot_ids
-    params = {rid: TickParams.from_config(cfg, rid) for rid in ids}
+    params = {rid: agent_params(cfg, rid) for rid in ids}
     states = {rid: initial_agent_state(params[rid], cfg.seed) for rid in ids}
     poses = {rid: start_pose(cfg, rid) for rid in ids} if poses is None else poses
     published = {rid: states[rid].est[0].copy() for rid in ids}
@@ -137,7 +137,7 @@ def test_non_finite_peer_data_is_ignored(corrupt):
 
 def test_mismatched_peer_arrays_are_rejected():
     cfg = make_cfg()
-    params = TickParams.from_config(cfg, 1)
+    params = agent_params(cfg, 1)
     state = initial_agent_state(params, 0)
     with pytest.raises(ValueError, match="peer arrays disagree"):
         agent_tick(np.zeros(3), np.array([2, 3]), np.zeros((1, 2)), np.zeros((2, 5)), params, state)
@@ -261,7 +261,7 @@ def test_fleet_tick_equals_agent_tick_for_every_agent(seed):
     ]
     data["robots"][2].pop("goal")
     cfg = parse_config(data)
-    fleet = TickParams.for_fleet(cfg)
+    fleet = fleet_params(cfg)
     ids = cfg.robot_ids
     pose = np.column_stack([rng.uniform(-1.5, 1.5, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
     peer_xy = rng.uniform(-2.0, 2.0, (n, n - 1, 2))
@@ -275,7 +275,7 @@ def test_fleet_tick_equals_agent_tick_for_every_agent(seed):
     override = None if seed % 2 == 0 else rng.uniform(0.1, 3.0, n)
     out = fleet_tick(pose, peer_xy, peer_est, valid, fleet, state, override)
     for k, rid in enumerate(ids):
-        params_k = TickParams.from_config(cfg, rid)
+        params_k = agent_params(cfg, rid)
         st_k = AgentState(
             est=est0[k : k + 1], released=released[k : k + 1], hist=hist0[k : k + 1], ticks=500,
             n_new=np.full(1, 500),
@@ -358,7 +358,7 @@ def test_robots_are_sorted_by_id_and_estimator_gains_are_validated():
     assert cfg.robot_ids == [1, 2, 3, 4]
     bad = make_cfg(estimator={"k1": 6.0})  # k1/k2 = 3 < N = 4
     with pytest.raises(EstimatorGainError, match="k1/k2"):
-        TickParams.for_fleet(bad)
+        fleet_params(bad)
 
 
 def test_shipped_configs_load():
@@ -367,8 +367,8 @@ def test_shipped_configs_load():
     assert len(files) >= 6
     for f in files:
         cfg = load_config(f)
-        TickParams.for_fleet(cfg)  # gains valid for every shipped experiment
-        assert dataclasses.is_dataclass(TickParams.from_config(cfg, cfg.robot_ids[0]))
+        fleet_params(cfg)  # gains valid for every shipped experiment
+        assert dataclasses.is_dataclass(agent_params(cfg, cfg.robot_ids[0]))
 
 
 def test_config_defaults_are_the_documented_choices():
@@ -380,7 +380,7 @@ def test_config_defaults_are_the_documented_choices():
     assert c.lambda_floor == 0.25 and c.weight_floor == 1e-12
     assert c.local_graph == "induced" and est.consensus == "smooth"
     assert (est.k1, est.k2, est.k3, est.gamma, est.K_P, est.K_I) == (14, 2, 14, 20, 25, 15)
-    params = TickParams.for_fleet(cfg)
+    params = fleet_params(cfg)
     assert params.consensus_rho1 == pytest.approx(c.rho2 - 0.3)
     assert params.v_sign == 1.0 and params.with_printed_iv20_sign().v_sign == -1.0
 
@@ -421,7 +421,7 @@ def test_obstacles_repel_but_nan_obstacles_change_nothing():
             "release": {"hold_s": 0.0},
         }
     )
-    params = TickParams.from_config(cfg, 1)
+    params = agent_params(cfg, 1)
     state = dataclasses.replace(initial_agent_state(params, 0), released=np.ones(1, bool))
     obstacle = np.array([[1.0, 0.0]])
     none = np.zeros((0,), int), np.zeros((0, 2)), np.zeros((0, 5))
@@ -439,3 +439,23 @@ def test_obstacles_repel_but_nan_obstacles_change_nothing():
         closest = min(closest, float(np.hypot(*(pose[:2] - obstacle[0]))))
     assert closest > cfg.control.r
     assert np.hypot(*(pose[:2] - [2.0, 0.05])) < 0.05  # it still gets round to its goal
+
+
+def test_the_core_imports_only_numpy_numba_the_standard_library_and_itself():
+    """agent/core is pure (issue 15): no config, pydantic, yaml, clock, environment or I/O."""
+    import ast
+
+    allowed = {"__future__", "dataclasses", "functools", "math", "typing", "numpy", "numba",
+               "fiedler.agent.core"}
+    core = Path(__file__).resolve().parent.parent / "agent" / "core"
+    for src in sorted(core.glob("*.py")):
+        for node in ast.walk(ast.parse(src.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            else:
+                continue
+            for name in names:
+                assert any(name == a or name.startswith(a + ".") for a in allowed), \
+                    f"{src.name} imports {name}"

@@ -15,11 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fiedler.agent.config import ExperimentConfig, load_config, parse_config
-from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, StageSettings
+from fiedler.agent.core.exchange import AgentEstimator, PeerMessage
 from fiedler.agent.core.graph import lambda2_of_positions
 from fiedler.agent.core.linkstate import empty_views, merge_views, view_lambda2
 from fiedler.agent.core.rounds import RoundBook, RoundData
-from fiedler.agent.core.tick import HEALTH_AUDIT, TickParams, initial_agent_state
+from fiedler.agent.core.tick import HEALTH_AUDIT, initial_agent_state
+from fiedler.agent.params import stage_settings, tick_params
 from fiedler.agent.sim.scenarios import grid_case, random_case
 from fiedler.agent.sim.simulator import SimResult, simulate
 
@@ -166,8 +167,8 @@ def test_rounds_make_the_yang_iteration_independent_of_delay():
     the same state to the last bit; delay only changes when round r is reached."""
     cfg = load_config(CONFIGS / "formation.yaml").with_overrides(estimator={"kind": "yang"})
     cfg = cfg.model_copy(update={"robots": cfg.robots[:2]})
-    settings = StageSettings.from_config(cfg)
-    fleet = TickParams.for_robots(cfg, [1, 2])
+    settings = stage_settings(cfg)
+    fleet = tick_params(cfg, [1, 2])
     pos = {1: (0.0, 0.0), 2: (1.0, 0.0)}
 
     def run(delay: int, ticks: int) -> dict[int, list[np.ndarray]]:

@@ -1,4 +1,7 @@
-"""Unicycle mapping IV.17–IV.20 (corrected sign, wrapped e_θ), wheel limits, exact integration."""
+"""Unicycle mapping IV.17–IV.20 (corrected sign, wrapped e_θ), wheel limits, exact integration.
+
+The (τ, θ) → (v, ω) map is checked on its numpy reference (tests/reference_law.py), which the
+compiled tick equals (tests/test_kernels.py); the kinematics are agent.core.unicycle's."""
 
 from __future__ import annotations
 
@@ -10,12 +13,13 @@ from fiedler.agent.core.unicycle import (
     body_twist,
     integrate_unicycle,
     limit_wheel_speeds,
-    unicycle_command,
     wheel_speeds,
     wrap_angle,
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from tests.reference_law import unicycle_command
 
 LIMITS = {"k_p": 1.0, "K_theta": 5.0, "v_max": 0.3, "omega_max": 3.0}  # decisions.md
 DT = 0.01

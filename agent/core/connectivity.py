@@ -1,113 +1,23 @@
-"""Connectivity control: the decentralized law IV.3, the centralized law IV.2, Section III.
+"""Centralized connectivity control: the law IV.2 and the Section III ascent of log det M.
 
-Poonawala, Satici, Eckert, Spong, Section IV-A/B. The direction of every law is a gradient of
-log det M = log det(PᵀLP). By (IV.8) its closed form needs no P (docs/maths.md §3.2):
+Poonawala, Satici, Eckert, Spong, Sections III and IV-B. Both need the whole graph, so the tick
+calls them only in the centralized modes (control.mode: centralized, logdet). The decentralized
+law IV.3 is computed by agent.core.kernels.tick_terms; its numpy form is frozen in
+tests/reference_law.py. With R_kj the effective resistance between k and j, (IV.8) gives
 
-    g_k = tr(M_k⁻¹ ∂M_k/∂x_k) = Σ_{j∈N_k} R_kj ψ'(d_kj) (x_k − x_j)/d_kj,
+    ∇_{x_k} log det M = Σ_j R_kj ψ'(d_kj) (x_k − x_j)/d_kj,
 
-with R_kj = 2γ_kj the effective resistance between k and j in G_k. Near ρ2 a plain inverse of M
-silently loses the barrier (cond(M) ≈ 1e17; it even flips its sign), so we evaluate each term as
-[w_kj R_kj] · (ψ'/ψ)(d_kj) · (x_k − x_j)/d_kj: the edge leverage w·R ∈ (0, 1] comes from the
-Laplacian grounded at k with the k–j weights clipped at `weight_floor`, and ψ'/ψ is finite and
-exact up to ρ2 (docs/maths.md §3.4).
-
-Arrays carry a leading batch axis B (one row per agent) so the simulator evaluates a whole fleet
-in one call; the agent process calls the same functions with B = 1.
+evaluated as [w_kj R_kj] · (ψ'/ψ)(d_kj) · (x_k − x_j)/d_kj, with the k–j weights clipped at
+`weight_floor` (docs/maths.md §3.2–§3.4).
 """
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 import numpy.typing as npt
-from fiedler.agent.core.graph import bump, bump_log_derivative, bump_terms
+from fiedler.agent.core.graph import bump, bump_log_derivative
 
 FloatArray = npt.NDArray[np.float64]
-BoolArray = npt.NDArray[np.bool_]
-
-
-def grounded_leverage(w_k: FloatArray, w_nn: FloatArray) -> FloatArray:
-    """Leverage ℓ_j = w_kj R_kj of every k–j edge of G_k, from L grounded at k (IV.8–IV.9).
-
-    w_k: (B, m) k–j weights (already clipped > 0); w_nn: (B, m, m) neighbour–neighbour weights
-    with zero diagonal. Removing node k's row and column from L_k leaves
-    L_g = diag(w_k + w_nn·1) − w_nn, positive definite when G_k is connected, and
-    R_kj = (L_g⁻¹)_jj. A bridge edge gets ℓ → 1, an edge with a strong parallel path ℓ → 0.
-    """
-    l_g = -w_nn
-    diag = np.einsum("...ii->...i", l_g)  # a writable view of the diagonal
-    diag += w_k + w_nn.sum(-1)
-    return w_k * np.einsum("...ii->...i", np.linalg.inv(l_g))
-
-
-def local_leverage(
-    psi_kj: FloatArray,
-    psi_nn: FloatArray,
-    nb_mask: BoolArray,
-    *,
-    local_graph: Literal["induced", "star"] = "induced",
-    weight_floor: float = 1e-12,
-) -> FloatArray:
-    """Edge leverages of G_k (IV.7) from bump weights; 0 for non-neighbours.
-
-    psi_kj (B, m) = ψ(d_kj); psi_nn (B, m, m) = ψ(d_ij) among the candidates (diagonal ignored);
-    nb_mask (B, m) marks N_k. "induced" G_k has every edge among {k} ∪ N_k; "star" only the
-    k–j edges, where R_kj = 1/w_kj and every leverage is 1. A non-neighbour is kept as an
-    isolated node tied to ground with weight 1, so L_g stays invertible; its leverage is dropped.
-    """
-    mask = nb_mask.astype(float)
-    if local_graph == "star" or nb_mask.shape[-1] == 0:
-        return mask
-    w_nn = psi_nn * (mask[..., :, None] * mask[..., None, :])
-    np.einsum("...ii->...i", w_nn)[...] = 0.0
-    w_k = np.where(nb_mask, np.maximum(psi_kj, weight_floor), 1.0)
-    return grounded_leverage(w_k, w_nn) * mask
-
-
-def gradient_coefficients(leverage: FloatArray, log_slope: FloatArray, d: FloatArray) -> FloatArray:
-    """Per-edge weights c_kj of g_k = Σ_j c_kj (x_k − x_j): c = ℓ_kj (ψ'/ψ)(d_kj) / d_kj (IV.8)."""
-    return leverage * np.where(leverage > 0.0, log_slope, 0.0) / np.maximum(d, 1e-12)
-
-
-def connectivity_gradient(
-    x_k: FloatArray,
-    nb_xy: FloatArray,
-    nb_mask: BoolArray,
-    rho1: float,
-    rho2: float,
-    *,
-    local_graph: Literal["induced", "star"] = "induced",
-    weight_floor: float = 1e-12,
-) -> tuple[FloatArray, FloatArray]:
-    """g_k = ∇_{x_k} log det M_k of the local graph G_k (IV.3a, IV.8), and the leverages.
-
-    x_k: (B, 2); nb_xy: (B, m, 2) candidate neighbours; nb_mask: (B, m) True where j ∈ N_k
-    (d_kj < ρ2 and data valid). Returns (g (B, 2) [1/m], leverage (B, m)). g points towards
-    the neighbours (ψ' ≤ 0): gradient *ascent* on log det M_k.
-    """
-    nodes = np.concatenate([x_k[:, None, :], nb_xy], axis=1)
-    diff = nodes[:, :, None, :] - nodes[:, None, :, :]
-    dist = np.sqrt(np.sum(diff * diff, axis=-1))
-    with np.errstate(over="ignore"):
-        psi, log_slope = bump_terms(dist, rho1, rho2)
-    nb_mask = nb_mask & (dist[:, 0, 1:] < rho2)
-    lev = local_leverage(
-        psi[:, 0, 1:], psi[:, 1:, 1:], nb_mask, local_graph=local_graph, weight_floor=weight_floor
-    )
-    coef = gradient_coefficients(lev, log_slope[:, 0, 1:], dist[:, 0, 1:])
-    return np.sum(coef[..., None] * diff[:, 0, 1:, :], axis=-2), lev
-
-
-def connectivity_gain(
-    lambda2_hat: npt.ArrayLike, alpha_bar: float, lambda_floor: float
-) -> FloatArray:
-    """β2 = min{1 − ᾱ²/λ̂2², 0} (IV.3b), with λ̂2 floored so that |β2| ≤ ᾱ²/floor² − 1.
-
-    ᾱ here is a threshold on λ2 (IV.3b), not the det M threshold of IV.2 (docs/decisions.md).
-    """
-    lam = np.maximum(np.asarray(lambda2_hat, dtype=float), lambda_floor)
-    return np.minimum(1.0 - (alpha_bar * alpha_bar) / (lam * lam), 0.0)
 
 
 def det_gain(det_m: float, alpha_bar: float, alpha_lower: float) -> float:

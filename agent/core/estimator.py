@@ -185,14 +185,3 @@ def centralized_power_iteration_limit(lambda2: float, gains: EstimatorGains) -> 
     """What the estimator converges to with exact averages: min(λ2, k1/k2, k3/k2) (§1.2)."""
     return min(lambda2, gains.k1 / gains.k2, gains.k3 / gains.k2)
 
-
-def gains_from_config(cfg: object) -> EstimatorGains:
-    """EstimatorGains from an agent.config.EstimatorConfig (duck-typed to avoid a cycle)."""
-    return EstimatorGains(
-        k1=cfg.k1,
-        k2=cfg.k2,
-        k3=cfg.k3,
-        gamma=cfg.gamma,
-        K_P=cfg.K_P,
-        K_I=cfg.K_I,  # type: ignore[attr-defined]
-    )

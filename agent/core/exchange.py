@@ -64,20 +64,11 @@ class PeerMessage:
 
 @dataclass(frozen=True, slots=True)
 class StageSettings:
-    """Timing of the estimator stage in ticks, derived from the config."""
+    """Timing of the estimator stage in ticks (agent.params.stage_settings reads the config)."""
 
     max_age_frames: int  # link-state entries older than this leave the graph
     timeout_ticks: int  # yang: longest wait for a silent candidate
     margin: float  # [m] candidate margin beyond ρ2 / R
-
-    @classmethod
-    def from_config(cls, cfg: object) -> StageSettings:
-        est, rate = cfg.estimator, cfg.rate_hz  # type: ignore[attr-defined]
-        return cls(
-            max_age_frames=max(1, round(est.linkstate_max_age_s * rate)),
-            timeout_ticks=max(1, round(est.round_timeout_s * rate)),
-            margin=est.candidate_margin_m,
-        )
 
 
 class AgentEstimator:

@@ -1,18 +1,20 @@
 """Compiled kernels of the tick's hot path (numba): the per-agent control terms and λ2 of a view.
 
 A tick of one agent is ~100 numpy calls on 6×6 arrays, so call overhead, not arithmetic, sets
-its cost (docs/runtime-facts.md §6). These kernels do the same arithmetic as the numpy formulas of
-agent.core.graph / connectivity / potentials / unicycle, element by element in one compiled
-loop per agent. They are the production path of `fleet_tick` (and so of `fiedler agent` and
-`fiedler simulate`); tests/reference_tick.py keeps the numpy implementation and
-tests/test_kernels.py checks both agree to ~1e-12.
+its cost (docs/runtime-facts.md §6). These kernels do the arithmetic of the numpy control law
+(agent.core.graph and the formulas frozen in tests/reference_law.py), element by element in
+one compiled loop per agent. They are the production path of `fleet_tick` (and so of
+`fiedler agent` and `fiedler simulate`); tests/reference_tick.py keeps the numpy
+implementation and tests/test_kernels.py checks both agree to ~1e-12. The simulator's own
+kernels (delivery, world step, det M) are in agent.sim.kernels.
 
 Compilation: `cache=True`, into NUMBA_CACHE_DIR; the CLI sets it (unless the user did) to a
 directory the project controls, ~/.cache/fiedler/numba (agent/runtime/jit_cache.py).
 Several processes compiling the same cache at once race (numba #4807, #10128), so
-`fiedler run` calls `warm()` once before it spawns agents, unless agent/runtime/jit_cache.py's marker says the cache already holds this code
-for this config and machine; every later process loads the cache (~0.3 s). Every argument
-is passed on each call (omitted defaults cost ~70 µs of dispatch, docs/runtime-facts.md §6).
+`fiedler run` calls `warm()` once before it spawns agents, unless agent/runtime/jit_cache.py's
+marker says the cache already holds this code for this config and machine; every later
+process loads the cache (~0.3 s). Every argument is passed on each call (omitted defaults
+cost ~70 µs of dispatch, docs/runtime-facts.md §6).
 """
 
 from __future__ import annotations
@@ -23,8 +25,8 @@ import numba
 import numpy as np
 
 _TINY = 1e-150  # as agent.core.graph._TINY
-R2_CLAMP = 1.0001  # as agent.core.potentials.R2_CLAMP
-TAU_EPS = 1e-9  # as agent.core.unicycle.TAU_EPS
+R2_CLAMP = 1.0001  # as R2_CLAMP of tests/reference_law.py (d² ≥ 1.0001 r², IV.15)
+TAU_EPS = 1e-9  # [m/s] ‖τ‖ below which the heading is undefined (as reference_law.TAU_EPS)
 
 
 @numba.njit(cache=True, inline="always")
@@ -98,7 +100,7 @@ N_OUT = 15
 @numba.njit(cache=True, inline="always")
 def _avoid(dx: float, dy: float, d2: float, k_a: float, rr: float, big_rr: float,
            clamp: float) -> tuple[float, float]:
-    """−k_a a_kj (x_k − x_j) of IV.15 (potentials.avoidance_coefficients) for one pair."""
+    """−k_a a_kj (x_k − x_j) of IV.15 (reference_law.avoidance_coefficients), one pair."""
     if not d2 < big_rr:
         return 0.0, 0.0
     d2c = max(d2, clamp)
@@ -221,7 +223,7 @@ def tick_terms(
         row[N_NB] = m
         if not (released[b] and own_ok[b] and movable[b] and trusted[b]):
             continue  # holds still
-        norm = math.hypot(tx, ty)  # IV.18–IV.20 (unicycle.unicycle_command)
+        norm = math.hypot(tx, ty)  # IV.18–IV.20 (reference_law.unicycle_command)
         if norm > TAU_EPS:
             e = _wrap(own[b, 2] - math.atan2(ty, tx))
             row[V] = max(-v_max, min(v_max, v_sign * k_p * math.cos(e) * norm))
@@ -386,154 +388,9 @@ def linkstate_estimate(xy: np.ndarray, stamp: np.ndarray, frame: int, max_age: i
     return lam, complete, health
 
 
-@numba.njit(cache=True)
-def merge_delivered(view_xy: np.ndarray, view_stamp: np.ndarray, sent_xy: np.ndarray,
-                    sent_stamp: np.ndarray, mask: np.ndarray) -> None:
-    """In place: receiver i keeps, robot by robot, the newest entry of its view and of the
-    views sent by every j with mask[i, j] (linkstate.merge_views; ties keep the older holder).
-
-    view_xy (N, R, 2), view_stamp (N, R); sent_xy (S, R, 2), sent_stamp (S, R); mask (N, S).
-    """
-    n_recv, n_send = mask.shape
-    n_rob = view_stamp.shape[1]
-    for i in range(n_recv):
-        for r in range(n_rob):
-            best, best_j = view_stamp[i, r], -1
-            for j in range(n_send):
-                if mask[i, j] and sent_stamp[j, r] > best:
-                    best, best_j = sent_stamp[j, r], j
-            if best_j >= 0:
-                view_stamp[i, r] = best
-                view_xy[i, r, 0] = sent_xy[best_j, r, 0]
-                view_xy[i, r, 1] = sent_xy[best_j, r, 1]
-
-
-@numba.njit(cache=True)
-def min_distance(xy: np.ndarray) -> tuple[float, int, int]:
-    """Closest pair of xy (N, 2): (distance, i, j) with i < j."""
-    n = xy.shape[0]
-    best, bi, bj = math.inf, 0, min(1, n - 1)
-    for i in range(n):
-        for j in range(i + 1, n):
-            dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
-            d = math.sqrt(dx * dx + dy * dy)
-            if d < best:
-                best, bi, bj = d, i, j
-    return best, bi, bj
-
-
-@numba.njit(cache=True)
-def det_m(xy: np.ndarray, rho1: float, rho2: float) -> float:
-    """det M (II.2) of the bump-weighted graph on xy (N, 2): N times the minor L[1:, 1:]
-    (matrix-tree theorem, as graph.det_reduced_laplacian), by LU with partial pivoting.
-    0 when that minor is not positive (a disconnected graph)."""
-    n = xy.shape[0]
-    if n < 2:
-        return 0.0
-    m = n - 1
-    a = np.zeros((m, m))
-    for i in range(n):
-        for j in range(i + 1, n):
-            dx, dy = xy[i, 0] - xy[j, 0], xy[i, 1] - xy[j, 1]
-            w = _bump(math.sqrt(dx * dx + dy * dy), rho1, rho2)
-            if i > 0:
-                a[i - 1, i - 1] += w
-                a[i - 1, j - 1] -= w
-                a[j - 1, i - 1] -= w
-            a[j - 1, j - 1] += w
-    det = 1.0
-    for k in range(m):
-        piv, best = k, abs(a[k, k])
-        for r in range(k + 1, m):
-            if abs(a[r, k]) > best:
-                piv, best = r, abs(a[r, k])
-        if best == 0.0:
-            return 0.0
-        if piv != k:
-            for c in range(m):
-                a[k, c], a[piv, c] = a[piv, c], a[k, c]
-            det = -det
-        det *= a[k, k]
-        for r in range(k + 1, m):
-            f = a[r, k] / a[k, k]
-            for c in range(k + 1, m):
-                a[r, c] -= f * a[k, c]
-    return n * det if det > 0.0 else 0.0
-
-
-@numba.njit(cache=True)
-def step_unicycles(x: np.ndarray, v: np.ndarray, omega: np.ndarray, wheel_base: np.ndarray,
-                   wheel_max: float, dt: float) -> np.ndarray:
-    """The world's step (unicycle.limit_wheel_speeds then integrate_unicycle, IV.17) per robot."""
-    n = x.shape[0]
-    new = np.empty_like(x)
-    for k in range(n):
-        vk, wk = v[k], omega[k]
-        half = 0.5 * wheel_base[k] * wk
-        right, left = vk + half, vk - half
-        peak = max(abs(right), abs(left))
-        if peak > wheel_max:
-            s = wheel_max / peak
-            vk, wk = vk * s, wk * s
-        px, py, th = x[k, 0], x[k, 1], x[k, 2]
-        if abs(wk) < 1e-9:
-            c, s = math.cos(th), math.sin(th)
-            new[k, 0], new[k, 1] = px + vk * dt * c, py + vk * dt * s
-            new[k, 2] = _wrap(th + wk * dt)
-        else:
-            th1 = th + wk * dt
-            rad = vk / wk
-            new[k, 0] = px + rad * (math.sin(th1) - math.sin(th))
-            new[k, 1] = py - rad * (math.cos(th1) - math.cos(th))
-            new[k, 2] = _wrap(th1)
-    return new
-
-
-@numba.njit(cache=True)
-def deliver(step: int, arrive: np.ndarray, ring_tick: np.ndarray, ring_pos: np.ndarray,
-            measured: np.ndarray, reach2: float, rx_xy: np.ndarray, rx_frame: np.ndarray,
-            merge: bool, view_xy: np.ndarray, view_stamp: np.ndarray, ring_vxy: np.ndarray,
-            ring_vstamp: np.ndarray) -> None:
-    """The simulator's message delivery of one tick, in place, oldest publication first.
-
-    arrive (D, N, N): tick at which receiver i gets sender j's copy of ring slot d. A copy is
-    used only from a sender within reach (reach2 = reach² [m²], its position in the message,
-    the rule of AgentEstimator.receive): then the receiver keeps the sender's position if
-    newer (rx_xy, rx_frame) and, with `merge`, merges the sender's link-state view
-    (ring_vxy, ring_vstamp) into its own robot by robot, newest stamp first (merge_views).
-    """
-    depth, n, _ = arrive.shape
-    n_rob = view_stamp.shape[1]
-    order = np.argsort(ring_tick, kind="mergesort")
-    for o in range(depth):
-        slot = order[o]
-        tick = ring_tick[slot]
-        for i in range(n):
-            mx, my = measured[i, 0], measured[i, 1]
-            for j in range(n):
-                if arrive[slot, i, j] != step:
-                    continue
-                gx, gy = ring_pos[slot, j, 0] - mx, ring_pos[slot, j, 1] - my
-                if not gx * gx + gy * gy < reach2:
-                    continue
-                if tick > rx_frame[i, j]:
-                    rx_frame[i, j] = tick
-                    rx_xy[i, j, 0] = ring_pos[slot, j, 0]
-                    rx_xy[i, j, 1] = ring_pos[slot, j, 1]
-                if merge:
-                    for r in range(n_rob):
-                        st = ring_vstamp[slot, j, r]
-                        if st > view_stamp[i, r]:
-                            view_stamp[i, r] = st
-                            view_xy[i, r, 0] = ring_vxy[slot, j, r, 0]
-                            view_xy[i, r, 1] = ring_vxy[slot, j, r, 1]
-
-
-def warm(simulator: bool = True) -> None:
-    """Compile (or load from the cache) the kernels with the argument types the tick uses.
-
-    simulator=False: only those an agent needs (tick, λ2 of a view).
-    """
+def warm() -> None:
+    """Compile (or load from the cache) the kernels with the argument types the tick uses:
+    those an agent needs (tick, λ2 of a view); agent.sim.kernels.warm adds the simulator's."""
     own = np.zeros((1, 3))
     xy = np.array([[[0.5, 0.0], [0.0, 0.5]]])
     ok = np.ones((1, 2), dtype=np.bool_)
@@ -546,16 +403,3 @@ def warm(simulator: bool = True) -> None:
     view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
     linkstate_estimate(np.zeros((1, 3, 2)), np.zeros((1, 3), dtype=np.int64), 0, 1, 0.7, 2.3,
                        np.zeros(1, dtype=np.bool_), 1e-6, 16, 32)
-    if not simulator:
-        return
-    stamp = np.zeros((1, 3), dtype=np.int64)
-    merge_delivered(np.zeros((1, 3, 2)), stamp, np.zeros((1, 3, 2)), stamp.copy(),
-                    np.ones((1, 1), dtype=np.bool_))
-    min_distance(np.zeros((3, 2)))
-    det_m(np.zeros((3, 2)), 0.7, 2.3)
-    ar = np.full((2, 2, 2), -1, dtype=np.int64)
-    deliver(0, ar, np.zeros(2, dtype=np.int64), np.zeros((2, 2, 2)), np.zeros((2, 3)), 1.0,
-            np.zeros((2, 2, 2)), np.zeros((2, 2), dtype=np.int64), True, np.zeros((2, 2, 2)),
-            np.zeros((2, 2), dtype=np.int64), np.zeros((2, 2, 2, 2)),
-            np.zeros((2, 2, 2), dtype=np.int64))
-    step_unicycles(np.zeros((2, 3)), np.ones(2), np.ones(2), np.ones(2), 0.5, 0.01)

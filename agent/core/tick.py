@@ -16,11 +16,11 @@ once, the agent process passes B = 1 through `agent_tick`. Both run the very sam
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cache
 from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
 from fiedler.agent.core.connectivity import det_gain, global_logdet_gradient
 from fiedler.agent.core.estimator import (
@@ -28,10 +28,8 @@ from fiedler.agent.core.estimator import (
     consensus_weights,
     estimator_matrices,
     estimator_step,
-    gains_from_config,
     initial_estimator_state,
     lambda2_estimate,
-    validate_gains,
 )
 from fiedler.agent.core.graph import bump_value
 from fiedler.agent.core.health import (  # noqa: F401  (re-exported: tick's public names)
@@ -108,7 +106,6 @@ class TickParams:
     all_ok: BoolArray = field(init=False)  # (B,) True, read-only: every own pose usable
     no_reset: BoolArray = field(init=False)  # (B,) False, read-only: no estimator restarted
     no_obstacles: FloatArray = field(init=False)  # (B, 0, 2)
-    all_valid: dict[int, BoolArray] = field(init=False)  # cache of agent_tick's valid masks
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "formation_gain", np.where(self.has_goal, -self.k_f, 0.0)[:, None])
@@ -133,68 +130,7 @@ class TickParams:
         no_reset.flags.writeable = False
         object.__setattr__(self, "no_reset", no_reset)
         object.__setattr__(self, "no_obstacles", np.zeros((len(self.robot_ids), 0, 2)))
-        object.__setattr__(self, "all_valid", {})  # peer count → read-only (B, m) True
         object.__setattr__(self, "goals", np.ascontiguousarray(self.goals, dtype=np.float64))
-
-    @classmethod
-    def for_robots(cls, cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
-        """Parameters for a batch of robots; validates the estimator gains (EstimatorGainError)."""
-        c, est = cfg.control, cfg.estimator
-        robots = [cfg.robot(i) for i in robot_ids]
-        n = len(cfg.robots)
-        gains = gains_from_config(est)
-        lambda2_max = est.lambda2_max or float(n)
-        lambda_max = est.lambda_max or float(n)
-        validate_gains(
-            gains, dt=cfg.dt / est.substeps, lambda2_max=lambda2_max, lambda_max=lambda_max
-        )
-        return cls(
-            robot_ids=tuple(robot_ids),
-            goals=np.array([r.goal if r.goal is not None else (0.0, 0.0) for r in robots], float),
-            has_goal=np.array([r.goal is not None for r in robots]),
-            pinned=np.array([r.pinned for r in robots]),
-            mode=c.mode,
-            k_c=c.k_c,
-            k_f=c.k_f,
-            k_a=c.k_a,
-            K_theta=c.K_theta,
-            k_p=c.k_p,
-            alpha_bar=c.alpha_bar,
-            alpha_bar_det=c.alpha_bar_det,
-            alpha_lower=c.alpha_lower,
-            rho1=c.rho1,
-            rho2=c.rho2,
-            R=c.R,
-            r=c.r,
-            lambda_floor=c.lambda_floor,
-            local_graph=c.local_graph,
-            weight_floor=c.weight_floor,
-            v_max=cfg.limits.v_max,
-            omega_max=cfg.limits.omega_max,
-            gains=gains,
-            substeps=est.substeps,
-            consensus=est.consensus,
-            consensus_rho1=est.consensus_rho1 if est.consensus_rho1 is not None else c.rho2 - 0.3,
-            dt=cfg.dt,
-            hold_ticks=int(round(cfg.release.hold_s * cfg.rate_hz)),
-            window_ticks=max(1, int(round(cfg.release.window_s * cfg.rate_hz))),
-            tolerance=cfg.release.tolerance,
-            neighbor_tolerance=cfg.release.neighbor_tolerance,
-            kind=est.kind,
-            health_tolerance=est.health_tolerance,
-            audit=est.audit,
-            audit_tolerance=est.audit_tolerance,
-        )
-
-    @classmethod
-    def from_config(cls, cfg: ExperimentConfig, robot_id: int) -> TickParams:
-        """Parameters of one robot (B = 1), as the agent process uses them."""
-        return cls.for_robots(cfg, [robot_id])
-
-    @classmethod
-    def for_fleet(cls, cfg: ExperimentConfig) -> TickParams:
-        """Parameters of every robot in config order (B = N), as the simulator uses them."""
-        return cls.for_robots(cfg, cfg.robot_ids)
 
     def agent(self, k: int) -> TickParams:
         """The parameters of batch row k alone (B = 1)."""
@@ -360,16 +296,27 @@ def yang_round(
     """
     p = params
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        rel = own_xy[:, None, :] - peer_xy
-        d = np.sqrt((rel * rel).sum(-1))
-        nb = peer_ok & (d < p.rho2)
-        a = bump_value(d, p.rho1, p.rho2) * nb
-        if p.consensus == "smooth":
-            c = bump_value(d, p.consensus_rho1, p.rho2) * nb
-        else:
-            c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
+        nb, a, c = _yang_weights(own_xy, peer_xy, peer_ok, p)
         pest = np.where(nb[..., None], peer_est, 0.0)
         return estimator_step(est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
+
+
+def _yang_weights(
+    own_xy: FloatArray, peer_xy: FloatArray, peer_ok: BoolArray, p: TickParams
+) -> tuple[BoolArray, FloatArray, FloatArray]:
+    """N_k (II.3) and the Yang weights a_kj = ψ(d_kj) (II.1), c_kj (docs/maths.md §1.6), (B, M).
+
+    own_xy (B, 2), peer_xy (B, M, 2); call under np.errstate (the bump overflows by design).
+    """
+    rel = own_xy[:, None, :] - peer_xy
+    d = np.sqrt((rel * rel).sum(-1))
+    nb = peer_ok & (d < p.rho2)
+    a = bump_value(d, p.rho1, p.rho2) * nb
+    if p.consensus == "smooth":
+        c = bump_value(d, p.consensus_rho1, p.rho2) * nb
+    else:
+        c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
+    return nb, a, c
 
 
 def _fleet_tick(
@@ -398,15 +345,8 @@ def _fleet_tick(
     nb = pest = None
     if estimate is None:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            rel = own[:, None, :2] - peer_xy
-            d = np.sqrt((rel * rel).sum(-1))
-            nb = valid & (d < p.rho2)
+            nb, a, c = _yang_weights(own[:, :2], peer_xy, valid, p)
             pest = np.where(valid[..., None], peer_est, 0.0)
-            a = bump_value(d, p.rho1, p.rho2) * nb
-            if p.consensus == "smooth":
-                c = bump_value(d, p.consensus_rho1, p.rho2) * nb
-            else:
-                c = consensus_weights(d, p.rho1, p.rho2, p.consensus, p.consensus_rho1) * nb
             est = estimator_step(state.est, pest, a, c, p.gains, p.dt, p.substeps,
                                  p.est_matrices)
         if not own_ok.all():
@@ -592,6 +532,18 @@ def _centralized_terms(
     return beta, tau_c
 
 
+@cache
+def _all_valid(m: int) -> BoolArray:
+    """(1, m) True, read-only: agent_tick's peer mask (it is given only the peers it heard).
+
+    Memoized because a fresh np.ones costs ~2 µs of a single agent's tick; a pure function
+    of m, so TickParams stays immutable. m is bounded by the fleet size.
+    """
+    valid = np.ones((1, m), dtype=bool)
+    valid.flags.writeable = False
+    return valid
+
+
 def agent_tick(
     own_pose: npt.ArrayLike,
     peer_ids: npt.ArrayLike,
@@ -616,11 +568,7 @@ def agent_tick(
     m = xy.shape[1]
     if n_ids != m or n_ids != est.shape[1]:
         raise ValueError(f"peer arrays disagree: {n_ids} ids, {m} xy, {est.shape[1]} est")
-    valid = params.all_valid.get(m)
-    if valid is None:
-        valid = np.ones((1, m), dtype=bool)
-        valid.flags.writeable = False
-        params.all_valid[m] = valid
+    valid = _all_valid(m)
     override = None if lambda2_override is None else np.array([lambda2_override], float)
     c = _fleet_tick(
         np.asarray(own_pose, dtype=float).reshape(1, 3),

@@ -1,8 +1,8 @@
-"""Single-integrator velocity to unicycle commands, and unicycle kinematics (Section IV-E).
+"""Unicycle kinematics (IV.17) and wheel speeds of a differential drive (Section IV-E).
 
-Poonawala et al., IV.17–IV.20, with the sign of IV.20 corrected (docs/maths.md §5): the printed
-v = −k_p cos(e_θ)‖τ‖ drives every robot backwards, against τ. We use v = +k_p cos(e_θ)‖τ‖ and
-wrap e_θ into (−π, π]. See docs/decisions.md.
+The map from τ to (v, ω) (IV.18–IV.20, the sign of IV.20 corrected: v = +k_p cos(e_θ)‖τ‖, e_θ
+wrapped into (−π, π]; docs/maths.md §5, docs/decisions.md) is part of the compiled tick
+(agent.core.kernels.tick_terms); its numpy form is tests/reference_law.unicycle_command.
 
 Units: [m, m/s, rad, rad/s]. Wheel speeds are in m/s; millimetres live only in bridge/.
 """
@@ -10,9 +10,6 @@ Units: [m, m/s, rad, rad/s]. Wheel speeds are in m/s; millimetres live only in b
 from __future__ import annotations
 
 import math
-
-TWO_PI = 2.0 * math.pi
-TAU_EPS = 1e-9  # [m/s] below this ‖τ‖ the heading is undefined: hold still
 
 
 def wrap_angle(a: float) -> float:
@@ -27,33 +24,6 @@ def wrap_angle(a: float) -> float:
     """
     w = math.atan2(math.sin(a), math.cos(a))
     return math.pi if w == -math.pi else w
-
-
-def unicycle_command(
-    tau_x: float,
-    tau_y: float,
-    theta: float,
-    *,
-    k_p: float,
-    K_theta: float,
-    v_max: float,
-    omega_max: float,
-    v_sign: float = 1.0,
-) -> tuple[float, float, float]:
-    """IV.18–IV.20: (τ, θ) → (v, ω, e_θ), with the corrected sign and saturation.
-
-    θ_d = atan2(τ_y, τ_x) (IV.18); e_θ = wrap(θ − θ_d) ∈ (−π, π]; v = v_sign·k_p cos(e_θ)‖τ‖
-    (IV.20; v_sign = +1 is the corrected law, −1 the printed one, kept only for the negative
-    test); ω = −K_θ e_θ; |v| ≤ v_max, |ω| ≤ omega_max. With ‖τ‖ ≈ 0 (or NaN) the heading is
-    undefined and the robot holds still.
-    """
-    norm = math.hypot(tau_x, tau_y)
-    if not norm > TAU_EPS:  # also catches NaN
-        return 0.0, 0.0, 0.0
-    e_theta = wrap_angle(theta - math.atan2(tau_y, tau_x))
-    v = max(-v_max, min(v_max, v_sign * k_p * math.cos(e_theta) * norm))
-    omega = max(-omega_max, min(omega_max, -K_theta * e_theta))
-    return v, omega, e_theta
 
 
 def wheel_speeds(v: float, omega: float, wheel_base: float) -> tuple[float, float]:

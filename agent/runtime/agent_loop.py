@@ -32,11 +32,12 @@ import numpy as np
 import zenoh
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
-from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, StageSettings
-from fiedler.agent.core.tick import TickParams, agent_tick, health_names, initial_agent_state
+from fiedler.agent.core.exchange import AgentEstimator, PeerMessage
+from fiedler.agent.core.tick import agent_tick, health_names, initial_agent_state
 from fiedler.agent.net import wire
 from fiedler.agent.net.plain_json import json_clean
 from fiedler.agent.net.streams import declare_logged_publisher
+from fiedler.agent.params import agent_params, stage_settings
 
 log = logging.getLogger(__name__)
 
@@ -213,11 +214,11 @@ def warm_up(cfg: ExperimentConfig) -> float:
     agents doing so at once on a fresh clone stalled for 8 s and released 8 s late.
     """
     t0 = time.perf_counter()
-    kernels.warm(simulator=False)
+    kernels.warm()
     rid = cfg.robot_ids[0]
-    params = TickParams.from_config(cfg, rid)
+    params = agent_params(cfg, rid)
     state = initial_agent_state(params, seed=cfg.seed)
-    stage = AgentEstimator(params, cfg.robot_ids, StageSettings.from_config(cfg), state.est)
+    stage = AgentEstimator(params, cfg.robot_ids, stage_settings(cfg), state.est)
     start = cfg.robot(rid).start
     pose = np.array([start.x, start.y, start.theta])
     peers = frozenset(cfg.robot_ids) - {rid}
@@ -261,11 +262,11 @@ class AgentLoop:
         self.known = frozenset(cfg.robot_ids)
         cfg.robot(robot_id)  # raises ConfigError for an unknown id
         warm_up(cfg)  # the compiled tick, from the cache fiedler run filled
-        self.params = TickParams.from_config(cfg, robot_id)
+        self.params = agent_params(cfg, robot_id)
         self.state = initial_agent_state(self.params, seed=cfg.seed)
         self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep,
                            faults=cfg.runtime.faults)
-        self.stage = AgentEstimator(self.params, cfg.robot_ids, StageSettings.from_config(cfg),
+        self.stage = AgentEstimator(self.params, cfg.robot_ids, stage_settings(cfg),
                                     self.state.est)
         # decoded, not yet handed to the stage; with the payload when its view was skipped
         self.pending: list[tuple[wire.AgentState, bytes | None]] = []

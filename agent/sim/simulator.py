@@ -42,6 +42,8 @@ from fiedler.agent.core.tick import (
     initial_agent_state,
 )
 from fiedler.agent.log.writer import TickBlock
+from fiedler.agent.params import fleet_params, stage_settings
+from fiedler.agent.sim import kernels as sim_kernels
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -73,8 +75,8 @@ def fleet_metrics(
     xy = np.ascontiguousarray(xy, dtype=np.float64)
     n = xy.shape[0]
     lam2 = float(kernels.view_lambda2(xy[None], np.ones((1, n), dtype=np.bool_), rho1, rho2)[0])
-    det_m = kernels.det_m(xy, rho1, rho2) if with_det else float("nan")
-    d_min, i, j = kernels.min_distance(xy)
+    det_m = sim_kernels.det_m(xy, rho1, rho2) if with_det else float("nan")
+    d_min, i, j = sim_kernels.min_distance(xy)
     return FleetMetrics(
         lambda2=lam2,
         det_m=det_m,
@@ -135,191 +137,331 @@ def simulate(
 ) -> SimResult:
     """Run the experiment `cfg` for cfg.duration_s (or n_ticks) and return its time series.
 
-    params overrides the tick parameters (e.g. TickParams.for_fleet(cfg).with_printed_iv20_sign()
-    for the negative test). fleet_every computes the true λ2 every that many ticks (large N).
+    params overrides the tick parameters (e.g. fleet_params(cfg).with_printed_iv20_sign() for
+    the negative test). fleet_every computes the true λ2 every that many ticks (large N).
     """
-    sim = cfg.sim
-    ids = cfg.robot_ids
+    sim, ids = cfg.sim, cfg.robot_ids
     n = len(ids)
-    p = params if params is not None else TickParams.for_fleet(cfg)
-    state: AgentState = initial_agent_state(p, cfg.seed)
-    settings = StageSettings.from_config(cfg)
-    agent_params = [p.agent(k) for k in range(n)]
-    agent_states = [initial_agent_state(ap, cfg.seed) for ap in agent_params]
-    # The estimator stage: per agent (the agent process's class), or the fleet's link-state
-    # views at once, which is the same arithmetic (tests/test_exchange.py compares them).
-    vectorized = engine == "batched" and p.kind == "linkstate"
-    stages = [] if vectorized else [
-        AgentEstimator(agent_params[k], ids, settings, agent_states[k].est) for k in range(n)
-    ]
+    p = params if params is not None else fleet_params(cfg)
+    agents = _Agents.start(cfg, p, stage_settings(cfg), engine)
     steps = cfg.n_ticks if n_ticks is None else n_ticks
-    dt = cfg.dt
-    wheel_base = np.array([cfg.robot(rid).wheel_base for rid in ids])
-    wheel_max = cfg.limits.wheel_speed_max
-    rho1, rho2 = cfg.control.rho1, cfg.control.rho2
-    reach = max(p.rho2, p.R) + settings.margin
-
+    world = _World.start(cfg)
+    wire = _Wire.empty(n, sim.delay_ticks, sim.jitter_ticks)
+    reach = max(p.rho2, p.R) + agents.settings.margin
+    max_age = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
     rng_mocap = np.random.default_rng([cfg.seed, MOCAP_STREAM])
     rng_loss = np.random.default_rng([cfg.seed, LOSS_STREAM])
-    x = np.array([[r.start.x, r.start.y, r.start.theta] for r in cfg.robots], dtype=float)
-    others = _peer_tables(n)
-    rows = np.arange(n)[:, None]
-    # What each agent last received from each peer (for the control law): position, frame.
-    rx_xy = np.zeros((n, n, 2))
-    rx_frame = np.full((n, n), -1, dtype=np.int64)
-    views = empty_views(n, n)
-    own_idx = np.arange(n)
-    # Messages in flight: a ring of what was published at each of the last `depth` ticks, and
-    # the tick at which each (receiver, sender) copy arrives (−1: lost or not sent).
-    depth = 2 + sim.delay_ticks + sim.jitter_ticks
-    ring_pos = np.zeros((depth, n, 2))
-    ring_pos_tick = np.full(depth, -1, dtype=np.int64)
-    ring_vxy = np.zeros((depth, n, n, 2))  # the link-state views sent at those ticks
-    ring_vstamp = np.full((depth, n, n), UNKNOWN, dtype=np.int64)
-    ring_msgs: list[list[PeerMessage]] = [[] for _ in range(depth)]
-    arrive = np.full((depth, n, n), -1, dtype=np.int64)
-    lat_base = np.full((n, n), 1 + sim.delay_ticks, dtype=np.int64)
-    max_age = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
-
-    t_arr = np.arange(steps) * dt
-    pose_hist = np.empty((steps, n, 3))
-    lam_true = np.full(steps, np.nan)
-    dmin_hist = np.full(steps, np.nan)
-    lam_hat_hist = np.empty((steps, n))
-    rel_hist = np.empty((steps, n), dtype=bool)
-    cmd_hist = np.empty((steps, n, 2))
-    health_hist = np.zeros((steps, n), dtype=np.int64)
-    metrics = fleet_metrics(x[:, :2], ids, rho1, rho2, with_det=log is not None)
-    alive = [frozenset(ids) - {rid} for rid in ids]
+    series = _Series.empty(steps, n)
+    with_det = log is not None
+    metrics = fleet_metrics(world.x[:, :2], ids, world.rho1, world.rho2, with_det=with_det)
     logged = None if log is None else _LogBuffer(log, ids, -(-steps // sim.log_every))
 
     for step in range(steps):
-        t = step * dt
-        pose_hist[step] = x
+        t = step * cfg.dt
+        series.pose[step] = world.x
         if step % fleet_every == 0:
-            metrics = fleet_metrics(x[:, :2], ids, rho1, rho2, with_det=log is not None)
-            lam_true[step], dmin_hist[step] = metrics.lambda2, metrics.d_min
-        measured = x.copy()
-        if sim.pose_noise_m > 0.0:
-            measured[:, :2] += rng_mocap.normal(0.0, sim.pose_noise_m, (n, 2))
-        if sim.pose_noise_rad > 0.0:
-            measured[:, 2] += rng_mocap.normal(0.0, sim.pose_noise_rad, n)
+            metrics = fleet_metrics(world.x[:, :2], ids, world.rho1, world.rho2,
+                                    with_det=with_det)
+            series.lambda2[step], series.d_min[step] = metrics.lambda2, metrics.d_min
+        measured = _measure(world.x, sim.pose_noise_m, sim.pose_noise_rad, rng_mocap)
         override = np.full(n, metrics.lambda2) if sim.oracle else None
-
-        # Deliver what arrives now, oldest publication first. A copy is used only from a
-        # sender within reach (its own position in the message): the same rule as receive().
-        if not vectorized:  # receive() applies the reach rule (and notes who is far)
-            for slot in sorted(range(depth), key=lambda sl: int(ring_pos_tick[sl])):
-                for i, j in zip(*np.nonzero(arrive[slot] == step), strict=True):
-                    stages[i].receive(ring_msgs[slot][j], (measured[i, 0], measured[i, 1]))
-        kernels.deliver(step, arrive, ring_pos_tick, ring_pos, measured, reach * reach, rx_xy,
-                        rx_frame, vectorized, views.xy, views.stamp, ring_vxy, ring_vstamp)
-
-        fresh = (rx_frame >= 0) & (step - 1 - rx_frame < max_age)
-        peer_xy = rx_xy[rows, others]
-        peer_valid = fresh[rows, others]
-        if vectorized:
-            views.xy[own_idx, own_idx] = measured[:, :2]  # linkstate.with_own_pose, in place
-            views.stamp[own_idx, own_idx] = step
-            estimate = _linkstate_estimates(views, step, settings, p, state.released)
-        else:
-            parts = [
-                stages[k].step(step, (float(measured[k, 0]), float(measured[k, 1])), alive[k],
-                               bool(state.released[k] if engine == "batched"
-                                    else agent_states[k].released[0]))
-                for k in range(n)
-            ]
-            estimate = _stack_estimates(parts)
-
-        if engine == "batched":
-            out: FleetOutput = fleet_tick(
-                measured, peer_xy, np.zeros((*peer_xy.shape[:2], 5)), peer_valid, p, state,
-                override, estimate=estimate,
-            )
-            state = out.state
-            v, omega, tau, est = out.v, out.omega, out.tau, out.state.est
-            lam_hat, released = out.diag.lambda2_hat, out.diag.released
-            health_hist[step] = out.diag.health
-            diags = out.diag
-        else:
-            v, omega = np.zeros(n), np.zeros(n)
-            tau, est = np.zeros((n, 2)), np.zeros((n, 5))
-            lam_hat, released = np.zeros(n), np.zeros(n, dtype=bool)
-            diags = []
-            for k in range(n):
-                peers = others[k][fresh[k, others[k]]]
-                o = agent_tick(
-                    measured[k],
-                    np.asarray([ids[j] for j in peers]),
-                    rx_xy[k, peers],
-                    np.zeros((len(peers), 5)),
-                    agent_params[k],
-                    agent_states[k],
-                    None if override is None else float(override[k]),
-                    estimate=_row(estimate, k),
-                )
-                agent_states[k] = o.state
-                v[k], omega[k], est[k] = o.v, o.omega, o.est
-                lam_hat[k], released[k] = o.diag.lambda2_hat, o.diag.released
-                health_hist[step, k] = o.diag.health
-                tau[k] = o.diag.tau if o.diag.released and o.diag.trusted else (0.0, 0.0)
-                diags.append(o.diag)
-        for k, stage in enumerate(stages):
-            stage.adopt(est[k])
-
-        lam_hat_hist[step], rel_hist[step] = lam_hat, released
-        cmd_hist[step, :, 0], cmd_hist[step, :, 1] = v, omega
+        _deliver(wire, step, measured, agents, reach)
+        fresh = (wire.rx_frame >= 0) & (step - 1 - wire.rx_frame < max_age)
+        estimate = _estimate(agents, step, measured)
+        out = (_tick_batched(agents, measured, wire.rx_xy, fresh, override, estimate)
+               if agents.batched else
+               _tick_per_agent(agents, ids, measured, wire.rx_xy, fresh, override, estimate))
+        agents.adopt(out.est)
+        series.record(step, out)
         if logged is not None:
-            if step % sim.log_every == 0:
-                logged.add(t, x, measured, est, lam_hat, released, v, omega,
-                           _diag_columns(diags), metrics)
-            prev = health_hist[step - 1] if step > 0 else np.zeros(n, dtype=np.int64)
-            for k in np.flatnonzero(health_hist[step] != prev):
-                msg = health_event(int(prev[k]), int(health_hist[step, k]))
-                if msg is not None:
-                    logged.flush()  # the file stays in time order
-                    log.event(t, "estimate", msg, ids[k])
-
-        # Publish: each copy to each peer arrives 1 + delay (+ jitter) ticks later, or is lost.
-        slot = step % depth
-        ring_pos[slot] = measured[:, :2]
-        ring_pos_tick[slot] = step
-        if vectorized:
-            ring_vxy[slot] = views.xy  # what was sent
-            ring_vstamp[slot] = views.stamp
-        else:
-            ring_msgs[slot] = [
-                stages[k].message(step, (float(measured[k, 0]), float(measured[k, 1])),
-                                  float(lam_hat[k]), bool(released[k]))
-                for k in range(n)
-            ]
-        due = arrive[slot]
-        np.add(lat_base, step, out=due)
-        if sim.jitter_ticks > 0:
-            due += rng_loss.integers(0, sim.jitter_ticks + 1, (n, n))
-        due[own_idx, own_idx] = -1  # nobody receives its own copy
-        if sim.loss_probability > 0.0:
-            due[rng_loss.random((n, n)) < sim.loss_probability] = -1
-
-        x = _step_world(cfg, x, v, omega, tau, wheel_base, wheel_max, dt)
+            logged.tick(step, t, world.x, measured, out, metrics, series.health, sim.log_every)
+        _publish(wire, step, measured, agents, out, sim.jitter_ticks, sim.loss_probability,
+                 rng_loss)
+        world.x = _step_world(cfg, world.x, out.v, out.omega, out.tau, world.wheel_base,
+                              world.wheel_max, cfg.dt)
         if progress is not None:
             progress(step + 1, steps)
     if logged is not None:
         logged.flush()
+    return series.result(cfg, ids, steps, world.x)
 
-    return SimResult(
-        config=cfg,
-        ids=ids,
-        t=t_arr,
-        pose=pose_hist,
-        lambda2=lam_true,
-        d_min=dmin_hist,
-        lambda2_hat=lam_hat_hist,
-        released=rel_hist,
-        command=cmd_hist,
-        health=health_hist,
-        final_pose=x,
+
+@dataclass
+class _World:
+    """The true poses x (N, 3) and what the world's step and the fleet metrics need."""
+
+    x: FloatArray
+    wheel_base: FloatArray
+    wheel_max: float
+    rho1: float
+    rho2: float
+
+    @classmethod
+    def start(cls, cfg: ExperimentConfig) -> _World:
+        return cls(
+            x=np.array([[r.start.x, r.start.y, r.start.theta] for r in cfg.robots], dtype=float),
+            wheel_base=np.array([cfg.robot(rid).wheel_base for rid in cfg.robot_ids]),
+            wheel_max=cfg.limits.wheel_speed_max,
+            rho1=cfg.control.rho1,
+            rho2=cfg.control.rho2,
+        )
+
+
+@dataclass
+class _Agents:
+    """The simulated agents: tick state and estimator stages.
+
+    engine "batched" ticks the fleet at once (p, state); "per-agent" ticks each robot with its
+    own (params[k], states[k]), as `fiedler agent` does. The estimator stage is per agent (the
+    agent process's class) or, batched link state, the fleet's views at once: the same
+    arithmetic (tests/test_experiments.py::test_batched_and_per_agent_engines_agree).
+    """
+
+    p: TickParams
+    state: AgentState
+    params: list[TickParams]
+    states: list[AgentState]
+    stages: list[AgentEstimator]
+    settings: StageSettings
+    views: LinkView
+    vectorized: bool  # batched link state: no stages, `views` is every agent's view
+    batched: bool
+    alive: list[frozenset[int]]  # the peers each agent's stage waits for (all, in simulation)
+    others: npt.NDArray[np.intp]  # (N, N − 1): row k lists every robot but k, in id order
+
+    @classmethod
+    def start(cls, cfg: ExperimentConfig, p: TickParams, settings: StageSettings,
+              engine: Literal["batched", "per-agent"]) -> _Agents:
+        ids = cfg.robot_ids
+        n = len(ids)
+        params = [p.agent(k) for k in range(n)]
+        states = [initial_agent_state(ap, cfg.seed) for ap in params]
+        vectorized = engine == "batched" and p.kind == "linkstate"
+        stages = [] if vectorized else [
+            AgentEstimator(params[k], ids, settings, states[k].est) for k in range(n)
+        ]
+        return cls(p=p, state=initial_agent_state(p, cfg.seed), params=params, states=states,
+                   stages=stages, settings=settings, views=empty_views(n, n),
+                   vectorized=vectorized, batched=engine == "batched",
+                   alive=[frozenset(ids) - {rid} for rid in ids], others=_peer_tables(n))
+
+    def adopt(self, est: FloatArray) -> None:
+        """Hand the tick's estimator states (N, 5) back to the stages (a diverged one restarts)."""
+        for k, stage in enumerate(self.stages):
+            stage.adopt(est[k])
+
+    def released(self, k: int) -> bool:
+        """Whether agent k is released (what its estimator stage is told)."""
+        return bool(self.state.released[k] if self.batched else self.states[k].released[0])
+
+
+@dataclass
+class _Wire:
+    """Messages in flight and what each agent last received from each peer.
+
+    A ring of what was published at each of the last D ticks (positions, link-state views,
+    the stages' messages) and the tick at which each (slot, receiver, sender) copy arrives
+    (−1: lost or not sent). rx_xy (N, N, 2) and rx_frame (N, N): the newest position heard
+    from each peer, and its tick (−1: never), which the control law uses.
+    """
+
+    pos: FloatArray  # (D, N, 2)
+    pos_tick: npt.NDArray[np.int64]  # (D,)
+    vxy: FloatArray  # (D, N, N, 2)
+    vstamp: npt.NDArray[np.int64]  # (D, N, N)
+    msgs: list[list[PeerMessage]]
+    arrive: npt.NDArray[np.int64]  # (D, N, N)
+    latency: npt.NDArray[np.int64]  # (N, N) 1 + delay_ticks
+    rx_xy: FloatArray
+    rx_frame: npt.NDArray[np.int64]
+
+    @property
+    def depth(self) -> int:
+        return self.pos_tick.shape[0]
+
+    @classmethod
+    def empty(cls, n: int, delay_ticks: int, jitter_ticks: int) -> _Wire:
+        depth = 2 + delay_ticks + jitter_ticks
+        return cls(
+            pos=np.zeros((depth, n, 2)),
+            pos_tick=np.full(depth, -1, dtype=np.int64),
+            vxy=np.zeros((depth, n, n, 2)),
+            vstamp=np.full((depth, n, n), UNKNOWN, dtype=np.int64),
+            msgs=[[] for _ in range(depth)],
+            arrive=np.full((depth, n, n), -1, dtype=np.int64),
+            latency=np.full((n, n), 1 + delay_ticks, dtype=np.int64),
+            rx_xy=np.zeros((n, n, 2)),
+            rx_frame=np.full((n, n), -1, dtype=np.int64),
+        )
+
+
+@dataclass(frozen=True)
+class _TickResult:
+    """What the fleet's tick decided, per robot (arrays of length N)."""
+
+    v: FloatArray
+    omega: FloatArray
+    tau: FloatArray  # (N, 2) single-integrator velocity (zero when holding)
+    est: FloatArray  # (N, 5)
+    lam_hat: FloatArray
+    released: npt.NDArray[np.bool_]
+    health: npt.NDArray[np.int64]
+    diags: FleetDiagnostics | list[Diagnostics]
+
+
+@dataclass
+class _Series:
+    """The recorded time series, filled tick by tick (see SimResult)."""
+
+    pose: FloatArray
+    lambda2: FloatArray
+    d_min: FloatArray
+    lam_hat: FloatArray
+    released: npt.NDArray[np.bool_]
+    command: FloatArray
+    health: npt.NDArray[np.int64]
+
+    @classmethod
+    def empty(cls, steps: int, n: int) -> _Series:
+        return cls(
+            pose=np.empty((steps, n, 3)),
+            lambda2=np.full(steps, np.nan),
+            d_min=np.full(steps, np.nan),
+            lam_hat=np.empty((steps, n)),
+            released=np.empty((steps, n), dtype=bool),
+            command=np.empty((steps, n, 2)),
+            health=np.zeros((steps, n), dtype=np.int64),
+        )
+
+    def record(self, step: int, out: _TickResult) -> None:
+        self.lam_hat[step], self.released[step] = out.lam_hat, out.released
+        self.command[step, :, 0], self.command[step, :, 1] = out.v, out.omega
+        self.health[step] = out.health
+
+    def result(self, cfg: ExperimentConfig, ids: list[int], steps: int,
+               final_pose: FloatArray) -> SimResult:
+        return SimResult(
+            config=cfg, ids=ids, t=np.arange(steps) * cfg.dt, pose=self.pose,
+            lambda2=self.lambda2, d_min=self.d_min, lambda2_hat=self.lam_hat,
+            released=self.released, command=self.command, health=self.health,
+            final_pose=final_pose,
+        )
+
+
+def _measure(x: FloatArray, noise_m: float, noise_rad: float,
+             rng: np.random.Generator) -> FloatArray:
+    """This frame's mocap poses: the true ones plus Gaussian noise (position, then heading)."""
+    measured = x.copy()
+    if noise_m > 0.0:
+        measured[:, :2] += rng.normal(0.0, noise_m, (x.shape[0], 2))
+    if noise_rad > 0.0:
+        measured[:, 2] += rng.normal(0.0, noise_rad, x.shape[0])
+    return measured
+
+
+def _deliver(wire: _Wire, step: int, measured: FloatArray, agents: _Agents,
+             reach: float) -> None:
+    """Deliver what arrives now, oldest publication first.
+
+    A copy is used only from a sender within reach (its own position in the message): the
+    rule of AgentEstimator.receive, which applies it (and notes who is far) for the stages.
+    """
+    if not agents.vectorized:
+        for slot in sorted(range(wire.depth), key=lambda sl: int(wire.pos_tick[sl])):
+            for i, j in zip(*np.nonzero(wire.arrive[slot] == step), strict=True):
+                agents.stages[i].receive(wire.msgs[slot][j], (measured[i, 0], measured[i, 1]))
+    sim_kernels.deliver(step, wire.arrive, wire.pos_tick, wire.pos, measured, reach * reach,
+                        wire.rx_xy, wire.rx_frame, agents.vectorized, agents.views.xy,
+                        agents.views.stamp, wire.vxy, wire.vstamp)
+
+
+def _estimate(agents: _Agents, step: int, measured: FloatArray) -> EstimateInput:
+    """Every agent's estimator stage for this tick: the fleet's views, or stage by stage."""
+    if agents.vectorized:
+        own = np.arange(measured.shape[0])
+        agents.views.xy[own, own] = measured[:, :2]  # linkstate.with_own_pose, in place
+        agents.views.stamp[own, own] = step
+        return _linkstate_estimates(agents.views, step, agents.settings, agents.p,
+                                    agents.state.released)
+    return _stack_estimates([
+        stage.step(step, (float(measured[k, 0]), float(measured[k, 1])), agents.alive[k],
+                   agents.released(k))
+        for k, stage in enumerate(agents.stages)
+    ])
+
+
+def _tick_batched(agents: _Agents, measured: FloatArray, rx_xy: FloatArray,
+                  fresh: npt.NDArray[np.bool_], override: FloatArray | None,
+                  estimate: EstimateInput) -> _TickResult:
+    """One `fleet_tick` of the whole fleet, each robot with the peers it heard from."""
+    others, rows = agents.others, np.arange(measured.shape[0])[:, None]
+    peer_xy = rx_xy[rows, others]
+    out: FleetOutput = fleet_tick(
+        measured, peer_xy, np.zeros((*peer_xy.shape[:2], 5)), fresh[rows, others], agents.p,
+        agents.state, override, estimate=estimate,
     )
+    agents.state = out.state
+    return _TickResult(v=out.v, omega=out.omega, tau=out.tau, est=out.state.est,
+                       lam_hat=out.diag.lambda2_hat, released=out.diag.released,
+                       health=out.diag.health, diags=out.diag)
+
+
+def _tick_per_agent(agents: _Agents, ids: list[int], measured: FloatArray, rx_xy: FloatArray,
+                    fresh: npt.NDArray[np.bool_], override: FloatArray | None,
+                    estimate: EstimateInput) -> _TickResult:
+    """`agent_tick` robot by robot with only the peers it heard from (`fiedler agent`)."""
+    n, others = measured.shape[0], agents.others
+    v, omega = np.zeros(n), np.zeros(n)
+    tau, est = np.zeros((n, 2)), np.zeros((n, 5))
+    lam_hat, released = np.zeros(n), np.zeros(n, dtype=bool)
+    health = np.zeros(n, dtype=np.int64)
+    diags = []
+    for k in range(n):
+        peers = others[k][fresh[k, others[k]]]
+        o = agent_tick(
+            measured[k],
+            np.asarray([ids[j] for j in peers]),
+            rx_xy[k, peers],
+            np.zeros((len(peers), 5)),
+            agents.params[k],
+            agents.states[k],
+            None if override is None else float(override[k]),
+            estimate=_row(estimate, k),
+        )
+        agents.states[k] = o.state
+        v[k], omega[k], est[k] = o.v, o.omega, o.est
+        lam_hat[k], released[k] = o.diag.lambda2_hat, o.diag.released
+        health[k] = o.diag.health
+        tau[k] = o.diag.tau if o.diag.released and o.diag.trusted else (0.0, 0.0)
+        diags.append(o.diag)
+    return _TickResult(v=v, omega=omega, tau=tau, est=est, lam_hat=lam_hat, released=released,
+                       health=health, diags=diags)
+
+
+def _publish(wire: _Wire, step: int, measured: FloatArray, agents: _Agents, out: _TickResult,
+             jitter_ticks: int, loss_probability: float, rng: np.random.Generator) -> None:
+    """Publish: each copy to each peer arrives 1 + delay (+ jitter) ticks later, or is lost."""
+    n = measured.shape[0]
+    slot = step % wire.depth
+    wire.pos[slot] = measured[:, :2]
+    wire.pos_tick[slot] = step
+    if agents.vectorized:
+        wire.vxy[slot] = agents.views.xy  # what was sent
+        wire.vstamp[slot] = agents.views.stamp
+    else:
+        wire.msgs[slot] = [
+            stage.message(step, (float(measured[k, 0]), float(measured[k, 1])),
+                          float(out.lam_hat[k]), bool(out.released[k]))
+            for k, stage in enumerate(agents.stages)
+        ]
+    due = wire.arrive[slot]
+    np.add(wire.latency, step, out=due)
+    if jitter_ticks > 0:
+        due += rng.integers(0, jitter_ticks + 1, (n, n))
+    own = np.arange(n)
+    due[own, own] = -1  # nobody receives its own copy
+    if loss_probability > 0.0:
+        due[rng.random((n, n)) < loss_probability] = -1
 
 
 def _linkstate_estimates(views: LinkView, frame: int, settings: StageSettings, p: TickParams,
@@ -369,7 +511,7 @@ def _step_world(
         return new
     # The loopback bridge runs unicycle.limit_wheel_speeds and integrate_unicycle; this is
     # their arithmetic compiled (tests/test_kernels.py), so a lockstep run stays equal.
-    return kernels.step_unicycles(x, np.ascontiguousarray(v, dtype=np.float64),
+    return sim_kernels.step_unicycles(x, np.ascontiguousarray(v, dtype=np.float64),
                                   np.ascontiguousarray(omega, dtype=np.float64), wheel_base,
                                   float(wheel_max), float(dt))
 
@@ -409,6 +551,19 @@ class _LogBuffer:
         self.used = i + 1
         if self.used == self.size:
             self.flush()
+
+    def tick(self, step: int, t: float, x: FloatArray, measured: FloatArray, out: _TickResult,
+             metrics: FleetMetrics, health: npt.NDArray[np.int64], log_every: int) -> None:
+        """Log tick `step` (every log_every-th) and each change of a robot's estimate health."""
+        if step % log_every == 0:
+            self.add(t, x, measured, out.est, out.lam_hat, out.released, out.v, out.omega,
+                     _diag_columns(out.diags), metrics)
+        prev = health[step - 1] if step > 0 else np.zeros(health.shape[1], dtype=np.int64)
+        for k in np.flatnonzero(health[step] != prev):
+            msg = health_event(int(prev[k]), int(health[step, k]))
+            if msg is not None:
+                self.flush()  # the file stays in time order
+                self.log.event(t, "estimate", msg, self.ids[k])
 
     def flush(self) -> None:
         u = self.used
