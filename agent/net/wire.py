@@ -232,71 +232,102 @@ def _bounded(limit: float, *xs: float) -> bool:
 def encode(rec: Record) -> bytes:
     """Serialize one record (header + body). Raises ValueError on a record that would be
     rejected by `decode` (non-finite values, oversized JSON), so bad data never leaves."""
-    if isinstance(rec, MocapPose):
-        if rec.occluded:
-            x = y = th = math.nan
-        else:
-            x, y, th = rec.x, rec.y, rec.theta
-            if not _finite(x, y, th):
-                raise ValueError(f"non-finite pose for robot {rec.robot_id}: {(x, y, th)}")
-        body = _MOCAP.pack(
-            rec.robot_id, _F_OCCLUDED if rec.occluded else 0, rec.frame, rec.t_capture,
-            rec.t_pub, x, y, th,
-        )
-        return _head(MsgType.MOCAP_POSE) + body
-    if isinstance(rec, AgentState):
-        vals = (rec.x, rec.y, rec.theta, *rec.est, rec.lambda2_hat)
-        if not _finite(*vals):
-            raise ValueError(f"non-finite agent state for robot {rec.robot_id}: {vals}")
-        rnd = (*rec.round_xy, *rec.round_est, *rec.prev_xy, *rec.prev_est)
-        count = len(rec.view)
-        flat = [v for entry in rec.view for v in entry]
-        if not _finite(*rnd) or (count and not np.isfinite(
-                np.array(flat, dtype=float).reshape(count, 4)[:, 2:]).all()):
-            raise ValueError(f"non-finite round or view data for robot {rec.robot_id}")
-        if count > MAX_VIEW:
-            raise ValueError(f"view of robot {rec.robot_id} has {count} > {MAX_VIEW}")
-        body = _STATE.pack(
-            rec.robot_id, _F_RELEASED if rec.released else 0, rec.seq, rec.frame,
-            rec.t_capture, rec.t_pub, *vals,
-        ) + _ROUND.pack(rec.round, *rnd, len(rec.view))
-        if count:
-            packer = _VIEW_PACK.get(count)
-            if packer is None:
-                packer = _VIEW_PACK[count] = struct.Struct("<" + "Hqdd" * count)
-            body += packer.pack(*flat)
-        return _head(MsgType.AGENT_STATE) + body
-    if isinstance(rec, Command):
-        if not _finite(rec.v, rec.omega):
-            raise ValueError(f"non-finite command for robot {rec.robot_id}")
-        body = _CMD.pack(
-            rec.robot_id, 0, rec.seq, rec.frame, rec.t_capture, rec.t_pub, rec.v, rec.omega
-        )
-        return _head(MsgType.COMMAND) + body
-    if isinstance(rec, TruePose):
-        vals = (rec.x, rec.y, rec.theta, rec.v, rec.omega)
-        if not _finite(*vals):
-            raise ValueError(f"non-finite true pose for robot {rec.robot_id}")
-        return _head(MsgType.TRUE_POSE) + _TRUTH.pack(rec.robot_id, rec.step, rec.t_sim, *vals)
-    if isinstance(rec, Estop):
-        return _head(MsgType.ESTOP) + _ESTOP.pack(1 if rec.engaged else 0, rec.t_pub)
-    if isinstance(rec, EstopAck):
-        if not _finite(rec.estop_t_pub, rec.t_pub):
-            raise ValueError(f"non-finite estop ack of robot {rec.robot_id}")
-        return _head(MsgType.ESTOP_ACK) + _ESTOP_ACK.pack(
-            rec.robot_id, 1 if rec.engaged else 0, rec.estop_t_pub, rec.t_pub)
-    if isinstance(rec, Status):
-        obj = json_clean({"process": rec.process, **rec.body})
-        data = json.dumps(obj, allow_nan=False).encode()
-        if len(data) > MAX_JSON_BYTES:
-            raise ValueError(f"status of {rec.process} is {len(data)} B > {MAX_JSON_BYTES}")
-        return _head(MsgType.STATUS) + data
-    if isinstance(rec, Diag):
-        data = json.dumps(json_clean(rec.body), allow_nan=False).encode()
-        if len(data) > MAX_JSON_BYTES:
-            raise ValueError(f"diag of robot {rec.robot_id} is {len(data)} B")
-        return _head(MsgType.DIAG) + _DIAG_HEAD.pack(rec.robot_id, rec.frame) + data
-    raise TypeError(f"not a wire record: {type(rec).__name__}")
+    encoder = _ENCODERS.get(type(rec))
+    if encoder is None:
+        raise TypeError(f"not a wire record: {type(rec).__name__}")
+    return encoder(rec)  # type: ignore[operator]
+
+
+def _encode_mocap_pose(rec: MocapPose) -> bytes:
+    if rec.occluded:
+        x = y = th = math.nan
+    else:
+        x, y, th = rec.x, rec.y, rec.theta
+        if not _finite(x, y, th):
+            raise ValueError(f"non-finite pose for robot {rec.robot_id}: {(x, y, th)}")
+    body = _MOCAP.pack(
+        rec.robot_id, _F_OCCLUDED if rec.occluded else 0, rec.frame, rec.t_capture,
+        rec.t_pub, x, y, th,
+    )
+    return _head(MsgType.MOCAP_POSE) + body
+
+
+def _encode_agent_state(rec: AgentState) -> bytes:
+    vals = (rec.x, rec.y, rec.theta, *rec.est, rec.lambda2_hat)
+    if not _finite(*vals):
+        raise ValueError(f"non-finite agent state for robot {rec.robot_id}: {vals}")
+    rnd = (*rec.round_xy, *rec.round_est, *rec.prev_xy, *rec.prev_est)
+    count = len(rec.view)
+    flat = [v for entry in rec.view for v in entry]
+    if not _finite(*rnd) or (count and not np.isfinite(
+            np.array(flat, dtype=float).reshape(count, 4)[:, 2:]).all()):
+        raise ValueError(f"non-finite round or view data for robot {rec.robot_id}")
+    if count > MAX_VIEW:
+        raise ValueError(f"view of robot {rec.robot_id} has {count} > {MAX_VIEW}")
+    body = _STATE.pack(
+        rec.robot_id, _F_RELEASED if rec.released else 0, rec.seq, rec.frame,
+        rec.t_capture, rec.t_pub, *vals,
+    ) + _ROUND.pack(rec.round, *rnd, len(rec.view))
+    if count:
+        packer = _VIEW_PACK.get(count)
+        if packer is None:
+            packer = _VIEW_PACK[count] = struct.Struct("<" + "Hqdd" * count)
+        body += packer.pack(*flat)
+    return _head(MsgType.AGENT_STATE) + body
+
+
+def _encode_command(rec: Command) -> bytes:
+    if not _finite(rec.v, rec.omega):
+        raise ValueError(f"non-finite command for robot {rec.robot_id}")
+    body = _CMD.pack(
+        rec.robot_id, 0, rec.seq, rec.frame, rec.t_capture, rec.t_pub, rec.v, rec.omega
+    )
+    return _head(MsgType.COMMAND) + body
+
+
+def _encode_true_pose(rec: TruePose) -> bytes:
+    vals = (rec.x, rec.y, rec.theta, rec.v, rec.omega)
+    if not _finite(*vals):
+        raise ValueError(f"non-finite true pose for robot {rec.robot_id}")
+    return _head(MsgType.TRUE_POSE) + _TRUTH.pack(rec.robot_id, rec.step, rec.t_sim, *vals)
+
+
+def _encode_estop(rec: Estop) -> bytes:
+    return _head(MsgType.ESTOP) + _ESTOP.pack(1 if rec.engaged else 0, rec.t_pub)
+
+
+def _encode_estop_ack(rec: EstopAck) -> bytes:
+    if not _finite(rec.estop_t_pub, rec.t_pub):
+        raise ValueError(f"non-finite estop ack of robot {rec.robot_id}")
+    return _head(MsgType.ESTOP_ACK) + _ESTOP_ACK.pack(
+        rec.robot_id, 1 if rec.engaged else 0, rec.estop_t_pub, rec.t_pub)
+
+
+def _encode_status(rec: Status) -> bytes:
+    obj = json_clean({"process": rec.process, **rec.body})
+    data = json.dumps(obj, allow_nan=False).encode()
+    if len(data) > MAX_JSON_BYTES:
+        raise ValueError(f"status of {rec.process} is {len(data)} B > {MAX_JSON_BYTES}")
+    return _head(MsgType.STATUS) + data
+
+
+def _encode_diag(rec: Diag) -> bytes:
+    data = json.dumps(json_clean(rec.body), allow_nan=False).encode()
+    if len(data) > MAX_JSON_BYTES:
+        raise ValueError(f"diag of robot {rec.robot_id} is {len(data)} B")
+    return _head(MsgType.DIAG) + _DIAG_HEAD.pack(rec.robot_id, rec.frame) + data
+
+
+_ENCODERS = {
+    MocapPose: _encode_mocap_pose,
+    AgentState: _encode_agent_state,
+    Command: _encode_command,
+    TruePose: _encode_true_pose,
+    Estop: _encode_estop,
+    EstopAck: _encode_estop_ack,
+    Status: _encode_status,
+    Diag: _encode_diag,
+}
 
 
 # ----------------------------------------------------------------------------- keys
@@ -453,133 +484,172 @@ def decode(
     fixed = _FIXED_SIZE.get(expected)
     if fixed is not None and len(body) != fixed:
         return None, "size"
+    return _DECODERS[expected](body, _Check(key_id, known_ids, view_within))
 
-    def id_ok(rid: int) -> str | None:
-        if known_ids is not None and rid not in known_ids:
+
+Decoded = tuple["Record | None", "str | None"]
+
+
+@dataclass(frozen=True, slots=True)
+class _Check:
+    """What a record's body is checked against: the key's id, the fleet, the view's reach."""
+
+    key_id: int | str | None
+    known_ids: frozenset[int] | None
+    view_within: tuple[float, float, float] | None
+
+    def id_ok(self, rid: int) -> str | None:
+        if self.known_ids is not None and rid not in self.known_ids:
             return "unknown_id"
-        if key_id is not None and rid != key_id:
+        if self.key_id is not None and rid != self.key_id:
             return "id"
         return None
 
-    if expected is MsgType.MOCAP_POSE:
-        rid, flags, frame, t_cap, t_pub, x, y, th = _MOCAP.unpack(body)
-        if (bad := id_ok(rid)) is not None:
-            return None, bad
-        occluded = bool(flags & _F_OCCLUDED)
-        if flags & ~_F_OCCLUDED:
-            return None, "flags"
-        if not _finite(t_cap, t_pub):
-            return None, "nonfinite"
-        if not occluded and not _finite(x, y, th):
-            return None, "nonfinite"
-        if not (_counts_ok(frame) and _times_ok(t_cap, t_pub)) or (
-                not occluded and not _bounded(MAX_POSITION_M, x, y, th)):
-            return None, "range"
-        if occluded:
-            x = y = th = math.nan
-        return MocapPose(rid, frame, t_cap, t_pub, x, y, th, occluded), None
-    if expected is MsgType.AGENT_STATE:
-        head = _STATE.size + _ROUND.size
-        if len(body) < head:
-            return None, "size"
-        rnd = _ROUND.unpack_from(body, _STATE.size)
-        count = rnd[-1]
-        if count > MAX_VIEW or len(body) != head + count * _VIEW.size:
-            return None, "size"
-        vals = _STATE.unpack_from(body)
-        rid, flags, seq, frame, t_cap, t_pub = vals[:6]
-        if (bad := id_ok(rid)) is not None:
-            return None, bad
-        floats = vals[4:]
-        if not _finite(*floats):
-            return None, "nonfinite"
-        if not _finite(*rnd[1:-1]):
-            return None, "nonfinite"
-        x, y, th = vals[6:9]
-        if not (_counts_ok(seq, frame, rnd[0]) and _times_ok(t_cap, t_pub)
-                and _bounded(MAX_POSITION_M, x, y, th, *rnd[1:3], *rnd[8:10])
-                and _bounded(MAX_VALUE, *vals[9:15], *rnd[3:8], *rnd[10:15])):
-            return None, "range"
-        if count and view_within is not None and \
-                math.hypot(x - view_within[0], y - view_within[1]) >= view_within[2]:
-            count = 0
-        entries = np.frombuffer(body, dtype=_VIEW_DTYPE, count=count, offset=head)
-        if count and not (np.isfinite(entries["x"]).all() and np.isfinite(entries["y"]).all()):
-            return None, "nonfinite"
-        if count and not (
-                (np.abs(entries["x"]) <= MAX_POSITION_M).all()
-                and (np.abs(entries["y"]) <= MAX_POSITION_M).all()
-                and (entries["stamp"] >= -1).all() and (entries["stamp"] <= MAX_FRAME).all()):
-            return None, "range"
-        if known_ids is not None and not frozenset(known_ids).issuperset(entries["id"].tolist()):
-            return None, "unknown_id"
-        view = tuple(entries.tolist()) if count else ()
-        est = tuple(vals[9:14])
-        return AgentState(
-            rid, seq, frame, t_cap, t_pub, x, y, th, est, vals[14],  # type: ignore[arg-type]
-            bool(flags & _F_RELEASED), rnd[0], rnd[1:3], rnd[3:8], rnd[8:10],  # type: ignore[arg-type]
-            rnd[10:15], view,  # type: ignore[arg-type]
-        ), None
-    if expected is MsgType.COMMAND:
-        rid, _flags, seq, frame, t_cap, t_pub, v, om = _CMD.unpack(body)
-        if (bad := id_ok(rid)) is not None:
-            return None, bad
-        if not _finite(t_cap, t_pub, v, om):
-            return None, "nonfinite"
-        if not (_counts_ok(seq, frame) and _times_ok(t_cap, t_pub) and _bounded(MAX_VALUE, v, om)):
-            return None, "range"
-        return Command(rid, seq, frame, t_cap, t_pub, v, om), None
-    if expected is MsgType.TRUE_POSE:
-        rid, step, t_sim, x, y, th, v, om = _TRUTH.unpack(body)
-        if (bad := id_ok(rid)) is not None:
-            return None, bad
-        if not _finite(t_sim, x, y, th, v, om):
-            return None, "nonfinite"
-        if not (_counts_ok(step) and _times_ok(t_sim) and _bounded(MAX_POSITION_M, x, y, th)
-                and _bounded(MAX_VALUE, v, om)):
-            return None, "range"
-        return TruePose(rid, step, t_sim, x, y, th, v, om), None
-    if expected is MsgType.ESTOP:
-        engaged, t_pub = _ESTOP.unpack(body)
-        if engaged > 1:
-            return None, "flags"
-        if not _finite(t_pub):
-            return None, "nonfinite"
-        if not _times_ok(t_pub):
-            return None, "range"
-        return Estop(bool(engaged), t_pub), None
-    if expected is MsgType.ESTOP_ACK:
-        rid, engaged, t_id, t_pub = _ESTOP_ACK.unpack(body)
-        if (bad := id_ok(rid)) is not None:
-            return None, bad
-        if engaged > 1:
-            return None, "flags"
-        if not _finite(t_id, t_pub):
-            return None, "nonfinite"
-        if not _times_ok(t_id, t_pub):
-            return None, "range"
-        return EstopAck(rid, bool(engaged), t_id, t_pub), None
-    if expected is MsgType.STATUS:
-        obj = _json_object(body)
-        if obj is None or not isinstance(obj.get("process"), str):
-            return None, "json"
-        proc = obj.pop("process")
-        if key_id is not None and proc != key_id:
-            return None, "id"
-        return Status(proc, obj), None
-    if expected is MsgType.DIAG:
-        if len(body) < _DIAG_HEAD.size:
-            return None, "size"
-        rid, frame = _DIAG_HEAD.unpack_from(body)
-        if (bad := id_ok(rid)) is not None:
-            return None, bad
-        if not _counts_ok(frame):
-            return None, "range"
-        obj = _json_object(body[_DIAG_HEAD.size:])
-        if obj is None:
-            return None, "json"
-        return Diag(rid, frame, obj), None
-    return None, "type"  # pragma: no cover - every MsgType is handled above
+
+def _decode_mocap(body: bytes, c: _Check) -> Decoded:
+    rid, flags, frame, t_cap, t_pub, x, y, th = _MOCAP.unpack(body)
+    if (bad := c.id_ok(rid)) is not None:
+        return None, bad
+    occluded = bool(flags & _F_OCCLUDED)
+    if flags & ~_F_OCCLUDED:
+        return None, "flags"
+    if not _finite(t_cap, t_pub):
+        return None, "nonfinite"
+    if not occluded and not _finite(x, y, th):
+        return None, "nonfinite"
+    if not (_counts_ok(frame) and _times_ok(t_cap, t_pub)) or (
+            not occluded and not _bounded(MAX_POSITION_M, x, y, th)):
+        return None, "range"
+    if occluded:
+        x = y = th = math.nan
+    return MocapPose(rid, frame, t_cap, t_pub, x, y, th, occluded), None
+
+
+def _decode_state(body: bytes, c: _Check) -> Decoded:
+    head = _STATE.size + _ROUND.size
+    if len(body) < head:
+        return None, "size"
+    rnd = _ROUND.unpack_from(body, _STATE.size)
+    count = rnd[-1]
+    if count > MAX_VIEW or len(body) != head + count * _VIEW.size:
+        return None, "size"
+    vals = _STATE.unpack_from(body)
+    rid, flags, seq, frame, t_cap, t_pub = vals[:6]
+    if (bad := c.id_ok(rid)) is not None:
+        return None, bad
+    floats = vals[4:]
+    if not _finite(*floats):
+        return None, "nonfinite"
+    if not _finite(*rnd[1:-1]):
+        return None, "nonfinite"
+    x, y, th = vals[6:9]
+    if not (_counts_ok(seq, frame, rnd[0]) and _times_ok(t_cap, t_pub)
+            and _bounded(MAX_POSITION_M, x, y, th, *rnd[1:3], *rnd[8:10])
+            and _bounded(MAX_VALUE, *vals[9:15], *rnd[3:8], *rnd[10:15])):
+        return None, "range"
+    if count and c.view_within is not None and \
+            math.hypot(x - c.view_within[0], y - c.view_within[1]) >= c.view_within[2]:
+        count = 0
+    entries = np.frombuffer(body, dtype=_VIEW_DTYPE, count=count, offset=head)
+    if count and not (np.isfinite(entries["x"]).all() and np.isfinite(entries["y"]).all()):
+        return None, "nonfinite"
+    if count and not (
+            (np.abs(entries["x"]) <= MAX_POSITION_M).all()
+            and (np.abs(entries["y"]) <= MAX_POSITION_M).all()
+            and (entries["stamp"] >= -1).all() and (entries["stamp"] <= MAX_FRAME).all()):
+        return None, "range"
+    if c.known_ids is not None and not frozenset(c.known_ids).issuperset(entries["id"].tolist()):
+        return None, "unknown_id"
+    view = tuple(entries.tolist()) if count else ()
+    est = tuple(vals[9:14])
+    return AgentState(
+        rid, seq, frame, t_cap, t_pub, x, y, th, est, vals[14],  # type: ignore[arg-type]
+        bool(flags & _F_RELEASED), rnd[0], rnd[1:3], rnd[3:8], rnd[8:10],  # type: ignore[arg-type]
+        rnd[10:15], view,  # type: ignore[arg-type]
+    ), None
+
+
+def _decode_command(body: bytes, c: _Check) -> Decoded:
+    rid, _flags, seq, frame, t_cap, t_pub, v, om = _CMD.unpack(body)
+    if (bad := c.id_ok(rid)) is not None:
+        return None, bad
+    if not _finite(t_cap, t_pub, v, om):
+        return None, "nonfinite"
+    if not (_counts_ok(seq, frame) and _times_ok(t_cap, t_pub) and _bounded(MAX_VALUE, v, om)):
+        return None, "range"
+    return Command(rid, seq, frame, t_cap, t_pub, v, om), None
+
+
+def _decode_truth(body: bytes, c: _Check) -> Decoded:
+    rid, step, t_sim, x, y, th, v, om = _TRUTH.unpack(body)
+    if (bad := c.id_ok(rid)) is not None:
+        return None, bad
+    if not _finite(t_sim, x, y, th, v, om):
+        return None, "nonfinite"
+    if not (_counts_ok(step) and _times_ok(t_sim) and _bounded(MAX_POSITION_M, x, y, th)
+            and _bounded(MAX_VALUE, v, om)):
+        return None, "range"
+    return TruePose(rid, step, t_sim, x, y, th, v, om), None
+
+
+def _decode_estop(body: bytes, c: _Check) -> Decoded:
+    engaged, t_pub = _ESTOP.unpack(body)
+    if engaged > 1:
+        return None, "flags"
+    if not _finite(t_pub):
+        return None, "nonfinite"
+    if not _times_ok(t_pub):
+        return None, "range"
+    return Estop(bool(engaged), t_pub), None
+
+
+def _decode_estop_ack(body: bytes, c: _Check) -> Decoded:
+    rid, engaged, t_id, t_pub = _ESTOP_ACK.unpack(body)
+    if (bad := c.id_ok(rid)) is not None:
+        return None, bad
+    if engaged > 1:
+        return None, "flags"
+    if not _finite(t_id, t_pub):
+        return None, "nonfinite"
+    if not _times_ok(t_id, t_pub):
+        return None, "range"
+    return EstopAck(rid, bool(engaged), t_id, t_pub), None
+
+
+def _decode_status(body: bytes, c: _Check) -> Decoded:
+    obj = _json_object(body)
+    if obj is None or not isinstance(obj.get("process"), str):
+        return None, "json"
+    proc = obj.pop("process")
+    if c.key_id is not None and proc != c.key_id:
+        return None, "id"
+    return Status(proc, obj), None
+
+
+def _decode_diag(body: bytes, c: _Check) -> Decoded:
+    if len(body) < _DIAG_HEAD.size:
+        return None, "size"
+    rid, frame = _DIAG_HEAD.unpack_from(body)
+    if (bad := c.id_ok(rid)) is not None:
+        return None, bad
+    if not _counts_ok(frame):
+        return None, "range"
+    obj = _json_object(body[_DIAG_HEAD.size:])
+    if obj is None:
+        return None, "json"
+    return Diag(rid, frame, obj), None
+
+
+_DECODERS = {
+    MsgType.MOCAP_POSE: _decode_mocap,
+    MsgType.AGENT_STATE: _decode_state,
+    MsgType.COMMAND: _decode_command,
+    MsgType.TRUE_POSE: _decode_truth,
+    MsgType.ESTOP: _decode_estop,
+    MsgType.ESTOP_ACK: _decode_estop_ack,
+    MsgType.STATUS: _decode_status,
+    MsgType.DIAG: _decode_diag,
+}
 
 
 class RejectCounter:
