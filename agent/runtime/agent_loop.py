@@ -417,10 +417,27 @@ class AgentLoop:
                     self.pending.append((rec, data if skipped else None))
 
     def _on_frame(self, data: bytes, t_recv: float) -> None:
+        """One own mocap frame: accept it, tick on it, publish, and show it in the status."""
+        rec = self._accept_frame(data)
+        if rec is None:
+            return
+        n = rec.frame
+        self.last_pose_mono = t_recv
+        stale = not self.lockstep and self._stale(rec, t_recv)
+        if self.lockstep:
+            self._wait_for_peers(n - 1)
+        ids, xy, est, age, obstacles = self._peer_arrays(n)
+        out = self._tick(rec, ids, xy, est, obstacles)
+        v, om = self._command(out, n, stale)
+        self._publish_outputs(rec, out, v, om)
+        self._show(rec, out, v, om, ids, age, obstacles, stale)
+
+    def _accept_frame(self, data: bytes) -> wire.MocapPose | None:
+        """The frame to tick on, or None: rejected, a re-sent or late frame, or occluded."""
         rec, reason = wire.decode(data, wire.MsgType.MOCAP_POSE, self.rid, self.known)
         if rec is None:
             self.rejects.add("mocap", reason or "unknown")
-            return
+            return None
         assert isinstance(rec, wire.MocapPose)
         n = rec.frame
         if n == self.last_frame and self.last_out is not None:
@@ -431,21 +448,22 @@ class AgentLoop:
             if self.prev_state is not None:
                 self.pub_state.put(self.prev_state)
             self._publish_encoded(*self.last_out)
-            return
+            return None
         if n < self.last_frame and self.last_frame - n < 100:
             self.counters.late_frames += 1
-            return
+            return None
         if rec.occluded:
             self.counters.occluded += 1
             self.phase = "occluded"
             self._publish_zero(n, rec.t_capture)
             self.last_frame = n
-            return
-        self.last_pose_mono = t_recv
-        stale = not self.lockstep and self._stale(rec, t_recv)
-        if self.lockstep:
-            self._wait_for_peers(n - 1)
-        ids, xy, est, age, obstacles = self._peer_arrays(n)
+            return None
+        return rec
+
+    def _tick(self, rec: wire.MocapPose, ids: np.ndarray, xy: np.ndarray, est: np.ndarray,
+              obstacles: np.ndarray) -> Any:
+        """The estimator stage and the core's tick on this frame (eq. IV.3–IV.20)."""
+        n = rec.frame
         t0 = time.perf_counter()
         own_xy = (rec.x, rec.y)
         self._feed_stage(n, own_xy)
@@ -461,51 +479,65 @@ class AgentLoop:
         self.counters.ticks += 1
         self.last_frame = n
         self.seq += 1
-        now = self.wall()
-        diag = out.diag
-        released = bool(diag.released)
-        l2 = float(diag.lambda2_hat)
-        est_out = tuple(float(v) for v in np.asarray(out.est, dtype=float).reshape(5))
-        health_changed = int(diag.health) != self.health
-        self.health = int(diag.health)
-        if not diag.trusted:
-            self.counters.untrusted_ticks += 1
-        self.counters.late_rounds = self.stage.late_rounds
+        return out
+
+    def _command(self, out: Any, n: int, stale: bool) -> tuple[float, float]:
+        """(v, ω) to send: the tick's, or zero when it is not finite or the frame is stale."""
         v, om = float(out.v), float(out.omega)
         if not (math.isfinite(v) and math.isfinite(om)):
             log.error("agent %d: non-finite command from the tick at frame %d", self.rid, n)
             v = om = 0.0
         if stale:
             v = om = 0.0
+        return v, om
+
+    def _publish_outputs(self, rec: wire.MocapPose, out: Any, v: float, om: float) -> None:
+        """Command, state and (at diag_hz, or when the estimate's health changes) diagnostics."""
+        n, now, diag = rec.frame, self.wall(), out.diag
+        released = bool(diag.released)
+        l2 = float(diag.lambda2_hat)
+        est_out = tuple(float(x) for x in np.asarray(out.est, dtype=float).reshape(5))
+        health_changed = int(diag.health) != self.health
+        self.health = int(diag.health)
+        if not diag.trusted:
+            self.counters.untrusted_ticks += 1
+        self.counters.late_rounds = self.stage.late_rounds
         if not all(math.isfinite(x) for x in est_out):
             log.error("agent %d: non-finite estimator state at frame %d", self.rid, n)
             self._publish_zero(n, rec.t_capture)
-        else:
-            # Latency-critical first: the command (→ bridge), then the state (→ peers, needed
-            # only at their next frame), then the diagnostics (JSON, the slowest to encode).
-            cmd = wire.encode(wire.Command(self.rid, self.seq, n, rec.t_capture, now, v, om))
-            self.pub_cmd.put(cmd)
-            m = self.stage.message(n, own_xy, l2 if math.isfinite(l2) else 0.0, released)
-            state_msg = wire.encode(wire.AgentState(
-                self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
-                est_out, m.lambda2_hat, released, m.round, m.round_xy,  # type: ignore[arg-type]
-                m.round_est, m.prev_xy, m.prev_est,
-                tuple(zip(m.view_ids, m.view_stamp, *zip(*m.view_xy, strict=True),
-                          strict=True)) if m.view_ids else (),
-            ))
-            self.pub_state.put(state_msg)
-            diag_msg = None
-            # Diagnostics (JSON) at diag_hz, not every frame: they are for people and logs, and
-            # encoding them was a large share of an agent's CPU per frame.
-            # ...and at once when the estimate's health changes (an /events entry in the log).
-            if n % self.diag_every == 0 or diag.estimator_reset or health_changed:
-                body = json_clean(diag)  # a dataclass: its fields, JSON-safe
-                diag_msg = self._encode_diag(
-                    wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
-                if diag_msg is not None:
-                    self.pub_diag.put(diag_msg)
-            self.prev_state = self.last_out[0] if self.last_out is not None else None
-            self.last_out = (state_msg, cmd, diag_msg)
+            return
+        # Latency-critical first: the command (→ bridge), then the state (→ peers, needed only
+        # at their next frame), then the diagnostics (JSON, the slowest to encode).
+        cmd = wire.encode(wire.Command(self.rid, self.seq, n, rec.t_capture, now, v, om))
+        self.pub_cmd.put(cmd)
+        own_xy = (rec.x, rec.y)
+        m = self.stage.message(n, own_xy, l2 if math.isfinite(l2) else 0.0, released)
+        state_msg = wire.encode(wire.AgentState(
+            self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
+            est_out, m.lambda2_hat, released, m.round, m.round_xy,  # type: ignore[arg-type]
+            m.round_est, m.prev_xy, m.prev_est,
+            tuple(zip(m.view_ids, m.view_stamp, *zip(*m.view_xy, strict=True),
+                      strict=True)) if m.view_ids else (),
+        ))
+        self.pub_state.put(state_msg)
+        diag_msg = None
+        # Diagnostics (JSON) at diag_hz, not every frame: they are for people and logs, and
+        # encoding them was a large share of an agent's CPU per frame.
+        # ...and at once when the estimate's health changes (an /events entry in the log).
+        if n % self.diag_every == 0 or diag.estimator_reset or health_changed:
+            body = json_clean(diag)  # a dataclass: its fields, JSON-safe
+            diag_msg = self._encode_diag(
+                wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
+            if diag_msg is not None:
+                self.pub_diag.put(diag_msg)
+        self.prev_state = self.last_out[0] if self.last_out is not None else None
+        self.last_out = (state_msg, cmd, diag_msg)
+
+    def _show(self, rec: wire.MocapPose, out: Any, v: float, om: float, ids: np.ndarray,
+              age: int, obstacles: np.ndarray, stale: bool) -> None:
+        """The phase and the live view the status reports."""
+        diag = out.diag
+        released = bool(diag.released)
         if stale:
             self.phase = "stale"
         elif released and not diag.trusted:
@@ -513,9 +545,9 @@ class AgentLoop:
         else:
             self.phase = "released" if released else "warm-up"
         self.view = {
-            "frame": n, "lambda2_hat": l2, "trusted": bool(diag.trusted),
-            "health": health_names(int(diag.health)), "round": self.stage.round,
-            "pose": [rec.x, rec.y, rec.theta], "v": v,
+            "frame": rec.frame, "lambda2_hat": float(diag.lambda2_hat),
+            "trusted": bool(diag.trusted), "health": health_names(int(diag.health)),
+            "round": self.stage.round, "pose": [rec.x, rec.y, rec.theta], "v": v,
             "omega": om, "n_neighbors": int(diag.n_neighbors),
             "peers_used": [int(i) for i in ids], "msg_age_frames": age,
             "obstacles": int(obstacles.shape[0]),
