@@ -1,6 +1,6 @@
 """The pty side of `fiedler virtual-create`: an emulated iRobot Create on a pseudo-terminal.
 
-The command itself is registered by agent/cli/runtime.py, the composition root, because with
+The command itself is registered by agent/cli/hardware.py, the composition root, because with
 `--config CONFIG --id K` it also opens a Zenoh session and publishes the robot's true pose on
 `<ns>/sim/truth/<K>` (bridge/ may not import agent.transport). This module holds what needs no
 network: argument checks (`build_virtual_create`), the serve loop (`serve_virtual_create`:

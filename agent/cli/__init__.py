@@ -1,6 +1,8 @@
-"""The `fiedler` command: `main` (the typer app and the offline commands), `runtime` (the
-process commands: run, agent, bridge, mocap, record, ...), `security` (certificates) and
-`common` (what every command shares)."""
+"""The `fiedler` command: `main` (the typer app and the offline commands), one module per
+command family (`processes`: agent, bridge, mocap, record; `fleet`: run, estop, router;
+`hardware`: virtual-create, vicon-emulator; `security`: keys), `options` (the shared options,
+declared once) and `common` (the checks every command shares). What the processes do is in
+agent/runtime/."""
 
 from fiedler.agent.runtime import jit_cache as _jit_cache
 

@@ -1,6 +1,7 @@
-"""What every `fiedler` command shares at its edge: choices as enums (so `--help` lists them),
--v/-q and the log level, configs by path or shipped name, output paths checked before any work
-starts, and the one line that a lab command prints when something appears or goes silent.
+"""What every `fiedler` command shares at its edge: -v/-q and the log level, configs by path or
+shipped name, output paths checked before any work starts, and the flags that are not config
+fields. The options themselves are declared once in agent/cli/options.py; the lab lines (what
+a process prints when something appears or goes silent) are agent/runtime/lab_lines.py.
 
 Every check here raises ConfigError with one line that names the flag (or file), the value and
 the rule; `fiedler.agent.cli.main.main` turns it into `error: ...` and exit code 2.
@@ -10,77 +11,19 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
 import sys
-import threading
-import time
-from enum import StrEnum
 from importlib import resources
 from pathlib import Path
-from typing import Annotated
 
-import typer
 from fiedler.agent.config import ConfigError, ExperimentConfig, load_config
-
-EVENTS = "fiedler.events"  # the logger of the lab lines (shown unless -q)
-events = logging.getLogger(EVENTS)
-
-
-# --------------------------------------------------------------------------- choices
-class Clock(StrEnum):
-    realtime = "realtime"
-    lockstep = "lockstep"
+from fiedler.agent.runtime.lab_lines import EVENTS
+from fiedler.agent.runtime.lab_lines import SilenceWatch as SilenceWatch  # its old home
 
 
-class BridgeBackend(StrEnum):
-    loopback = "loopback"
-    create = "create"
-
-
-class RunBackend(StrEnum):
-    loopback = "loopback"
-    virtual_create = "virtual-create"
-
-
-class RunMocap(StrEnum):
-    sim = "sim"
-    vicon_udp = "vicon-udp"
-
-
-class MocapSource(StrEnum):
-    sim = "sim"
-    vicon_udp = "vicon-udp"
-    replay = "replay"
-    datastream = "datastream"
-
-
-class Model(StrEnum):
-    create1 = "create1"
-    create2 = "create2"
-
-
-class OcclusionStyle(StrEnum):
-    omit = "omit"
-    zeros = "zeros"
-
-
-class LogLevel(StrEnum):
-    debug = "debug"
-    info = "info"
-    warning = "warning"
-    error = "error"
-
-
-LogLevelOpt = Annotated[LogLevel | None, typer.Option(
-    "--log-level", case_sensitive=False,
-    help="Python log level (overrides -v/-q) [default: warning].")]
-VerboseOpt = Annotated[int, typer.Option(
-    "--verbose", "-v", count=True, help="More output: -v info, -vv debug.")]
-QuietOpt = Annotated[bool, typer.Option(
-    "--quiet", "-q", help="Only warnings and errors: no progress, events or summaries.")]
-
-
-def log_level(level: LogLevel | str | None, verbose: int = 0, quiet: bool = False,
+# --------------------------------------------------------------------------- logging
+def log_level(level: str | None, verbose: int = 0, quiet: bool = False,
               default: str = "warning") -> str:
     """The effective level: --log-level, else -q (error), -v (info), -vv (debug), else default."""
     if level is not None:
@@ -114,6 +57,16 @@ def setup_logging(level: str, quiet: bool = False) -> None:
     handler.setFormatter(logging.Formatter("%(asctime)s %(message)s", datefmt="%H:%M:%S"))
     ev.addHandler(handler)
     ev.setLevel(logging.INFO)
+
+
+def start_logging(level: str, quiet: bool = False) -> str:
+    """setup_logging for a process with a Zenoh session: Zenoh's own log at error, unless
+    RUST_LOG says otherwise."""
+    import zenoh
+
+    setup_logging(level, quiet)
+    zenoh.init_log_from_env_or("error")
+    return level
 
 
 # --------------------------------------------------------------------------- configs
@@ -163,6 +116,26 @@ def overrides(cfg: ExperimentConfig, source: str | Path, flags: dict[str, object
         return cfg
     given = " ".join(f"{k} {v}" for k, v in flags.items() if v is not None)
     return cfg.with_overrides(f"{source} with {given}" if given else str(source), **sections)
+
+
+
+def check_duration(value: float | None, flag: str = "--duration") -> float | None:
+    """A duration flag that is not a config field: in (0, 86400] s, finite."""
+    if value is not None and not (math.isfinite(value) and 0.0 < value <= 86_400.0):
+        raise ConfigError(f"{flag} {value}: must be a number of seconds in (0, 86400]")
+    return value
+
+
+def robot_of(cfg: ExperimentConfig, robot_id: int, source: str | Path) -> None:
+    """--id must name a robot of the config."""
+    if robot_id not in cfg.robot_ids:
+        raise ConfigError(f"--id {robot_id}: no such robot in {source}; ids are "
+                          f"{cfg.robot_ids}")
+
+
+def clock_of(cfg: ExperimentConfig, clock: str | None) -> str:
+    """--clock, else runtime.clock."""
+    return str(clock or cfg.runtime.clock)
 
 
 # --------------------------------------------------------------------------- output paths
@@ -222,77 +195,3 @@ def link_path(path: Path, flag: str = "--link") -> Path:
     if not os.access(path.parent, os.W_OK):
         raise ConfigError(f"{flag} {path}: cannot write in {path.parent}")
     return path
-
-
-# --------------------------------------------------------------------------- lab events
-class SilenceWatch:
-    """Announces when a stream appears, goes silent for `silent_s` and comes back (one line
-    each, on the fiedler.events logger); `seen()` on every item, `check()` now and then."""
-
-    def __init__(self, what: str, silent_s: float = 1.0,
-                 clock: object = time.monotonic) -> None:
-        self.what = what
-        self.silent_s = silent_s
-        self.clock = clock
-        self.last: float | None = None
-        self.silent = False
-        self._lock = threading.Lock()  # seen() on a Zenoh thread, check() on a timer
-
-    def seen(self, detail: str = "") -> None:
-        with self._lock:
-            now = self.clock()  # type: ignore[operator]
-            if self.last is None:
-                events.info("%s: first data%s", self.what, f" ({detail})" if detail else "")
-            elif self.silent:
-                events.info("%s: data again after a %.1f s gap", self.what, now - self.last)
-            self.last, self.silent = now, False
-
-    def check(self) -> None:
-        with self._lock:
-            if self.last is None or self.silent:
-                return
-            quiet_for = self.clock() - self.last  # type: ignore[operator]
-            if quiet_for >= self.silent_s:
-                self.silent = True
-                events.warning("%s: silent for %.1f s", self.what, quiet_for)
-
-
-class PresenceWatch:
-    """The lab line for every process of the fleet that appears or leaves (liveliness tokens
-    `<ns>/alive/<role>/<id>`), and at start what this process is waiting for.
-
-    Declared on the command's own session next to the service; it never touches the service.
-    """
-
-    def __init__(self, session: object, keys: object, me: str, wants: list[str]) -> None:
-        self.me = me
-        self.missing = set(wants)
-        self.seen: set[str] = set()
-        if wants:
-            events.info("%s: waiting for %s", me, ", ".join(sorted(wants)))
-        self._sub = session.liveliness().declare_subscriber(  # type: ignore[attr-defined]
-            f"{keys.ns}/alive/**", self._on_alive, history=True)  # type: ignore[attr-defined]
-
-    def _on_alive(self, sample: object) -> None:
-        import zenoh
-
-        parts = str(sample.key_expr).rsplit("/", 2)  # type: ignore[attr-defined]
-        who = f"{parts[-2]} {parts[-1]}" if parts[-2] in ("agent", "bridge", "vcreate") \
-            else parts[-2]
-        if who == self.me:
-            return
-        if sample.kind == zenoh.SampleKind.PUT:  # type: ignore[attr-defined]
-            if who in self.seen:
-                return
-            self.seen.add(who)
-            self.missing.discard(who)
-            rest = f"; still waiting for {', '.join(sorted(self.missing))}" if self.missing \
-                else ""
-            events.info("%s: %s is up%s", self.me, who, rest)
-        else:
-            self.seen.discard(who)
-            events.warning("%s: %s left (silent or stopped)", self.me, who)
-
-    def close(self) -> None:
-        with contextlib.suppress(Exception):
-            self._sub.undeclare()

@@ -9,10 +9,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from fiedler.agent.cli import fleet, hardware, processes, security
 from fiedler.agent.cli.common import (
-    LogLevelOpt,
-    QuietOpt,
-    VerboseOpt,
     load_experiment,
     out_dir,
     out_file,
@@ -22,8 +20,7 @@ from fiedler.agent.cli.common import (
     shipped_configs,
 )
 from fiedler.agent.cli.common import log_level as effective_level
-from fiedler.agent.cli.runtime import register as register_runtime
-from fiedler.agent.cli.security import register as register_keys
+from fiedler.agent.cli.options import ConfigArg, Logs, QuietOpt, VerboseOpt, grouped
 from fiedler.agent.config import ConfigError, config_json_schema
 from fiedler.agent.core.estimator import EstimatorGainError
 from fiedler.agent.report.verdict import EXIT_FAILED
@@ -41,9 +38,6 @@ app = typer.Typer(
 config_app = typer.Typer(help="List, show, check and describe experiment configuration files.",
                          no_args_is_help=True)
 app.add_typer(config_app, name="config")
-ConfigArg = Annotated[str, typer.Argument(
-    help="Experiment YAML file, or the name of a shipped config (`fiedler config list`).",
-    show_default=False, metavar="CONFIG")]
 
 
 def _version(value: bool) -> None:
@@ -146,6 +140,7 @@ def config_validate(
 
 
 @app.command()
+@grouped
 def simulate(
     config: ConfigArg,
     out: Annotated[
@@ -171,9 +166,8 @@ def simulate(
     log_every: Annotated[
         int | None, typer.Option(help="Log every n-th tick (default: sim.log_every).", min=1)
     ] = None,
-    log_level: LogLevelOpt = None,
-    verbose: VerboseOpt = 0,
-    quiet: QuietOpt = False,
+    *,
+    logs: Logs,
 ) -> None:
     """Run an experiment in the in-process reference simulator (no network, deterministic).
 
@@ -186,7 +180,7 @@ def simulate(
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    setup_logging(effective_level(log_level, verbose, quiet), quiet)
+    logs.setup()
     path, cfg = load_experiment(config)
     sim_over: dict[str, object] = {}
     if oracle:
@@ -206,7 +200,7 @@ def simulate(
     out = out_file(out or Path("out") / f"{cfg.name}.mcap", "--out")
     if report:
         out_dir(out.with_name(out.stem + "_report"), "--out (its report folder)")
-    console = Console(stderr=True, quiet=quiet)
+    console = Console(stderr=True, quiet=logs.quiet)
     t0 = time.perf_counter()
     with (
         LogWriter(out, cfg, source="simulate") as log,
@@ -271,15 +265,15 @@ def _log_sim_events(log: object, result: object) -> None:
 
 
 @app.command()
+@grouped
 def report(
     log: Annotated[Path, typer.Argument(help="MCAP file written by simulate, run or record.")],
     report_dir: Annotated[
         Path | None, typer.Option("--out", "-o", help="Directory [default: <log>_report/; "
                                   "created].")
     ] = None,
-    log_level: LogLevelOpt = None,
-    verbose: VerboseOpt = 0,
-    quiet: QuietOpt = False,
+    *,
+    logs: Logs,
 ) -> None:
     """Write the report (index.html, PNG plots, animation.gif, metrics.json) from an MCAP log
     and print the same summary table as `simulate` (reads nothing but the MCAP file)."""
@@ -287,7 +281,7 @@ def report(
     from fiedler.agent.report.verdict import completeness_lines
     from fiedler.agent.report.write import write_report
 
-    setup_logging(effective_level(log_level, verbose, quiet), quiet)
+    logs.setup()
     if log.is_dir():
         raise ConfigError(f"{log}: is a directory, not an MCAP file")
     if not log.is_file():
@@ -298,7 +292,7 @@ def report(
     except LogFormatError as err:
         raise ConfigError(f"{log}: not a fiedler MCAP log ({err})") from None
     checks = metrics.get("checks", {})
-    if quiet:
+    if logs.quiet:
         return
     from fiedler.agent.report.summary import print_summary
     from rich.console import Console
@@ -319,10 +313,21 @@ def report(
 
 
 # --- command registration -------------------------------------------------------------------
-# Each area defines its commands in its own module with `register(app)`; this is the only place
-# that joins agent, bridge and mocap. One call per module, sorted.
-register_keys(app)  # keys init
-register_runtime(app)  # agent, bridge, mocap, record, run, estop, router, virtual-create, ...
+# Each area defines its commands in its own module (processes, fleet, hardware, security); this
+# is the only place that joins agent, bridge and mocap. The commands in `fiedler --help`'s order.
+security.register(app)  # keys init
+for _name, _command in (
+    ("agent", processes.agent_cmd),
+    ("bridge", processes.bridge_cmd),
+    ("mocap", processes.mocap_cmd),
+    ("record", processes.record_cmd),
+    ("estop", fleet.estop_cmd),
+    ("router", fleet.router_cmd),
+    ("virtual-create", hardware.virtual_create_cmd),
+    ("vicon-emulator", hardware.vicon_emulator_cmd),
+    ("run", fleet.run_cmd),
+):
+    app.command(_name)(_command)
 # --- end of command registration ------------------------------------------------------------
 
 

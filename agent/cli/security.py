@@ -6,8 +6,9 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from fiedler.agent.cli.common import QuietOpt, VerboseOpt, load_experiment, setup_logging
+from fiedler.agent.cli.common import load_experiment, setup_logging
 from fiedler.agent.cli.common import log_level as effective_level
+from fiedler.agent.cli.options import QuietOpt, VerboseOpt
 
 keys_app = typer.Typer(help="Fleet credentials: a CA and one certificate per process identity.",
                        no_args_is_help=True)
