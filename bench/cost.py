@@ -15,6 +15,7 @@ per period (an onboard computer's budget, docs/runtime.md "What a robot costs").
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -107,10 +108,8 @@ def limit_cpu(pid: int, quota_us: int, period_us: int) -> bool:
 
 def release_cgroups() -> None:
     for g in CGROUP.glob("fiedler-bench-*"):
-        try:
+        with contextlib.suppress(OSError):
             g.rmdir()
-        except OSError:
-            pass
 
 
 def main() -> None:
