@@ -7,10 +7,12 @@ on (docs/libraries.md §1.1: a peer does not forward between two others; gossip 
 
 `open_session` is a context manager that always closes the session: an open session with
 callback subscribers hangs interpreter exit, and atexit cannot close it (docs/libraries.md §1.6).
-Before the process's first session it caps Zenoh's own runtime threads (`LEAN_RUNTIME`) unless
-ZENOH_RUNTIME is set: an agent's CPU per frame fell from 1.76 to 1.15 ms with it, since each
-of Zenoh's default pools (rx, tx, net, acc, app) keeps threads awake for a few messages per
-10 ms (bench/cost.py, docs/runtime.md "What a robot costs").
+With FIEDLER_ZENOH_THREADS=lean, before the process's first session, it caps Zenoh's own
+runtime threads (`LEAN_RUNTIME`) unless ZENOH_RUNTIME is set: an agent's CPU per frame fell
+from 1.76 to 1.15 ms with it, since each of Zenoh's default pools (rx, tx, net, acc, app) keeps
+threads awake for a few messages per 10 ms (bench/cost.py, docs/runtime.md "Zenoh's own
+threads"). It is opt-in until the whole suite has passed with it on a loaded machine: one run
+of the suite with it on saw the garbage-flood e2e test fail, and it passed alone.
 """
 
 from __future__ import annotations
@@ -157,7 +159,8 @@ def zenoh_message(err: BaseException) -> str:
 @contextmanager
 def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and close it on every exit path."""
-    os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
+    if os.environ.get("FIEDLER_ZENOH_THREADS") == "lean":
+        os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as err:
