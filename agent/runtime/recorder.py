@@ -132,6 +132,7 @@ class Recorder:
         return self.t_of(self.cur_frame) if self.cur_frame is not None else 0.0
 
     def run(self) -> None:
+        """Record until stopped; the file is finalized before anything Zenoh may hold up."""
         s, k = self.session, self.keys
         sub = declare_recovering_subscriber(s, k.all, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
         # A plain subscription beside it only counts: what it lacks and `sub` has was recovered.
@@ -142,45 +143,55 @@ class Recorder:
             sub.sample_miss_listener(self.streams.on_miss),
             s.liveliness().declare_subscriber(f"{k.ns}/alive/**", self._on_alive, history=True),
         ]
-        pub_status = declare_logged_publisher(s, k.status("recorder"), rate_hz=2.0)
+        # Remote only: a put that Zenoh delivers to this session's own subscribers waits while
+        # their FIFO is full, and the only thread that empties it is the one putting. A
+        # recorder behind on a loaded machine hung there past its stop deadline and lost its
+        # footer (issue 17). Its own status goes into the log directly instead.
+        pub_status = declare_logged_publisher(s, k.status("recorder"), rate_hz=2.0,
+                                              allowed_destination=zenoh.Locality.REMOTE)
         declared.append(pub_status)
-        with LogWriter(self.out, self.cfg, source="run", live=self.live) as writer:
-            declared.append(s.liveliness().declare_token(k.alive("recorder", "0")))
-            try:
-                stop_at: float | None = None
-                while True:
-                    with self.cond:
-                        events = list(self._q)
-                        self._q.clear()
-                    for key, data, is_alive, put in events:
-                        self._write(writer, key, data, is_alive, put)
-                    n = self._drain(writer, sub)
-                    self._count_direct(direct)
-                    now = time.monotonic()
-                    if now - self.last_status > 0.5:
-                        self.last_status = now
-                        pub_status.put(wire.encode(wire.Status("recorder", self.status_body())))
-                    if self.stop.is_set():
-                        # Take what is still in flight (recoveries included) before closing.
-                        stop_at = stop_at or now
-                        if now - stop_at >= STOP_DRAIN_S and n < DRAIN_BATCH:
-                            break
-                        if now - stop_at >= STOP_DRAIN_MAX_S:  # a flood never lets up
-                            log.warning("recorder: still receiving %.0f s after the stop; "
-                                        "closing the log", STOP_DRAIN_MAX_S)
-                            break
-                    if not n and not events:
-                        time.sleep(IDLE_SLEEP_S)
+        try:
+            with LogWriter(self.out, self.cfg, source="run", live=self.live) as writer:
+                declared.append(s.liveliness().declare_token(k.alive("recorder", "0")))
+                self._record(writer, sub, direct, pub_status)
                 self._finish_frame(writer)
                 writer.event(self.t_now, "stop", "recorder finalized the log")
                 writer.completeness(self.streams.summary(self.keys, self.known))
-            finally:
-                for ent in reversed(declared):
-                    try:
-                        ent.undeclare()
-                    except zenoh.ZError as err:  # pragma: no cover
-                        log.debug("undeclare failed: %s", err)
+        finally:
+            for ent in reversed(declared):
+                try:
+                    ent.undeclare()
+                except zenoh.ZError as err:  # pragma: no cover
+                    log.debug("undeclare failed: %s", err)
         log.info("recorder: %s finalized (%s)", self.out, self.counts)
+
+    def _record(self, writer: LogWriter, sub: Any, direct: Any, pub_status: Any) -> None:
+        """Write what arrives until the stop, then what is still in flight (recoveries too)."""
+        stop_at: float | None = None
+        while True:
+            with self.cond:
+                events = list(self._q)
+                self._q.clear()
+            for key, data, is_alive, put in events:
+                self._write(writer, key, data, is_alive, put)
+            n = self._drain(writer, sub)
+            self._count_direct(direct)
+            now = time.monotonic()
+            if now - self.last_status > 0.5:
+                self.last_status = now
+                payload = wire.encode(wire.Status("recorder", self.status_body()))
+                pub_status.put(payload)
+                self._write_or_count(writer, self.keys.status("recorder"), payload, True)
+            if self.stop.is_set():
+                stop_at = stop_at or now
+                if now - stop_at >= STOP_DRAIN_S and n < DRAIN_BATCH:
+                    return
+                if now - stop_at >= STOP_DRAIN_MAX_S:  # a flood never lets up
+                    log.warning("recorder: still receiving %.0f s after the stop; "
+                                "closing the log", STOP_DRAIN_MAX_S)
+                    return
+            if not n and not events:
+                time.sleep(IDLE_SLEEP_S)
 
     def _drain(self, writer: LogWriter, sub: Any) -> int:
         """Write up to DRAIN_BATCH samples waiting in the FIFO; how many were taken."""

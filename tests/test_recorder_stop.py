@@ -1,0 +1,68 @@
+"""A recorder that is behind still stops on time and finishes its file (issue 17).
+
+The recorder reads everything through FIFO channels that only its own thread empties. Its
+status used to be put on a key those same subscribers match, so Zenoh delivered it into its
+own FIFO: with the FIFO full (a recorder behind on a loaded machine), the put waited for space
+that only the waiting thread could make. The README run lost its footer that way (SIGKILL
+after the 20 s stop deadline). Here a tiny FIFO, a slow writer and a flood from a real outside
+session make "behind" certain.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from e2e_support import plain_config
+from fiedler.agent.config import load_config
+from fiedler.agent.net import transport, wire
+from fiedler.agent.runtime import recorder as rec_mod
+from mcap.reader import make_reader
+
+CONFIG = Path(__file__).parent / "configs" / "runtime_three.yaml"
+STOP_BOUND_S = 5.0  # [s] issue 17: the summary and footer within 5 s of the stop
+
+
+@pytest.mark.e2e
+def test_a_recorder_behind_its_fifo_stops_and_writes_its_footer(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(rec_mod, "FIFO_CAPACITY", 4)
+    monkeypatch.setattr(rec_mod, "DRAIN_BATCH", 1)
+    monkeypatch.setattr(rec_mod, "IDLE_SLEEP_S", 0.01)
+    cfg = load_config(CONFIG)
+    keys = wire.KeySpace(f"stop{time.monotonic_ns()}")
+    port = transport.free_tcp_ports(1)[0]
+    ep = transport.tcp_endpoint(port)
+    out = tmp_path / "behind.mcap"
+    stop = threading.Event()
+    with zenoh.open(plain_config(listen=[ep])) as rs, \
+            zenoh.open(plain_config(listen=[], connect=[ep])) as flood:
+        recorder = rec_mod.Recorder(rs, keys, cfg, out, stop=stop)
+        worker = threading.Thread(target=recorder.run, daemon=True)
+        worker.start()
+        pub = flood.declare_publisher(keys.mocap(1))
+        t0 = time.monotonic()
+        frame = 0
+        # 3 s of a flood far beyond what one message per 10 ms loop drains: the FIFO stays
+        # full across several of the recorder's 0.5 s status puts.
+        while time.monotonic() - t0 < 3.0:
+            for _ in range(20):
+                pub.put(wire.encode(wire.MocapPose(1, frame, frame * 0.01, time.time(),
+                                                   0.0, 0.0, 0.0)))
+                frame += 1
+            time.sleep(0.005)
+        t_stop = time.monotonic()
+        stop.set()
+        worker.join(STOP_BOUND_S + rec_mod.STOP_DRAIN_MAX_S)
+        stopped_in = time.monotonic() - t_stop
+        alive = worker.is_alive()
+        pub.undeclare()
+    assert not alive, "the recorder is stuck"
+    assert stopped_in < STOP_BOUND_S
+    with out.open("rb") as f:
+        summary = make_reader(f).get_summary()  # the stock reader: needs the footer
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count > 0
