@@ -5,6 +5,7 @@ receives poses and estimates."""
 from __future__ import annotations
 
 import json
+import re
 import struct
 import time
 from pathlib import Path
@@ -50,6 +51,7 @@ def test_websocket_client_receives_live_poses_and_estimates(tmp_path: Path) -> N
             assert ws.subprotocol == SUBPROTOCOL
             wanted = {"/robots/1/pose", "/robots/1/estimator", "/fleet/connectivity"}
             subs: dict[int, str] = {}
+            chan_of: dict[int, int] = {}  # subscription id → channel id
             deadline = time.monotonic() + 60
             while time.monotonic() < deadline and not wanted <= got.keys():
                 try:
@@ -58,6 +60,18 @@ def test_websocket_client_receives_live_poses_and_estimates(tmp_path: Path) -> N
                     continue
                 if isinstance(frame, str):
                     msg = json.loads(frame)
+                    unknown = re.fullmatch(r"Unknown channel ID: (\d+)", msg.get("message", ""))
+                    if msg.get("op") == "status" and unknown:
+                        # foxglove-sdk sends an advertise before it registers the channel for
+                        # this client (websocket/connected_client.rs, advertise_channels): a
+                        # client that answers at once can be told the channel is unknown.
+                        # Ask again, as a client that reads the status would.
+                        cid = int(unknown.group(1))
+                        again = [sid for sid, ch in chan_of.items() if ch == cid]
+                        time.sleep(0.05)
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": sid, "channelId": cid} for sid in again]}))
+                        continue
                     if msg.get("op") == "advertise":
                         new = [c for c in msg["channels"] if c["topic"] in wanted]
                         for c in new:
@@ -65,6 +79,7 @@ def test_websocket_client_receives_live_poses_and_estimates(tmp_path: Path) -> N
                             json.loads(c["schema"])  # the log's JSON Schema comes along
                             sid = len(subs) + 1
                             subs[sid] = c["topic"]
+                            chan_of[sid] = c["id"]
                         if new:
                             ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                                 {"id": sid, "channelId": c["id"]}
