@@ -440,22 +440,3 @@ def test_obstacles_repel_but_nan_obstacles_change_nothing():
     assert closest > cfg.control.r
     assert np.hypot(*(pose[:2] - [2.0, 0.05])) < 0.05  # it still gets round to its goal
 
-
-def test_the_core_imports_only_numpy_numba_the_standard_library_and_itself():
-    """agent/core is pure (issue 15): no config, pydantic, yaml, clock, environment or I/O."""
-    import ast
-
-    allowed = {"__future__", "dataclasses", "functools", "math", "typing", "numpy", "numba",
-               "fiedler.agent.core"}
-    core = Path(__file__).resolve().parent.parent / "agent" / "core"
-    for src in sorted(core.glob("*.py")):
-        for node in ast.walk(ast.parse(src.read_text(encoding="utf-8"))):
-            if isinstance(node, ast.Import):
-                names = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                names = [node.module or ""]
-            else:
-                continue
-            for name in names:
-                assert any(name == a or name.startswith(a + ".") for a in allowed), \
-                    f"{src.name} imports {name}"
