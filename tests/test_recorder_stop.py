@@ -1,11 +1,11 @@
 """A recorder that is behind still stops on time and finishes its file (issue 17).
 
-The recorder reads everything through FIFO channels that only its own thread empties. Its
-status used to be put on a key those same subscribers match, so Zenoh delivered it into its
-own FIFO: with the FIFO full (a recorder behind on a loaded machine), the put waited for space
-that only the waiting thread could make. The README run lost its footer that way (SIGKILL
-after the 20 s stop deadline). Here a tiny FIFO, a slow writer and a flood from a real outside
-session make "behind" certain.
+The recorder used to read everything through FIFO channels that only its own thread empties.
+With them full (a recorder behind on a loaded machine), its own Zenoh calls waited for space
+that only the waiting thread could make: its status put (delivered to its own subscribers),
+even declaring a listener. The README run lost its footer that way (SIGKILL after the 20 s
+stop deadline). Here a tiny channel, a slow writer and a flood from a real outside session make
+"behind" certain, from before the recorder has finished declaring.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ STOP_BOUND_S = 5.0  # [s] issue 17: the summary and footer within 5 s of the sto
 
 
 @pytest.mark.e2e
-def test_a_recorder_behind_its_fifo_stops_and_writes_its_footer(
+def test_a_recorder_behind_its_channel_stops_and_writes_its_footer(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(rec_mod, "FIFO_CAPACITY", 4)
+    monkeypatch.setattr(rec_mod, "RING_CAPACITY", 4)
     monkeypatch.setattr(rec_mod, "DRAIN_BATCH", 1)
     monkeypatch.setattr(rec_mod, "IDLE_SLEEP_S", 0.01)
     cfg = load_config(CONFIG)
@@ -38,8 +38,9 @@ def test_a_recorder_behind_its_fifo_stops_and_writes_its_footer(
     ep = transport.tcp_endpoint(port)
     out = tmp_path / "behind.mcap"
     stop = threading.Event()
-    with zenoh.open(plain_config(listen=[ep])) as rs, \
-            zenoh.open(plain_config(listen=[], connect=[ep])) as flood:
+    rs = zenoh.open(plain_config(listen=[ep]))
+    flood = zenoh.open(plain_config(listen=[], connect=[ep]))
+    try:
         recorder = rec_mod.Recorder(rs, keys, cfg, out, stop=stop)
         worker = threading.Thread(target=recorder.run, daemon=True)
         worker.start()
@@ -60,6 +61,10 @@ def test_a_recorder_behind_its_fifo_stops_and_writes_its_footer(
         stopped_in = time.monotonic() - t_stop
         alive = worker.is_alive()
         pub.undeclare()
+    finally:
+        flood.close()
+        if not stop.is_set() or not worker.is_alive():
+            rs.close()  # a stuck recorder's session is left to the process: closing it hangs
     assert not alive, "the recorder is stuck"
     assert stopped_in < STOP_BOUND_S
     with out.open("rb") as f:

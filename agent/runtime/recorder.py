@@ -48,12 +48,12 @@ from fiedler.agent.net.streams import (
 log = logging.getLogger(__name__)
 
 QUEUE_MAX = 10_000  # liveliness events buffered (joins and leaves: a handful per process)
-FIFO_CAPACITY = 8_000
+RING_CAPACITY = 8_000
 """[samples] waiting between Zenoh's receive threads and the writer: ≈ 3 s of a 6-robot fleet
-at 100 Hz. With Zenoh's receive limit (transport.MAX_MESSAGE_BYTES) the queue holds at most
-FIFO_CAPACITY × 64 KiB whatever arrives, and only payloads of at most MAX_PAYLOAD_BYTES are
-copied out: the recorder's memory stays bounded. When the queue is full Zenoh holds back on
-the link; the publishers' caches (agent/net/streams.py) then cover the gap."""
+at 100 Hz. With Zenoh's receive limit (transport.MAX_MESSAGE_BYTES) the ring holds at most
+RING_CAPACITY × 64 KiB whatever arrives, and only payloads of at most MAX_PAYLOAD_BYTES are
+copied out: the recorder's memory stays bounded. When the ring is full its oldest sample goes:
+Zenoh never waits on the recorder, and the gap shows in the sequence numbers."""
 DRAIN_BATCH = 2000
 IDLE_SLEEP_S = 0.002
 STOP_DRAIN_S = 0.5
@@ -132,24 +132,29 @@ class Recorder:
         return self.t_of(self.cur_frame) if self.cur_frame is not None else 0.0
 
     def run(self) -> None:
-        """Record until stopped; the file is finalized before anything Zenoh may hold up."""
+        """Record until stopped; the file is finalized before anything Zenoh may hold up.
+
+        The subscribers hand samples over through ring channels, which drop the oldest when
+        full, never FIFO channels, which make Zenoh wait: only this thread empties them, so a
+        full FIFO made this thread's own Zenoh calls wait for itself (a status put, declaring a
+        listener once a flood had filled them; issue 17: the README run lost its footer). A
+        recorder that falls behind for longer than a ring holds loses the oldest samples, and
+        the sequence numbers name them as missing in the completeness record.
+        """
         s, k = self.session, self.keys
-        sub = declare_recovering_subscriber(s, k.all, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+        # Remote only: the recorder writes its own status into the log itself.
+        pub_status = declare_logged_publisher(s, k.status("recorder"), rate_hz=2.0,
+                                              allowed_destination=zenoh.Locality.REMOTE)
+        sub = declare_recovering_subscriber(s, k.all, zenoh.handlers.RingChannel(RING_CAPACITY))
         # A plain subscription beside it only counts: what it lacks and `sub` has was recovered.
-        direct = s.declare_subscriber(k.all, zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+        direct = s.declare_subscriber(k.all, zenoh.handlers.RingChannel(RING_CAPACITY))
         declared: list[Any] = [
+            pub_status,
             direct,
             sub,
             sub.sample_miss_listener(self.streams.on_miss),
             s.liveliness().declare_subscriber(f"{k.ns}/alive/**", self._on_alive, history=True),
         ]
-        # Remote only: a put that Zenoh delivers to this session's own subscribers waits while
-        # their FIFO is full, and the only thread that empties it is the one putting. A
-        # recorder behind on a loaded machine hung there past its stop deadline and lost its
-        # footer (issue 17). Its own status goes into the log directly instead.
-        pub_status = declare_logged_publisher(s, k.status("recorder"), rate_hz=2.0,
-                                              allowed_destination=zenoh.Locality.REMOTE)
-        declared.append(pub_status)
         try:
             with LogWriter(self.out, self.cfg, source="run", live=self.live) as writer:
                 declared.append(s.liveliness().declare_token(k.alive("recorder", "0")))
