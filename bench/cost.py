@@ -5,7 +5,7 @@ fleet moves, then reads /proc/<pid>/stat and /proc/<pid>/task/*/stat of every ch
 window: CPU [ms] per frame (1/rate_hz) per process, summed by role, and per thread name, so the
 share of Zenoh's own threads (rx-*, tx-*, net-*, app-*, acc-*) against the Python thread shows.
 
-    .venv/bin/python bench/cost.py configs/formation.yaml --window 10 --from 11
+    .venv/bin/python bench/cost.py configs/formation.yaml --window 10 --from 11 --floor
     .venv/bin/python bench/cost.py configs/formation.yaml --cpu-quota-us 1000 --period-us 20000
 
 --cpu-quota-us puts every agent, once it runs, in its own cgroup v1 `cpu` group with that quota
@@ -122,6 +122,9 @@ def main() -> None:
     ap.add_argument("--cpu-quota-us", type=int, default=0)
     ap.add_argument("--period-us", type=int, default=20000)
     ap.add_argument("--json", type=Path, default=None, help="write the figures here too")
+    ap.add_argument("--floor", action="store_true",
+                    help="then run bench/zenoh_floor.py with as many robots (all-to-all), so the "
+                    "plain-zenoh floor of the same message pattern is measured in the same run")
     ap.add_argument("extra", nargs="*", help="more `fiedler run` options (after --)")
     a = ap.parse_args()
     import yaml
@@ -190,6 +193,13 @@ def main() -> None:
     print(f"  all processes: {total:.2f} cores")
     tail = [ln for ln in text.splitlines() if "released" in ln or "missed" in ln or "error" in ln]
     print("\n".join(tail[-12:]))
+    if a.floor:
+        n = sum(len(rows) for role, rows in by_role.items() if role == "agent")
+        floor = subprocess.run(
+            [sys.executable, str(ROOT / "bench" / "zenoh_floor.py"), "--robots", str(n),
+             "--seconds", str(a.window)], capture_output=True, text=True, timeout=300)
+        print("  floor (bench/zenoh_floor.py, plain zenoh-python):",
+              floor.stdout.strip().splitlines()[-1] if floor.stdout.strip() else floor.stderr)
     if a.json:
         a.json.write_text(json.dumps({"config": a.config, "roles": result, "cores": total,
                                       "quota_us": a.cpu_quota_us, "period_us": a.period_us},

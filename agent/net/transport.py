@@ -8,11 +8,10 @@ on (docs/libraries.md §1.1: a peer does not forward between two others; gossip 
 `open_session` is a context manager that always closes the session: an open session with
 callback subscribers hangs interpreter exit, and atexit cannot close it (docs/libraries.md §1.6).
 With FIEDLER_ZENOH_THREADS=lean, before the process's first session, it caps Zenoh's own
-runtime threads (`LEAN_RUNTIME`) unless ZENOH_RUNTIME is set: an agent's CPU per frame fell
-from 1.76 to 1.15 ms with it, since each of Zenoh's default pools (rx, tx, net, acc, app) keeps
-threads awake for a few messages per 10 ms (bench/cost.py, docs/runtime.md "Zenoh's own
-threads"). It is opt-in until the whole suite has passed with it on a loaded machine: one run
-of the suite with it on saw the garbage-flood e2e test fail, and it passed alone.
+runtime threads (`LEAN_RUNTIME`) unless ZENOH_RUNTIME is set. Opt-in, because it pays only on a
+saturated machine: with both cores loaded an agent fell from 1.76 to 1.15 ms of CPU per frame,
+on a quiet machine it rose from 1.51 to 1.65 ms (bench/cost.py, docs/runtime.md "Zenoh's own
+threads").
 """
 
 from __future__ import annotations
