@@ -121,7 +121,11 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--cpu-quota-us", type=int, default=0)
     ap.add_argument("--period-us", type=int, default=20000)
+    ap.add_argument("--quota-after", type=float, default=4.0,
+                    help="seconds after the agents appear at which the quota is set")
     ap.add_argument("--json", type=Path, default=None, help="write the figures here too")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="write the run's MCAP and report into this folder and keep them")
     ap.add_argument("--floor", action="store_true",
                     help="then run bench/zenoh_floor.py with as many robots (all-to-all), so the "
                     "plain-zenoh floor of the same message pattern is measured in the same run")
@@ -134,7 +138,8 @@ def main() -> None:
     fleet = f"cost{os.getpid()}"
     duration = a.duration if a.duration is not None else a.t_from + a.window + 5.0
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "cost.mcap"
+        out = (a.keep or Path(tmp)) / "cost.mcap"
+        out.parent.mkdir(parents=True, exist_ok=True)
         argv = [sys.executable, "-m", "fiedler.agent.cli", "run", a.config, "--fleet", fleet,
                 "--duration", str(duration), "--out", str(out), "--no-report", *a.extra]
         t_start = time.monotonic()
@@ -150,9 +155,12 @@ def main() -> None:
             pids = children(fleet)
             limited = 0
             if a.cpu_quota_us:
+                # Once the agents have started (imports under a 5 % quota take many seconds,
+                # and a board's agent starts before the experiment does).
+                time.sleep(a.quota_after)
                 limited = sum(limit_cpu(p, a.cpu_quota_us, a.period_us)
                               for p, r in pids.items() if r.startswith("agent"))
-            time.sleep(max(0.0, a.t_from - 1.0))
+            time.sleep(max(0.0, a.t_from - 1.0 - (a.quota_after if a.cpu_quota_us else 0.0)))
             s0, t0 = snapshot(pids), time.monotonic()
             time.sleep(a.window)
             s1, t1 = snapshot(pids), time.monotonic()
@@ -191,8 +199,7 @@ def main() -> None:
               f" by thread: {share}")
     total = sum(r["_total"] for rows in by_role.values() for r in rows) * frames / (t1 - t0) / 1e3
     print(f"  all processes: {total:.2f} cores")
-    tail = [ln for ln in text.splitlines() if "released" in ln or "missed" in ln or "error" in ln]
-    print("\n".join(tail[-12:]))
+    print("\n".join(text.splitlines()[-16:]))  # the run's own summary table and verdict
     if a.floor:
         n = sum(len(rows) for role, rows in by_role.items() if role == "agent")
         floor = subprocess.run(
