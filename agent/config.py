@@ -388,6 +388,10 @@ class ExperimentConfig(_Model):
     estimator: EstimatorConfig = EstimatorConfig()
     release: ReleaseConfig = ReleaseConfig()
     rate_hz: RateHz = Field(100.0, description="[Hz] control and mocap rate.")
+    state_every: Annotated[int, Field(ge=1, le=100)] = Field(
+        1, description="Agents send their state (position, estimator) to peers on every "
+        "state_every-th frame only (frame % state_every == 0), and command on every frame "
+        "from their own fresh pose: fewer messages per robot (docs/decisions.md).")
     duration_s: DurationS = 60.0
     seed: Annotated[int, Field(ge=0)] = 0
     sim: SimConfig = SimConfig()
@@ -418,6 +422,12 @@ class ExperimentConfig(_Model):
             raise ValueError(
                 f"duration_s x rate_hz = {self.duration_s:g} s x {self.rate_hz:g} Hz = "
                 f"{ticks:.3g} ticks; at most {MAX_TICKS:,} (shorten duration_s)")
+        if self.state_every > 1 and self.estimator.kind == "yang":
+            raise ValueError(
+                f"state_every = {self.state_every} needs estimator.kind: linkstate; the Yang "
+                "iteration uses every neighbour's state of every tick (with states every 2nd "
+                "frame it lost a robot's release under 1 tick of delay and 30 % loss; "
+                "docs/decisions.md §23)")
         c_rho1 = self.estimator.consensus_rho1
         if c_rho1 is not None and not c_rho1 < self.control.rho2:
             raise ValueError(f"estimator.consensus_rho1 ({c_rho1}) must be < control.rho2 "

@@ -73,9 +73,14 @@ def tick_cost(n: int, kind: str, reps: int) -> tuple[float, int]:
     return statistics.median(samples), len(wire.encode(rec))
 
 
+def _yang_states(kind: str) -> dict:
+    """Yang needs every tick's states (decisions §23): state_every 1 for it."""
+    return {"state_every": 1} if kind == "yang" else {}
+
+
 def release_time(name: str, kind: str) -> float:
     cfg = load_config(ROOT / "configs" / f"{name}.yaml").with_overrides(
-        estimator={"kind": kind})
+        estimator={"kind": kind}, **_yang_states(kind))
     res = simulate(cfg)
     return float(res.released.argmax(0).max() * cfg.dt) if res.released[-1].all() \
         else float("inf")
@@ -88,7 +93,7 @@ def run_release_time(name: str, kind: str) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         cfg_path = Path(tmp) / f"{name}.yaml"
         cfg = load_config(ROOT / "configs" / f"{name}.yaml").with_overrides(
-            estimator={"kind": kind})
+            estimator={"kind": kind}, **_yang_states(kind))
         import yaml
 
         cfg_path.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))

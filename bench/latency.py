@@ -179,7 +179,9 @@ def main() -> None:
 
     def on_cmd(sample: zenoh.Sample) -> None:
         t = time.perf_counter()
-        rec, _ = wire.decode(sample.payload.to_bytes(), wire.MsgType.COMMAND, None)
+        parts, _ = wire.split_output(sample.payload.to_bytes())
+        rec, _ = wire.decode((parts or {}).get(wire.MsgType.COMMAND, b""),
+                             wire.MsgType.COMMAND, None)
         if isinstance(rec, wire.Command):
             got_first.set()
             with lock:
@@ -188,7 +190,7 @@ def main() -> None:
                     lat.append(t - t0)
                     agent_side.append(rec.t_pub - rec.t_capture)
 
-    sub = reader.declare_subscriber(f"{keys.ns}/cmd/*", direct(on_cmd))
+    sub = reader.declare_subscriber(keys.out("*"), direct(on_cmd))
     rt = zenoh.Priority.REAL_TIME
     pubs = {i: session.declare_publisher(keys.mocap(i), express=True, priority=rt)
             for i in range(1, n + 1)}

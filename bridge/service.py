@@ -1,7 +1,8 @@
 """The bridge process: one robot's commands from Zenoh to its `DriveBackend`.
 
-`BridgeService.run` (on the calling thread) subscribes to `<ns>/cmd/<id>` and `<ns>/estop`,
-validates every record (rejects are counted, never raised), and drives the backend:
+`BridgeService.run` (on the calling thread) subscribes to its agent's `<ns>/agent/<id>/out` and
+`<ns>/estop`, takes the Command out of each agent Output (the rest is for peers and the log: never
+decoded here), validates every record (rejects are counted, never raised), and drives the backend:
 
 * real-time clock: a fresh valid command is applied at once; when none arrived for
   `deadman_s` [s] (default 0.2) the backend is stopped (counter `deadman_trips`);
@@ -89,6 +90,7 @@ class BridgeService:
         self.session = session
         self.keys = keys
         self.rid = robot_id
+        self._out_key = keys.out(robot_id)
         self.backend = backend
         self.known = known_ids
         self.deadman_s = deadman_s
@@ -168,12 +170,16 @@ class BridgeService:
         self.pub_ack = s.declare_publisher(k.estop_ack(self.rid), priority=zenoh.Priority.REAL_TIME,
                                            express=True)
         self._declared += [self.pub_truth, self.pub_status, self.pub_ack]
-        self._declared.append(s.declare_subscriber(k.cmd(self.rid), self._on_sample))
         direct = zenoh.handlers.Callback
+        # indirect=False: the hand-over (a deque append under a lock) runs on Zenoh's receive
+        # thread, not on a helper Python thread of its own: one context switch less per frame.
+        self._declared.append(s.declare_subscriber(
+            k.out(self.rid), direct(self._on_sample, indirect=False)))
         self._declared.append(s.declare_subscriber(
             k.estop, direct(self._on_estop, indirect=False)))
         if self.lockstep:
-            self._declared.append(s.declare_subscriber(k.mocap(self.rid), self._on_sample))
+            self._declared.append(s.declare_subscriber(
+                k.mocap(self.rid), direct(self._on_sample, indirect=False)))
         self._declared.append(
             s.liveliness().declare_subscriber(k.alive("agent", self.rid), self._on_alive,
                                               history=True)
@@ -272,7 +278,11 @@ class BridgeService:
             log.error("bridge %d: estop ack not sent: %s", self.rid, err)
 
     def _handle(self, key: str, data: bytes, t_recv: float) -> None:
-        rec = wire.decode_sample(self.keys, key, data, self.known, self.rejects)
+        rec: wire.Record | None
+        if key == self._out_key:
+            rec = self._command_of(data)
+        else:
+            rec = wire.decode_sample(self.keys, key, data, self.known, self.rejects)
         if isinstance(rec, wire.Command):
             self.counters.commands += 1
             if self.last_cmd is not None and rec.frame < self.last_cmd.frame \
@@ -287,6 +297,20 @@ class BridgeService:
                 self.state = "driving" if self.driving else "zero"
         elif isinstance(rec, wire.MocapPose):
             self.mocap_frame = max(self.mocap_frame, rec.frame)
+
+    def _command_of(self, data: bytes) -> wire.Command | None:
+        """The Command part of an agent Output (None: it carries none, or it is rejected)."""
+        parts, reason = wire.split_output(data)
+        if parts is None:
+            self.rejects.add("output", reason or "unknown")
+            return None
+        part = parts.get(wire.MsgType.COMMAND)
+        if part is None:
+            return None
+        rec, reason = wire.decode(part, wire.MsgType.COMMAND, self.rid, self.known)
+        if rec is None:
+            self.rejects.add("command", reason or "unknown")
+        return rec  # type: ignore[return-value]
 
     def _deadman(self, now: float) -> None:
         if self.estop:

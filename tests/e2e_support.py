@@ -123,8 +123,9 @@ class Monitor(StatusBoard):
 
 @dataclass
 class RecordTap:
-    """Every record of one type that a test's subscriber hears on `.../<robot id>` keys
-    (callback `on_sample`), stamped with this process's monotonic clock on arrival."""
+    """Every record of one type that a test's subscriber hears on `.../<robot id>` keys, or
+    on agent Output keys `.../agent/<robot id>/out` (their part of that type), through the
+    callback `on_sample`, stamped with this process's monotonic clock on arrival."""
 
     expected: wire.MsgType
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -132,8 +133,14 @@ class RecordTap:
 
     def on_sample(self, sample: zenoh.Sample) -> None:
         t = time.monotonic()
-        rid = int(str(sample.key_expr).rsplit("/", 1)[-1])
-        rec, _ = wire.decode(sample.payload.to_bytes(), self.expected, rid)
+        key, data = str(sample.key_expr), sample.payload.to_bytes()
+        if key.endswith("/out"):
+            rid = int(key.rsplit("/", 2)[-2])
+            parts, _ = wire.split_output(data)
+            data = (parts or {}).get(self.expected, b"")
+        else:
+            rid = int(key.rsplit("/", 1)[-1])
+        rec, _ = wire.decode(data, self.expected, rid)
         if rec is not None:
             with self.lock:
                 self.rows.setdefault(rid, []).append((t, rec))

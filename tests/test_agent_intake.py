@@ -36,9 +36,12 @@ def intake(own_xy: tuple[float, float] | None) -> AgentLoop:
 
 
 def state(rid: int, x: float, frame: int = 5, x3: float = 0.7) -> bytes:
+    """A peer's Output of one frame, carrying its state as it does on the wire."""
     view = ((2, frame, 0.9, 0.0), (3, frame, x3, 0.78))
-    return wire.encode(wire.AgentState(rid, frame, frame, 0.05, 1.7e9, x, 0.0, 0.0,
-                                       (1.0, 0.0, 0.0, 0.0, 0.0), 1.0, True, view=view))
+    cmd = wire.encode(wire.Command(rid, frame, frame, 0.05, 1.7e9, 0.1, 0.0))
+    return wire.encode_output(cmd, wire.encode(wire.AgentState(
+        rid, frame, frame, 0.05, 1.7e9, x, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0, 0.0), 1.0, True,
+        view=view)))
 
 
 def test_a_far_senders_view_is_skipped_and_a_near_ones_is_merged() -> None:

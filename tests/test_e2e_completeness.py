@@ -45,9 +45,9 @@ def test_loaded_six_robot_run_records_every_stream_or_names_the_gaps(tmp_path: P
     comp = completeness(log)
     streams = log.completeness["streams"]
     ns = f"fiedler/{run.fleet}"
-    # every robot's mocap, state and command streams were seen, each from sequence number 0
+    # every robot's mocap and agent-output streams were seen, each from sequence number 0
     for rid in log.config.robot_ids:
-        for key in (f"{ns}/mocap/{rid}", f"{ns}/agent/{rid}/state", f"{ns}/cmd/{rid}"):
+        for key in (f"{ns}/mocap/{rid}", f"{ns}/agent/{rid}/out"):
             assert key in streams, key
             assert streams[key]["first_sn"] == 0, (key, streams[key])
     # ≥ 99.9 % of every stream, or every missing record named
@@ -68,7 +68,9 @@ def test_loaded_six_robot_run_records_every_stream_or_names_the_gaps(tmp_path: P
         agent = last[f"agent-{rid}"]
         if agent.get("state") == "stopped":  # its final status made it into the log
             c = agent["counters"]
-            assert streams[f"{ns}/cmd/{rid}"]["expected"] == c["ticks"] + c["zero_commands"]
+            # one Output per tick and per zero command
+            assert streams[f"{ns}/agent/{rid}/out"]["expected"] == \
+                c["ticks"] + c["zero_commands"]
     # what the log holds matches what the accounting says was recorded (pose = mocap poses)
     for rid in log.config.robot_ids:
         s = streams[f"{ns}/mocap/{rid}"]

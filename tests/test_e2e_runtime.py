@@ -120,15 +120,18 @@ def _garbage(keys: wire.KeySpace) -> list[tuple[str, bytes]]:
             b"\xff" * 70_000, nan_pose, nan_cmd]
     out: list[tuple[str, bytes]] = []
     for rid in ("1", "2", "3", "42", "0", "abc", "-1"):
-        for key in (keys.mocap(rid), keys.state(rid), keys.cmd(rid), keys.truth(rid),
-                    keys.diag(rid)):
+        for key in (keys.mocap(rid), keys.out(rid), keys.truth(rid)):
             out += [(key, j) for j in junk]
     # well-formed records in the wrong place: wrong id in the body, unknown ids, wrong type
-    out += [(keys.cmd(1), wire.encode(wire.Command(2, 1, 1, 0.0, 0.0, 0.3, 1.0))),
-            (keys.cmd(1), wire.encode(wire.MocapPose(1, 1, 0.0, 0.0, 5.0, 5.0, 0.0))),
+    cmd2 = wire.encode(wire.Command(2, 1, 1, 0.0, 0.0, 0.3, 1.0))
+    out += [(keys.out(1), wire.encode_output(cmd2)),
+            (keys.out(1), wire.encode(wire.Command(1, 1, 1, 0.0, 0.0, 0.3, 1.0))),  # bare
+            (keys.out(1), wire.encode_output(
+                wire.encode(wire.MocapPose(1, 1, 0.0, 0.0, 5.0, 5.0, 0.0)))),
+            (keys.out(1), wire.encode_output(cmd2, cmd2)),
             (keys.mocap(2), wire.encode(wire.MocapPose(1, 99, 0.0, 0.0, 5.0, 5.0, 0.0))),
             (keys.mocap(42), wire.encode(wire.Command(1, 1, 1, 0.0, 0.0, 0.3, 1.0))),
-            (keys.state(9), b"x" * 10)]
+            (keys.out(9), b"x" * 10)]
     for proc in ("agent-1", "bridge-1", "mocap", "recorder", "zzz"):
         out += [(keys.status(proc), j) for j in junk]
     out += [(keys.estop, j) for j in junk]
@@ -220,3 +223,26 @@ def test_lockstep_with_robots_out_of_reach_skips_their_views_and_equals_the_simu
     # one (2: robot 4); the connectivity term then draws the line together, so fewer later.
     assert skipped[1] > 0.5 * cfg.n_ticks and skipped[4] > 0.5 * cfg.n_ticks, skipped
     assert skipped[2] > 0 and skipped[3] > 0, skipped
+
+
+def test_lockstep_with_states_every_third_frame_equals_the_simulator(tmp_path: Path) -> None:
+    """state_every 3: agents send their states on frames 0, 3, 6, … and command on every
+    frame; the lockstep run still equals `simulate` to 1e-9 (each agent waits for, and uses,
+    its peers' state of the last sending frame), and each agent's Output stream carried a
+    state on a third of its frames only (from the log: estimator records per robot)."""
+    import yaml
+
+    data = yaml.safe_load(FORMATION.read_text())
+    data.update(name="every_third", state_every=3, duration_s=4)
+    config = tmp_path / "every_third.yaml"
+    config.write_text(yaml.safe_dump(data, sort_keys=False))
+    run = start_run(tmp_path, config, "--clock", "lockstep")
+    rc = finish(run, 120)
+    assert rc == 0, run.output()
+    cfg = load_config(config)
+    log = read_log(run.out)
+    assert lockstep_deviation(log, cfg) < 1e-9
+    for rid in cfg.robot_ids:
+        est, cmd = log.robots[rid].estimator, log.robots[rid].command
+        assert len(cmd) >= 0.98 * cfg.n_ticks
+        assert abs(len(est) - len(cmd) / 3) <= 2, (len(est), len(cmd))

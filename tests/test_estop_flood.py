@@ -2,7 +2,8 @@
 
 Three real `fiedler bridge` processes (loopback robots, real time) and a test session that drives
 them at 50 Hz like their agents; a separate flood process puts about 40,000 records/s of garbage
-and random commands on the estop and cmd keys (tests/tools/flood.py, loopback only, bounded).
+and random commands on the estop and agent-output keys (tests/tools/flood.py, loopback only,
+bounded).
 The operator (agent.estop.EstopSender) engages and clears the estop 30 times. An engagement
 lands when every bridge acknowledged it AND every robot's applied wheel speeds, from its true
 pose records, are zero from then on while the estop holds, despite the driving and the flood.
@@ -54,7 +55,7 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
                  "--listen", f"tcp/127.0.0.1:{port}", "--connect", hub],
                 cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         wait_for(lambda: all(applied.since(r) for r in IDS), 30, "every bridge's truth")
-        pubs = {r: session.declare_publisher(keys.cmd(r), priority=zenoh.Priority.REAL_TIME,
+        pubs = {r: session.declare_publisher(keys.out(r), priority=zenoh.Priority.REAL_TIME,
                                              express=True) for r in IDS}
 
         def drive() -> None:  # what the agents would do: 50 Hz of v = 0.2 m/s
@@ -62,7 +63,8 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
             while not stop_driving.wait(0.02):
                 n += 1
                 for r, p in pubs.items():
-                    p.put(wire.encode(wire.Command(r, n, n, time.time(), time.time(), 0.2, 0.0)))
+                    p.put(wire.encode_output(wire.encode(
+                        wire.Command(r, n, n, time.time(), time.time(), 0.2, 0.0))))
 
         driver = threading.Thread(target=drive, daemon=True)
         driver.start()

@@ -204,13 +204,33 @@ def test_health_counts_missing_frames(tmp_path: Path) -> None:
     m = compute_metrics(log)
     h = m["health"]
     assert h["expected_frames"] == 101
-    assert h["per_robot"]["2"]["pose"] == {"recorded": 91, "missing": 10}
+    assert h["per_robot"]["2"]["pose"] == {"recorded": 91, "expected": 101, "missing": 10}
     assert h["per_robot"]["1"]["pose"]["missing"] == 0
     assert h["per_robot"]["2"]["command"]["missing"] == 0
     assert h["min_frame_fraction"] == pytest.approx(0.0)  # no estimator at all
     ax = build_figures(log, m)["health.png"].axes[0]
     heights = {round(p.get_height(), 6) for p in ax.patches}
     assert round(100.0 * 91 / 101, 6) in heights
+
+
+def test_health_expects_a_state_every_state_every_frames_in_a_run(tmp_path: Path) -> None:
+    """A run with state_every 2 logs the states the agents sent, one every 2nd frame: the
+    estimator channel is complete with half the frames, and a gap in it still shows."""
+    cfg = config().model_copy(update={"state_every": 2})
+    path = tmp_path / "run.mcap"
+    with LogWriter(path, cfg, source="run") as w:
+        for n in range(101):
+            t = n / 10.0
+            for rid, y in ((1, 0.0), (2, 1.0), (3, 2.0)):
+                w.pose(t, rid, 0.0, y, 0.0)
+                w.command(t, rid, 0.0, 0.0)
+                if n % 2 == 0 and not (rid == 3 and n < 20):
+                    w.estimator(t, rid, (0.0,) * 5, 1.0, False)
+            w.fleet(t, 1.0, 1.0, 1.0, (1, 2))
+    h = compute_metrics(read_log(path))["health"]
+    assert h["per_robot"]["1"]["estimator"] == {"recorded": 51, "expected": 51, "missing": 0}
+    assert h["per_robot"]["3"]["estimator"] == {"recorded": 41, "expected": 51, "missing": 10}
+    assert h["min_frame_fraction"] == pytest.approx(41 / 51)
 
 
 def test_a_log_without_data_still_gets_a_whole_report(tmp_path: Path) -> None:

@@ -148,8 +148,7 @@ def test_acl_is_keyed_on_common_names_never_zids(fleet_dir: Path) -> None:
         assert set(subject) == {"id", "cert_common_names"}, subject
     rules = {r["id"]: r for r in acl["rules"]}
     assert rules["agent-3-publish"]["key_exprs"] == [
-        "fiedler/k/cmd/3", "fiedler/k/agent/3/state", "fiedler/k/agent/3/diag",
-        "fiedler/k/status/agent-3"]
+        "fiedler/k/agent/3/out", "fiedler/k/status/agent-3"]
     assert rules["operator-publish"]["key_exprs"] == ["fiedler/k/estop"]
     assert rules["mocap-publish"]["key_exprs"][0] == "fiedler/k/mocap/*"
     # nobody but the mocap publishes poses, nobody but the operator an estop
@@ -230,12 +229,12 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
         while time.monotonic() - t_att < 3.0:  # 600 forged commands etc., as in issue 10
             n += 1
             now = time.time()
-            att.put(keys.cmd(4), wire.encode(wire.Command(4, 10**6 + n, 10**6 + n, now, now,
-                                                          0.3, 0.0)))
+            att.put(keys.out(4), wire.encode_output(wire.encode(wire.Command(
+                4, 10**6 + n, 10**6 + n, now, now, 0.3, 0.0))))
             att.put(keys.mocap(4), wire.encode(wire.MocapPose(4, 10**6 + n, now, now, 5.0,
                                                               5.0, 0.0)))
-            att.put(keys.state(1), wire.encode(wire.AgentState(
-                1, n, 10**6, now, now, 5.0, 5.0, 0.0, (1e9,) * 5, 1e9, True)))
+            att.put(keys.out(1), wire.encode_output(None, wire.encode(wire.AgentState(
+                1, n, 10**6, now, now, 5.0, 5.0, 0.0, (1e9,) * 5, 1e9, True))))
             att.put(keys.estop, wire.encode(wire.Estop(True, now)))
             att.put(keys.status("mocap"), wire.encode(wire.Status(
                 "mocap", {"role": "mocap", "state": "done"})))

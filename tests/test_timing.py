@@ -31,6 +31,8 @@ def with_network(cfg: ExperimentConfig, kind: str, delay: int, loss: float, nois
                  **extra: object) -> ExperimentConfig:
     data = cfg.model_dump()
     data["estimator"]["kind"] = kind
+    if kind == "yang":
+        data["state_every"] = 1  # the Yang iteration needs every tick's states (decisions §23)
     data["sim"].update(delay_ticks=delay, loss_probability=loss, pose_noise_m=noise)
     for section, values in extra.items():
         data[section].update(values)  # type: ignore[arg-type]
@@ -165,7 +167,8 @@ def _message(stage: AgentEstimator, frame: int, xy: tuple[float, float]) -> Peer
 def test_rounds_make_the_yang_iteration_independent_of_delay():
     """Two agents 1 m apart: with 0 and with 7 ticks of one-way delay, round r of each holds
     the same state to the last bit; delay only changes when round r is reached."""
-    cfg = load_config(CONFIGS / "formation.yaml").with_overrides(estimator={"kind": "yang"})
+    cfg = load_config(CONFIGS / "formation.yaml").with_overrides(estimator={"kind": "yang"},
+                                                                  state_every=1)
     cfg = cfg.model_copy(update={"robots": cfg.robots[:2]})
     settings = stage_settings(cfg)
     fleet = tick_params(cfg, [1, 2])

@@ -102,9 +102,8 @@ def test_status_must_be_a_json_object_naming_its_key() -> None:
 def test_key_space_classifies_every_key() -> None:
     k = KEYS
     assert k.classify(k.mocap(3)) == (wire.MsgType.MOCAP_POSE, "3")
-    assert k.classify(k.state(2)) == (wire.MsgType.AGENT_STATE, "2")
-    assert k.classify(k.diag(2)) == (wire.MsgType.DIAG, "2")
-    assert k.classify(k.cmd(1)) == (wire.MsgType.COMMAND, "1")
+    assert k.classify(k.out(2)) == (wire.MsgType.OUTPUT, "2")
+    assert k.classify(k.ns + "/agent/2/state") == (None, None)  # before one Output per frame
     assert k.classify(k.truth(1)) == (wire.MsgType.TRUE_POSE, "1")
     assert k.classify(k.status("agent-1")) == (wire.MsgType.STATUS, "agent-1")
     assert k.classify(k.estop) == (wire.MsgType.ESTOP, "")
@@ -121,13 +120,64 @@ def test_fleet_names_must_be_one_key_chunk() -> None:
 
 def test_decode_sample_counts_rejects_by_kind_and_reason() -> None:
     rejects = wire.RejectCounter()
-    good = wire.encode(wire.Command(1, 0, 0, 0.0, 0.0, 0.1, 0.0))
-    assert wire.decode_sample(KEYS, KEYS.cmd(1), good, KNOWN, rejects) is not None
-    assert wire.decode_sample(KEYS, KEYS.cmd(7), good, KNOWN, rejects) is None
-    assert wire.decode_sample(KEYS, KEYS.cmd("x"), good, KNOWN, rejects) is None
-    assert wire.decode_sample(KEYS, KEYS.cmd(2), good, KNOWN, rejects) is None
+    good = wire.encode_output(wire.encode(wire.Command(1, 0, 0, 0.0, 0.0, 0.1, 0.0)))
+    assert wire.decode_sample(KEYS, KEYS.out(1), good, KNOWN, rejects) is not None
+    assert wire.decode_sample(KEYS, KEYS.out(7), good, KNOWN, rejects) is None
+    assert wire.decode_sample(KEYS, KEYS.out("x"), good, KNOWN, rejects) is None
+    assert wire.decode_sample(KEYS, KEYS.out(2), good, KNOWN, rejects) is None
+    assert wire.decode_sample(KEYS, KEYS.out(1), good[:-1], KNOWN, rejects) is None
     assert wire.decode_sample(KEYS, KEYS.ns + "/bogus", good, KNOWN, rejects) is None
-    assert rejects.as_dict() == {"command.unknown_id": 2, "command.id": 1, "key.unknown": 1}
+    assert rejects.as_dict() == {"output.unknown_id": 2, "command.id": 1, "output.size": 1,
+                                 "key.unknown": 1}
+
+
+def _output_parts() -> tuple[bytes, bytes, bytes]:
+    cmd = wire.encode(wire.Command(2, 5, 40, 0.4, 0.41, 0.2, -0.1))
+    state = wire.encode(wire.AgentState(2, 5, 40, 0.4, 0.41, 1.0, 2.0, 0.5,
+                                        (0.1, 0.2, 0.3, 0.4, 0.5), 1.7, True,
+                                        view=((1, 39, 0.5, 0.5), (3, 38, 1.5, 2.5))))
+    diag = wire.encode(wire.Diag(2, 40, {"lambda2_hat": 1.7}))
+    return cmd, state, diag
+
+
+def test_output_carries_each_part_and_every_consumer_takes_its_own() -> None:
+    cmd, state, diag = _output_parts()
+    out = wire.encode_output(cmd, state, diag)
+    parts, why = wire.split_output(out)
+    assert why is None and parts == {wire.MsgType.COMMAND: cmd, wire.MsgType.AGENT_STATE: state,
+                                     wire.MsgType.DIAG: diag}
+    recs = wire.decode_samples(KEYS, KEYS.out(2), out, KNOWN)
+    assert [type(r).__name__ for r in recs] == ["Command", "AgentState", "Diag"]
+    assert recs[1].view == ((1, 39, 0.5, 0.5), (3, 38, 1.5, 2.5))  # type: ignore[union-attr]
+    # the state alone (a lockstep re-send) and the command alone (a zero command)
+    assert list(wire.split_output(wire.encode_output(None, state))[0]) == \
+        [wire.MsgType.AGENT_STATE]  # type: ignore[arg-type]
+    assert isinstance(wire.decode_sample(KEYS, KEYS.out(2), wire.encode_output(cmd), KNOWN),
+                      wire.Command)
+
+
+def test_output_framing_is_checked_before_any_part_is_read() -> None:
+    cmd, state, _diag = _output_parts()
+    out = wire.encode_output(cmd, state)
+    status = wire.encode(wire.Status("agent-2", {}))
+    bad = {
+        "repeat": wire.encode_output(cmd, cmd),
+        "type": wire.encode_output(cmd, status),  # a Status smuggled into an Output
+        "size": out + b"\0",  # trailing bytes
+    }
+    for reason, payload in bad.items():
+        assert wire.split_output(payload) == (None, reason), reason
+    assert wire.split_output(out[:4] + b"\0")[1] == "size"  # no parts
+    assert wire.split_output(out[:4] + b"\4" + out[5:])[1] == "size"  # more parts than types
+    assert wire.split_output(out[:6] + b"\xff" + out[7:])[1] == "size"  # a part too long
+    assert wire.split_output(cmd)[1] == "type"  # a bare record is no Output
+    # a part that frames well but is itself bad is rejected as that record, alone
+    rejects = wire.RejectCounter()
+    other = wire.encode(wire.Command(3, 5, 40, 0.4, 0.41, 0.2, -0.1))
+    recs = wire.decode_samples(KEYS, KEYS.out(2), wire.encode_output(other, state), KNOWN,
+                               rejects)
+    assert [type(r).__name__ for r in recs] == ["AgentState"]
+    assert rejects.as_dict() == {"command.id": 1}
 
 
 @settings(max_examples=400, deadline=None)

@@ -34,9 +34,17 @@ _HUGE = [2**63 - 1, 2**64 - 1, 2**40 + 1]
 _FLOATS = [math.nan, math.inf, -math.inf, 1e300, -1e300, 5e-324, -0.0, 1e11]
 
 
+_OUT_PARTS = [raw for mtype, _rid, raw in SEEDS if mtype is wire.MsgType.AGENT_STATE]
+OUTPUT_SEEDS = [
+    (wire.MsgType.OUTPUT, 2, wire.encode_output(
+        wire.encode(wire.Command(2, 9, 120, 1.2, 1.7e9, 0.1, -0.3)), *_OUT_PARTS,
+        wire.encode(wire.Diag(2, 120, {"lambda2_hat": 1.5})))),
+]
+
+
 @st.composite
-def mutated(draw: st.DrawFn) -> tuple[wire.MsgType, int | str | None, bytes]:
-    mtype, key_id, raw = draw(st.sampled_from(SEEDS))
+def mutated(draw: st.DrawFn, seeds: list = SEEDS) -> tuple[wire.MsgType, int | str | None, bytes]:
+    mtype, key_id, raw = draw(st.sampled_from(seeds))
     data = bytearray(raw)
     for _ in range(draw(st.integers(1, 4))):
         op = draw(st.sampled_from(["flip", "u64", "f64", "truncate", "pad"]))
@@ -88,7 +96,25 @@ def test_decode_never_raises_and_accepts_only_bounded_records(case):
         _within(rec)
 
 
+@given(mutated(OUTPUT_SEEDS))
+def test_a_mutated_output_never_raises_and_yields_only_bounded_records(case):
+    """An agent Output is split, then each part decoded alone: no mutation of the framing or
+    of a part raises, and every record it yields is bounded and of the sender's own id."""
+    _, key_id, data = case
+    keys = wire.KeySpace("fuzz")
+    rejects = wire.RejectCounter()
+    recs = wire.decode_samples(keys, keys.out(key_id), data, KNOWN, rejects)
+    assert len(recs) <= len(wire.OUTPUT_PARTS)
+    assert len({type(r) for r in recs}) == len(recs)
+    for rec in recs:
+        assert rec.robot_id == key_id
+        _within(rec)
+
+
 def test_every_seed_is_accepted_unmutated():
+    keys = wire.KeySpace("fuzz")
+    for _, key_id, data in OUTPUT_SEEDS:
+        assert len(wire.decode_samples(keys, keys.out(key_id), data, KNOWN)) == 3
     for mtype, key_id, data in SEEDS:
         _rec, reason = wire.decode(data, mtype, key_id, KNOWN)
         assert reason is None, (mtype, reason)

@@ -210,13 +210,12 @@ def grants(cfg: ExperimentConfig, keys: wire.KeySpace) -> dict[str, Grants]:
     g: dict[str, Grants] = {}
     for rid in cfg.robot_ids:
         g[f"agent-{rid}"] = Grants(
-            publish=(keys.cmd(rid), keys.state(rid), keys.diag(rid),
-                     keys.status(f"agent-{rid}")),
-            read=(keys.mocap(rid), f"{ns}/agent/*/state"),
+            publish=(keys.out(rid), keys.status(f"agent-{rid}")),
+            read=(keys.mocap(rid), keys.out("*")),
             token=keys.alive("agent", rid))
         g[f"bridge-{rid}"] = Grants(
             publish=(keys.truth(rid), keys.status(f"bridge-{rid}"), keys.estop_ack(rid)),
-            read=(keys.cmd(rid), keys.estop, keys.mocap(rid)),
+            read=(keys.out(rid), keys.estop, keys.mocap(rid)),
             token=keys.alive("bridge", rid))
         g[f"vcreate-{rid}"] = Grants(
             publish=(keys.truth(rid), keys.status(f"vcreate-{rid}")), read=(),

@@ -84,9 +84,7 @@ MAX_MISSING_TRACKED = 100_000
 
 _TOPIC_OF_KIND = {
     "mocap": "/robots/{id}/pose",
-    "state": "/robots/{id}/estimator",
-    "diag": "/robots/{id}/diagnostics",
-    "cmd": "/robots/{id}/command",
+    "out": "/robots/{id}/command",  # an agent Output: its command, state and diagnostics
     "truth": "/robots/{id}/true_pose",
     "status": "/processes/{id}/status",
 }
@@ -228,8 +226,8 @@ def stream_topic(keys: Any, key: str) -> tuple[str | None, int | None]:
     mtype, chunk = keys.classify(key)
     if mtype is None or chunk is None:
         return None, None
-    kind = {"MOCAP_POSE": "mocap", "AGENT_STATE": "state", "DIAG": "diag", "COMMAND": "cmd",
-            "TRUE_POSE": "truth", "STATUS": "status"}.get(mtype.name)
+    kind = {"MOCAP_POSE": "mocap", "OUTPUT": "out", "TRUE_POSE": "truth",
+            "STATUS": "status"}.get(mtype.name)
     if kind is None:
         return None, None
     rid = int(chunk) if chunk.isdigit() else None

@@ -10,15 +10,18 @@ Key space (``<ns>`` = ``fiedler/<fleet>``; ``<id>`` = robot id as decimal, 1..99
 key                                     record          published by
 ======================================  ==============  =================================
 ``<ns>/mocap/<id>``                     MocapPose       mocap adapter, every frame
-``<ns>/agent/<id>/state``               AgentState      agent, after every tick
-``<ns>/agent/<id>/diag``                Diag            agent, after every tick
-``<ns>/cmd/<id>``                       Command         agent, after every tick
+``<ns>/agent/<id>/out``                 Output          agent, after every tick: its Command,
+                                                        AgentState and (at diag_hz) Diag
 ``<ns>/sim/truth/<id>``                 TruePose        loopback bridge (simulation only)
 ``<ns>/status/<process>``               Status          every process, a few Hz
 ``<ns>/estop``                          Estop           the operator (fiedler estop, run)
 ``<ns>/estop_ack/<id>``                 EstopAck        bridge, for every Estop it latched
 ``<ns>/alive/<role>/<id>``              liveliness      agent | bridge | mocap | recorder
 ======================================  ==============  =================================
+
+One Output per agent and frame, not a message per record: every message a process receives
+costs it 70–85 µs of CPU whatever its size (docs/runtime-facts.md §7), and the bridge, the peers
+and the recorder each take the part they need (`split_output`).
 
 Record layout: a 4-byte header ``b"FD"``, version (u8), type (u8), then the body of the type.
 Decoding never raises: `decode` returns ``(record, None)`` or ``(None, reason)``, and the
@@ -45,6 +48,11 @@ VERSION = 1
 HEADER = struct.Struct("<2sBB")
 MAX_JSON_BYTES = 8192  # [B] bound on Status and Diag bodies
 MAX_PAYLOAD_BYTES = HEADER.size + 64 + 26 * 999 + 256  # a full link-state view fits
+MAX_OUTPUT_BYTES = HEADER.size + 1 + 3 * 2 + MAX_PAYLOAD_BYTES + 64 + HEADER.size + 10 \
+    + MAX_JSON_BYTES
+"""[B] an Output: a Command, the largest AgentState and the largest Diag."""
+MAX_SAMPLE_BYTES = max(MAX_PAYLOAD_BYTES, MAX_OUTPUT_BYTES)
+"""[B] the largest payload any fiedler key carries."""
 ROLES = ("agent", "bridge", "mocap", "recorder", "vcreate")
 
 
@@ -57,6 +65,7 @@ class MsgType(IntEnum):
     STATUS = 6
     DIAG = 7
     ESTOP_ACK = 8
+    OUTPUT = 9
 
 
 # ----------------------------------------------------------------------------- records
@@ -330,6 +339,65 @@ _ENCODERS = {
 }
 
 
+_OUTPUT_COUNT = struct.Struct("<B")
+_OUTPUT_LEN = struct.Struct("<H")
+OUTPUT_PARTS = (MsgType.COMMAND, MsgType.AGENT_STATE, MsgType.DIAG)
+"""What an Output may carry, at most one of each (a Command in all but a lockstep re-send)."""
+
+
+def encode_output(*parts: bytes | None) -> bytes:
+    """One agent frame as one payload: the encoded records given (None skipped), in order."""
+    body = [p for p in parts if p is not None]
+    out = [_head(MsgType.OUTPUT), _OUTPUT_COUNT.pack(len(body))]
+    for p in body:
+        out += [_OUTPUT_LEN.pack(len(p)), p]
+    return b"".join(out)
+
+
+def split_output(payload: bytes) -> tuple[dict[MsgType, bytes] | None, str | None]:
+    """An Output's parts by record type, each still to be decoded, or (None, reason).
+
+    Only the framing is checked here (size, header, part lengths, part types, no repeats,
+    no trailing bytes); each part is then validated by `decode` as if it came alone.
+    """
+    n = len(payload)
+    if n < HEADER.size + 1 or n > MAX_OUTPUT_BYTES:
+        return None, "size"
+    magic, version, mtype = HEADER.unpack_from(payload)
+    if magic != MAGIC:
+        return None, "magic"
+    if version != VERSION:
+        return None, "version"
+    if mtype != MsgType.OUTPUT:
+        return None, "type"
+    count = payload[HEADER.size]
+    if not 1 <= count <= len(OUTPUT_PARTS):
+        return None, "size"
+    at = HEADER.size + 1
+    parts: dict[MsgType, bytes] = {}
+    for _ in range(count):
+        if at + 2 > n:
+            return None, "size"
+        (size,) = _OUTPUT_LEN.unpack_from(payload, at)
+        at += 2
+        if size < HEADER.size or at + size > n:
+            return None, "size"
+        part = payload[at:at + size]
+        at += size
+        ptype = part[3]
+        if ptype not in _OUTPUT_TYPES:
+            return None, "type"
+        if _OUTPUT_TYPES[ptype] in parts:
+            return None, "repeat"
+        parts[_OUTPUT_TYPES[ptype]] = part
+    if at != n:
+        return None, "size"
+    return parts, None
+
+
+_OUTPUT_TYPES = {int(t): t for t in OUTPUT_PARTS}
+
+
 # ----------------------------------------------------------------------------- keys
 
 
@@ -354,14 +422,8 @@ class KeySpace:
     def mocap(self, rid: int | str) -> str:
         return f"{self.ns}/mocap/{rid}"
 
-    def state(self, rid: int | str) -> str:
-        return f"{self.ns}/agent/{rid}/state"
-
-    def diag(self, rid: int | str) -> str:
-        return f"{self.ns}/agent/{rid}/diag"
-
-    def cmd(self, rid: int | str) -> str:
-        return f"{self.ns}/cmd/{rid}"
+    def out(self, rid: int | str) -> str:
+        return f"{self.ns}/agent/{rid}/out"
 
     def truth(self, rid: int | str) -> str:
         return f"{self.ns}/sim/truth/{rid}"
@@ -394,12 +456,8 @@ class KeySpace:
         match parts:
             case ["mocap", rid]:
                 return MsgType.MOCAP_POSE, rid
-            case ["agent", rid, "state"]:
-                return MsgType.AGENT_STATE, rid
-            case ["agent", rid, "diag"]:
-                return MsgType.DIAG, rid
-            case ["cmd", rid]:
-                return MsgType.COMMAND, rid
+            case ["agent", rid, "out"]:
+                return MsgType.OUTPUT, rid
             case ["sim", "truth", rid]:
                 return MsgType.TRUE_POSE, rid
             case ["status", proc]:
@@ -478,7 +536,7 @@ def decode(
         return None, "magic"
     if version != VERSION:
         return None, "version"
-    if mtype != int(expected):
+    if mtype != int(expected) or expected not in _DECODERS:  # an Output is split, not decoded
         return None, "type"
     body = payload[HEADER.size:]
     fixed = _FIXED_SIZE.get(expected)
@@ -679,12 +737,27 @@ def decode_sample(
     known_ids: frozenset[int] | None,
     rejects: RejectCounter | None = None,
 ) -> Record | None:
-    """Classify a key of the fleet, validate its payload, count the reject if any."""
+    """Classify a key of the fleet, validate its payload, count the reject if any. An Output
+    gives its Command (or, without one, its first part); `decode_samples` gives every part."""
+    recs = decode_samples(keys, key, payload, known_ids, rejects)
+    return recs[0] if recs else None
+
+
+def decode_samples(
+    keys: KeySpace,
+    key: str,
+    payload: bytes,
+    known_ids: frozenset[int] | None,
+    rejects: RejectCounter | None = None,
+) -> list[Record]:
+    """Every valid record of one sample: one, the parts of an Output, or none (rejects
+    counted by kind and reason: an Output's framing as ``output.<reason>``, its parts as the
+    records they are, e.g. ``agent_state.nonfinite``)."""
     mtype, chunk = keys.classify(key)
     if mtype is None:
         if rejects is not None and chunk is None:
             rejects.add("key", "unknown")
-        return None
+        return []
     kind = mtype.name.lower()
     key_id: int | str | None
     if mtype is MsgType.STATUS:
@@ -696,8 +769,22 @@ def decode_sample(
         if key_id is None:
             if rejects is not None:
                 rejects.add(kind, "unknown_id")
-            return None
-    rec, reason = decode(payload, mtype, key_id, known_ids)
-    if rec is None and rejects is not None:
-        rejects.add(kind, reason or "unknown")
-    return rec
+            return []
+    if mtype is MsgType.OUTPUT:
+        parts, reason = split_output(payload)
+        if parts is None:
+            if rejects is not None:
+                rejects.add(kind, reason or "unknown")
+            return []
+        items = list(parts.items())
+    else:
+        items = [(mtype, payload)]
+    out: list[Record] = []
+    for ptype, part in items:
+        rec, reason = decode(part, ptype, key_id, known_ids)
+        if rec is None:
+            if rejects is not None:
+                rejects.add(ptype.name.lower(), reason or "unknown")
+        else:
+            out.append(rec)
+    return out

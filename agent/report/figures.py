@@ -486,7 +486,8 @@ def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
         width = 0.8 / len(names)
         for k, name in enumerate(names):
             vals = [
-                100.0 * h["per_robot"][r][name]["recorded"] / expected
+                100.0 * h["per_robot"][r][name]["recorded"]
+                / max(h["per_robot"][r][name].get("expected", expected), 1)
                 if name in h["per_robot"][r]
                 else np.nan
                 for r in rids

@@ -383,6 +383,8 @@ def _health(log: LogData) -> dict[str, Any]:
         firsts.append(float(log.fleet.t[0]))
         lasts.append(float(log.fleet.t[-1]))
     expected = int(round((max(lasts) - min(firsts)) / step)) + 1 if firsts else 0
+    # A run logs the states the agents sent: one every cfg.state_every frames.
+    every = {"estimator": cfg.state_every if log.source != "simulate" else 1}
     per_robot: dict[str, Any] = {}
     for rid, r in log.robots.items():
         row = {}
@@ -393,7 +395,8 @@ def _health(log: LogData) -> dict[str, Any]:
             # Messages, not distinct frame stamps: the recorder stamps some records with its
             # own clock (true poses in real time), which need not fall on frame boundaries.
             n = len(s)
-            row[name] = {"recorded": n, "missing": max(expected - n, 0)}
+            want = -(-expected // every.get(name, 1))
+            row[name] = {"recorded": n, "expected": want, "missing": max(want - n, 0)}
         per_robot[str(rid)] = row
     fleet_n = len(log.fleet)
     ages: list[float] = []
@@ -414,7 +417,8 @@ def _health(log: LogData) -> dict[str, Any]:
         "per_robot": per_robot,
         "fleet": {"recorded": fleet_n, "missing": max(expected - fleet_n, 0)},
         "min_frame_fraction": min(
-            [min(v["recorded"] / expected, 1.0) for row in per_robot.values() for v in row.values()]
+            [min(v["recorded"] / max(v["expected"], 1), 1.0)
+             for row in per_robot.values() for v in row.values()]
             + [min(fleet_n / expected, 1.0)],
             default=None,
         )

@@ -9,9 +9,12 @@ Per mocap frame n (docs/runtime.md, "Agent"):
 2. drop neighbour states by the age policy: a peer state computed from mocap frame f is used
    at frame n only if n − f ≤ round(neighbor_max_age_s · rate_hz) (counter `stale_dropped`);
    peers whose liveliness token disappeared are forgotten at once (counter `peers_left`);
-3. lockstep only: wait (with a deadline) until every live peer's state of frame n − 1 is in,
-   and use exactly that one (the simulator's one-tick-old information);
-4. `agent_tick` with peers sorted by id; publish AgentState, Command and Diag for frame n.
+3. lockstep only: wait (with a deadline) until every live peer's state of frame f is in, f
+   the last frame before n on which states are sent (n − 1 when cfg.state_every is 1), and
+   use exactly that one (the simulator's one-tick-old information);
+4. `agent_tick` with peers sorted by id; publish one Output for frame n: the Command, the
+   AgentState (on frames n % cfg.state_every == 0) and (at diag_hz) the Diag in one message
+   (wire.encode_output).
 """
 
 from __future__ import annotations
@@ -76,6 +79,7 @@ class Inbox:
         self.mocap_overflow = 0
         self.key_rejects = 0
         self.generation = 0
+        self.on_frame: Callable[[], None] | None = None  # told of every own frame, at once
 
     # -- called on Zenoh threads: no decoding, no Zenoh calls ----------------------------
     def on_mocap(self, sample: zenoh.Sample) -> None:
@@ -86,10 +90,12 @@ class Inbox:
             self.mocap.append((data, time.monotonic()))
             self.generation += 1
             self.cond.notify_all()
+        if self.on_frame is not None:
+            self.on_frame()
 
     def on_peer_state(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        parts = key.rsplit("/", 2)  # .../agent/<id>/state
+        parts = key.rsplit("/", 2)  # .../agent/<id>/out
         rid = wire.parse_id(parts[-2] if len(parts) == 3 else None, self.known_ids)
         data = sample.payload.to_bytes()
         with self.cond:
@@ -247,7 +253,10 @@ class AgentLoop:
         stop: threading.Event,
         wall: Callable[[], float] = time.time,
         wait_recorder: bool = False,
+        on_frame: Callable[[], None] | None = None,
     ) -> None:
+        """on_frame: called on Zenoh's thread for every own mocap frame as it arrives (the
+        process's "pose silent" line), so no second subscription to the pose is needed."""
         self.session = session
         self.cfg = cfg
         # With a recorder in the run, nothing is published before its token is seen here: the
@@ -266,6 +275,7 @@ class AgentLoop:
         self.state = initial_agent_state(self.params, seed=cfg.seed)
         self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep,
                            faults=cfg.runtime.faults)
+        self.inbox.on_frame = on_frame
         self.stage = AgentEstimator(self.params, cfg.robot_ids, stage_settings(cfg),
                                     self.state.est)
         # decoded, not yet handed to the stage; with the payload when its view was skipped
@@ -276,11 +286,13 @@ class AgentLoop:
         self.counters = AgentCounters()
         self.peers = PeerBook()
         self.max_age_frames = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
+        self.state_every = cfg.state_every
         self.seq = 0
         self.last_frame = -1
         self.last_pose_mono = -math.inf
-        self.last_out: tuple[bytes, bytes, bytes | None] | None = None  # state, cmd, diag
-        self.prev_state: bytes | None = None  # the state before last_out's
+        self.last_out: bytes | None = None  # the Output of the last frame ticked
+        self.last_state: bytes | None = None  # the last AgentState sent
+        self.prev_state: bytes | None = None  # the one before it
         self.last_status = -math.inf
         self.status_period = 1.0 / cfg.runtime.status_hz
         self.diag_every = max(1, round(cfg.rate_hz / cfg.runtime.diag_hz))
@@ -293,15 +305,12 @@ class AgentLoop:
         s, k = self.session, self.keys
         rt = zenoh.Priority.REAL_TIME
         hz, rt_cfg = self.cfg.rate_hz, self.cfg.runtime
-        self.pub_state = declare_logged_publisher(s, k.state(self.rid), rate_hz=hz, priority=rt,
-                                                  express=True)
-        self.pub_cmd = declare_logged_publisher(s, k.cmd(self.rid), rate_hz=hz, priority=rt,
+        # One message per frame for the bridge, the peers and the recorder (wire.OUTPUT).
+        self.pub_out = declare_logged_publisher(s, k.out(self.rid), rate_hz=hz, priority=rt,
                                                 express=True)
-        self.pub_diag = declare_logged_publisher(s, k.diag(self.rid), rate_hz=rt_cfg.diag_hz,
-                                                 express=True)
         self.pub_status = declare_logged_publisher(s, k.status(f"agent-{self.rid}"),
                                                    rate_hz=rt_cfg.status_hz)
-        self._declared += [self.pub_state, self.pub_cmd, self.pub_diag, self.pub_status]
+        self._declared += [self.pub_out, self.pub_status]
         # indirect=False: the Inbox callbacks (a deque append under a lock, no Zenoh calls) run
         # on Zenoh's receive thread instead of being forwarded to a helper Python thread: one
         # thread hand-over (a context switch and a GIL transfer) less per message.
@@ -311,7 +320,7 @@ class AgentLoop:
         # allowed_origin REMOTE: not our own state back (each agent has its own session), which
         # was one callback and one key.peer reject per frame.
         self._declared.append(s.declare_subscriber(
-            f"{k.ns}/agent/*/state", direct(self.inbox.on_peer_state, indirect=False),
+            k.out("*"), direct(self.inbox.on_peer_state, indirect=False),
             allowed_origin=zenoh.Locality.REMOTE))
         self._declared.append(
             s.liveliness().declare_subscriber(
@@ -405,7 +414,14 @@ class AgentLoop:
         near = None if self.own_xy is None else \
             (*self.own_xy, self.stage.reach + VIEW_SKIP_MARGIN_M)
         for rid, payloads in peers.items():
-            for data in payloads:
+            for out in payloads:
+                parts, reason = wire.split_output(out)
+                if parts is None:
+                    self.rejects.add("output", reason or "unknown")
+                    continue
+                data = parts.get(wire.MsgType.AGENT_STATE)
+                if data is None:
+                    continue  # a zero command alone (stopping, occluded, no pose)
                 rec, reason = wire.decode(data, wire.MsgType.AGENT_STATE, rid, self.known, near)
                 if rec is None:
                     self.rejects.add("agent_state", reason or "unknown")
@@ -425,7 +441,7 @@ class AgentLoop:
         self.last_pose_mono = t_recv
         stale = not self.lockstep and self._stale(rec, t_recv)
         if self.lockstep:
-            self._wait_for_peers(n - 1)
+            self._wait_for_peers(self._state_frame(n))
         ids, xy, est, age, obstacles = self._peer_arrays(n)
         out = self._tick(rec, ids, xy, est, obstacles)
         v, om = self._command(out, n, stale)
@@ -441,13 +457,15 @@ class AgentLoop:
         assert isinstance(rec, wire.MocapPose)
         n = rec.frame
         if n == self.last_frame and self.last_out is not None:
-            # Lockstep stall recovery: the mocap re-sent a frame; re-send our answer, and the
-            # state before it: a peer still at this frame waits for that one (frame n − 1),
-            # and a lost copy of it would otherwise hold the whole run (issue 7).
+            # Lockstep stall recovery: the mocap re-sent a frame; re-send our answer, and our
+            # last two states: a peer still at this frame waits for the one of
+            # _state_frame(n), and a lost copy of it would otherwise hold the whole run
+            # (issue 7). Peers and the recorder drop the copies they already have.
             self.counters.duplicate_frames += 1
-            if self.prev_state is not None:
-                self.pub_state.put(self.prev_state)
-            self._publish_encoded(*self.last_out)
+            for st in (self.prev_state, self.last_state):
+                if st is not None:
+                    self.pub_out.put(wire.encode_output(st))
+            self.pub_out.put(self.last_out)
             return None
         if n < self.last_frame and self.last_frame - n < 100:
             self.counters.late_frames += 1
@@ -506,20 +524,18 @@ class AgentLoop:
             log.error("agent %d: non-finite estimator state at frame %d", self.rid, n)
             self._publish_zero(n, rec.t_capture)
             return
-        # Latency-critical first: the command (→ bridge), then the state (→ peers, needed only
-        # at their next frame), then the diagnostics (JSON, the slowest to encode).
         cmd = wire.encode(wire.Command(self.rid, self.seq, n, rec.t_capture, now, v, om))
-        self.pub_cmd.put(cmd)
-        own_xy = (rec.x, rec.y)
-        m = self.stage.message(n, own_xy, l2 if math.isfinite(l2) else 0.0, released)
-        state_msg = wire.encode(wire.AgentState(
-            self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
-            est_out, m.lambda2_hat, released, m.round, m.round_xy,  # type: ignore[arg-type]
-            m.round_est, m.prev_xy, m.prev_est,
-            tuple(zip(m.view_ids, m.view_stamp, *zip(*m.view_xy, strict=True),
-                      strict=True)) if m.view_ids else (),
-        ))
-        self.pub_state.put(state_msg)
+        state_msg = None
+        if n % self.state_every == 0:
+            own_xy = (rec.x, rec.y)
+            m = self.stage.message(n, own_xy, l2 if math.isfinite(l2) else 0.0, released)
+            state_msg = wire.encode(wire.AgentState(
+                self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
+                est_out, m.lambda2_hat, released, m.round, m.round_xy,  # type: ignore[arg-type]
+                m.round_est, m.prev_xy, m.prev_est,
+                tuple(zip(m.view_ids, m.view_stamp, *zip(*m.view_xy, strict=True),
+                          strict=True)) if m.view_ids else (),
+            ))
         diag_msg = None
         # Diagnostics (JSON) at diag_hz, not every frame: they are for people and logs, and
         # encoding them was a large share of an agent's CPU per frame.
@@ -528,10 +544,10 @@ class AgentLoop:
             body = json_clean(diag)  # a dataclass: its fields, JSON-safe
             diag_msg = self._encode_diag(
                 wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
-            if diag_msg is not None:
-                self.pub_diag.put(diag_msg)
-        self.prev_state = self.last_out[0] if self.last_out is not None else None
-        self.last_out = (state_msg, cmd, diag_msg)
+        self.last_out = wire.encode_output(cmd, state_msg, diag_msg)
+        self.pub_out.put(self.last_out)
+        if state_msg is not None:
+            self.prev_state, self.last_state = self.last_state, state_msg
 
     def _show(self, rec: wire.MocapPose, out: Any, v: float, om: float, ids: np.ndarray,
               age: int, obstacles: np.ndarray, stale: bool) -> None:
@@ -602,7 +618,7 @@ class AgentLoop:
         age = 0
         for rid in sorted(self.peers.alive):
             if self.lockstep:
-                st = self.peers.at_frame(rid, n - 1)
+                st = self.peers.at_frame(rid, self._state_frame(n))
             else:
                 st = self.peers.latest(rid)
                 if st is not None and n - st.frame > self.max_age_frames:
@@ -623,6 +639,10 @@ class AgentLoop:
             age,
             np.array(ghosts, dtype=float).reshape(-1, 2),
         )
+
+    def _state_frame(self, n: int) -> int:
+        """The last frame before n on which states are sent: what lockstep uses at frame n."""
+        return (n - 1) - (n - 1) % self.state_every
 
     def _feed_stage(self, n: int, own_xy: tuple[float, float]) -> None:
         """Hand the estimator stage the peer states it may use at frame n.
@@ -660,12 +680,6 @@ class AgentLoop:
             self.phase = "no-pose"
             self._publish_zero(self.last_frame + 1, math.nan)
 
-    def _publish_encoded(self, state: bytes, cmd: bytes, diag: bytes | None) -> None:
-        self.pub_cmd.put(cmd)
-        self.pub_state.put(state)
-        if diag is not None:
-            self.pub_diag.put(diag)
-
     @staticmethod
     def _encode_diag(diag: wire.Diag) -> bytes | None:
         try:
@@ -679,7 +693,7 @@ class AgentLoop:
         self.seq += 1
         t_cap = t_capture if math.isfinite(t_capture) else self.wall()
         cmd = wire.Command(self.rid, self.seq, max(frame, 0), t_cap, self.wall(), 0.0, 0.0)
-        self.pub_cmd.put(wire.encode(cmd))
+        self.pub_out.put(wire.encode_output(wire.encode(cmd)))
         self.view.update(v=0.0, omega=0.0)
 
     def status_body(self) -> dict[str, Any]:

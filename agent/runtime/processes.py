@@ -39,17 +39,14 @@ def run_agent(cfg: ExperimentConfig, robot_id: int, where: Endpoints, *, clock: 
         peers = [f"agent {i}" for i in cfg.robot_ids if i != robot_id]
         watch = PresenceWatch(s, k, me, [*peers, "mocap", f"bridge {robot_id}"])
         pose = SilenceWatch(f"{me}: mocap pose of {cfg.robot(robot_id).subject}")
-        # direct (indirect=False): a time stamp per frame on Zenoh's receive thread, no
-        # hand-over to a helper thread (as the agent loop's own subscribers)
-        sub = s.declare_subscriber(k.mocap(robot_id), zenoh.handlers.Callback(
-            lambda _s: pose.seen(), indirect=False))
         ticker = threading.Thread(target=tick_watch, args=(pose, stop), daemon=True)
         ticker.start()
         try:
+            # the loop tells of each frame: a second subscription to the pose cost every
+            # frame one more Zenoh delivery
             AgentLoop(s, cfg, robot_id, k, clock=clock, stop=stop,
-                      wait_recorder=wait_recorder).run()
+                      wait_recorder=wait_recorder, on_frame=pose.seen).run()
         finally:
-            sub.undeclare()
             watch.close()
 
     serve(cfg, where, body, identity=f"agent-{robot_id}", config_path=config_path)

@@ -51,7 +51,7 @@ QUEUE_MAX = 10_000  # liveliness events buffered (joins and leaves: a handful pe
 RING_CAPACITY = 8_000
 """[samples] waiting between Zenoh's receive threads and the writer: ≈ 3 s of a 6-robot fleet
 at 100 Hz. With Zenoh's receive limit (transport.MAX_MESSAGE_BYTES) the ring holds at most
-RING_CAPACITY × 64 KiB whatever arrives, and only payloads of at most MAX_PAYLOAD_BYTES are
+RING_CAPACITY × 64 KiB whatever arrives, and only payloads of at most MAX_SAMPLE_BYTES are
 copied out: the recorder's memory stays bounded. When the ring is full its oldest sample goes:
 Zenoh never waits on the recorder, and the gap shows in the sequence numbers."""
 DRAIN_BATCH = 2000
@@ -208,7 +208,7 @@ class Recorder:
             n += 1
             key = str(sample.key_expr)
             size = len(sample.payload)
-            if size > wire.MAX_PAYLOAD_BYTES:  # never copied: a flood of these costs no memory
+            if size > wire.MAX_SAMPLE_BYTES:  # never copied: a flood of these costs no memory
                 self.rejects.add("sample", "oversized")
                 continue
             put = sample.kind == zenoh.SampleKind.PUT
@@ -256,9 +256,10 @@ class Recorder:
             return
         if not put:
             return
-        rec = wire.decode_sample(self.keys, key, data, self.known, self.rejects)
-        if rec is None:
-            return
+        for rec in wire.decode_samples(self.keys, key, data, self.known, self.rejects):
+            self._write_record(w, rec)
+
+    def _write_record(self, w: LogWriter, rec: wire.Record) -> None:
         if self._duplicate(rec):
             self._count("duplicate")
             return

@@ -176,7 +176,7 @@ def simulate(
         if logged is not None:
             logged.tick(step, t, world.x, measured, out, metrics, series.health, sim.log_every)
         _publish(wire, step, measured, agents, out, sim.jitter_ticks, sim.loss_probability,
-                 rng_loss)
+                 rng_loss, sent=step % cfg.state_every == 0)
         world.x = _step_world(cfg, world.x, out.v, out.omega, out.tau, world.wheel_base,
                               world.wheel_max, cfg.dt)
         if progress is not None:
@@ -439,8 +439,14 @@ def _tick_per_agent(agents: _Agents, ids: list[int], measured: FloatArray, rx_xy
 
 
 def _publish(wire: _Wire, step: int, measured: FloatArray, agents: _Agents, out: _TickResult,
-             jitter_ticks: int, loss_probability: float, rng: np.random.Generator) -> None:
-    """Publish: each copy to each peer arrives 1 + delay (+ jitter) ticks later, or is lost."""
+             jitter_ticks: int, loss_probability: float, rng: np.random.Generator,
+             sent: bool = True) -> None:
+    """Publish: each copy to each peer arrives 1 + delay (+ jitter) ticks later, or is lost.
+
+    sent=False (a frame between two of cfg.state_every): the messages are made, as the agent
+    process makes them, and go to nobody. The loss draws are taken all the same, so a seed
+    loses the same copies of the frames that are sent whatever state_every is.
+    """
     n = measured.shape[0]
     slot = step % wire.depth
     wire.pos[slot] = measured[:, :2]
@@ -462,6 +468,8 @@ def _publish(wire: _Wire, step: int, measured: FloatArray, agents: _Agents, out:
     due[own, own] = -1  # nobody receives its own copy
     if loss_probability > 0.0:
         due[rng.random((n, n)) < loss_probability] = -1
+    if not sent:
+        due[:] = -1
 
 
 def _linkstate_estimates(views: LinkView, frame: int, settings: StageSettings, p: TickParams,

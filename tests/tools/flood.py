@@ -3,8 +3,9 @@
     python tests/tools/flood.py ENDPOINT FLEET IDS RATE DURATION
 
 Connects to ENDPOINT (tcp/127.0.0.1:PORT), then for DURATION seconds puts about RATE records/s,
-round-robin on `<ns>/estop` and every `<ns>/cmd/<id>`: random bytes, well-framed records with a
-wrong size, bad flags or a non-finite stamp, and valid Commands with random speeds (what a
+round-robin on `<ns>/estop` and every agent's `<ns>/agent/<id>/out`: random bytes, well-framed
+records with a wrong size, bad flags or a non-finite stamp, and valid Outputs carrying Commands
+with random speeds (what a
 confused or hostile agent would send). No valid Estop is in the flood: without security anyone
 may engage or clear one (an engaged one is honoured from anyone, which is the safe side); with
 security only the operator role may publish on the estop key (docs/security.md). On exit
@@ -39,7 +40,7 @@ def main() -> None:
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     rng = random.Random(10)
     pubs = [session.declare_publisher(keys.estop)] + [
-        session.declare_publisher(keys.cmd(i)) for i in ids]
+        session.declare_publisher(keys.out(i)) for i in ids]
     head = wire.HEADER.pack(wire.MAGIC, wire.VERSION, int(wire.MsgType.ESTOP))
 
     def record(k: int, n: int) -> bytes:
@@ -53,9 +54,9 @@ def main() -> None:
             return head + (struct.pack("<Bd", rng.randrange(2, 256), time.time()) if n % 2
                            else struct.pack("<Bd", 0, float("nan")))
         rid = ids[k - 1]
-        return wire.encode(wire.Command(rid, n, rng.randrange(0, 1 << 40), time.time(),
-                                        time.time(), rng.uniform(-0.5, 0.5),
-                                        rng.uniform(-2.0, 2.0)))
+        return wire.encode_output(wire.encode(wire.Command(
+            rid, n, rng.randrange(0, 1 << 40), time.time(), time.time(), rng.uniform(-0.5, 0.5),
+            rng.uniform(-2.0, 2.0))))
 
     batch = 200
     pool = [[record(k, n) for n in range(64)] for k in range(len(pubs))]
