@@ -26,11 +26,12 @@ import numpy as np
 import psutil
 import yaml
 from fiedler.agent.log.reader import read_log
+from fiedler.agent.report.verdict import completeness
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def ring(n: int, rate: float, seconds: float) -> dict:
+def ring(n: int, rate: float, seconds: float, state_every: int = 2) -> dict:
     radius = max(0.9, 0.5 * n / np.pi)  # ≥ 1 m between neighbours on the ring for large n
     robots = []
     for i in range(n):
@@ -43,7 +44,18 @@ def ring(n: int, rate: float, seconds: float) -> dict:
     # declare those bounds instead.
     est = {"lambda2_max": 6.5, "lambda_max": 8.0} if n > 6 else {}
     return {"name": f"capacity{n}", "robots": robots, "rate_hz": rate, "duration_s": seconds,
-            "control": {"rho1": 0.7, "rho2": 2.3}, "estimator": est}
+            "control": {"rho1": 0.7, "rho2": 2.3}, "estimator": est, "state_every": state_every}
+
+
+def stock_readable(path: Path) -> int | None:
+    """Messages the stock `mcap` reader reads from the file (CRCs checked), None if it refuses."""
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            return sum(1 for _ in make_reader(f, validate_crcs=True).iter_messages())
+    except Exception:  # the stock reader's errors have no common base class
+        return None
 
 
 def sample(proc: psutil.Process, stop: threading.Event, out: dict[int, dict]) -> None:
@@ -84,10 +96,10 @@ def per_role(stats: dict[int, dict], role: str) -> tuple[float | None, float | N
             float(np.mean(rss)) / 2**20 if rss else None)
 
 
-def run_one(n: int, rate: float, seconds: float) -> dict:
+def run_one(n: int, rate: float, seconds: float, state_every: int = 2) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"fiedler-cap{n}-"))
     cfg = tmp / "ring.yaml"
-    cfg.write_text(yaml.safe_dump(ring(n, rate, seconds)))
+    cfg.write_text(yaml.safe_dump(ring(n, rate, seconds, state_every)))
     out = tmp / "run.mcap"
     t0 = time.monotonic()
     psutil.cpu_percent(None)
@@ -133,6 +145,7 @@ def run_one(n: int, rate: float, seconds: float) -> dict:
     dt = 1.0 / rate
     rec_missing = {rid: 1 - len(np.unique(np.rint(r.command.t / dt))) / span
                    for rid, r in log.robots.items()}
+    comp = completeness(log)
     agent_cpu, agent_rss = per_role(stats, "agent")
     bridge_cpu, bridge_rss = per_role(stats, "bridge")
     other = {role: per_role(stats, role) for role in ("mocap", "record")}
@@ -142,6 +155,8 @@ def run_one(n: int, rate: float, seconds: float) -> dict:
         "missed_max_pct": 100 * max(missed.values()),
         "mocap_overflow_total": overflow,
         "recorder_missing_max_pct": 100 * max(rec_missing.values()),
+        "log_complete": bool(comp["complete"]), "log_min_fraction": comp["min_fraction"],
+        "stock_reader_messages": stock_readable(out),
         "agent_cpu_pct": agent_cpu, "agent_rss_mb": agent_rss,
         "bridge_cpu_pct": bridge_cpu, "bridge_rss_mb": bridge_rss,
         "mocap_cpu_pct": other["mocap"][0], "recorder_cpu_pct": other["record"][0],
@@ -155,9 +170,11 @@ def main() -> None:
     ap.add_argument("--robots", type=int, nargs="+", default=[6, 10, 20])
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--state-every", type=int, default=2,
+                    help="agents send states every n-th frame (configs/formation.yaml: 2)")
     args = ap.parse_args()
     for n in args.robots:
-        r = run_one(n, args.rate, args.seconds)
+        r = run_one(n, args.rate, args.seconds, args.state_every)
         print(json.dumps(r), flush=True)
 
 

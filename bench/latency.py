@@ -192,8 +192,7 @@ def main() -> None:
 
     sub = reader.declare_subscriber(keys.out("*"), direct(on_cmd))
     rt = zenoh.Priority.REAL_TIME
-    pubs = {i: session.declare_publisher(keys.mocap(i), express=True, priority=rt)
-            for i in range(1, n + 1)}
+    pub = session.declare_publisher(keys.mocap, express=True, priority=rt)
     procs = [subprocess.Popen(
         [sys.executable, "-m", "fiedler.agent.cli", "agent", str(cfg_path), "--id", str(i),
          "--fleet", fleet, "--listen", f"{scheme}/127.0.0.1:{ports[i]}",
@@ -222,8 +221,7 @@ def main() -> None:
                 if counting:
                     sent[frame] = time.perf_counter()
                     counted += 1
-            for r, d in zip(cfg["robots"], datas, strict=True):
-                pubs[r["id"]].put(d)
+            pub.put(wire.encode_mocap_frame(datas))  # one frame for the fleet, as the mocap
             frame += 1
             nxt = t_start + frame * period
             time.sleep(max(0.0, nxt - time.perf_counter()))

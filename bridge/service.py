@@ -179,7 +179,7 @@ class BridgeService:
             k.estop, direct(self._on_estop, indirect=False)))
         if self.lockstep:
             self._declared.append(s.declare_subscriber(
-                k.mocap(self.rid), direct(self._on_sample, indirect=False)))
+                k.mocap, direct(self._on_sample, indirect=False)))
         self._declared.append(
             s.liveliness().declare_subscriber(k.alive("agent", self.rid), self._on_alive,
                                               history=True)
@@ -281,6 +281,10 @@ class BridgeService:
         rec: wire.Record | None
         if key == self._out_key:
             rec = self._command_of(data)
+        elif key == self.keys.mocap:  # lockstep: which frame is out (our own entry only)
+            rec, reason = wire.mocap_frame_pose(data, self.rid, self.known)
+            if rec is None:
+                self.rejects.add("mocap", reason or "unknown")
         else:
             rec = wire.decode_sample(self.keys, key, data, self.known, self.rejects)
         if isinstance(rec, wire.Command):

@@ -1,4 +1,5 @@
-"""The mocap process: any `PoseSource` → sanity gate → `<ns>/mocap/<id>` on Zenoh.
+"""The mocap process: any `PoseSource` → sanity gate → `<ns>/mocap` on Zenoh (one MocapFrame
+per frame: every robot's pose, or its occluded record).
 
 `MocapService.run` waits until every robot's agent and bridge are alive (and, with the `sim`
 source, every true pose is in), then publishes frame after frame: for each robot either its
@@ -276,17 +277,16 @@ class MocapService:
             expected_start={r.id: Pose2D(r.start.x, r.start.y, r.start.theta)
                             for r in cfg.robots},
         )
-        self.pubs = {
-            rid: declare_logged_publisher(session, keys.mocap(rid), rate_hz=cfg.rate_hz,
-                                          priority=zenoh.Priority.REAL_TIME, express=True)
-            for rid in sorted(self.known)
-        }
+        # One message per frame for the fleet: each receiver pays per message, not per byte
+        # (docs/decisions.md §23), and a VICON frame is one datagram for every body anyway.
+        self.pub = declare_logged_publisher(session, keys.mocap, rate_hz=cfg.rate_hz,
+                                            priority=zenoh.Priority.REAL_TIME, express=True)
         self.pub_status = declare_logged_publisher(session, keys.status("mocap"),
                                                    rate_hz=cfg.runtime.status_hz)
-        self._declared += [*self.pubs.values(), self.pub_status]
+        self._declared += [self.pub, self.pub_status]
         self.counters = MocapCounters()
         self.state = "waiting"
-        self.last_records: list[bytes] = []
+        self.last_payload: bytes | None = None
         self.last_frame = -1
         self.last_status = -math.inf
         self.status_period = 1.0 / cfg.runtime.status_hz
@@ -332,10 +332,10 @@ class MocapService:
                 frame = self.source.read(0.05)
                 now = time.monotonic()
                 if frame is None:
-                    if self.lockstep and self.last_records and now - last_progress > REPUBLISH_S:
+                    if self.lockstep and self.last_payload is not None \
+                            and now - last_progress > REPUBLISH_S:
                         self.counters.republished += 1
-                        for rid, data in zip(sorted(self.known), self.last_records, strict=True):
-                            self.pubs[rid].put(data)
+                        self.pub.put(self.last_payload)
                         last_progress = now
                 else:
                     self._publish(frame)
@@ -365,10 +365,9 @@ class MocapService:
                 rec = wire.MocapPose(rid, frame.frame, g.t_capture, t_pub,
                                      g.pose.x, g.pose.y, g.pose.theta)
                 self.counters.poses += 1
-            data = wire.encode(rec)
-            records.append(data)
-            self.pubs[rid].put(data)
-        self.last_records = records
+            records.append(wire.encode(rec))
+        self.last_payload = wire.encode_mocap_frame(records)
+        self.pub.put(self.last_payload)
         self.last_frame = frame.frame
         self.counters.frames += 1
 

@@ -124,8 +124,9 @@ class Monitor(StatusBoard):
 @dataclass
 class RecordTap:
     """Every record of one type that a test's subscriber hears on `.../<robot id>` keys, or
-    on agent Output keys `.../agent/<robot id>/out` (their part of that type), through the
-    callback `on_sample`, stamped with this process's monotonic clock on arrival."""
+    on agent Output keys `.../agent/<robot id>/out` (their part of that type), or in the
+    fleet's MocapFrames on `.../mocap` (every robot's pose), through the callback `on_sample`,
+    stamped with this process's monotonic clock on arrival."""
 
     expected: wire.MsgType
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -134,6 +135,12 @@ class RecordTap:
     def on_sample(self, sample: zenoh.Sample) -> None:
         t = time.monotonic()
         key, data = str(sample.key_expr), sample.payload.to_bytes()
+        if key.endswith("/mocap"):
+            poses = wire.mocap_frame_poses(data)
+            with self.lock:
+                for p in poses:
+                    self.rows.setdefault(p.robot_id, []).append((t, p))
+            return
         if key.endswith("/out"):
             rid = int(key.rsplit("/", 2)[-2])
             parts, _ = wire.split_output(data)

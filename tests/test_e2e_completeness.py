@@ -45,9 +45,10 @@ def test_loaded_six_robot_run_records_every_stream_or_names_the_gaps(tmp_path: P
     comp = completeness(log)
     streams = log.completeness["streams"]
     ns = f"fiedler/{run.fleet}"
-    # every robot's mocap and agent-output streams were seen, each from sequence number 0
+    # the fleet's mocap stream and every robot's agent-output stream were seen, each from
+    # sequence number 0
     for rid in log.config.robot_ids:
-        for key in (f"{ns}/mocap/{rid}", f"{ns}/agent/{rid}/out"):
+        for key in (f"{ns}/mocap", f"{ns}/agent/{rid}/out"):
             assert key in streams, key
             assert streams[key]["first_sn"] == 0, (key, streams[key])
     # ≥ 99.9 % of every stream, or every missing record named
@@ -64,7 +65,7 @@ def test_loaded_six_robot_run_records_every_stream_or_names_the_gaps(tmp_path: P
     mocap = last["mocap"]
     assert mocap["state"] == "stopped"
     for rid in log.config.robot_ids:
-        assert streams[f"{ns}/mocap/{rid}"]["expected"] == mocap["counters"]["frames"]
+        assert streams[f"{ns}/mocap"]["expected"] == mocap["counters"]["frames"]
         agent = last[f"agent-{rid}"]
         if agent.get("state") == "stopped":  # its final status made it into the log
             c = agent["counters"]
@@ -73,7 +74,7 @@ def test_loaded_six_robot_run_records_every_stream_or_names_the_gaps(tmp_path: P
                 c["ticks"] + c["zero_commands"]
     # what the log holds matches what the accounting says was recorded (pose = mocap poses)
     for rid in log.config.robot_ids:
-        s = streams[f"{ns}/mocap/{rid}"]
+        s = streams[f"{ns}/mocap"]
         assert log.topic_counts.get(f"/robots/{rid}/pose", 0) == s["recorded"]
     # and the verdict agrees with the numbers
     assert comp["complete"] == (not comp["streams_below_threshold"] and comp["covers_duration"])

@@ -119,18 +119,24 @@ def _garbage(keys: wire.KeySpace) -> list[tuple[str, bytes]]:
     junk = [b"", b"\x00", os.urandom(64), b"FD\x01", b"FD\x07\x01" + os.urandom(40),
             b"\xff" * 70_000, nan_pose, nan_cmd]
     out: list[tuple[str, bytes]] = []
+    out += [(keys.mocap, j) for j in junk]
     for rid in ("1", "2", "3", "42", "0", "abc", "-1"):
-        for key in (keys.mocap(rid), keys.out(rid), keys.truth(rid)):
+        for key in (keys.out(rid), keys.truth(rid)):
             out += [(key, j) for j in junk]
     # well-formed records in the wrong place: wrong id in the body, unknown ids, wrong type
     cmd2 = wire.encode(wire.Command(2, 1, 1, 0.0, 0.0, 0.3, 1.0))
+    pose5 = wire.encode(wire.MocapPose(1, 99, 0.0, 0.0, 5.0, 5.0, 0.0))
     out += [(keys.out(1), wire.encode_output(cmd2)),
             (keys.out(1), wire.encode(wire.Command(1, 1, 1, 0.0, 0.0, 0.3, 1.0))),  # bare
             (keys.out(1), wire.encode_output(
                 wire.encode(wire.MocapPose(1, 1, 0.0, 0.0, 5.0, 5.0, 0.0)))),
             (keys.out(1), wire.encode_output(cmd2, cmd2)),
-            (keys.mocap(2), wire.encode(wire.MocapPose(1, 99, 0.0, 0.0, 5.0, 5.0, 0.0))),
-            (keys.mocap(42), wire.encode(wire.Command(1, 1, 1, 0.0, 0.0, 0.3, 1.0))),
+            (keys.mocap, wire.encode(wire.MocapPose(1, 99, 0.0, 0.0, 5.0, 5.0, 0.0))),  # bare
+            (keys.mocap, wire.encode_mocap_frame([pose5, pose5])),  # robot 1 twice
+            (keys.mocap, wire.encode_mocap_frame([nan_pose])),  # NaN, not flagged occluded
+            (keys.mocap, wire.encode_mocap_frame([pose5])[:-1]),  # cut short
+            (keys.mocap, wire.encode_mocap_frame([wire.encode(wire.MocapPose(
+                42, 99, 0.0, 0.0, 5.0, 5.0, 0.0))])),  # no such robot
             (keys.out(9), b"x" * 10)]
     for proc in ("agent-1", "bridge-1", "mocap", "recorder", "zzz"):
         out += [(keys.status(proc), j) for j in junk]

@@ -79,7 +79,7 @@ def test_dragged_robot_waits_for_lambda2_below_alpha_bar(tmp_path: Path) -> None
 
 @dataclass
 class FrameWatch(RecordTap):
-    """Robot 1's mocap frames seen on the test's own session (`keys.mocap(1)`)."""
+    """The mocap frames seen on the test's own session (`keys.mocap`), robot 1's pose."""
 
     expected: wire.MsgType = wire.MsgType.MOCAP_POSE
 
@@ -131,7 +131,7 @@ def test_real_time_run_agrees_with_the_simulator_within_the_timing_bound(tmp_pat
     try:
         mon, run = next(gen)
         watch = FrameWatch()
-        sub = mon.session.declare_subscriber(mon.keys.mocap(1), watch.on_sample)
+        sub = mon.session.declare_subscriber(mon.keys.mocap, watch.on_sample)
         rc = finish(run, 90)
         sub.undeclare()
     finally:
@@ -224,7 +224,7 @@ def test_estop_stops_every_robot_and_the_run_survives(tmp_path: Path) -> None:
     try:
         mon, run = next(gen)
         watch = FrameWatch()
-        sub = mon.session.declare_subscriber(mon.keys.mocap(1), watch.on_sample)
+        sub = mon.session.declare_subscriber(mon.keys.mocap, watch.on_sample)
         wait_for(lambda: all(mon.driving(i, 0.05) for i in (1, 2, 3)), 40,
                  "all three robots driving")
         # Releases differ by up to a second or so (message timing): give the last one 0.5 s of

@@ -44,15 +44,15 @@ def test_a_recorder_behind_its_channel_stops_and_writes_its_footer(
         recorder = rec_mod.Recorder(rs, keys, cfg, out, stop=stop)
         worker = threading.Thread(target=recorder.run, daemon=True)
         worker.start()
-        pub = flood.declare_publisher(keys.mocap(1))
+        pub = flood.declare_publisher(keys.mocap)
         t0 = time.monotonic()
         frame = 0
         # 3 s of a flood far beyond what one message per 10 ms loop drains: the FIFO stays
         # full across several of the recorder's 0.5 s status puts.
         while time.monotonic() - t0 < 3.0:
             for _ in range(20):
-                pub.put(wire.encode(wire.MocapPose(1, frame, frame * 0.01, time.time(),
-                                                   0.0, 0.0, 0.0)))
+                pub.put(wire.encode_mocap_frame([wire.encode(wire.MocapPose(
+                    1, frame, frame * 0.01, time.time(), 0.0, 0.0, 0.0))]))
                 frame += 1
             time.sleep(0.005)
         t_stop = time.monotonic()

@@ -150,11 +150,11 @@ def test_acl_is_keyed_on_common_names_never_zids(fleet_dir: Path) -> None:
     assert rules["agent-3-publish"]["key_exprs"] == [
         "fiedler/k/agent/3/out", "fiedler/k/status/agent-3"]
     assert rules["operator-publish"]["key_exprs"] == ["fiedler/k/estop"]
-    assert rules["mocap-publish"]["key_exprs"][0] == "fiedler/k/mocap/*"
+    assert rules["mocap-publish"]["key_exprs"][0] == "fiedler/k/mocap"
     # nobody but the mocap publishes poses, nobody but the operator an estop
     for rid, r in rules.items():
         if rid.endswith("-publish") and rid != "mocap-publish":
-            assert not any("/mocap/" in k for k in r["key_exprs"]), rid
+            assert not any(k.endswith("/mocap") or k.endswith("/**") for k in r["key_exprs"]), rid
         if rid.endswith("-publish") and rid != "operator-publish":
             assert "fiedler/k/estop" not in r["key_exprs"], rid
 
@@ -231,8 +231,8 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
             now = time.time()
             att.put(keys.out(4), wire.encode_output(wire.encode(wire.Command(
                 4, 10**6 + n, 10**6 + n, now, now, 0.3, 0.0))))
-            att.put(keys.mocap(4), wire.encode(wire.MocapPose(4, 10**6 + n, now, now, 5.0,
-                                                              5.0, 0.0)))
+            att.put(keys.mocap, wire.encode_mocap_frame([wire.encode(wire.MocapPose(
+                4, 10**6 + n, now, now, 5.0, 5.0, 0.0))]))
             att.put(keys.out(1), wire.encode_output(None, wire.encode(wire.AgentState(
                 1, n, 10**6, now, now, 5.0, 5.0, 0.0, (1e9,) * 5, 1e9, True))))
             att.put(keys.estop, wire.encode(wire.Estop(True, now)))

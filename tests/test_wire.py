@@ -101,7 +101,8 @@ def test_status_must_be_a_json_object_naming_its_key() -> None:
 
 def test_key_space_classifies_every_key() -> None:
     k = KEYS
-    assert k.classify(k.mocap(3)) == (wire.MsgType.MOCAP_POSE, "3")
+    assert k.classify(k.mocap) == (wire.MsgType.MOCAP_FRAME, "")
+    assert k.classify(k.ns + "/mocap/3") == (None, None)  # before one frame for the fleet
     assert k.classify(k.out(2)) == (wire.MsgType.OUTPUT, "2")
     assert k.classify(k.ns + "/agent/2/state") == (None, None)  # before one Output per frame
     assert k.classify(k.truth(1)) == (wire.MsgType.TRUE_POSE, "1")
@@ -243,3 +244,34 @@ def test_a_bad_view_is_rejected_only_where_it_is_read() -> None:
     assert wire.decode(nan_pose, wire.MsgType.AGENT_STATE, 3, KNOWN, (0.0, 0.0, 3.0)) \
         == (None, "nonfinite")
     assert wire.state_view_count(b"\x00" * 3) == 0
+
+
+def test_mocap_frame_carries_every_robot_and_each_agent_decodes_only_its_own() -> None:
+    poses = [wire.MocapPose(1, 40, 0.4, 0.41, 1.0, 2.0, 0.5),
+             wire.MocapPose(2, 40, 0.4, 0.41, math.nan, math.nan, math.nan, occluded=True),
+             wire.MocapPose(3, 40, 0.4, 0.41, -1.0, 0.0, 3.0)]
+    frame = wire.encode_mocap_frame([wire.encode(p) for p in poses])
+    assert len(frame) == wire.HEADER.size + 2 + 3 * (len(wire.encode(poses[0])) - 4)
+    got = wire.decode_samples(KEYS, KEYS.mocap, frame, KNOWN)
+    assert got[0] == poses[0] and got[2] == poses[2] and got[1].occluded  # type: ignore[union-attr]
+    assert wire.mocap_frame_pose(frame, 3, KNOWN) == (poses[2], None)
+    assert wire.mocap_frame_pose(frame, 2, KNOWN)[0].occluded  # type: ignore[union-attr]
+    assert wire.mocap_frame_pose(wire.encode_mocap_frame([]), 3, KNOWN) == (None, "absent")
+
+
+def test_mocap_frame_framing_and_entries_are_checked_apart() -> None:
+    good = wire.encode(wire.MocapPose(1, 40, 0.4, 0.41, 1.0, 2.0, 0.5))
+    bad = wire.encode(wire.MocapPose(3, 2**50, 0.4, 0.41, 1.0, 2.0, 0.5))  # frame out of range
+    frame = wire.encode_mocap_frame([good, bad])
+    rejects = wire.RejectCounter()
+    assert [p.robot_id for p in wire.mocap_frame_poses(frame, KNOWN, rejects)] == [1]
+    assert rejects.as_dict() == {"mocap_pose.range": 1}  # one bad entry costs only itself
+    assert wire.mocap_frame_pose(frame, 1, KNOWN)[1] is None
+    assert wire.mocap_frame_pose(frame, 3, KNOWN) == (None, "range")
+    for payload, reason in [(wire.encode_mocap_frame([good, good]), "repeat"),
+                            (frame[:-1], "size"), (frame + b"\0", "size"),
+                            (frame[:4] + b"\x05\x00" + frame[6:], "size"), (good, "type")]:
+        assert wire.mocap_frame_pose(payload, 1, KNOWN) == (None, reason), reason
+        r = wire.RejectCounter()
+        assert wire.mocap_frame_poses(payload, KNOWN, r) == []
+        assert r.as_dict() == {f"mocap_frame.{reason}": 1}

@@ -96,6 +96,27 @@ def test_decode_never_raises_and_accepts_only_bounded_records(case):
         _within(rec)
 
 
+FRAME_SEEDS = [(wire.MsgType.MOCAP_FRAME, None, wire.encode_mocap_frame([
+    wire.encode(wire.MocapPose(1, 120, 1.2, 1.7e9, 0.5, -0.2, 0.1)),
+    wire.encode(wire.MocapPose(2, 120, 1.2, 1.7e9, math.nan, math.nan, math.nan, occluded=True)),
+    wire.encode(wire.MocapPose(3, 120, 1.2, 1.7e9, -0.5, 0.2, 3.0))]))]
+
+
+@given(mutated(FRAME_SEEDS))
+def test_a_mutated_mocap_frame_never_raises_and_yields_only_bounded_poses(case):
+    _, _, data = case
+    poses = wire.mocap_frame_poses(data, KNOWN)
+    assert len({p.robot_id for p in poses}) == len(poses) <= 3
+    for p in poses:
+        _within(p)
+    for rid in KNOWN:
+        rec, reason = wire.mocap_frame_pose(data, rid, KNOWN)
+        assert (rec is None) != (reason is None)
+        if rec is not None:
+            assert rec.robot_id == rid
+            _within(rec)
+
+
 @given(mutated(OUTPUT_SEEDS))
 def test_a_mutated_output_never_raises_and_yields_only_bounded_records(case):
     """An agent Output is split, then each part decoded alone: no mutation of the framing or

@@ -211,16 +211,16 @@ def grants(cfg: ExperimentConfig, keys: wire.KeySpace) -> dict[str, Grants]:
     for rid in cfg.robot_ids:
         g[f"agent-{rid}"] = Grants(
             publish=(keys.out(rid), keys.status(f"agent-{rid}")),
-            read=(keys.mocap(rid), keys.out("*")),
+            read=(keys.mocap, keys.out("*")),
             token=keys.alive("agent", rid))
         g[f"bridge-{rid}"] = Grants(
             publish=(keys.truth(rid), keys.status(f"bridge-{rid}"), keys.estop_ack(rid)),
-            read=(keys.out(rid), keys.estop, keys.mocap(rid)),
+            read=(keys.out(rid), keys.estop, keys.mocap),
             token=keys.alive("bridge", rid))
         g[f"vcreate-{rid}"] = Grants(
             publish=(keys.truth(rid), keys.status(f"vcreate-{rid}")), read=(),
             token=keys.alive("vcreate", rid))
-    g["mocap"] = Grants(publish=(f"{ns}/mocap/*", keys.status("mocap")),
+    g["mocap"] = Grants(publish=(keys.mocap, keys.status("mocap")),
                         read=(f"{ns}/sim/truth/*",), token=keys.alive("mocap", "0"))
     g["emulator"] = Grants(publish=(keys.status("emulator"),),
                            read=(f"{ns}/sim/truth/*", keys.status("mocap")))

@@ -83,7 +83,7 @@ MAX_MISSING_TRACKED = 100_000
 """Sequence numbers remembered as missing over all streams (beyond: counted, not listed)."""
 
 _TOPIC_OF_KIND = {
-    "mocap": "/robots/{id}/pose",
+    "mocap": "/robots/all/pose",  # one MocapFrame: every robot's pose
     "out": "/robots/{id}/command",  # an agent Output: its command, state and diagnostics
     "truth": "/robots/{id}/true_pose",
     "status": "/processes/{id}/status",
@@ -226,7 +226,7 @@ def stream_topic(keys: Any, key: str) -> tuple[str | None, int | None]:
     mtype, chunk = keys.classify(key)
     if mtype is None or chunk is None:
         return None, None
-    kind = {"MOCAP_POSE": "mocap", "OUTPUT": "out", "TRUE_POSE": "truth",
+    kind = {"MOCAP_FRAME": "mocap", "OUTPUT": "out", "TRUE_POSE": "truth",
             "STATUS": "status"}.get(mtype.name)
     if kind is None:
         return None, None

@@ -98,8 +98,7 @@ def zenoh_config(
         _insert(cfg, "transport/link/tx/queue/size", dict.fromkeys(_PRIORITIES, TX_QUEUE_BATCHES))
         # Zenoh reassembles messages of up to 1 GiB by default: a flood of huge samples would
         # sit in a process's memory before any fiedler code could reject it. No fiedler
-        # payload exceeds wire.MAX_SAMPLE_BYTES (≈ 34 kB: an agent Output with a full
-        # link-state view and the largest Diag).
+        # payload exceeds wire.MAX_SAMPLE_BYTES (≈ 51 kB: a MocapFrame of 999 robots).
         _insert(cfg, "transport/link/rx/max_message_size", MAX_MESSAGE_BYTES)
     if security is not None:
         from fiedler.agent.net.security import check_endpoints, tls_config
@@ -113,7 +112,7 @@ def zenoh_config(
 
 TX_QUEUE_BATCHES = 16
 MAX_MESSAGE_BYTES = 64 * 1024
-"""[B] largest Zenoh message a fiedler process accepts (fiedler's largest: ≈ 34 kB)."""
+"""[B] largest Zenoh message a fiedler process accepts (fiedler's largest: ≈ 51 kB)."""
 _PRIORITIES = ("control", "real_time", "interactive_high", "interactive_low", "data_high", "data",
                "data_low", "background")
 

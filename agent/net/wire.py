@@ -9,7 +9,8 @@ Key space (``<ns>`` = ``fiedler/<fleet>``; ``<id>`` = robot id as decimal, 1..99
 ======================================  ==============  =================================
 key                                     record          published by
 ======================================  ==============  =================================
-``<ns>/mocap/<id>``                     MocapPose       mocap adapter, every frame
+``<ns>/mocap``                          MocapFrame      mocap adapter, every frame: one
+                                                        MocapPose per robot
 ``<ns>/agent/<id>/out``                 Output          agent, after every tick: its Command,
                                                         AgentState and (at diag_hz) Diag
 ``<ns>/sim/truth/<id>``                 TruePose        loopback bridge (simulation only)
@@ -19,7 +20,8 @@ key                                     record          published by
 ``<ns>/alive/<role>/<id>``              liveliness      agent | bridge | mocap | recorder
 ======================================  ==============  =================================
 
-One Output per agent and frame, not a message per record: every message a process receives
+One MocapFrame per frame for the fleet and one Output per agent and frame, not a message per
+record: every message a process receives
 costs it 70–85 µs of CPU whatever its size (docs/runtime-facts.md §7), and the bridge, the peers
 and the recorder each take the part they need (`split_output`).
 
@@ -51,8 +53,6 @@ MAX_PAYLOAD_BYTES = HEADER.size + 64 + 26 * 999 + 256  # a full link-state view 
 MAX_OUTPUT_BYTES = HEADER.size + 1 + 3 * 2 + MAX_PAYLOAD_BYTES + 64 + HEADER.size + 10 \
     + MAX_JSON_BYTES
 """[B] an Output: a Command, the largest AgentState and the largest Diag."""
-MAX_SAMPLE_BYTES = max(MAX_PAYLOAD_BYTES, MAX_OUTPUT_BYTES)
-"""[B] the largest payload any fiedler key carries."""
 ROLES = ("agent", "bridge", "mocap", "recorder", "vcreate")
 
 
@@ -66,6 +66,7 @@ class MsgType(IntEnum):
     DIAG = 7
     ESTOP_ACK = 8
     OUTPUT = 9
+    MOCAP_FRAME = 10
 
 
 # ----------------------------------------------------------------------------- records
@@ -187,6 +188,10 @@ Record = MocapPose | AgentState | Command | TruePose | Estop | Status | Diag | E
 # ----------------------------------------------------------------------------- structs
 
 _MOCAP = struct.Struct("<HBQdd3d")
+MAX_FRAME_POSES = 999
+MAX_MOCAP_FRAME_BYTES = HEADER.size + 2 + MAX_FRAME_POSES * _MOCAP.size
+MAX_SAMPLE_BYTES = max(MAX_PAYLOAD_BYTES, MAX_OUTPUT_BYTES, MAX_MOCAP_FRAME_BYTES)
+"""[B] the largest payload any fiedler key carries (a MocapFrame of 999 robots: ≈ 51 kB)."""
 _STATE = struct.Struct("<HBQQdd3d5dd")
 _ROUND = struct.Struct("<Q2d5d2d5dH")  # round, x(r), s(r), x(r−1), s(r−1), view entries
 _VIEW = struct.Struct("<Hqdd")  # robot id, stamp (mocap frame), x, y
@@ -339,64 +344,6 @@ _ENCODERS = {
 }
 
 
-_OUTPUT_COUNT = struct.Struct("<B")
-_OUTPUT_LEN = struct.Struct("<H")
-OUTPUT_PARTS = (MsgType.COMMAND, MsgType.AGENT_STATE, MsgType.DIAG)
-"""What an Output may carry, at most one of each (a Command in all but a lockstep re-send)."""
-
-
-def encode_output(*parts: bytes | None) -> bytes:
-    """One agent frame as one payload: the encoded records given (None skipped), in order."""
-    body = [p for p in parts if p is not None]
-    out = [_head(MsgType.OUTPUT), _OUTPUT_COUNT.pack(len(body))]
-    for p in body:
-        out += [_OUTPUT_LEN.pack(len(p)), p]
-    return b"".join(out)
-
-
-def split_output(payload: bytes) -> tuple[dict[MsgType, bytes] | None, str | None]:
-    """An Output's parts by record type, each still to be decoded, or (None, reason).
-
-    Only the framing is checked here (size, header, part lengths, part types, no repeats,
-    no trailing bytes); each part is then validated by `decode` as if it came alone.
-    """
-    n = len(payload)
-    if n < HEADER.size + 1 or n > MAX_OUTPUT_BYTES:
-        return None, "size"
-    magic, version, mtype = HEADER.unpack_from(payload)
-    if magic != MAGIC:
-        return None, "magic"
-    if version != VERSION:
-        return None, "version"
-    if mtype != MsgType.OUTPUT:
-        return None, "type"
-    count = payload[HEADER.size]
-    if not 1 <= count <= len(OUTPUT_PARTS):
-        return None, "size"
-    at = HEADER.size + 1
-    parts: dict[MsgType, bytes] = {}
-    for _ in range(count):
-        if at + 2 > n:
-            return None, "size"
-        (size,) = _OUTPUT_LEN.unpack_from(payload, at)
-        at += 2
-        if size < HEADER.size or at + size > n:
-            return None, "size"
-        part = payload[at:at + size]
-        at += size
-        ptype = part[3]
-        if ptype not in _OUTPUT_TYPES:
-            return None, "type"
-        if _OUTPUT_TYPES[ptype] in parts:
-            return None, "repeat"
-        parts[_OUTPUT_TYPES[ptype]] = part
-    if at != n:
-        return None, "size"
-    return parts, None
-
-
-_OUTPUT_TYPES = {int(t): t for t in OUTPUT_PARTS}
-
 
 # ----------------------------------------------------------------------------- keys
 
@@ -419,8 +366,9 @@ class KeySpace:
     def all(self) -> str:
         return f"{self.ns}/**"
 
-    def mocap(self, rid: int | str) -> str:
-        return f"{self.ns}/mocap/{rid}"
+    @property
+    def mocap(self) -> str:
+        return f"{self.ns}/mocap"
 
     def out(self, rid: int | str) -> str:
         return f"{self.ns}/agent/{rid}/out"
@@ -454,8 +402,8 @@ class KeySpace:
             return None, None
         parts = key[len(prefix):].split("/")
         match parts:
-            case ["mocap", rid]:
-                return MsgType.MOCAP_POSE, rid
+            case ["mocap"]:
+                return MsgType.MOCAP_FRAME, ""
             case ["agent", rid, "out"]:
                 return MsgType.OUTPUT, rid
             case ["sim", "truth", rid]:
@@ -764,6 +712,10 @@ def decode_samples(
         key_id = chunk
     elif mtype is MsgType.ESTOP:
         key_id = None
+    elif mtype is MsgType.MOCAP_FRAME:
+        from fiedler.agent.net.frames import mocap_frame_poses
+
+        return mocap_frame_poses(payload, known_ids, rejects)  # type: ignore[return-value]
     else:
         key_id = parse_id(chunk, known_ids)
         if key_id is None:
@@ -771,6 +723,8 @@ def decode_samples(
                 rejects.add(kind, "unknown_id")
             return []
     if mtype is MsgType.OUTPUT:
+        from fiedler.agent.net.frames import split_output
+
         parts, reason = split_output(payload)
         if parts is None:
             if rejects is not None:
@@ -788,3 +742,18 @@ def decode_samples(
         else:
             out.append(rec)
     return out
+
+
+# The composite messages (Output, MocapFrame) live in agent/net/frames.py, built from the
+# records above; `wire.encode_output` etc. resolve there on first use (PEP 562), so either
+# module may be imported first.
+_FRAMES = frozenset({"OUTPUT_PARTS", "encode_output", "split_output", "encode_mocap_frame",
+                     "mocap_frame_pose", "mocap_frame_poses"})
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FRAMES:
+        from fiedler.agent.net import frames
+
+        return getattr(frames, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

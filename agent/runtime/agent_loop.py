@@ -316,7 +316,7 @@ class AgentLoop:
         # thread hand-over (a context switch and a GIL transfer) less per message.
         direct = zenoh.handlers.Callback
         self._declared.append(s.declare_subscriber(
-            k.mocap(self.rid), direct(self.inbox.on_mocap, indirect=False)))
+            k.mocap, direct(self.inbox.on_mocap, indirect=False)))
         # allowed_origin REMOTE: not our own state back (each agent has its own session), which
         # was one callback and one key.peer reject per frame.
         self._declared.append(s.declare_subscriber(
@@ -450,11 +450,10 @@ class AgentLoop:
 
     def _accept_frame(self, data: bytes) -> wire.MocapPose | None:
         """The frame to tick on, or None: rejected, a re-sent or late frame, or occluded."""
-        rec, reason = wire.decode(data, wire.MsgType.MOCAP_POSE, self.rid, self.known)
+        rec, reason = wire.mocap_frame_pose(data, self.rid, self.known)
         if rec is None:
             self.rejects.add("mocap", reason or "unknown")
             return None
-        assert isinstance(rec, wire.MocapPose)
         n = rec.frame
         if n == self.last_frame and self.last_out is not None:
             # Lockstep stall recovery: the mocap re-sent a frame; re-send our answer, and our
