@@ -199,7 +199,8 @@ def bench_start() -> None:
 
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        kind = "cmd" if key.endswith("/out") else "mocap" if key.endswith("/mocap") else None
+        kind = ("cmd" if key.endswith(("/out", "/cmd"))
+                else "mocap" if key.endswith("/mocap") else None)
         if kind:
             with lock:
                 first.setdefault(kind, time.perf_counter())

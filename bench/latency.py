@@ -190,7 +190,7 @@ def main() -> None:
                     lat.append(t - t0)
                     agent_side.append(rec.t_pub - rec.t_capture)
 
-    sub = reader.declare_subscriber(keys.out("*"), direct(on_cmd))
+    sub = reader.declare_subscriber(f"{keys.ns}/agent/*/*", direct(on_cmd))  # out and cmd
     rt = zenoh.Priority.REAL_TIME
     pub = session.declare_publisher(keys.mocap, express=True, priority=rt)
     procs = [subprocess.Popen(

@@ -90,7 +90,7 @@ class BridgeService:
         self.session = session
         self.keys = keys
         self.rid = robot_id
-        self._out_key = keys.out(robot_id)
+        self._out_keys = (keys.out(robot_id), keys.cmd(robot_id))
         self.backend = backend
         self.known = known_ids
         self.deadman_s = deadman_s
@@ -173,8 +173,9 @@ class BridgeService:
         direct = zenoh.handlers.Callback
         # indirect=False: the hand-over (a deque append under a lock) runs on Zenoh's receive
         # thread, not on a helper Python thread of its own: one context switch less per frame.
-        self._declared.append(s.declare_subscriber(
-            k.out(self.rid), direct(self._on_sample, indirect=False)))
+        for key in self._out_keys:
+            self._declared.append(s.declare_subscriber(
+                key, direct(self._on_sample, indirect=False)))
         self._declared.append(s.declare_subscriber(
             k.estop, direct(self._on_estop, indirect=False)))
         if self.lockstep:
@@ -279,7 +280,7 @@ class BridgeService:
 
     def _handle(self, key: str, data: bytes, t_recv: float) -> None:
         rec: wire.Record | None
-        if key == self._out_key:
+        if key in self._out_keys:
             rec = self._command_of(data)
         elif key == self.keys.mocap:  # lockstep: which frame is out (our own entry only)
             rec, reason = wire.mocap_frame_pose(data, self.rid, self.known)

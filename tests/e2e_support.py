@@ -124,7 +124,7 @@ class Monitor(StatusBoard):
 @dataclass
 class RecordTap:
     """Every record of one type that a test's subscriber hears on `.../<robot id>` keys, or
-    on agent Output keys `.../agent/<robot id>/out` (their part of that type), or in the
+    on agent Output keys `.../agent/<robot id>/out|cmd` (their part of that type), or in the
     fleet's MocapFrames on `.../mocap` (every robot's pose), through the callback `on_sample`,
     stamped with this process's monotonic clock on arrival."""
 
@@ -141,7 +141,7 @@ class RecordTap:
                 for p in poses:
                     self.rows.setdefault(p.robot_id, []).append((t, p))
             return
-        if key.endswith("/out"):
+        if key.endswith("/out") or key.endswith("/cmd"):
             rid = int(key.rsplit("/", 2)[-2])
             parts, _ = wire.split_output(data)
             data = (parts or {}).get(self.expected, b"")

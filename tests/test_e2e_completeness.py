@@ -69,9 +69,10 @@ def test_loaded_six_robot_run_records_every_stream_or_names_the_gaps(tmp_path: P
         agent = last[f"agent-{rid}"]
         if agent.get("state") == "stopped":  # its final status made it into the log
             c = agent["counters"]
-            # one Output per tick and per zero command
-            assert streams[f"{ns}/agent/{rid}/out"]["expected"] == \
-                c["ticks"] + c["zero_commands"]
+            # one Output per tick and per zero command, on `out` (with a state) or `cmd`
+            sent = sum(streams.get(f"{ns}/agent/{rid}/{k}", {}).get("expected", 0)
+                       for k in ("out", "cmd"))
+            assert sent == c["ticks"] + c["zero_commands"]
     # what the log holds matches what the accounting says was recorded (pose = mocap poses)
     for rid in log.config.robot_ids:
         s = streams[f"{ns}/mocap"]

@@ -121,7 +121,7 @@ def _garbage(keys: wire.KeySpace) -> list[tuple[str, bytes]]:
     out: list[tuple[str, bytes]] = []
     out += [(keys.mocap, j) for j in junk]
     for rid in ("1", "2", "3", "42", "0", "abc", "-1"):
-        for key in (keys.out(rid), keys.truth(rid)):
+        for key in (keys.out(rid), keys.cmd(rid), keys.truth(rid)):
             out += [(key, j) for j in junk]
     # well-formed records in the wrong place: wrong id in the body, unknown ids, wrong type
     cmd2 = wire.encode(wire.Command(2, 1, 1, 0.0, 0.0, 0.3, 1.0))

@@ -151,7 +151,7 @@ def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: P
     tap = RecordTap(wire.MsgType.COMMAND)  # robot 1's commands as they arrive here
     try:
         mon, run = next(gen)
-        sub = mon.session.declare_subscriber(mon.keys.out(1), tap.on_sample)
+        sub = mon.session.declare_subscriber(f"{mon.keys.ns}/agent/1/*", tap.on_sample)
         wait_for(lambda: mon.driving(1, 0.05), 40, "robot 1 driving")
         pid = fleet_pids(run.fleet)["agent-1"]
         os.kill(pid, signal.SIGSTOP)

@@ -148,7 +148,7 @@ def test_acl_is_keyed_on_common_names_never_zids(fleet_dir: Path) -> None:
         assert set(subject) == {"id", "cert_common_names"}, subject
     rules = {r["id"]: r for r in acl["rules"]}
     assert rules["agent-3-publish"]["key_exprs"] == [
-        "fiedler/k/agent/3/out", "fiedler/k/status/agent-3"]
+        "fiedler/k/agent/3/out", "fiedler/k/agent/3/cmd", "fiedler/k/status/agent-3"]
     assert rules["operator-publish"]["key_exprs"] == ["fiedler/k/estop"]
     assert rules["mocap-publish"]["key_exprs"][0] == "fiedler/k/mocap"
     # nobody but the mocap publishes poses, nobody but the operator an estop

@@ -210,12 +210,12 @@ def grants(cfg: ExperimentConfig, keys: wire.KeySpace) -> dict[str, Grants]:
     g: dict[str, Grants] = {}
     for rid in cfg.robot_ids:
         g[f"agent-{rid}"] = Grants(
-            publish=(keys.out(rid), keys.status(f"agent-{rid}")),
+            publish=(keys.out(rid), keys.cmd(rid), keys.status(f"agent-{rid}")),
             read=(keys.mocap, keys.out("*")),
             token=keys.alive("agent", rid))
         g[f"bridge-{rid}"] = Grants(
             publish=(keys.truth(rid), keys.status(f"bridge-{rid}"), keys.estop_ack(rid)),
-            read=(keys.out(rid), keys.estop, keys.mocap),
+            read=(keys.out(rid), keys.cmd(rid), keys.estop, keys.mocap),
             token=keys.alive("bridge", rid))
         g[f"vcreate-{rid}"] = Grants(
             publish=(keys.truth(rid), keys.status(f"vcreate-{rid}")), read=(),

@@ -84,7 +84,10 @@ MAX_MISSING_TRACKED = 100_000
 
 _TOPIC_OF_KIND = {
     "mocap": "/robots/all/pose",  # one MocapFrame: every robot's pose
-    "out": "/robots/{id}/command",  # an agent Output: its command, state and diagnostics
+    # an agent's Outputs: with a state (and its command, diagnostics) on `out`; the frames
+    # between two states (state_every > 1) and zero commands on `cmd`
+    "out": "/robots/{id}/estimator",
+    "cmd": "/robots/{id}/command",
     "truth": "/robots/{id}/true_pose",
     "status": "/processes/{id}/status",
 }
@@ -226,7 +229,7 @@ def stream_topic(keys: Any, key: str) -> tuple[str | None, int | None]:
     mtype, chunk = keys.classify(key)
     if mtype is None or chunk is None:
         return None, None
-    kind = {"MOCAP_FRAME": "mocap", "OUTPUT": "out", "TRUE_POSE": "truth",
+    kind = {"MOCAP_FRAME": "mocap", "OUTPUT": key.rsplit("/", 1)[-1], "TRUE_POSE": "truth",
             "STATUS": "status"}.get(mtype.name)
     if kind is None:
         return None, None

@@ -11,8 +11,11 @@ key                                     record          published by
 ======================================  ==============  =================================
 ``<ns>/mocap``                          MocapFrame      mocap adapter, every frame: one
                                                         MocapPose per robot
-``<ns>/agent/<id>/out``                 Output          agent, after every tick: its Command,
-                                                        AgentState and (at diag_hz) Diag
+``<ns>/agent/<id>/out``                 Output          agent, after a tick on a frame that
+                                                        sends states: Command, AgentState
+                                                        and (at diag_hz) Diag
+``<ns>/agent/<id>/cmd``                 Output          agent, after every other tick: Command
+                                                        (and Diag), for its bridge only
 ``<ns>/sim/truth/<id>``                 TruePose        loopback bridge (simulation only)
 ``<ns>/status/<process>``               Status          every process, a few Hz
 ``<ns>/estop``                          Estop           the operator (fiedler estop, run)
@@ -373,6 +376,10 @@ class KeySpace:
     def out(self, rid: int | str) -> str:
         return f"{self.ns}/agent/{rid}/out"
 
+    def cmd(self, rid: int | str) -> str:
+        """An agent's Outputs without a state (state_every > 1): the peers never hear them."""
+        return f"{self.ns}/agent/{rid}/cmd"
+
     def truth(self, rid: int | str) -> str:
         return f"{self.ns}/sim/truth/{rid}"
 
@@ -404,7 +411,7 @@ class KeySpace:
         match parts:
             case ["mocap"]:
                 return MsgType.MOCAP_FRAME, ""
-            case ["agent", rid, "out"]:
+            case ["agent", rid, "out" | "cmd"]:
                 return MsgType.OUTPUT, rid
             case ["sim", "truth", rid]:
                 return MsgType.TRUE_POSE, rid

@@ -291,6 +291,7 @@ class AgentLoop:
         self.last_frame = -1
         self.last_pose_mono = -math.inf
         self.last_out: bytes | None = None  # the Output of the last frame ticked
+        self.last_out_state = False  # ... it carried a state (sent on `out`, else on `cmd`)
         self.last_state: bytes | None = None  # the last AgentState sent
         self.prev_state: bytes | None = None  # the one before it
         self.last_status = -math.inf
@@ -308,9 +309,13 @@ class AgentLoop:
         # One message per frame for the bridge, the peers and the recorder (wire.OUTPUT).
         self.pub_out = declare_logged_publisher(s, k.out(self.rid), rate_hz=hz, priority=rt,
                                                 express=True)
+        # Frames that send no state: the Output goes to a key the peers do not subscribe to,
+        # so they hear one message per state_every frames (Zenoh filters at the sender).
+        self.pub_cmd = declare_logged_publisher(s, k.cmd(self.rid), rate_hz=hz, priority=rt,
+                                                express=True)
         self.pub_status = declare_logged_publisher(s, k.status(f"agent-{self.rid}"),
                                                    rate_hz=rt_cfg.status_hz)
-        self._declared += [self.pub_out, self.pub_status]
+        self._declared += [self.pub_out, self.pub_cmd, self.pub_status]
         # indirect=False: the Inbox callbacks (a deque append under a lock, no Zenoh calls) run
         # on Zenoh's receive thread instead of being forwarded to a helper Python thread: one
         # thread hand-over (a context switch and a GIL transfer) less per message.
@@ -464,7 +469,7 @@ class AgentLoop:
             for st in (self.prev_state, self.last_state):
                 if st is not None:
                     self.pub_out.put(wire.encode_output(st))
-            self.pub_out.put(self.last_out)
+            (self.pub_out if self.last_out_state else self.pub_cmd).put(self.last_out)
             return None
         if n < self.last_frame and self.last_frame - n < 100:
             self.counters.late_frames += 1
@@ -544,7 +549,8 @@ class AgentLoop:
             diag_msg = self._encode_diag(
                 wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
         self.last_out = wire.encode_output(cmd, state_msg, diag_msg)
-        self.pub_out.put(self.last_out)
+        self.last_out_state = state_msg is not None
+        (self.pub_out if self.last_out_state else self.pub_cmd).put(self.last_out)
         if state_msg is not None:
             self.prev_state, self.last_state = self.last_state, state_msg
 
@@ -692,7 +698,7 @@ class AgentLoop:
         self.seq += 1
         t_cap = t_capture if math.isfinite(t_capture) else self.wall()
         cmd = wire.Command(self.rid, self.seq, max(frame, 0), t_cap, self.wall(), 0.0, 0.0)
-        self.pub_out.put(wire.encode_output(wire.encode(cmd)))
+        self.pub_cmd.put(wire.encode_output(wire.encode(cmd)))
         self.view.update(v=0.0, omega=0.0)
 
     def status_body(self) -> dict[str, Any]:
