@@ -179,9 +179,8 @@ def main() -> None:
 
     def on_cmd(sample: zenoh.Sample) -> None:
         t = time.perf_counter()
-        parts, _ = wire.split_output(sample.payload.to_bytes())
-        rec, _ = wire.decode((parts or {}).get(wire.MsgType.COMMAND, b""),
-                             wire.MsgType.COMMAND, None)
+        part = wire.output_part(sample.payload.to_bytes(), wire.MsgType.COMMAND)
+        rec, _ = wire.decode(part or b"", wire.MsgType.COMMAND, None)
         if isinstance(rec, wire.Command):
             got_first.set()
             with lock:

@@ -1,8 +1,9 @@
 """The bridge process: one robot's commands from Zenoh to its `DriveBackend`.
 
-`BridgeService.run` (on the calling thread) subscribes to its agent's `<ns>/agent/<id>/out` and
-`<ns>/estop`, takes the Command out of each agent Output (the rest is for peers and the log: never
-decoded here), validates every record (rejects are counted, never raised), and drives the backend:
+`BridgeService.run` (on the calling thread) subscribes to its agent's Outputs
+(`<ns>/agent/<id>/out` and `.../cmd`) and `<ns>/estop`, takes the Command out of each Output (the
+rest is for peers and the log: never decoded here), validates every record (rejects are counted,
+never raised), and drives the backend:
 
 * real-time clock: a fresh valid command is applied at once; when none arrived for
   `deadman_s` [s] (default 0.2) the backend is stopped (counter `deadman_trips`);
@@ -305,11 +306,7 @@ class BridgeService:
 
     def _command_of(self, data: bytes) -> wire.Command | None:
         """The Command part of an agent Output (None: it carries none, or it is rejected)."""
-        parts, reason = wire.split_output(data)
-        if parts is None:
-            self.rejects.add("output", reason or "unknown")
-            return None
-        part = parts.get(wire.MsgType.COMMAND)
+        part = wire.output_part(data, wire.MsgType.COMMAND, self.rejects)
         if part is None:
             return None
         rec, reason = wire.decode(part, wire.MsgType.COMMAND, self.rid, self.known)

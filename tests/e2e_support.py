@@ -143,8 +143,7 @@ class RecordTap:
             return
         if key.endswith("/out") or key.endswith("/cmd"):
             rid = int(key.rsplit("/", 2)[-2])
-            parts, _ = wire.split_output(data)
-            data = (parts or {}).get(self.expected, b"")
+            data = wire.output_part(data, self.expected) or b""
         else:
             rid = int(key.rsplit("/", 1)[-1])
         rec, _ = wire.decode(data, self.expected, rid)

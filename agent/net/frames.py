@@ -70,6 +70,18 @@ def split_output(payload: bytes) -> tuple[dict[wire.MsgType, bytes] | None, str 
 
 _OUTPUT_TYPES = {int(t): t for t in OUTPUT_PARTS}
 
+
+def output_part(payload: bytes, want: wire.MsgType,
+                rejects: wire.RejectCounter | None = None) -> bytes | None:
+    """The `want` part of an Output, still encoded; None when the Output carries none or its
+    framing is rejected (counted as ``output.<reason>``)."""
+    parts, reason = split_output(payload)
+    if parts is None:
+        if rejects is not None:
+            rejects.add("output", reason or "unknown")
+        return None
+    return parts.get(want)
+
 _FRAME_COUNT = struct.Struct("<H")
 _POSE_ID = struct.Struct("<H")
 

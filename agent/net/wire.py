@@ -754,7 +754,8 @@ def decode_samples(
 # The composite messages (Output, MocapFrame) live in agent/net/frames.py, built from the
 # records above; `wire.encode_output` etc. resolve there on first use (PEP 562), so either
 # module may be imported first.
-_FRAMES = frozenset({"OUTPUT_PARTS", "encode_output", "split_output", "encode_mocap_frame",
+_FRAMES = frozenset({"OUTPUT_PARTS", "encode_output", "split_output", "output_part",
+                     "encode_mocap_frame",
                      "mocap_frame_pose", "mocap_frame_poses"})
 
 

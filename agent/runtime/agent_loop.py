@@ -420,13 +420,9 @@ class AgentLoop:
             (*self.own_xy, self.stage.reach + VIEW_SKIP_MARGIN_M)
         for rid, payloads in peers.items():
             for out in payloads:
-                parts, reason = wire.split_output(out)
-                if parts is None:
-                    self.rejects.add("output", reason or "unknown")
-                    continue
-                data = parts.get(wire.MsgType.AGENT_STATE)
+                data = wire.output_part(out, wire.MsgType.AGENT_STATE, self.rejects)
                 if data is None:
-                    continue  # a zero command alone (stopping, occluded, no pose)
+                    continue  # framing rejected (counted), or an Output without a state
                 rec, reason = wire.decode(data, wire.MsgType.AGENT_STATE, rid, self.known, near)
                 if rec is None:
                     self.rejects.add("agent_state", reason or "unknown")
@@ -469,7 +465,7 @@ class AgentLoop:
             for st in (self.prev_state, self.last_state):
                 if st is not None:
                     self.pub_out.put(wire.encode_output(st))
-            (self.pub_out if self.last_out_state else self.pub_cmd).put(self.last_out)
+            self._put_last_out()
             return None
         if n < self.last_frame and self.last_frame - n < 100:
             self.counters.late_frames += 1
@@ -550,7 +546,7 @@ class AgentLoop:
                 wire.Diag(self.rid, n, body if isinstance(body, dict) else {}))
         self.last_out = wire.encode_output(cmd, state_msg, diag_msg)
         self.last_out_state = state_msg is not None
-        (self.pub_out if self.last_out_state else self.pub_cmd).put(self.last_out)
+        self._put_last_out()
         if state_msg is not None:
             self.prev_state, self.last_state = self.last_state, state_msg
 
@@ -644,6 +640,10 @@ class AgentLoop:
             age,
             np.array(ghosts, dtype=float).reshape(-1, 2),
         )
+
+    def _put_last_out(self) -> None:
+        """An Output with a state goes to the peers' key, one without to the bridge's only."""
+        (self.pub_out if self.last_out_state else self.pub_cmd).put(self.last_out)
 
     def _state_frame(self, n: int) -> int:
         """The last frame before n on which states are sent: what lockstep uses at frame n."""
