@@ -53,7 +53,10 @@ def test_websocket_client_receives_live_poses_and_estimates(tmp_path: Path) -> N
             subs: dict[int, str] = {}
             chan_of: dict[int, int] = {}  # subscription id → channel id
             deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and not wanted <= got.keys():
+            # until every wanted topic came, and robot 1's pose twice (what is asserted below):
+            # a subscription re-sent after "Unknown channel ID" can start after the others
+            while time.monotonic() < deadline and not (
+                    wanted <= got.keys() and len(times.get("/robots/1/pose", ())) >= 2):
                 try:
                     frame = ws.recv(timeout=1.0)
                 except TimeoutError:
