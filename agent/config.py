@@ -38,6 +38,11 @@ MAX_TICKS = 1_000_000  # duration_s · rate_hz: 2.8 h at 100 Hz; bounds the simu
 WHEEL_BASE_M = {"create1": 0.258, "create2": 0.235}  # libcreate axleLength
 
 
+PEER_SCOPE_LEAD_S = 0.5
+"""[s] bound on the time from a peer entering peer_scope_m to its first state arriving: the
+rescope period, the subscription's propagation and state_every frames, with room to spare."""
+
+
 class ConfigError(Exception):
     """A configuration file that cannot be used; the message names file, field and problem."""
 
@@ -271,6 +276,13 @@ class RuntimeConfig(_Model):
         description="[s] a peer state computed from a mocap frame older than this "
         "(in frames: round(age·rate_hz)) is not used.",
     )
+    peer_scope_m: NonNegFloat | None = Field(
+        0.5,
+        description="[m] real time: hear a peer's states only while the mocap puts it within "
+        "the estimator's reach (max(rho2, R) + candidate_margin_m) + this; past reach + "
+        "2·this its subscription is dropped, and it is avoided at its mocap position. "
+        "null: hear every peer. Lockstep always hears every peer (docs/decisions.md §24).",
+    )
     own_pose_max_age_s: PositiveFloat = Field(
         0.1, description="[s] without a fresh own mocap pose the agent commands zero."
     )
@@ -428,6 +440,13 @@ class ExperimentConfig(_Model):
                 "iteration uses every neighbour's state of every tick (with states every 2nd "
                 "frame it lost a robot's release under 1 tick of delay and 30 % loss; "
                 "docs/decisions.md §23)")
+        scope = self.runtime.peer_scope_m
+        lead = 2.0 * self.limits.v_max * PEER_SCOPE_LEAD_S
+        if scope is not None and scope < lead:
+            raise ValueError(
+                f"runtime.peer_scope_m = {scope:g} m: two robots at v_max close "
+                f"{lead:g} m in the {PEER_SCOPE_LEAD_S:g} s a new subscription may take to "
+                "bring a peer's first state; use at least that, or null (hear every peer)")
         c_rho1 = self.estimator.consensus_rho1
         if c_rho1 is not None and not c_rho1 < self.control.rho2:
             raise ValueError(f"estimator.consensus_rho1 ({c_rho1}) must be < control.rho2 "

@@ -257,6 +257,10 @@ def test_mocap_frame_carries_every_robot_and_each_agent_decodes_only_its_own() -
     assert wire.mocap_frame_pose(frame, 3, KNOWN) == (poses[2], None)
     assert wire.mocap_frame_pose(frame, 2, KNOWN)[0].occluded  # type: ignore[union-attr]
     assert wire.mocap_frame_pose(wire.encode_mocap_frame([]), 3, KNOWN) == (None, "absent")
+    # every position at once (obstacles, whom to hear): the occluded robot has none
+    assert wire.mocap_frame_xy(frame, KNOWN) == ({1: (1.0, 2.0), 3: (-1.0, 0.0)}, None)
+    assert wire.mocap_frame_xy(frame, frozenset({1})) == ({1: (1.0, 2.0)}, None)
+    assert wire.mocap_frame_xy(frame[:-1], KNOWN) == (None, "size")
 
 
 def test_mocap_frame_framing_and_entries_are_checked_apart() -> None:

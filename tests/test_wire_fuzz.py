@@ -109,6 +109,16 @@ def test_a_mutated_mocap_frame_never_raises_and_yields_only_bounded_poses(case):
     assert len({p.robot_id for p in poses}) == len(poses) <= 3
     for p in poses:
         _within(p)
+    # The fleet's positions (obstacles, whom to hear): bounded, known, and every valid
+    # unoccluded pose among them where it says it is.
+    xy, reason = wire.mocap_frame_xy(data, KNOWN)
+    assert (xy is None) != (reason is None)
+    for rid, (x, y) in (xy or {}).items():
+        assert rid in KNOWN and math.isfinite(x) and math.isfinite(y)
+        assert max(abs(x), abs(y)) <= wire.MAX_POSITION_M
+    for p in poses:
+        if not p.occluded:
+            assert xy is not None and xy[p.robot_id] == (p.x, p.y)
     for rid in KNOWN:
         rec, reason = wire.mocap_frame_pose(data, rid, KNOWN)
         assert (rec is None) != (reason is None)

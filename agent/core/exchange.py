@@ -17,6 +17,7 @@ the simulator's per-agent engine and the agent process run this very class.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -237,3 +238,26 @@ class AgentEstimator:
             view_xy=tuple((vxy[i][0], vxy[i][1]) for i in known),
             view_stamp=tuple(stamps[i] for i in known),
         )
+
+
+def peer_scope(own_xy: tuple[float, float], seen_xy: dict[int, tuple[float, float]],
+               heard: set[int], peers: frozenset[int] | set[int], join_m: float, drop_m: float
+               ) -> tuple[list[int], list[int]]:
+    """Whom to start and stop hearing (docs/decisions.md §24): (join, drop), sorted.
+
+    A peer not heard joins when its last mocap position is within join_m of own_xy, or
+    when none is known (never seen, e.g. occluded from the start: hear it to be safe). A
+    heard peer is dropped only when it is known to be farther than drop_m (≥ join_m, so a
+    peer on the boundary does not flap).
+    """
+    join: list[int] = []
+    drop: list[int] = []
+    ox, oy = own_xy
+    for rid in sorted(peers):
+        p = seen_xy.get(rid)
+        d = math.inf if p is None else math.hypot(p[0] - ox, p[1] - oy)
+        if rid not in heard and (p is None or d <= join_m):
+            join.append(rid)
+        elif rid in heard and p is not None and d > drop_m:
+            drop.append(rid)
+    return join, drop

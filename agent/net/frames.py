@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import struct
 
+import numpy as np
 from fiedler.agent.net import wire
 
 _OUTPUT_COUNT = struct.Struct("<B")
@@ -151,3 +152,30 @@ def mocap_frame_poses(payload: bytes, known_ids: frozenset[int] | None = None,
         else:
             out.append(rec)  # type: ignore[arg-type]
     return out
+
+
+# A MocapFrame's pose bodies as numpy records (the layout of wire._MOCAP, "<HBQdd3d"), so an
+# agent reads the whole fleet's positions in one call, not one struct.unpack per robot.
+_POSE_DTYPE = np.dtype({"names": ["id", "flags", "x", "y"], "formats": ["<u2", "u1", "<f8", "<f8"],
+                        "offsets": [0, 2, 27, 35], "itemsize": wire._MOCAP.size})
+
+
+def mocap_frame_xy(payload: bytes, known_ids: frozenset[int]
+                   ) -> tuple[dict[int, tuple[float, float]] | None, str | None]:
+    """{robot id: (x, y)} of every entry of a MocapFrame that is a known robot, not occluded,
+    finite and within MAX_POSITION_M, or (None, reason) for bad framing. Entries failing
+    those checks are left out (they are no position at all), never fatal."""
+    offsets, reason = _frame_bodies(payload)
+    if offsets is None:
+        return None, reason
+    at = wire.HEADER.size + 2
+    rec = np.frombuffer(payload, dtype=_POSE_DTYPE, count=len(offsets), offset=at)
+    x, y = rec["x"], rec["y"]
+    with np.errstate(invalid="ignore"):
+        ok = (rec["flags"] == 0) & (np.abs(x) <= wire.MAX_POSITION_M) & (
+            np.abs(y) <= wire.MAX_POSITION_M)
+    out: dict[int, tuple[float, float]] = {}
+    for rid, xi, yi in zip(rec["id"][ok].tolist(), x[ok].tolist(), y[ok].tolist(), strict=True):
+        if rid in known_ids:
+            out[rid] = (xi, yi)
+    return out, None

@@ -756,7 +756,7 @@ def decode_samples(
 # module may be imported first.
 _FRAMES = frozenset({"OUTPUT_PARTS", "encode_output", "split_output", "output_part",
                      "encode_mocap_frame",
-                     "mocap_frame_pose", "mocap_frame_poses"})
+                     "mocap_frame_pose", "mocap_frame_poses", "mocap_frame_xy"})
 
 
 def __getattr__(name: str) -> Any:

@@ -35,7 +35,7 @@ import numpy as np
 import zenoh
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
-from fiedler.agent.core.exchange import AgentEstimator, PeerMessage
+from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, peer_scope
 from fiedler.agent.core.tick import agent_tick, health_names, initial_agent_state
 from fiedler.agent.net import wire
 from fiedler.agent.net.plain_json import json_clean
@@ -48,6 +48,7 @@ VIEW_SKIP_MARGIN_M = 0.25  # [m] beyond the stage's reach before a peer's view g
 PEER_HISTORY = 8  # states kept per peer (lockstep needs n−1 while n may already be in)
 MOCAP_QUEUE = 16  # own mocap frames kept when the tick falls behind (oldest dropped)
 IDLE_WAIT_S = 0.05  # [s] wake-up period without mocap frames (status, stop flag, pose age)
+SCOPE_EVERY = 10  # own frames between reviews of whom we hear (config.PEER_SCOPE_LEAD_S)
 
 
 Liveness = tuple[int, bool]  # (robot id, alive)
@@ -174,6 +175,8 @@ class AgentCounters:
     stale_frames: int = 0  # own mocap frames older than frame_max_age_s: zero command
     views_skipped: int = 0  # peer views not parsed: the sender stood out of reach
     views_redecoded: int = 0  # ... and parsed after all: we had moved into its reach
+    scope_joined: int = 0  # peers subscribed to as they came within peer_scope_m
+    scope_dropped: int = 0  # ... and dropped as they went past 2·peer_scope_m
     frame_age_max_s: float = 0.0
     tick_ms_max: float = 0.0
 
@@ -278,6 +281,12 @@ class AgentLoop:
         self.inbox.on_frame = on_frame
         self.stage = AgentEstimator(self.params, cfg.robot_ids, stage_settings(cfg),
                                     self.state.est)
+        # Real time: only peers the mocap puts near are heard (docs/decisions.md §24). Lockstep
+        # waits for every live peer's state of every frame, so it hears them all.
+        self.scope = None if self.lockstep else cfg.runtime.peer_scope_m
+        self.peer_subs: dict[int, Any] = {}  # scoped: one subscriber per peer heard
+        self.seen_xy: dict[int, tuple[float, float]] = {}  # every robot's last mocap position
+        self.last_scope = -math.inf  # own frame of the last review of whom we hear
         # decoded, not yet handed to the stage; with the payload when its view was skipped
         self.pending: list[tuple[wire.AgentState, bytes | None]] = []
         self.own_xy: tuple[float, float] | None = None  # at the last frame ticked
@@ -322,11 +331,15 @@ class AgentLoop:
         direct = zenoh.handlers.Callback
         self._declared.append(s.declare_subscriber(
             k.mocap, direct(self.inbox.on_mocap, indirect=False)))
-        # allowed_origin REMOTE: not our own state back (each agent has its own session), which
-        # was one callback and one key.peer reject per frame.
-        self._declared.append(s.declare_subscriber(
-            k.out("*"), direct(self.inbox.on_peer_state, indirect=False),
-            allowed_origin=zenoh.Locality.REMOTE))
+        if self.scope is None:
+            # allowed_origin REMOTE: not our own state back (each agent has its own session),
+            # which was one callback and one key.peer reject per frame.
+            self._declared.append(s.declare_subscriber(
+                k.out("*"), direct(self.inbox.on_peer_state, indirect=False),
+                allowed_origin=zenoh.Locality.REMOTE))
+        else:  # every peer until the first mocap frame says who is near
+            for rid in sorted(self.known - {self.rid}):
+                self._hear(rid)
         self._declared.append(
             s.liveliness().declare_subscriber(
                 k.alive_all("agent"), self.inbox.on_liveliness, history=True
@@ -337,7 +350,40 @@ class AgentLoop:
                 k.alive_all("recorder"), self._on_recorder, history=True))
         self.token = s.liveliness().declare_token(k.alive("agent", self.rid))
 
+    def _hear(self, rid: int) -> None:
+        """Subscribe to one peer's Outputs with states: Zenoh then sends them only here."""
+        self.peer_subs[rid] = self.session.declare_subscriber(
+            self.keys.out(rid), zenoh.handlers.Callback(self.inbox.on_peer_state, indirect=False))
+
+    def _rescope(self, own_xy: tuple[float, float]) -> None:
+        """Hear the peers the mocap puts within reach + peer_scope_m, drop those past
+        reach + 2·peer_scope_m; a dropped peer's states are forgotten, and from now on it is
+        avoided where the mocap sees it (_peer_arrays), never where it last said it was."""
+        assert self.scope is not None
+        reach = self.stage.reach
+        join, drop = peer_scope(own_xy, self.seen_xy, set(self.peer_subs),
+                                self.known - {self.rid}, reach + self.scope,
+                                reach + 2.0 * self.scope)
+        for rid in join:
+            self._hear(rid)
+            self.counters.scope_joined += 1
+        for rid in drop:
+            self._undeclare(self.peer_subs.pop(rid))
+            self.peers.forget(rid)
+            self.peers.last_xy.pop(rid, None)
+            self.counters.scope_dropped += 1
+
+    @staticmethod
+    def _undeclare(ent: Any) -> None:
+        try:
+            ent.undeclare()
+        except zenoh.ZError as err:  # pragma: no cover - session already closing
+            log.debug("undeclare failed: %s", err)
+
     def undeclare(self) -> None:
+        for sub in self.peer_subs.values():
+            self._undeclare(sub)
+        self.peer_subs.clear()
         for ent in reversed(self._declared):
             try:
                 ent.undeclare()
@@ -440,6 +486,11 @@ class AgentLoop:
             return
         n = rec.frame
         self.last_pose_mono = t_recv
+        seen, _ = wire.mocap_frame_xy(data, self.known)  # framing already checked by the pose
+        self.seen_xy.update(seen or {})
+        if self.scope is not None and n - self.last_scope >= SCOPE_EVERY:
+            self.last_scope = n
+            self._rescope((rec.x, rec.y))
         stale = not self.lockstep and self._stale(rec, t_recv)
         if self.lockstep:
             self._wait_for_peers(self._state_frame(n))
@@ -568,6 +619,7 @@ class AgentLoop:
             "omega": om, "n_neighbors": int(diag.n_neighbors),
             "peers_used": [int(i) for i in ids], "msg_age_frames": age,
             "obstacles": int(obstacles.shape[0]),
+            "peers_heard": len(self.peer_subs) if self.scope is not None else len(self.known) - 1,
         }
 
     def _stale(self, rec: wire.MocapPose, t_recv: float) -> bool:
@@ -631,8 +683,13 @@ class AgentLoop:
             xy.append((st.x, st.y))
             est.append(st.est)
             age = max(age, n - st.frame)
-        used = set(ids)
-        ghosts = [p for r, p in sorted(self.peers.last_xy.items()) if r not in used]
+        # Obstacles: the robots not used, where the mocap last saw them (a peer's last state
+        # would be a ghost of where it stood). Scoped, that is every robot not heard; else the
+        # peers once heard (a dead agent's robot, stopped by its bridge, stays avoided).
+        used = {*ids, self.rid}
+        cand = {*self.peers.last_xy, *self.seen_xy} if self.scope is not None \
+            else set(self.peers.last_xy)
+        ghosts = [self.seen_xy.get(r) or self.peers.last_xy[r] for r in sorted(cand - used)]
         return (
             np.array(ids, dtype=int),
             np.array(xy, dtype=float).reshape(-1, 2),
