@@ -22,14 +22,17 @@ def estimator_gains(est: EstimatorConfig) -> EstimatorGains:
 
 
 def tick_params(cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
-    """Parameters for a batch of robots; validates the estimator gains (EstimatorGainError)."""
+    """Parameters for a batch of robots; validates the Yang estimator's gains when it runs
+    (estimator.kind yang; EstimatorGainError)."""
     c, est = cfg.control, cfg.estimator
     robots = [cfg.robot(i) for i in robot_ids]
     n = len(cfg.robots)
     gains = estimator_gains(est)
     lambda2_max = est.lambda2_max or float(n)
     lambda_max = est.lambda_max or float(n)
-    validate_gains(gains, dt=cfg.dt / est.substeps, lambda2_max=lambda2_max, lambda_max=lambda_max)
+    if est.kind == "yang":  # link state runs no iteration: its gains would bind nothing
+        validate_gains(gains, dt=cfg.dt / est.substeps, lambda2_max=lambda2_max,
+                       lambda_max=lambda_max)
     return TickParams(
         robot_ids=tuple(robot_ids),
         goals=np.array([r.goal if r.goal is not None else (0.0, 0.0) for r in robots], float),

@@ -31,20 +31,17 @@ from fiedler.agent.report.verdict import completeness
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def ring(n: int, rate: float, seconds: float, state_every: int = 2) -> dict:
+def ring(n: int, rate: float, seconds: float, state_every: int = 2,
+         peer_scope: float | None = 0.5) -> dict:
     radius = max(0.9, 0.5 * n / np.pi)  # ≥ 1 m between neighbours on the ring for large n
     robots = []
     for i in range(n):
         a = 2 * np.pi * i / n
         x, y = float(radius * np.cos(a)), float(radius * np.sin(a))
         robots.append({"id": i + 1, "start": {"x": x, "y": y, "theta_deg": 0.0}, "goal": [x, y]})
-    # The default estimator gains are validated against λ2 ≤ N and reject N > 7. On this ring
-    # (spacing ≥ 1 m, ρ2 = 2.3 m) a robot has at most 4 neighbours, weights ≤ 1, so
-    # λ2 ≤ N/(N−1)·min degree ≤ 4·N/(N−1) ≤ 6 for N ≥ 3 and λ_max ≤ 2·max degree ≤ 8:
-    # declare those bounds instead.
-    est = {"lambda2_max": 6.5, "lambda_max": 8.0} if n > 6 else {}
     return {"name": f"capacity{n}", "robots": robots, "rate_hz": rate, "duration_s": seconds,
-            "control": {"rho1": 0.7, "rho2": 2.3}, "estimator": est, "state_every": state_every}
+            "control": {"rho1": 0.7, "rho2": 2.3}, "state_every": state_every,
+            "runtime": {"peer_scope_m": peer_scope}}
 
 
 def stock_readable(path: Path) -> int | None:
@@ -96,10 +93,11 @@ def per_role(stats: dict[int, dict], role: str) -> tuple[float | None, float | N
             float(np.mean(rss)) / 2**20 if rss else None)
 
 
-def run_one(n: int, rate: float, seconds: float, state_every: int = 2) -> dict:
+def run_one(n: int, rate: float, seconds: float, state_every: int = 2,
+            peer_scope: float | None = 0.5) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"fiedler-cap{n}-"))
     cfg = tmp / "ring.yaml"
-    cfg.write_text(yaml.safe_dump(ring(n, rate, seconds, state_every)))
+    cfg.write_text(yaml.safe_dump(ring(n, rate, seconds, state_every, peer_scope)))
     out = tmp / "run.mcap"
     t0 = time.monotonic()
     psutil.cpu_percent(None)
@@ -141,6 +139,7 @@ def run_one(n: int, rate: float, seconds: float, state_every: int = 2) -> dict:
     missed = {rid: max(0, span - t) / span for rid, t in ticks.items()}
     overflow = sum(int(final.get(f"agent-{rid}", {}).get("counters", {})
                        .get("mocap_overflow", 0)) for rid in range(1, n + 1))
+    heard = [final.get(f"agent-{rid}", {}).get("peers_heard") for rid in range(1, n + 1)]
     log = read_log(out)
     dt = 1.0 / rate
     rec_missing = {rid: 1 - len(np.unique(np.rint(r.command.t / dt))) / span
@@ -153,6 +152,7 @@ def run_one(n: int, rate: float, seconds: float, state_every: int = 2) -> dict:
         "n": n, "processes": 2 * n, "rc": rc, "wall_s": round(time.monotonic() - t0, 1),
         "frames": span, "expected_frames": round(seconds * rate),
         "missed_max_pct": 100 * max(missed.values()),
+        "peers_heard_max": max((h for h in heard if h is not None), default=None),
         "mocap_overflow_total": overflow,
         "recorder_missing_max_pct": 100 * max(rec_missing.values()),
         "log_complete": bool(comp["complete"]), "log_min_fraction": comp["min_fraction"],
@@ -172,9 +172,12 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--state-every", type=int, default=2,
                     help="agents send states every n-th frame (configs/formation.yaml: 2)")
+    ap.add_argument("--peer-scope", default="0.5",
+                    help="runtime.peer_scope_m [m], or 'none' to hear every peer")
     args = ap.parse_args()
+    scope = None if args.peer_scope.lower() in ("none", "null") else float(args.peer_scope)
     for n in args.robots:
-        r = run_one(n, args.rate, args.seconds, args.state_every)
+        r = run_one(n, args.rate, args.seconds, args.state_every, scope)
         print(json.dumps(r), flush=True)
 
 

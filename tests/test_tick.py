@@ -356,9 +356,12 @@ def test_robots_are_sorted_by_id_and_estimator_gains_are_validated():
     data["robots"] = list(reversed(data["robots"]))
     cfg = parse_config(data)
     assert cfg.robot_ids == [1, 2, 3, 4]
-    bad = make_cfg(estimator={"k1": 6.0})  # k1/k2 = 3 < N = 4
+    bad = make_cfg(estimator={"kind": "yang", "k1": 6.0})  # k1/k2 = 3 < N = 4
     with pytest.raises(EstimatorGainError, match="k1/k2"):
         fleet_params(bad)
+    # Link state runs no Yang iteration, so those gains bind nothing (issue 19): a fleet
+    # larger than the gains allow is not refused for them.
+    assert fleet_params(make_cfg(estimator={"kind": "linkstate", "k1": 6.0})).kind == "linkstate"
 
 
 def test_shipped_configs_load():
