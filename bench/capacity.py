@@ -27,6 +27,7 @@ import psutil
 import yaml
 from fiedler.agent.log.reader import read_log
 from fiedler.agent.report.verdict import completeness
+from fiedler.agent.runtime.forking import child_role
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,7 +69,9 @@ def sample(proc: psutil.Process, stop: threading.Event, out: dict[int, dict]) ->
             try:
                 with p.oneshot():
                     cpu = p.cpu_times()
-                    row = out.setdefault(c.pid, {"role": p.cmdline()[3], "samples": []})
+                    found = child_role(c.pid)
+                    role = found[0] if found else p.cmdline()[3]
+                    row = out.setdefault(c.pid, {"role": role, "samples": []})
                     row["samples"].append((time.monotonic(), cpu.user + cpu.system,
                                            p.memory_info().rss))
             except (psutil.Error, IndexError):

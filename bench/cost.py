@@ -26,9 +26,12 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from fiedler.agent.runtime.forking import child_role
+
 ROOT = Path(__file__).resolve().parents[1]
 CLK = os.sysconf("SC_CLK_TCK")
 CGROUP = Path("/sys/fs/cgroup/cpu")
+FORKED_NAMES = {"agent", "bridge", "vcreate", "mocap", "recorder", "emulator"}
 
 
 def _stat(path: str) -> tuple[str, float] | None:
@@ -53,7 +56,8 @@ def _rss_mb(pid: int) -> float:
 
 
 def children(fleet: str) -> dict[int, str]:
-    """pid → role name ("agent-3", "bridge-1", "mocap", "record") of the fleet's processes."""
+    """pid → role name ("agent-3", "bridge-1", "mocap", "record") of the fleet's processes,
+    exec'd (by command line) or forked from `fiedler run` (by /proc comm name)."""
     out: dict[int, str] = {}
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
@@ -62,13 +66,12 @@ def children(fleet: str) -> dict[int, str]:
             argv = Path(f"/proc/{entry}/cmdline").read_bytes().decode(errors="replace").split("\0")
         except OSError:
             continue
-        if "fiedler.agent.cli" not in argv or fleet not in argv:
+        if fleet not in argv:
             continue
-        role = argv[argv.index("fiedler.agent.cli") + 1]
-        if role == "run":
-            continue
-        rid = argv[argv.index("--id") + 1] if "--id" in argv else ""
-        out[int(entry)] = f"{role}-{rid}" if rid else role
+        found = child_role(entry)
+        if found is not None:
+            role, rid = found
+            out[int(entry)] = f"{role}-{rid}" if rid else role
     return out
 
 
@@ -84,7 +87,9 @@ def snapshot(pids: dict[int, str]) -> dict[int, dict[str, float]]:
         for tid in tids:
             st = _stat(f"/proc/{pid}/task/{tid}/stat")
             if st is not None:
-                threads[st[0].rstrip("0123456789-")] += st[1]
+                name = st[0].rstrip("0123456789-")
+                # a forked child's Python threads carry its name (agent-3), not "python"
+                threads["python" if name in FORKED_NAMES else name] += st[1]
         tot = _stat(f"/proc/{pid}/stat")
         if tot is not None:
             threads["_total"] = tot[1]

@@ -22,6 +22,7 @@ import numpy as np
 import zenoh
 from fiedler.agent.net import wire
 from fiedler.agent.net.transport import free_tcp_ports
+from fiedler.agent.runtime.forking import child_role
 
 CONFIGS = Path(__file__).parent / "configs"
 REPO = Path(__file__).resolve().parents[1]
@@ -37,7 +38,9 @@ def wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
 
 
 def fleet_pids(fleet: str) -> dict[str, int]:
-    """Live child processes of a fleet's run (by their command line): name → pid."""
+    """Live child processes of a fleet's run: name ("agent-3", "record", "mocap") → pid. A
+    child is found by its command line (exec'd) or its /proc comm name (forked from `fiedler
+    run`, whose command line it shares), and the fleet's name on that command line."""
     out: dict[str, int] = {}
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
@@ -50,13 +53,12 @@ def fleet_pids(fleet: str) -> dict[str, int]:
                     continue
         except OSError:
             continue
-        args = [a.decode(errors="replace") for a in argv]
-        if "fiedler.agent.cli" not in args or fleet not in args:
+        if fleet.encode() not in argv:
             continue
-        role = args[args.index("fiedler.agent.cli") + 1]
-        if role == "run":
-            continue  # the orchestrator itself, not one of its children
-        rid = args[args.index("--id") + 1] if "--id" in args else ""
+        found = child_role(entry)
+        if found is None:
+            continue  # the orchestrator itself, or not fiedler
+        role, rid = found
         out[f"{role}-{rid}" if rid else role] = int(entry)
     return out
 

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
-from e2e_support import REPO, StatusBoard, TruthTap, fleet_pids, kill_fleet, plain_config, wait_for
+from e2e_support import REPO, StatusBoard, TruthTap, kill_fleet, plain_config, wait_for
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
@@ -174,14 +174,13 @@ class Heard:
             self.n += 1
 
 
-def _rendezvous(fleet: str) -> list[str]:
-    """The run's own listen endpoints (recorder and mocap), from their command lines."""
-    eps = []
-    for name in ("record", "mocap"):
-        pid = fleet_pids(fleet)[name]
-        argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
-        eps.append(argv[argv.index("--listen") + 1])
-    return eps
+def _rendezvous(out: Path) -> list[str]:
+    """The run's own listen endpoints (recorder and mocap), from their command lines in the
+    run's roster (logs/children.json: forked children share the orchestrator's /proc cmdline)."""
+    roster = out.with_name(out.stem + "_report") / "logs" / "children.json"
+    wait_for(roster.is_file, 30, "the run's roster")
+    argv = {row["name"]: row["argv"] for row in json.loads(roster.read_text())}
+    return [argv[name][argv[name].index("--listen") + 1] for name in ("recorder", "mocap")]
 
 
 def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
@@ -207,7 +206,7 @@ def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
     outsiders: list[tuple[str, zenoh.Session, Heard]] = []
     try:
         wait_for(lambda: tap.status("mocap").get("frame", -1) > 100, 60, "the secured run")
-        rdv = _rendezvous(fleet)
+        rdv = _rendezvous(out)
         # 1. outsiders: plain TCP, TLS without a certificate, a certificate of another CA
         plain = [e.replace("tls/", "tcp/") for e in rdv]
         for what, s in (

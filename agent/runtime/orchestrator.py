@@ -61,6 +61,7 @@ from fiedler.agent.net import wire
 from fiedler.agent.net.estop import EstopSender
 from fiedler.agent.net.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 from fiedler.agent.report import verdict
+from fiedler.agent.runtime import forking
 from fiedler.agent.runtime.signals import DUMP_SIGNAL, signal_event
 from fiedler.agent.runtime.status_view import status_table
 from rich.console import Console
@@ -124,6 +125,13 @@ def die_with_parent(parent_pid: int) -> Any:
             os._exit(1)
 
     return arm
+
+
+def fork_children(opts: RunOptions) -> bool:
+    """Fork preloaded children (agent/runtime/forking.py) unless another interpreter was asked
+    for or FIEDLER_CHILDREN=exec: then each child is a fresh `python -m fiedler.agent.cli`."""
+    return (hasattr(os, "fork") and opts.python == sys.executable
+            and os.environ.get("FIEDLER_CHILDREN", "fork") != "exec")
 
 
 class StartError(RuntimeError):
@@ -348,8 +356,10 @@ class Fleet:
     """The running children: start, watch, stop in order."""
 
     def __init__(self, children: list[Child],
-                 on_bridge_death: Callable[[Child, float], None] | None = None) -> None:
+                 on_bridge_death: Callable[[Child, float], None] | None = None,
+                 fork: bool = False) -> None:
         self.children = children
+        self.fork = fork  # fork preloaded children (agent/runtime/forking.py), else exec
         self.pgid: int | None = None
         self.on_bridge_death = on_bridge_death
         self.watchdogs: list[threading.Thread] = []
@@ -363,19 +373,29 @@ class Fleet:
         producer died (the message names the log to read).
         """
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        if self.fork:
+            forking.preload()
         for c in self.children:
             if c.role == "agent" and before_agents is not None:
                 before_agents()
                 before_agents = None
+                if self.fork:
+                    forking.preload(forking.PRELOAD_AGENTS)
             if c.needs is not None:
                 self._wait_path(c.needs, stop)
             c.log_path.parent.mkdir(parents=True, exist_ok=True)
-            with c.log_path.open("wb") as logf:
-                c.proc = subprocess.Popen(
-                    c.argv, stdin=subprocess.DEVNULL, stdout=logf, stderr=subprocess.STDOUT,
-                    env=env, process_group=0 if self.pgid is None else self.pgid,
-                    preexec_fn=die_with_parent(os.getpid()),
-                )
+            if self.fork:
+                c.proc = forking.fork_child(  # type: ignore[assignment]
+                    c.argv, c.name, c.log_path, pgid=self.pgid,
+                    arm=die_with_parent(os.getpid()), env=env)
+            else:
+                with c.log_path.open("wb") as logf:
+                    c.proc = subprocess.Popen(
+                        c.argv, stdin=subprocess.DEVNULL, stdout=logf,
+                        stderr=subprocess.STDOUT, env=env,
+                        process_group=0 if self.pgid is None else self.pgid,
+                        preexec_fn=die_with_parent(os.getpid()),
+                    )
             if self.pgid is None:
                 self.pgid = c.proc.pid
             log.info("started %s (pid %d)", c.name, c.proc.pid)
@@ -384,6 +404,17 @@ class Fleet:
                                      name=f"watchdog-{c.name}")
                 t.start()
                 self.watchdogs.append(t)
+        self._write_roster()
+
+    def _write_roster(self) -> None:
+        """logs/children.json: each child's name, pid and command line, the way to tell the
+        processes apart when they were forked (their /proc cmdline is the orchestrator's)."""
+        rows = [{"name": c.name, "role": c.role, "pid": c.proc.pid, "argv": c.argv}
+                for c in self.children if c.proc is not None]
+        if rows:
+            path = self.children[0].log_path.parent / "children.json"
+            with contextlib.suppress(OSError):
+                path.write_text(json.dumps(rows, indent=1))
 
     def _watch_bridge(self, c: Child) -> None:
         """The watchdog below a bridge: blocks in waitpid, so a death is seen at once."""
@@ -511,7 +542,8 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
                           f"{jit_cache.numba_cache_dir()})")
 
     emergency = Emergency()
-    fleet = Fleet(children, on_bridge_death=emergency.on_bridge_death)
+    fleet = Fleet(children, on_bridge_death=emergency.on_bridge_death,
+                  fork=fork_children(opts))
     # SIGHUP: the terminal of `fiedler run` closed; the children are in their own process
     # group (no SIGHUP for them), so the run stops them in order as for Ctrl-C.
     signals = signal_event((signal.SIGINT, signal.SIGTERM, signal.SIGHUP))
@@ -524,21 +556,35 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     # scouting/delay (0.5 s) for them on the critical path. It connects when they come up
     # (retry, and gossip tells them of its own endpoint); it only watches until then.
     zc.insert_json5("scouting/delay", "0")
-    session = zenoh.open(zc)
-    sender = EstopSender(session, keys, frozenset(cfg.robot_ids))
+    session: zenoh.Session | None = None
+    sender: EstopSender | None = None
+    ents: list[Any] = []
+
+    def open_watch() -> zenoh.Session:
+        # Opened once every child is forked: a forked child must not inherit Zenoh's runtime
+        # threads, which the first session starts (agent/runtime/forking.py). Liveliness with
+        # history: tokens declared before this subscription are seen too.
+        nonlocal sender
+        sess = zenoh.open(zc)
+        sender = EstopSender(sess, keys, frozenset(cfg.robot_ids))
+        ents.extend([
+            sess.declare_subscriber(f"{keys.ns}/status/*", watch.on_status),
+            sess.liveliness().declare_subscriber(f"{keys.ns}/alive/**", watch.on_alive,
+                                                 history=True),
+        ])
+        emergency.estop = fleet_estop
+        return sess
 
     def fleet_estop(dead: str) -> None:
+        assert sender is not None
         alive = frozenset(r for r in cfg.robot_ids if f"bridge-{r}" != dead)
         result = sender.send(True, wait_for=alive)
         log.error("%s", result.describe())
         with emergency.lock:
             emergency.estop_results.append(result.describe())
 
-    emergency.estop = fleet_estop
-    ents = [
-        session.declare_subscriber(f"{keys.ns}/status/*", watch.on_status),
-        session.liveliness().declare_subscriber(f"{keys.ns}/alive/**", watch.on_alive),
-    ]
+    if not fleet.fork:
+        session = open_watch()
     deaths: list[dict[str, Any]] = []
     outcome = "incomplete"
     t_start = time.monotonic()
@@ -549,15 +595,19 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
             console.print(f"[red]the fleet did not start: {escape(str(err))}[/]")
             outcome = "start-failed"
         else:
+            if session is None:
+                session = open_watch()
             outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console,
                                  emergency)
     finally:
         fleet.stop_all(fast=interrupted.is_set() or outcome != "done")
         emergency.estop = None  # the session closes next
-        sender.close()
+        if sender is not None:
+            sender.close()
         for e in ents:
             e.undeclare()
-        close_session(session)
+        if session is not None:
+            close_session(session)
         signals.__exit__(None, None, None)
         if link_dir is not None:
             shutil.rmtree(link_dir, ignore_errors=True)
