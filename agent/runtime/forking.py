@@ -22,6 +22,7 @@ import contextlib
 import gc
 import importlib
 import os
+import runpy
 import signal
 import subprocess
 import sys
@@ -30,6 +31,7 @@ import time
 import traceback
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 PR_SET_NAME = 15  # prctl(2): the calling thread's name, /proc/<pid>/comm (16 bytes with NUL)
 CLI_MODULE = "fiedler.agent.cli"
@@ -159,10 +161,10 @@ def _child(cli_args: list[str], name: str, log_fd: int, null_fd: int, pgid: int 
         _set_name(name)
         gc.unfreeze()
         sys.argv = ["fiedler", *cli_args]
-        from fiedler.agent.cli.main import main
-
         try:
-            main()
+            # what `python -m fiedler.agent.cli …` runs, by name as exec would: the CLI is a
+            # layer above this one (docs/architecture.md)
+            runpy.run_module(CLI_MODULE, run_name="__main__", alter_sys=True)
             code = 0
         except SystemExit as ex:
             code = ex.code if isinstance(ex.code, int) else (0 if ex.code is None else 1)
@@ -185,13 +187,48 @@ def _max_fd() -> int:
 
 def _set_name(name: str) -> None:
     """/proc/<pid>/comm: what `ps -o comm`, `top` and the benchmarks show for this child."""
-    try:
-        import ctypes
+    import ctypes
 
+    if _PRCTL is not None:
+        buf = ctypes.create_string_buffer(name.encode()[:15])
+        _PRCTL(PR_SET_NAME, ctypes.addressof(buf), 0, 0, 0)
+
+
+# Linux prctl(2): deliver this signal to the child when the parent (thread) that forked it dies.
+PR_SET_PDEATHSIG = 1
+ORPHAN_SIGNAL = signal.SIGTERM  # a child's own SIGTERM handler zeroes its robot, then exits
+
+
+def _libc_prctl() -> Any:
+    """prctl from libc, resolved once in the parent (the forked child must not import)."""
+    import ctypes
+
+    try:
         libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
+        fn = libc.prctl
+    except (OSError, AttributeError):  # not Linux: the final killpg is all there is
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_PRCTL = _libc_prctl()
+
+
+def die_with_parent(parent_pid: int) -> Any:
+    """A Popen preexec_fn: the child gets ORPHAN_SIGNAL when `fiedler run` dies, however it
+    dies (SIGKILL, OOM, a crash). Checks the parent after arming, for the race where it died
+    between fork and prctl. PR_SET_PDEATHSIG survives exec (cleared only for set-uid files)."""
+    prctl, signum = _PRCTL, int(ORPHAN_SIGNAL)
+
+    def arm() -> None:
+        if prctl is not None:
+            prctl(PR_SET_PDEATHSIG, signum, 0, 0, 0)
+        if os.getppid() != parent_pid:
+            os._exit(1)
+
+    return arm
 
 
 def child_role(pid: int | str) -> tuple[str, str] | None:

@@ -62,6 +62,7 @@ from fiedler.agent.net.estop import EstopSender
 from fiedler.agent.net.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 from fiedler.agent.report import verdict
 from fiedler.agent.runtime import forking
+from fiedler.agent.runtime.forking import die_with_parent
 from fiedler.agent.runtime.signals import DUMP_SIGNAL, signal_event
 from fiedler.agent.runtime.status_view import status_table
 from rich.console import Console
@@ -88,43 +89,6 @@ END_SLACK_S = 0.5  # [s] the mocap's first frame reaches us up to a status perio
 END_SLACK_FRACTION = 0.2
 END_GRACE_S = 2.0  # [s] real time: the run ends this long after its duration, done or not
 LINK_TIMEOUT_S = 30.0  # [s] for a virtual Create's pty link to appear (imports + session)
-
-
-# Linux prctl(2): deliver this signal to the child when the parent (thread) that forked it dies.
-PR_SET_PDEATHSIG = 1
-ORPHAN_SIGNAL = signal.SIGTERM  # a child's own SIGTERM handler zeroes its robot, then exits
-
-
-def _libc_prctl() -> Any:
-    """prctl from libc, resolved once in the parent (the forked child must not import)."""
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        fn = libc.prctl
-    except (OSError, AttributeError):  # not Linux: the final killpg is all there is
-        return None
-    fn.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
-    fn.restype = ctypes.c_int
-    return fn
-
-
-_PRCTL = _libc_prctl()
-
-
-def die_with_parent(parent_pid: int) -> Any:
-    """A Popen preexec_fn: the child gets ORPHAN_SIGNAL when `fiedler run` dies, however it
-    dies (SIGKILL, OOM, a crash). Checks the parent after arming, for the race where it died
-    between fork and prctl. PR_SET_PDEATHSIG survives exec (cleared only for set-uid files)."""
-    prctl, signum = _PRCTL, int(ORPHAN_SIGNAL)
-
-    def arm() -> None:
-        if prctl is not None:
-            prctl(PR_SET_PDEATHSIG, signum, 0, 0, 0)
-        if os.getppid() != parent_pid:
-            os._exit(1)
-
-    return arm
 
 
 def fork_children(opts: RunOptions) -> bool:
@@ -494,6 +458,47 @@ class Fleet:
                 c.proc.wait(1.0)
 
 
+class OwnSession:
+    """The orchestrator's own Zenoh session: it watches status and liveliness and sends the
+    fleet estop when a bridge dies. Opened once every child is forked: a forked child must not
+    inherit Zenoh's runtime threads, which a process's first session starts
+    (agent/runtime/forking.py); liveliness with history, so tokens declared before are seen."""
+
+    def __init__(self, zc: zenoh.Config, keys: wire.KeySpace, cfg: ExperimentConfig,
+                 watch: Watch, emergency: Emergency) -> None:
+        self.zc, self.keys, self.cfg, self.watch, self.emergency = zc, keys, cfg, watch, emergency
+        self.session: zenoh.Session | None = None
+        self.sender: EstopSender | None = None
+        self.ents: list[Any] = []
+
+    def open(self) -> None:
+        s, ns = zenoh.open(self.zc), self.keys.ns
+        self.session = s
+        self.sender = EstopSender(s, self.keys, frozenset(self.cfg.robot_ids))
+        self.ents = [
+            s.declare_subscriber(f"{ns}/status/*", self.watch.on_status),
+            s.liveliness().declare_subscriber(f"{ns}/alive/**", self.watch.on_alive,
+                                              history=True),
+        ]
+        self.emergency.estop = self.estop
+
+    def estop(self, dead: str) -> None:
+        assert self.sender is not None
+        alive = frozenset(r for r in self.cfg.robot_ids if f"bridge-{r}" != dead)
+        result = self.sender.send(True, wait_for=alive)
+        log.error("%s", result.describe())
+        with self.emergency.lock:
+            self.emergency.estop_results.append(result.describe())
+
+    def close(self) -> None:
+        if self.sender is not None:
+            self.sender.close()
+        for e in self.ents:
+            e.undeclare()
+        if self.session is not None:
+            close_session(self.session)
+
+
 def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     """Run the experiment; returns the process exit code."""
     console = Console(stderr=True)
@@ -556,35 +561,9 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     # scouting/delay (0.5 s) for them on the critical path. It connects when they come up
     # (retry, and gossip tells them of its own endpoint); it only watches until then.
     zc.insert_json5("scouting/delay", "0")
-    session: zenoh.Session | None = None
-    sender: EstopSender | None = None
-    ents: list[Any] = []
-
-    def open_watch() -> zenoh.Session:
-        # Opened once every child is forked: a forked child must not inherit Zenoh's runtime
-        # threads, which the first session starts (agent/runtime/forking.py). Liveliness with
-        # history: tokens declared before this subscription are seen too.
-        nonlocal sender
-        sess = zenoh.open(zc)
-        sender = EstopSender(sess, keys, frozenset(cfg.robot_ids))
-        ents.extend([
-            sess.declare_subscriber(f"{keys.ns}/status/*", watch.on_status),
-            sess.liveliness().declare_subscriber(f"{keys.ns}/alive/**", watch.on_alive,
-                                                 history=True),
-        ])
-        emergency.estop = fleet_estop
-        return sess
-
-    def fleet_estop(dead: str) -> None:
-        assert sender is not None
-        alive = frozenset(r for r in cfg.robot_ids if f"bridge-{r}" != dead)
-        result = sender.send(True, wait_for=alive)
-        log.error("%s", result.describe())
-        with emergency.lock:
-            emergency.estop_results.append(result.describe())
-
+    own = OwnSession(zc, keys, cfg, watch, emergency)
     if not fleet.fork:
-        session = open_watch()
+        own.open()
     deaths: list[dict[str, Any]] = []
     outcome = "incomplete"
     t_start = time.monotonic()
@@ -595,19 +574,14 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
             console.print(f"[red]the fleet did not start: {escape(str(err))}[/]")
             outcome = "start-failed"
         else:
-            if session is None:
-                session = open_watch()
+            if own.session is None:
+                own.open()
             outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console,
                                  emergency)
     finally:
         fleet.stop_all(fast=interrupted.is_set() or outcome != "done")
         emergency.estop = None  # the session closes next
-        if sender is not None:
-            sender.close()
-        for e in ents:
-            e.undeclare()
-        if session is not None:
-            close_session(session)
+        own.close()
         signals.__exit__(None, None, None)
         if link_dir is not None:
             shutil.rmtree(link_dir, ignore_errors=True)
