@@ -536,8 +536,8 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         # After the recorder, mocap and bridges are spawned (they import meanwhile), before
         # any agent: agents load what this compiled instead of compiling it all at once.
         key = hashlib.sha256(cfg.model_dump_json().encode()).hexdigest()
-        if jit_cache.is_warm(key):
-            return
+        if jit_cache.is_warm(key) and not fleet.fork:
+            return  # exec'd agents load the cache themselves; forked ones share this warm-up
         from fiedler.agent.runtime.agent_loop import warm_up
 
         warm_s = warm_up(cfg)
