@@ -1,7 +1,9 @@
 """The agent process loop: one robot's brain on Zenoh (`fiedler agent CONFIG --id K`).
 
 Threads: Zenoh callbacks only hand raw payloads to an `Inbox` (bounded deques under one
-condition variable); everything else (decoding, validation, the tick, publishing) runs on the
+condition variable), and in real time the peers' states wait in Zenoh ring channels that the
+agent's thread drains at each wake-up (no Python on Zenoh's thread per peer message); everything
+else (decoding, validation, the tick, publishing) runs on the
 agent's own thread in `AgentLoop.run`, which wakes on every mocap frame of its robot.
 
 Per mocap frame n (docs/runtime.md, "Agent"):
@@ -285,6 +287,7 @@ class AgentLoop:
         # waits for every live peer's state of every frame, so it hears them all.
         self.scope = None if self.lockstep else cfg.runtime.peer_scope_m
         self.peer_subs: dict[int, Any] = {}  # scoped: one subscriber per peer heard
+        self.rings: list[Any] = []  # real time: subscribers whose channel this thread drains
         self.seen_xy: dict[int, tuple[float, float]] = {}  # every robot's last mocap position
         self.last_scope = -math.inf  # own frame of the last review of whom we hear
         # decoded, not yet handed to the stage; with the payload when its view was skipped
@@ -334,9 +337,11 @@ class AgentLoop:
         if self.scope is None:
             # allowed_origin REMOTE: not our own state back (each agent has its own session),
             # which was one callback and one key.peer reject per frame.
-            self._declared.append(s.declare_subscriber(
-                k.out("*"), direct(self.inbox.on_peer_state, indirect=False),
-                allowed_origin=zenoh.Locality.REMOTE))
+            sub = s.declare_subscriber(k.out("*"), self._peer_handler(len(self.known)),
+                                       allowed_origin=zenoh.Locality.REMOTE)
+            self._declared.append(sub)
+            if not self.lockstep:
+                self.rings.append(sub)
         else:  # every peer until the first mocap frame says who is near
             for rid in sorted(self.known - {self.rid}):
                 self._hear(rid)
@@ -350,10 +355,27 @@ class AgentLoop:
                 k.alive_all("recorder"), self._on_recorder, history=True))
         self.token = s.liveliness().declare_token(k.alive("agent", self.rid))
 
+    def _peer_handler(self, peers: int) -> Any:
+        """Real time: a ring channel per subscriber, drained by this thread at each frame, so
+        no Python runs on Zenoh's receive thread per peer message (the agent's rx CPU fell
+        from 0.36 to 0.20 ms per frame, docs/decisions.md §27); the oldest states go first
+        when a peer floods. Lockstep waits for peers, so their states must wake it: callback."""
+        if self.lockstep:
+            return zenoh.handlers.Callback(self.inbox.on_peer_state, indirect=False)
+        return zenoh.handlers.RingChannel(PEER_HISTORY * peers)
+
     def _hear(self, rid: int) -> None:
         """Subscribe to one peer's Outputs with states: Zenoh then sends them only here."""
-        self.peer_subs[rid] = self.session.declare_subscriber(
-            self.keys.out(rid), zenoh.handlers.Callback(self.inbox.on_peer_state, indirect=False))
+        sub = self.session.declare_subscriber(self.keys.out(rid), self._peer_handler(1))
+        self.peer_subs[rid] = sub
+        self.rings.append(sub)
+
+    def _drain_peers(self) -> None:
+        """The peers' states queued in the ring channels since the last look."""
+        take = self.inbox.on_peer_state
+        for sub in self.rings:
+            while (sample := sub.try_recv()) is not None:
+                take(sample)
 
     def _rescope(self, own_xy: tuple[float, float]) -> None:
         """Hear the peers the mocap puts within reach + peer_scope_m, drop those past
@@ -368,7 +390,9 @@ class AgentLoop:
             self._hear(rid)
             self.counters.scope_joined += 1
         for rid in drop:
-            self._undeclare(self.peer_subs.pop(rid))
+            sub = self.peer_subs.pop(rid)
+            self.rings.remove(sub)
+            self._undeclare(sub)
             self.peers.forget(rid)
             self.peers.last_xy.pop(rid, None)
             self.counters.scope_dropped += 1
@@ -384,6 +408,7 @@ class AgentLoop:
         for sub in self.peer_subs.values():
             self._undeclare(sub)
         self.peer_subs.clear()
+        self.rings.clear()
         for ent in reversed(self._declared):
             try:
                 ent.undeclare()
@@ -403,6 +428,7 @@ class AgentLoop:
             gen = 0
             while not self.stop.is_set():
                 gen = self.inbox.wait(gen, IDLE_WAIT_S)
+                self._drain_peers()
                 mocap, peers, live = self.inbox.take()
                 self._absorb(peers, live)
                 for data, t_recv in mocap:
