@@ -99,7 +99,12 @@ class SimMocapSource:
         self.n = 0
         self.t0: float | None = None
         self._delayed: deque[tuple[float, MocapFrame]] = deque()
-        self.sub = session.declare_subscriber(f"{keys.ns}/sim/truth/*", self._on_truth)
+        # Real time: the true poses wait in a ring channel drained at each frame (no Python on
+        # Zenoh's thread per pose, decisions §27); lockstep waits for them, so they wake it.
+        self.ring = not lockstep
+        self.sub = session.declare_subscriber(
+            f"{keys.ns}/sim/truth/*",
+            zenoh.handlers.RingChannel(64 * len(self.known)) if self.ring else self._on_truth)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         rid = wire.parse_id(str(sample.key_expr).rsplit("/", 1)[-1], self.known)
@@ -112,6 +117,9 @@ class SimMocapSource:
             self.cond.notify_all()
 
     def _drain(self) -> None:
+        if self.ring:
+            while (sample := self.sub.try_recv()) is not None:
+                self._on_truth(sample)
         with self.cond:
             raw = {k: list(v) for k, v in self._raw.items()}
             for v in self._raw.values():
