@@ -124,13 +124,16 @@ def fork_child(argv: list[str], name: str, log_path: Path, *, pgid: int | None,
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):
             stream.flush()  # nothing of the parent's buffers is written twice
-    gc.freeze()  # the parent's objects stay in shared pages (no refcount-driven copy)
+    # Everything the parent holds goes to the permanent generation, in the parent and in the
+    # child, and stays there: the collector never walks it again, so no child pays a full
+    # collection over numba's and numpy's objects at its first gen-2 pass (a pause in every
+    # agent at once, which overran the mocap) nor copies those pages by writing GC headers.
+    gc.freeze()
     pid = os.fork()
     if pid == 0:  # the child: never returns
         _child(cli_args, name, log_fd, null_fd, pgid, arm, env)
     os.close(log_fd)
     os.close(null_fd)
-    gc.unfreeze()
     if pgid is None:
         with contextlib.suppress(OSError):
             os.setpgid(pid, pid)  # as the child does: no race on who runs first
@@ -159,7 +162,6 @@ def _child(cli_args: list[str], name: str, log_fd: int, null_fd: int, pgid: int 
         os.environ.clear()
         os.environ.update(env)
         _set_name(name)
-        gc.unfreeze()
         sys.argv = ["fiedler", *cli_args]
         try:
             # what `python -m fiedler.agent.cli …` runs, by name as exec would: the CLI is a

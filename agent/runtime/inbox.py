@@ -1,0 +1,158 @@
+"""What an agent has heard: the hand-over from Zenoh's threads (`Inbox`) and the agent
+thread's book of its peers (`PeerBook`). Used by agent/runtime/agent_loop.py only."""
+
+from __future__ import annotations
+
+import heapq
+import random
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+from fiedler.agent.net import wire
+
+PEER_HISTORY = 8  # states kept per peer (lockstep needs n−1 while n may already be in)
+MOCAP_QUEUE = 16  # own mocap frames kept when the tick falls behind (oldest dropped)
+
+Liveness = tuple[int, bool]  # (robot id, alive)
+
+
+class Inbox:
+    """Thread-safe handover from Zenoh callback threads to the agent thread."""
+
+    def __init__(self, own_id: int, known_ids: frozenset[int], *,
+                 wake_on_peers: bool = True, faults: Any = None) -> None:
+        self.own_id = own_id
+        # Injected network faults (runtime.faults): each peer message is dropped, or held
+        # until its delivery time, on receipt; seeded per robot so a run can be repeated.
+        self.faults = faults if faults is not None and faults.active else None
+        self.fault_rng = random.Random((faults.seed if faults else 0) * 1000 + own_id)
+        self.delayed: list[tuple[float, int, int, bytes]] = []  # (due, order, rid, payload)
+        self.fault_drops = 0
+        self.fault_delayed = 0
+        self.known_ids = known_ids
+        # Real time: peer states are only read at the next own mocap frame, so they need not
+        # wake the agent thread (5 peers × 100 Hz of wake-ups, each a GIL hand-over, were the
+        # largest cost between frame arrival and command; docs/runtime.md "Benchmarks").
+        # Lockstep waits for them (_wait_for_peers), so there they do wake it.
+        self.wake_on_peers = wake_on_peers
+        self.cond = threading.Condition()
+        self.mocap: deque[tuple[bytes, float]] = deque(maxlen=MOCAP_QUEUE)
+        self.peers: dict[int, deque[bytes]] = {}
+        self.liveliness: deque[tuple[int, bool]] = deque(maxlen=4096)
+        self.mocap_overflow = 0
+        self.key_rejects = 0
+        self.generation = 0
+        self.on_frame: Callable[[], None] | None = None  # told of every own frame, at once
+
+    # -- called on Zenoh threads: no decoding, no Zenoh calls ----------------------------
+    def on_mocap(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()
+        with self.cond:
+            if len(self.mocap) == self.mocap.maxlen:
+                self.mocap_overflow += 1
+            self.mocap.append((data, time.monotonic()))
+            self.generation += 1
+            self.cond.notify_all()
+        if self.on_frame is not None:
+            self.on_frame()
+
+    def on_peer_state(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        parts = key.rsplit("/", 2)  # .../agent/<id>/out
+        rid = wire.parse_id(parts[-2] if len(parts) == 3 else None, self.known_ids)
+        data = sample.payload.to_bytes()
+        with self.cond:
+            if rid is None or rid == self.own_id:
+                self.key_rejects += 1
+                return
+            if self.faults is not None:
+                f = self.faults
+                if self.fault_rng.random() < f.loss:
+                    self.fault_drops += 1
+                    return
+                delay = max(0.0, f.delay_s + self.fault_rng.uniform(-f.jitter_s, f.jitter_s))
+                if delay > 0.0:
+                    self.fault_delayed += 1
+                    heapq.heappush(self.delayed, (time.monotonic() + delay, self.fault_delayed,
+                                                  rid, data))
+                    return
+            self._deliver(rid, data)
+            if self.wake_on_peers:
+                self.generation += 1
+                self.cond.notify_all()
+
+    def _deliver(self, rid: int, data: bytes) -> None:
+        slot = self.peers.get(rid)
+        if slot is None:
+            slot = self.peers[rid] = deque(maxlen=PEER_HISTORY)
+        slot.append(data)
+
+    def on_liveliness(self, sample: zenoh.Sample) -> None:
+        rid = wire.parse_id(str(sample.key_expr).rsplit("/", 1)[-1], self.known_ids)
+        if rid is None:
+            return
+        with self.cond:
+            self.liveliness.append((rid, sample.kind == zenoh.SampleKind.PUT))
+            self.generation += 1
+            self.cond.notify_all()
+
+    # -- called on the agent thread -------------------------------------------------------
+    def take(self) -> tuple[list[tuple[bytes, float]], dict[int, list[bytes]], list[Liveness]]:
+        with self.cond:
+            now = time.monotonic()
+            while self.delayed and self.delayed[0][0] <= now:
+                _, _, rid, data = heapq.heappop(self.delayed)
+                self._deliver(rid, data)
+            mocap = list(self.mocap)
+            self.mocap.clear()
+            peers = {k: list(v) for k, v in self.peers.items() if v}
+            for v in self.peers.values():
+                v.clear()
+            live = list(self.liveliness)
+            self.liveliness.clear()
+        return mocap, peers, live
+
+    def wait(self, generation: int, timeout: float) -> int:
+        """Block until something new arrived after `generation` or timeout [s]."""
+        with self.cond:
+            if self.generation == generation:
+                self.cond.wait(timeout)
+            return self.generation
+
+
+@dataclass
+class PeerBook:
+    """The agent thread's view of its peers: liveliness and the last few decoded states."""
+
+    alive: set[int] = field(default_factory=set)
+    states: dict[int, deque[wire.AgentState]] = field(default_factory=dict)
+    # Last known position of every peer ever heard from. A robot whose agent died is stopped
+    # by its bridge's deadman and stays where it was: its neighbours keep avoiding it there.
+    last_xy: dict[int, tuple[float, float]] = field(default_factory=dict)
+
+    def add(self, st: wire.AgentState) -> None:
+        slot = self.states.setdefault(st.robot_id, deque(maxlen=PEER_HISTORY))
+        if slot and st.frame < slot[-1].frame and slot[-1].frame - st.frame > 10 * PEER_HISTORY:
+            slot.clear()  # the peer restarted with a new frame count
+        if slot and any(s.frame == st.frame for s in slot):
+            return  # a re-publication (lockstep stall recovery)
+        slot.append(st)
+        self.last_xy[st.robot_id] = (st.x, st.y)
+
+    def forget(self, rid: int) -> None:
+        self.states.pop(rid, None)
+
+    def at_frame(self, rid: int, frame: int) -> wire.AgentState | None:
+        for s in reversed(self.states.get(rid, ())):
+            if s.frame == frame:
+                return s
+        return None
+
+    def latest(self, rid: int) -> wire.AgentState | None:
+        slot = self.states.get(rid)
+        return max(slot, key=lambda s: s.frame) if slot else None
