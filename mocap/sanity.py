@@ -18,6 +18,7 @@ agent.ports.MocapFrame; the gate does not correct it again). The rules, in order
    identity swaps and marker-fit flips.
 6. Overlap: two bodies closer than `min_separation_m` in one frame are both rejected
    (`overlap_rejected`): two Creates cannot be that close, so one label is on the wrong body.
+   The mocap adapter caps it at the experiment's r (`GateConfig.for_experiment`).
 7. First acquisition: when an expected start pose is given, the first pose must be within
    `acquire_radius_m` of it (`acquire_rejected`), so labels swapped before the run starts are
    caught too.
@@ -37,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from fiedler.agent.core.state import Pose2D
@@ -74,6 +75,16 @@ class GateConfig:
         if unknown:
             raise ValueError(f"unknown gate option(s) {unknown}; known: {sorted(known)}")
         return cls(**options)
+
+    def for_experiment(self, r: float) -> GateConfig:
+        """The gate for an experiment whose robots keep d > r [m] (IV.15): two bodies are
+        implausible when closer than `min_separation_m` or r, whichever is smaller, so robots
+        the experiment lets come closer than a Create's width (point robots, as in the
+        paper's Section III example) are not taken for mislabelled ones."""
+        sep = self.min_separation_m
+        if sep is None or not (math.isfinite(r) and 0.0 < r < sep):
+            return self
+        return replace(self, min_separation_m=float(r))
 
 
 @dataclass(frozen=True, slots=True)

@@ -280,7 +280,7 @@ class MocapService:
         self.subject_to_id = {r.subject: r.id for r in cfg.robots}
         extra: Mapping[str, Any] = cfg.mocap.model_extra or {}
         self.gate = SanityGate(
-            GateConfig.from_options(extra.get("gate")),
+            GateConfig.from_options(extra.get("gate")).for_experiment(cfg.control.r),
             subject_to_id=self.subject_to_id,
             expected_start={r.id: Pose2D(r.start.x, r.start.y, r.start.theta)
                             for r in cfg.robots},

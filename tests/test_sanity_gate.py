@@ -100,6 +100,18 @@ def test_overlapping_bodies_are_both_rejected() -> None:
     assert g.counters["overlap_rejected"] == 2
 
 
+def test_the_overlap_rule_never_rejects_what_the_experiment_allows() -> None:
+    """Capped at the experiment's r: robots the controller lets come within 0.1 m (point
+    robots, r = 0.05 m, the paper's Section III) are not taken for mislabelled ones, while for
+    Creates (r = 0.4 m) the 0.2 m rule stands; None (rule off) stays off."""
+    close = Pose2D(0.1, 0.0, 0.0)
+    for r, kept in ((0.05, 2), (0.4, 0)):
+        g = SanityGate(GateConfig(min_separation_m=0.2).for_experiment(r), IDS)
+        assert len(g.accept(frame(1, create1=A, create2=close))) == kept, r
+    assert GateConfig(min_separation_m=None).for_experiment(0.05).min_separation_m is None
+    assert GateConfig().for_experiment(0.05).min_separation_m == 0.05
+
+
 def test_first_pose_far_from_expected_start_is_rejected() -> None:
     g = SanityGate(GateConfig(acquire_radius_m=0.3), IDS, expected_start={1: A, 2: B})
     assert [p.robot_id for p in g.accept(frame(1, create1=B, create2=A))] == []
