@@ -349,8 +349,10 @@ class AgentLoop:
         for rid, payloads in peers.items():
             for out in payloads:
                 data = wire.output_part(out, wire.MsgType.AGENT_STATE, self.rejects)
-                if data is None:
-                    continue  # framing rejected (counted), or an Output without a state
+                if data is None:  # framing rejected (counted), or an Output without a state
+                    if self.lockstep:
+                        self._note_no_state(rid, out)
+                    continue
                 rec, reason = wire.decode(data, wire.MsgType.AGENT_STATE, rid, self.known, near)
                 if rec is None:
                     self.rejects.add("agent_state", reason or "unknown")
@@ -360,6 +362,14 @@ class AgentLoop:
                     skipped = near is not None and not rec.view and wire.state_view_count(data) > 0
                     self.counters.views_skipped += skipped
                     self.pending.append((rec, data if skipped else None))
+
+    def _note_no_state(self, rid: int, out: bytes) -> None:
+        """Lockstep: a peer's Output without a state on the peers' key is its word that it has
+        no state for that frame (it had no pose: _accept_frame), so nobody waits for one."""
+        cmd = wire.output_part(out, wire.MsgType.COMMAND)
+        rec = None if cmd is None else wire.decode(cmd, wire.MsgType.COMMAND, rid, self.known)[0]
+        if isinstance(rec, wire.Command) and rid in self.peers.alive:
+            self.peers.has_none(rid, rec.frame)
 
     def _on_frame(self, data: bytes, t_recv: float) -> None:
         """One own mocap frame: accept it, tick on it, publish, and show it in the status."""
@@ -406,7 +416,7 @@ class AgentLoop:
         if rec.occluded:
             self.counters.occluded += 1
             self.phase = "occluded"
-            self._publish_zero(n, rec.t_capture)
+            self._no_tick(n, rec.t_capture)
             self.last_frame = n
             return None
         return rec
@@ -455,7 +465,7 @@ class AgentLoop:
         self.counters.late_rounds = self.stage.late_rounds
         if not all(math.isfinite(x) for x in est_out):
             log.error("agent %d: non-finite estimator state at frame %d", self.rid, n)
-            self._publish_zero(n, rec.t_capture)
+            self._no_tick(n, rec.t_capture)
             return
         cmd = wire.encode(wire.Command(self.rid, self.seq, n, rec.t_capture, now, v, om))
         state_msg = None
@@ -530,7 +540,7 @@ class AgentLoop:
         deadline = time.monotonic() + self.cfg.runtime.lockstep_timeout_s
         gen = -1
         while not self.stop.is_set():
-            missing = [p for p in self.peers.alive if self.peers.at_frame(p, frame) is None]
+            missing = [p for p in self.peers.alive if not self.peers.settled(p, frame)]
             if not missing:
                 return
             if time.monotonic() > deadline:
@@ -632,13 +642,25 @@ class AgentLoop:
             log.debug("diag not published: %s", err)
             return None
 
-    def _publish_zero(self, frame: int, t_capture: float) -> None:
+    def _no_tick(self, n: int, t_capture: float) -> None:
+        """Frame n gets a zero command and no state. Lockstep: on a state frame it goes to the
+        peers too, as the word that no state of frame n will come, else they would wait for it
+        (issue 17: section3_logdet stalled when the gate rejected two robots too close
+        together); a re-sent frame re-sends it."""
+        to_peers = self.lockstep and n % self.state_every == 0
+        self.last_out = self._publish_zero(n, t_capture, to_peers=to_peers)
+        self.last_out_state = to_peers
+
+    def _publish_zero(self, frame: int, t_capture: float, *, to_peers: bool = False) -> bytes:
+        """Command zero for `frame` (to the bridge; with to_peers, on the peers' key too)."""
         self.counters.zero_commands += 1
         self.seq += 1
         t_cap = t_capture if math.isfinite(t_capture) else self.wall()
         cmd = wire.Command(self.rid, self.seq, max(frame, 0), t_cap, self.wall(), 0.0, 0.0)
-        self.pub_cmd.put(wire.encode_output(wire.encode(cmd)))
+        out = wire.encode_output(wire.encode(cmd))
+        (self.pub_out if to_peers else self.pub_cmd).put(out)
         self.view.update(v=0.0, omega=0.0)
+        return out
 
     def status_body(self) -> dict[str, Any]:
         with self.inbox.cond:

@@ -134,6 +134,9 @@ class PeerBook:
     # Last known position of every peer ever heard from. A robot whose agent died is stopped
     # by its bridge's deadman and stays where it was: its neighbours keep avoiding it there.
     last_xy: dict[int, tuple[float, float]] = field(default_factory=dict)
+    # Lockstep: the last few state frames for which each peer said it has no state (no pose of
+    # its own that frame: occluded or rejected by the mocap's gate), so nobody waits for one.
+    no_state: dict[int, deque[int]] = field(default_factory=dict)
 
     def add(self, st: wire.AgentState) -> None:
         slot = self.states.setdefault(st.robot_id, deque(maxlen=PEER_HISTORY))
@@ -146,6 +149,15 @@ class PeerBook:
 
     def forget(self, rid: int) -> None:
         self.states.pop(rid, None)
+        self.no_state.pop(rid, None)
+
+    def settled(self, rid: int, frame: int) -> bool:
+        """Lockstep: is everything `rid` will send for `frame` in (its state, or its word that
+        it has none)?"""
+        return frame in self.no_state.get(rid, ()) or self.at_frame(rid, frame) is not None
+
+    def has_none(self, rid: int, frame: int) -> None:
+        self.no_state.setdefault(rid, deque(maxlen=PEER_HISTORY)).append(frame)
 
     def at_frame(self, rid: int, frame: int) -> wire.AgentState | None:
         for s in reversed(self.states.get(rid, ())):
