@@ -187,18 +187,30 @@ def test_simulate_out_paths(run_cli, tmp_path: Path) -> None:
 
 
 def test_simulate_creates_a_missing_output_folder(run_cli, tmp_path: Path) -> None:
-    code, _, err = run_cli("simulate", "formation", "--duration", "0.5", "-q", "--no-report",
-                           "--out", "a/b/c.mcap")
+    code, _, err = run_cli("simulate", "section3_logdet", "--duration", "0.5", "-q",
+                           "--no-report", "--out", "a/b/c.mcap")
     assert code == 0, err
     assert (tmp_path / "a" / "b" / "c.mcap").stat().st_size > 0
 
 
 # --------------------------------------------------------------------------- report
+def test_a_run_that_ends_before_the_release_hold_says_so_and_fails(run_cli) -> None:
+    """Issue 18: a 0.5 s formation run (hold 9 s) moved nobody. It is announced before it
+    starts and fails `released` with the reason, instead of exiting 0 with released=True."""
+    code, out, err = run_cli("simulate", "formation", "--duration", "0.5", "--no-report",
+                             "--out", "short.mcap")
+    assert code == 1, (out, err)
+    text = out + err
+    assert "note: the experiment ends at 0.5 s, before release.hold_s = 9 s" in text
+    assert text.index("note: the experiment ends") < text.index("simulated in")
+    assert "failed: released" in text and "released: the log ends at 0.5 s" in text
+
+
 def test_report_paths(run_cli, tmp_path: Path) -> None:
     code, _, err = run_cli("report", str(tmp_path))
     one_error_line(code, err, "is a directory, not an MCAP file")
-    code, _, err = run_cli("simulate", "formation", "--duration", "0.5", "-q", "--no-report",
-                           "--out", "r.mcap")
+    code, _, err = run_cli("simulate", "section3_logdet", "--duration", "0.5", "-q",
+                           "--no-report", "--out", "r.mcap")
     assert code == 0, err
     (tmp_path / "file").write_text("x")
     code, _, err = run_cli("report", "r.mcap", "--out", "file")

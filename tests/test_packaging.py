@@ -90,11 +90,13 @@ def test_installed_fiedler_simulates_a_shipped_config_from_an_empty_directory(
     listed = subprocess.run([fiedler, "config", "list"], cwd=empty, env=env,
                             capture_output=True, text=True, timeout=120)
     assert listed.returncode == 0 and "formation" in listed.stdout, listed.stderr
-    proc = subprocess.run([fiedler, "simulate", "formation", "--duration", "2"], cwd=empty,
-                          env=env, capture_output=True, text=True, timeout=300)
+    # section3_logdet: no release hold, so 2 s are a clean result (a 2 s formation run ends
+    # before its 9 s hold and fails `released`)
+    proc = subprocess.run([fiedler, "simulate", "section3_logdet", "--duration", "2"],
+                          cwd=empty, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert (empty / "out" / "formation.mcap").stat().st_size > 0
-    assert (empty / "out" / "formation_report" / "metrics.json").is_file()
+    assert (empty / "out" / "section3_logdet.mcap").stat().st_size > 0
+    assert (empty / "out" / "section3_logdet_report" / "metrics.json").is_file()
     version = subprocess.run([fiedler, "--version"], cwd=empty, env=env, capture_output=True,
                              text=True, timeout=60)
     assert version.returncode == 0 and version.stdout.startswith("fiedler 0.")

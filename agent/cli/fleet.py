@@ -20,6 +20,7 @@ from fiedler.agent.cli.common import (
     out_file,
     overrides,
     preflight,
+    warn_if_too_short,
 )
 from fiedler.agent.cli.hardware import vicon_emulator_options
 from fiedler.agent.cli.options import (
@@ -125,6 +126,7 @@ def run_cmd(
     if live is not None:
         parse_address(live)  # refuse a bad address before starting anything
     preflight(cfg_run, path)
+    warn_if_too_short(cfg_run)
     zenoh_config(cfg.runtime, connect=connect or ())  # endpoints, runtime.zenoh_config
     opts = RunOptions(
         faults=faults or None,

@@ -18,6 +18,7 @@ from fiedler.agent.cli.common import (
     preflight,
     setup_logging,
     shipped_configs,
+    warn_if_too_short,
 )
 from fiedler.agent.cli.common import log_level as effective_level
 from fiedler.agent.cli.options import ConfigArg, Logs, QuietOpt, VerboseOpt, grouped
@@ -197,6 +198,7 @@ def simulate(
     flags = {"--seed": seed, "--duration": duration, "--log-every": log_every}
     cfg = overrides(cfg, path, flags, **over)
     preflight(cfg, path)
+    warn_if_too_short(cfg)
     out = out_file(out or Path("out") / f"{cfg.name}.mcap", "--out")
     if report:
         out_dir(out.with_name(out.stem + "_report"), "--out (its report folder)")
@@ -247,6 +249,8 @@ def simulate(
     if failed:
         console.print(f"verdict: NOT a clean result, failed: {', '.join(failed)}",
                       style="red", markup=False)
+        for name, why in metrics["verdict"].get("reasons", {}).items():
+            console.print(f"  {name}: {why}", style="red", markup=False, soft_wrap=True)
         raise typer.Exit(EXIT_FAILED)
 
 
@@ -309,6 +313,8 @@ def report(
     if failed:
         typer.secho(f"verdict: NOT a clean result, failed: {', '.join(failed)}", fg="red",
                     err=True)
+        for name, why in metrics["verdict"].get("reasons", {}).items():
+            typer.secho(f"  {name}: {why}", fg="red", err=True)
         raise typer.Exit(EXIT_FAILED)
 
 

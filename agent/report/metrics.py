@@ -312,6 +312,7 @@ def _verdict(
         "clean": not failed,
         "failed": failed,
         "never_released": verdict.never_released(log, releases),
+        "reasons": verdict.failure_reasons(log, checks),
         "release_expected": verdict.release_expected(log),
         "lambda2_min_threshold": verdict.LAMBDA2_MIN,
     }

@@ -8,8 +8,9 @@ A run is a clean result only when every check in `VERDICT_CHECKS` holds:
   round-off on a 6..20-robot Laplacian with weights ≤ 1 is ~1e-15, so a "λ2" of 1.9e-16 is a
   split graph, not a connected one.
 * ``no_collision``: the closest pair stayed farther apart than r (Assumption 2).
-* ``released``: every robot with a goal (and not pinned) was released to move, when the log is
-  long enough that it should have been (release.hold_s + `RELEASE_GRACE_S`).
+* ``released``: every robot with a goal (and not pinned) was released to move. One that was
+  not fails it when the log is long enough that it should have been (release.hold_s +
+  `RELEASE_GRACE_S`), and leaves it unshown (None) in a shorter log.
 * ``log_complete``: the log is not truncated, covers the experiment's duration (to
   `DURATION_TOLERANCE_S`) and every recorded stream holds at least `COMPLETENESS_MIN` of what
   its publisher sent (by the publishers' sequence numbers, agent/net/streams.py).
@@ -117,17 +118,30 @@ def _channel_of(topic: str) -> tuple[str, str]:
 
 
 def released_check(log: Any, releases: dict[str, float | None]) -> bool | None:
-    """Every robot with a goal (not pinned) released, when the log is long enough to expect it."""
+    """Every robot with a goal (not pinned) released. A robot not released fails the check
+    when the log is long enough to expect its release, and leaves it unshown (None, which
+    fails the verdict too) when it is not: a run that ended before the hold moved nobody, and
+    that is no clean result (issue 18)."""
     cfg = log.config
     movers = [r.id for r in cfg.robots if r.goal is not None and not r.pinned]
-    if not movers or not release_expected(log):
-        return True  # nobody to release, or too short a log to expect it: nothing failed
-    return all(releases.get(str(rid)) is not None for rid in movers)
+    if all(releases.get(str(rid)) is not None for rid in movers):
+        return True  # every robot released (or nobody to release)
+    return False if release_expected(log) else None
 
 
 def release_expected(log: Any) -> bool:
     """The log is long enough that every robot should have been released."""
     return bool(log.t_end >= log.config.release.hold_s + RELEASE_GRACE_S)
+
+
+def failure_reasons(log: Any, checks: dict[str, Any]) -> dict[str, str]:
+    """Why a check that could not be shown was not: what the terminal prints beside it."""
+    out: dict[str, str] = {}
+    if checks.get("released") is None:
+        out["released"] = (f"the log ends at {log.t_end:.1f} s, before release.hold_s = "
+                           f"{log.config.release.hold_s:g} s + {RELEASE_GRACE_S:g} s, and not "
+                           "every robot was released")
+    return out
 
 
 def failed_checks(checks: dict[str, Any]) -> list[str]:

@@ -612,6 +612,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     # The verdict (agent/report/verdict.py): safety checks and log completeness; a check that could
     # not be computed fails it too. Without a report (--no-report) only the processes judge.
     safety_failed = list((metrics or {}).get("verdict", {}).get("failed", []))
+    summary["verdict_reasons"] = dict((metrics or {}).get("verdict", {}).get("reasons", {}))
     if opts.report and metrics is None:
         safety_failed.append("report")
     summary["safety_failed"] = safety_failed
@@ -772,7 +773,9 @@ def _print_summary(console: Console, summary: dict[str, Any], report_dir: Path) 
     for line in verdict.completeness_lines(summary.get("completeness")):
         console.print(line, markup=False, highlight=False)
     for k in summary["safety_failed"]:
-        console.print(f"[red]  check failed: {k}[/]")
+        why = summary.get("verdict_reasons", {}).get(k)
+        console.print(f"[red]  check failed: {k}{f' ({why})' if why else ''}[/]",
+                      soft_wrap=True)
     checks = summary.get("checks") or {}
     if checks:
         console.print("  checks: " + ", ".join(f"{k}={v}" for k, v in checks.items()),
