@@ -38,6 +38,12 @@ from fiedler.mocap.sanity import GateConfig, SanityGate
 log = logging.getLogger(__name__)
 
 REPUBLISH_S = 0.25  # [s] lockstep: re-send the current frame when nothing moved this long
+STALE_TRUTH_S = 0.1
+"""[s] real time: a robot whose newest true pose arrived longer ago than this is not seen
+(occluded) while its bridge is alive, rather than seen again where it was: a camera never
+reports an old position as new. Repeating it made the gate see a robot jump when the poses
+came back after a network stall and quarantine it for good (issue 17, the partition past the
+lease, decisions §30)."""
 
 
 class _Presence:
@@ -95,6 +101,10 @@ class SimMocapSource:
         self._raw: dict[int, deque[bytes]] = {}
         self.truth: dict[int, dict[int, wire.TruePose]] = {rid: {} for rid in self.known}
         self.latest: dict[int, wire.TruePose] = {}
+        self.arrived: dict[int, float] = {}  # [s, monotonic] when latest[rid] came in
+        self.stale_frames = 0  # bodies not seen (or held) because their true pose was late
+        self.lost: set[int] = set()
+        self.found: dict[int, Pose2D] = {}
         self.occluded_left: dict[int, int] = {rid: 0 for rid in self.known}
         self.n = 0
         self.t0: float | None = None
@@ -134,6 +144,7 @@ class SimMocapSource:
                 prev = self.latest.get(rid)
                 if prev is None or rec.step >= prev.step or prev.step - rec.step > 1000:
                     self.latest[rid] = rec
+                    self.arrived[rid] = time.monotonic()
                 if self.lockstep:
                     book = self.truth[rid]
                     book[rec.step] = rec
@@ -161,6 +172,33 @@ class SimMocapSource:
         if self.noise_rad > 0.0:
             th = math.remainder(th + self.noise_rad * self.rng.standard_normal(), math.tau)
         return BodySample(name, Pose2D(x, y, th))
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {"stale_truth": self.stale_frames}
+
+    def _seen(self, rid: int) -> wire.TruePose | None:
+        """Real time: the true pose the camera sees now. A late one is not seen while the
+        robot's bridge is alive; a dead bridge's robot stays where it last was (it cannot
+        move). A body seen again after that is re-acquired where it is (`take_found`): in the
+        simulator the truth carries the robot's id, so a jump is the network's, never a label
+        swap, and must not quarantine the robot for good."""
+        truth = self.latest.get(rid)
+        if truth is None:
+            return None
+        if time.monotonic() - self.arrived.get(rid, -math.inf) > STALE_TRUTH_S:
+            self.stale_frames += 1
+            self.lost.add(rid)
+            return None if rid in self.bridges.snapshot() else truth
+        if rid in self.lost:
+            self.lost.discard(rid)
+            self.found[rid] = Pose2D(truth.x, truth.y, truth.theta)
+        return truth
+
+    def take_found(self) -> dict[int, Pose2D]:
+        """Bodies seen again after their true pose was late, and where (for the gate)."""
+        found, self.found = self.found, {}
+        return found
 
     def read(self, timeout: float) -> MocapFrame | None:
         deadline = time.monotonic() + timeout
@@ -207,7 +245,7 @@ class SimMocapSource:
                 # The latest true pose whether or not the body's bridge is alive: a robot whose
                 # bridge died is still a physical body (a virtual Create keeps publishing its
                 # truth, a dead loopback bridge leaves its last pose).
-                bodies = tuple(self._body(rid, self.latest.get(rid)) for rid in sorted(self.known))
+                bodies = tuple(self._body(rid, self._seen(rid)) for rid in sorted(self.known))
                 frame = MocapFrame(
                     frame=self.n, t_capture=now, bodies=bodies, latency_s=self.latency
                 )
@@ -217,7 +255,10 @@ class SimMocapSource:
                 self._delayed.append((now + self.latency, frame))
                 continue
             wake = min(t_next, self._delayed[0][0]) if self._delayed else t_next
-            if wake > deadline:
+            # `wake` is Unix time (frames are stamped with it), `deadline` monotonic: compare
+            # what is left of each. Comparing the two clocks directly made every call before
+            # a frame was due sleep the whole timeout (50 ms), so frames left in bursts of five.
+            if wake - time.time() > deadline - time.monotonic():
                 time.sleep(max(0.0, deadline - time.monotonic()))
                 return None
             time.sleep(max(0.0, wake - time.time()))
@@ -360,6 +401,10 @@ class MocapService:
                     log.debug("undeclare failed: %s", err)
 
     def _publish(self, frame: MocapFrame) -> None:
+        take_found = getattr(self.source, "take_found", None)
+        if take_found is not None:
+            for rid, pose in take_found().items():
+                self.gate.reset(rid, pose)
         gated = {g.robot_id: g for g in self.gate.accept(frame)}
         t_pub = time.time()
         records = []

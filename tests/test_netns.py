@@ -43,6 +43,9 @@ pytestmark = pytest.mark.e2e
 CONFIG = CONFIGS / "runtime_three.yaml"
 HOSTS = {"base": 1, "r1": 2, "r2": 3, "test": 254}  # host → last octet
 CUT_S = 3.0  # [s] how long robot 1's host is cut off
+# [s] a cut past the 10 s Zenoh lease: everyone drops robot 1's processes by liveliness (and
+# they drop everyone), so it must rejoin from scratch (issue 17)
+LONG_CUT_S = 12.0
 # Bound on "partitioned robot stopped" (docs/runtime.md, "Partitions"): without mocap frames its
 # agent commands zero after own_pose_max_age_s (0.1 s) + one idle wake-up (0.05 s); whatever
 # the agent does, the bridge's deadman zeroes the wheels deadman_s (0.2 s) after the last
@@ -169,7 +172,8 @@ def _tap_rows(path: Path) -> np.ndarray:
 
 
 @needs_netns
-@pytest.mark.parametrize("topology", ["peers", "router", "secure-peers", "secure-router"])
+@pytest.mark.parametrize("topology", ["peers", "router", "secure-peers", "secure-router",
+                                      "peers-past-lease"])
 def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp_path: Path,
                                                                    topology: str) -> None:
     """secure-peers: the lab set-up of docs/security.md (credentials from `keys init`, tls/
@@ -178,6 +182,8 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
     config = CONFIG
     fleet = f"n{uuid.uuid4().hex[:8]}"
     secure = topology.startswith("secure")
+    cut_s = LONG_CUT_S if topology.endswith("past-lease") else CUT_S
+    run_s = "40" if topology.endswith("past-lease") else "25"  # room to finish after the cut
     if secure:
         data = yaml.safe_load(CONFIG.read_text())
         data["security"] = {"credentials": str(tmp_path / "creds")}
@@ -210,7 +216,7 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
     lab.start("base", "recorder", [*py, "record", str(config), "--out", str(out), *common,
                                    *zargs("base", 7447)])
     lab.start("base", "mocap", [*py, "mocap", str(config), "--source", "sim",
-                                "--wait-recorder", "--duration", "25", *common,
+                                "--wait-recorder", "--duration", run_s, *common,
                                 *zargs("base", 7448)])
     where = {1: "r1", 2: "r2", 3: "r2"}
     for rid in cfg.robot_ids:
@@ -239,7 +245,7 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
                  and _tap_rows(tap_file)[-1, 1] > 0.05, 40, "robot 1 driving")
         t_cut = time.monotonic()
         lab.link("r1", up=False)
-        time.sleep(CUT_S)  # the partition under test (nothing is waited on here)
+        time.sleep(cut_s)  # the partition under test (nothing is waited on here)
         t_up = time.monotonic()
         frame_up = int(watch.status("mocap").get("frame") or 0)  # status at 4 Hz
         lab.link("r1", up=True)
