@@ -76,6 +76,11 @@ def test_live_status_table_keeps_its_units() -> None:
     from rich.console import Console
 
     console = Console(width=200, record=True, file=open(os.devnull, "w"))  # noqa: SIM115
-    console.print(status_table([1], {}, {}, title="fleet [demo]"))
+    mocap = {"state": "running", "frame": 2190, "frames": 1990, "max_frames": 2000}
+    console.print(status_table([1], {"mocap": mocap}, {}, title="fleet [demo]"))
     text = console.export_text()
     assert "age [fr]" in text
+    for unit in ("x [m]", "y [m]", "θ [rad]", "v [m/s]", "ω [rad/s]"):
+        assert unit in text, unit
+    # frames sent of the total, never the frame number past it (skipped frames counted in)
+    assert "frame 1990/2000" in text and "2190" not in text

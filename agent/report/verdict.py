@@ -168,7 +168,8 @@ def completeness_lines(comp: dict[str, Any] | None) -> list[str]:
     if tot:
         exp = max(int(tot["expected"]), 1)
         lines.append(f"  log: {tot['recorded']}/{tot['expected']} published records "
-                     f"({100.0 * tot['recorded'] / exp:.2f} %), {tot['recovered']} recovered, "
+                     f"({100.0 * tot['recorded'] / exp:.2f} %), {tot['recovered']} recovered "
+                     "(dropped on the way and re-fetched from the publisher's cache), "
                      f"{tot['missing']} missing; threshold {100 * comp['threshold']:.1f} % "
                      "per stream")
     else:

@@ -32,8 +32,8 @@ def status_table(
     """
     dead = dead or set()
     t = Table(title=title, expand=False)
-    for col in ("robot", "state", "λ̂2", "estimate", "x", "y", "θ", "v", "ω", "nbrs", "age [fr]",
-                "bridge", "rejects"):
+    for col in ("robot", "state", "λ̂2", "estimate", "x [m]", "y [m]", "θ [rad]", "v [m/s]",
+                "ω [rad/s]", "nbrs", "age [fr]", "bridge", "rejects"):
         t.add_column(escape(col), justify="right")  # keep "[fr]": no markup
     for rid in robot_ids:
         a = statuses.get(f"agent-{rid}", {})
@@ -56,7 +56,9 @@ def status_table(
     faults = _faults(robot_ids, statuses)
     estopped = [rid for rid in robot_ids if statuses.get(f"bridge-{rid}", {}).get("estop")]
     t.caption = (
-        f"mocap: {m.get('state', '…')} frame {m.get('frame', '–')}"
+        # frames sent of the run's total: the frame *number* also counts the frames the mocap
+        # skipped when it overran, and ran past the total ("frame 2190/2000", issue 18)
+        f"mocap: {m.get('state', '…')} frame {m.get('frames', m.get('frame', '–'))}"
         f"{'/' + str(m['max_frames']) if m.get('max_frames') else ''}   "
         f"recorder: {r.get('state', '…')} ({sum((r.get('counts') or {}).values())} records)"
         f"{faults}"
