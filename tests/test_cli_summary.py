@@ -40,6 +40,19 @@ def test_help_shows_units_and_defaults() -> None:
     assert "[default: <log>_report/; created]" in rep
 
 
+def test_the_command_lists_show_whole_descriptions() -> None:
+    """`fiedler --help` and each group's help give every command its whole first sentence
+    (issue 18: click cut them at ~45 characters with "...")."""
+    for group in ((), ("config",), ("log",), ("keys",)):
+        out = fiedler(*group, "--help")
+        assert out.returncode == 0, out.stderr
+        listed = out.stdout.split("Commands:", 1)[1]
+        assert "..." not in listed, listed
+    top = flat(fiedler("--help").stdout)
+    assert "Run the whole fleet as separate processes on peer-to-peer Zenoh, record, report." \
+        in top
+
+
 def _table_rows(text: str) -> list[str]:
     return [ln for ln in text.splitlines() if ln.startswith(("│", "┃"))]  # header, rows
 

@@ -334,6 +334,31 @@ for _name, _command in (
     ("run", fleet.run_cmd),
 ):
     app.command(_name)(_command)
+
+
+def _first_sentence(doc: str | None) -> str | None:
+    """The docstring's first sentence, whole: click cuts a command's help at about 45
+    characters with "..." in `fiedler --help` unless it is given as short_help."""
+    if not doc:
+        return None
+    text = " ".join(doc.strip().split("\n\n")[0].split())
+    end = text.find(". ")
+    return text if end < 0 else text[:end + 1]
+
+
+def _whole_short_help(group: typer.Typer) -> None:
+    """Every command's and sub-group's first sentence as its short help, at every level."""
+    for info in group.registered_commands:
+        if info.short_help is None and info.callback is not None:
+            info.short_help = _first_sentence(info.callback.__doc__)
+    for sub in group.registered_groups:
+        if sub.typer_instance is not None:
+            if isinstance(sub.typer_instance.info.help, str):
+                sub.short_help = _first_sentence(sub.typer_instance.info.help)
+            _whole_short_help(sub.typer_instance)
+
+
+_whole_short_help(app)
 # --- end of command registration ------------------------------------------------------------
 
 
