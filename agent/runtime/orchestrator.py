@@ -540,6 +540,8 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
             return  # exec'd agents load the cache themselves; forked ones share this warm-up
         from fiedler.agent.runtime.agent_loop import warm_up
 
+        if not jit_cache.is_warm(key):  # say what the wait is for before it starts
+            console.print("compiling the tick for this checkout (once; up to ~10 s) …")
         warm_s = warm_up(cfg)
         jit_cache.mark_warm(key)
         if warm_s > 2.0:
