@@ -47,6 +47,36 @@ def test_a_forked_child_polls_waits_and_times_out_like_popen() -> None:
     assert killed.wait(30) == -9  # like Popen: minus the signal number
 
 
+def test_a_forked_child_survives_a_write_to_a_socket_whose_peer_left() -> None:
+    """As an exec'd interpreter does: EPIPE, not death by SIGPIPE (a forked agent of a secured
+    run died of it, exit -13, when a TLS peer left)."""
+    import signal
+    import socket
+
+    from fiedler.agent.runtime.forking import reset_signals
+
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # whatever the parent had, the child resets
+    try:
+        pid = os.fork()
+        if pid == 0:
+            code = 3
+            try:
+                reset_signals()
+                a, b = socket.socketpair()
+                b.close()
+                try:
+                    for _ in range(4):
+                        a.send(b"x" * 65536)
+                except BrokenPipeError:
+                    code = 0
+            finally:
+                os._exit(code)
+        child = ForkedChild(pid)
+        assert child.wait(30) == 0
+    finally:
+        signal.signal(signal.SIGPIPE, signal.SIG_IGN)
+
+
 @pytest.mark.e2e
 @pytest.mark.parametrize("children", ["fork", "exec"])
 def test_a_run_with_forked_or_execd_children_completes_the_same(tmp_path: Path,

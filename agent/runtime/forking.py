@@ -143,14 +143,23 @@ def fork_child(argv: list[str], name: str, log_path: Path, *, pgid: int | None,
     return ForkedChild(pid)
 
 
+def reset_signals() -> None:
+    """The signal dispositions of a fresh interpreter, in a forked child: the parent's handlers
+    and wake-up fd gone, SIGPIPE ignored. CPython ignores SIGPIPE at start-up, so a write to a
+    socket whose peer has left raises EPIPE; reset to the default it killed the process (a
+    forked agent died of SIGPIPE when a TLS peer left at the end of a secured run)."""
+    signal.set_wakeup_fd(-1)
+    for s in INHERITED_SIGNALS:
+        signal.signal(s, signal.SIG_DFL)
+    signal.signal(signal.SIGPIPE, signal.SIG_IGN)
+
+
 def _child(cli_args: list[str], name: str, log_fd: int, null_fd: int, pgid: int | None,
            arm: Callable[[], None], env: dict[str, str]) -> None:
     code = 1
     try:
         os.setpgid(0, 0 if pgid is None else pgid)
-        signal.set_wakeup_fd(-1)
-        for s in INHERITED_SIGNALS:
-            signal.signal(s, signal.SIG_DFL)
+        reset_signals()
         arm()
         os.dup2(null_fd, 0)
         os.dup2(log_fd, 1)
