@@ -143,7 +143,8 @@ class Recorder:
         """
         s, k = self.session, self.keys
         # Remote only: the recorder writes its own status into the log itself.
-        pub_status = declare_logged_publisher(s, k.status("recorder"), rate_hz=2.0,
+        pub_status = declare_logged_publisher(s, k.status("recorder"),
+                                              rate_hz=self.cfg.runtime.status_hz,
                                               allowed_destination=zenoh.Locality.REMOTE)
         sub = declare_recovering_subscriber(s, k.all, zenoh.handlers.RingChannel(RING_CAPACITY))
         # A plain subscription beside it only counts: what it lacks and `sub` has was recovered.
@@ -182,7 +183,9 @@ class Recorder:
             n = self._drain(writer, sub)
             self._count_direct(direct)
             now = time.monotonic()
-            if now - self.last_status > 0.5:
+            # at status_hz like every process: at a fixed 2 Hz the recorder had half their
+            # margin under `fiedler run`'s silence alarm, which fired in passing runs (issue 18)
+            if now - self.last_status > 1.0 / self.cfg.runtime.status_hz:
                 self.last_status = now
                 payload = wire.encode(wire.Status("recorder", self.status_body()))
                 pub_status.put(payload)
