@@ -221,10 +221,17 @@ class EstimatorConfig(_Model):
     )
 
 
+YANG_HOLD_S = 2.0
+"""[s] the release hold of kind yang when release.hold_s is unset."""
+
+
 class ReleaseConfig(_Model):
     """When a robot may start moving: after hold_s and once its estimate has settled."""
 
-    hold_s: NonNegFloat = Field(2.0, description="[s] minimum warm-up before release.")
+    hold_s: NonNegFloat | None = Field(
+        None, description="[s] minimum warm-up before release; unset: by estimator (link state "
+        "0 s, released once its view is complete; yang 2 s, then its settling test)."
+    )
     window_s: PositiveFloat = Field(2.0, description="[s] window of the settling test.")
     tolerance: PositiveFloat = Field(0.01, description="Relative spread allowed in the window.")
     neighbor_tolerance: PositiveFloat = Field(0.01, description="Relative gap to neighbours.")
@@ -487,6 +494,17 @@ class ExperimentConfig(_Model):
     @property
     def dt(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def hold_s(self) -> float:
+        """[s] the release hold in effect: release.hold_s, or the estimator's own when unset.
+
+        Link state is exact once its view holds every robot, so it needs no warm-up; Yang's
+        power iteration needs its settling window anyway, and 2 s keeps a start transient from
+        passing for a settled estimate (docs/decisions.md §10, §31)."""
+        if self.release.hold_s is not None:
+            return self.release.hold_s
+        return 0.0 if self.estimator.kind == "linkstate" else YANG_HOLD_S
 
     @property
     def n_ticks(self) -> int:

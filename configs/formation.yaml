@@ -20,7 +20,9 @@ robots:
 control: {k_c: 1.0, k_f: 1.0, k_a: 0.1, K_theta: 5.0, k_p: 1.0, alpha_bar: 1.0, alpha_lower: 0.0,
           rho1: 0.7, rho2: 2.3, R: 0.7, r: 0.4}
 limits: {v_max: 0.3, omega_max: 3.0}
-release: {hold_s: 9.0}
+# Released as soon as each robot's link-state view holds every robot (no fixed hold: the estimate
+# is exact from then on; docs/decisions.md §31). The paper held its robots about 9 s for Yang's
+# estimator to settle; configs/table_v1_*.yaml keep that timing.
 # States to peers at 50 Hz, commands at 100 Hz from each robot's own fresh pose: half the
 # messages each agent hears; simulate, lockstep and the delay/loss grid hold the paper's
 # claims with it (docs/decisions.md §23).

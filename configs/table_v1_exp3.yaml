@@ -17,6 +17,6 @@ robots:
 control: {k_c: 1.0, k_f: 0.0, k_a: 0.1, K_theta: 5.0, k_p: 1.0, alpha_bar: 1.0, alpha_lower: 0.0,
           rho1: 0.7, rho2: 2.3, R: 0.7, r: 0.4}
 limits: {v_max: 0.3, omega_max: 3.0}
-release: {hold_s: 9.0}
+release: {hold_s: 9.0}  # the paper's timing: robots released at about 9 s (Section V)
 duration_s: 60.0
 seed: 4

@@ -194,10 +194,14 @@ def test_simulate_creates_a_missing_output_folder(run_cli, tmp_path: Path) -> No
 
 
 # --------------------------------------------------------------------------- report
-def test_a_run_that_ends_before_the_release_hold_says_so_and_fails(run_cli) -> None:
-    """Issue 18: a 0.5 s formation run (hold 9 s) moved nobody. It is announced before it
-    starts and fails `released` with the reason, instead of exiting 0 with released=True."""
-    code, out, err = run_cli("simulate", "formation", "--duration", "0.5", "--no-report",
+def test_a_run_that_ends_before_the_release_hold_says_so_and_fails(run_cli, tmp_path) -> None:
+    """Issue 18: a 0.5 s formation run held 9 s (the paper's timing) moved nobody. It is
+    announced before it starts and fails `released` with the reason, instead of exiting 0
+    with released=True."""
+    shipped = Path(__file__).resolve().parents[1] / "configs" / "formation.yaml"
+    held = tmp_path / "held.yaml"
+    held.write_text(shipped.read_text() + "release: {hold_s: 9.0}\n")
+    code, out, err = run_cli("simulate", str(held), "--duration", "0.5", "--no-report",
                              "--out", "short.mcap")
     assert code == 1, (out, err)
     text = out + err

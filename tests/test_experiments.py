@@ -61,9 +61,18 @@ def test_formation_experiment_reaches_the_hexagon():
     # λ2 is allowed to decrease (3.59 → 2.01), below the maximum possible 6
     assert res.lambda2[0] == pytest.approx(3.594, abs=0.01)
     assert res.lambda2[-1] == pytest.approx(2.007, abs=0.01)
-    # nothing moves during the 9 s hold
+    # link state releases once every view is complete (issue 18: it moves at once), every
+    # robot within 0.1 s
+    assert res.config.release.hold_s is None
+    moving = np.abs(res.command).max(axis=-1) > 0.0  # (T, N)
+    assert moving[: int(0.1 * res.config.rate_hz)].any(axis=0).all()
+
+
+def test_table_v1_keeps_the_papers_release_at_9_s():
+    res = run("table_v1_exp1")
     hold = int(9.0 * res.config.rate_hz)
-    assert np.all(res.command[: hold - 1] == 0.0)
+    assert np.all(res.command[: hold - 1] == 0.0)  # the paper's robots held still ~9 s
+    assert np.abs(res.command[hold + 1]).max() > 0.0
 
 
 def test_dragged_robot_4_waits_until_lambda2_falls_below_alpha_bar():
@@ -185,14 +194,16 @@ SIM_OPTIONS = {
 @pytest.mark.parametrize("option", list(SIM_OPTIONS))
 def test_simulator_options_run_and_stay_safe(option):
     base = load_config(CONFIGS / "formation.yaml")
-    cfg = base.with_overrides(sim=copy.deepcopy(SIM_OPTIONS[option]))
+    # a 2 s hold, so that the oracle's release on the hold time alone can be seen
+    release = {"hold_s": 2.0} if option == "oracle" else {}
+    cfg = base.with_overrides(sim=copy.deepcopy(SIM_OPTIONS[option]), release=release)
     res = simulate(cfg)
     assert res.lambda2.min() > 0.5
     assert res.d_min.min() > cfg.control.r
     assert max(res.formation_errors().values()) < 0.1
     if option == "oracle":
         # oracle robots release on the hold time alone and never look at λ̂
-        hold = int(round(cfg.release.hold_s * cfg.rate_hz))
+        hold = int(round(cfg.hold_s * cfg.rate_hz))
         assert not res.released[hold - 2].any() and res.released[hold].all()
 
 

@@ -131,15 +131,15 @@ def released_check(log: Any, releases: dict[str, float | None]) -> bool | None:
 
 def release_expected(log: Any) -> bool:
     """The log is long enough that every robot should have been released."""
-    return bool(log.t_end >= log.config.release.hold_s + RELEASE_GRACE_S)
+    return bool(log.t_end >= log.config.hold_s + RELEASE_GRACE_S)
 
 
 def failure_reasons(log: Any, checks: dict[str, Any]) -> dict[str, str]:
     """Why a check that could not be shown was not: what the terminal prints beside it."""
     out: dict[str, str] = {}
     if checks.get("released") is None:
-        out["released"] = (f"the log ends at {log.t_end:.1f} s, before release.hold_s = "
-                           f"{log.config.release.hold_s:g} s + {RELEASE_GRACE_S:g} s, and not "
+        out["released"] = (f"the log ends at {log.t_end:.1f} s, before the release hold of "
+                           f"{log.config.hold_s:g} s + {RELEASE_GRACE_S:g} s, and not "
                            "every robot was released")
     return out
 
