@@ -60,8 +60,8 @@ from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.net import wire
 from fiedler.agent.net.estop import EstopSender
 from fiedler.agent.net.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
-from fiedler.agent.report import verdict
 from fiedler.agent.runtime import forking
+from fiedler.agent.runtime.after_run import print_summary, report_after_run
 from fiedler.agent.runtime.forking import die_with_parent
 from fiedler.agent.runtime.signals import DUMP_SIGNAL, signal_event
 from fiedler.agent.runtime.status_view import status_table
@@ -584,7 +584,6 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         fleet.stop_all(fast=interrupted.is_set() or outcome != "done")
         emergency.estop = None  # the session closes next
         own.close()
-        signals.__exit__(None, None, None)
         if link_dir is not None:
             shutil.rmtree(link_dir, ignore_errors=True)
     wall = time.monotonic() - t_start
@@ -602,26 +601,29 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     }
     metrics = None
     if opts.report and out.exists():
-        try:
-            from fiedler.agent.report.write import write_report
-
-            metrics = write_report(out, report_dir)
-        except Exception as err:  # a broken report must not hide the run's outcome
-            log.error("report failed: %s", err)
-            summary["report_error"] = str(err)
+        try:  # the handlers stay: a Ctrl-C during the report hands it to the background
+            metrics, summary["report_note"], error = report_after_run(out, report_dir,
+                                                                      interrupted)
+        finally:
+            signals.__exit__(None, None, None)
+        if error:
+            summary["report_error"] = error
+    else:
+        signals.__exit__(None, None, None)
+    summary["interrupted"] = interrupted.is_set()
     checks = (metrics or {}).get("checks", {})
     summary["checks"] = checks
     # The verdict (agent/report/verdict.py): safety checks and log completeness; a check that could
     # not be computed fails it too. Without a report (--no-report) only the processes judge.
     safety_failed = list((metrics or {}).get("verdict", {}).get("failed", []))
     summary["verdict_reasons"] = dict((metrics or {}).get("verdict", {}).get("reasons", {}))
-    if opts.report and metrics is None:
+    if opts.report and metrics is None and not summary.get("report_note"):
         safety_failed.append("report")
     summary["safety_failed"] = safety_failed
     summary["completeness"] = (metrics or {}).get("completeness")
     report_dir.mkdir(parents=True, exist_ok=True)
     (report_dir / "run.json").write_text(json.dumps(wire.json_clean(summary), indent=2) + "\n")
-    _print_summary(console, summary, report_dir)
+    print_summary(console, summary, report_dir)
     if interrupted.is_set():
         return EXIT_INTERRUPTED
     if deaths or unclean or safety_failed or emergency.events or outcome != "done":
@@ -759,27 +761,3 @@ def _report_silent(watch: Watch, ages: dict[str, float], dead: set[str], limit_s
             gap = now - age - since
             watch.stalls.append({"process": proc, "silent_s": round(gap, 3)})
             console.print(f"[yellow]{proc} is back after {gap:.1f} s of silence[/]")
-
-
-def _print_summary(console: Console, summary: dict[str, Any], report_dir: Path) -> None:
-    console.print(f"run {summary['outcome']} in {summary['wall_s']:.1f} s; "
-                  f"log {summary['mcap']}; report {report_dir}", markup=False)
-    for d in summary["died"]:
-        console.print(f"[red]  died: {d['process']} (exit code {d['rc']})[/]")
-    for e in summary.get("emergencies", []):
-        console.print(f"[red]  emergency: {e['process']} died, wheels "
-                      f"{'zeroed' if e['wheels_stopped'] else 'NOT zeroed'} "
-                      f"({e['port_stop_ms']:.0f} ms after its death), fleet estopped[/]")
-    for name in summary["unclean_stop"]:
-        console.print(f"[red]  did not stop cleanly: {name}[/]")
-    for line in verdict.completeness_lines(summary.get("completeness")):
-        console.print(line, markup=False, highlight=False)
-    for k in summary["safety_failed"]:
-        why = summary.get("verdict_reasons", {}).get(k)
-        console.print(f"[red]  check failed: {k}{f' ({why})' if why else ''}[/]",
-                      soft_wrap=True)
-    checks = summary.get("checks") or {}
-    if checks:
-        console.print("  checks: " + ", ".join(f"{k}={v}" for k, v in checks.items()),
-                      markup=False)
-

@@ -35,13 +35,21 @@ def dump_stacks_on(signum: int = DUMP_SIGNAL) -> None:
         faulthandler.register(signum, file=sys.stderr, all_threads=True, chain=False)
 
 
+class StopFlag(threading.Event):
+    """Set at the first signal; `count` says how many came (a second Ctrl-C means hurry)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.count = 0
+
+
 @contextlib.contextmanager
 def signal_event(
     signals: Iterable[int], on_first: Callable[[int], None] | None = None
-) -> Iterator[threading.Event]:
+) -> Iterator[StopFlag]:
     """An event set when one of `signals` arrives; `on_first(signum)` runs once, on the relay
     thread, at the first one. The previous handlers come back on exit."""
-    stop = threading.Event()
+    stop = StopFlag()
     r, w = os.pipe()
     os.set_blocking(w, False)  # a handler must never block: a full pipe loses a duplicate only
 
@@ -56,6 +64,7 @@ def signal_event(
                 return  # write end closed: the context is over
             for signum in data:
                 log.info("signal %d: stopping", signum)
+                stop.count += 1  # only this thread writes it
                 if first and on_first is not None:
                     first = False
                     on_first(signum)
