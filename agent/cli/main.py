@@ -318,6 +318,47 @@ def report(
         raise typer.Exit(EXIT_FAILED)
 
 
+LAYOUT_FILE = Path("fiedler-layout.json")
+DEFAULT_LAYOUT_CONFIG = "formation"
+
+
+@app.command("layout")
+@grouped
+def layout_cmd(
+    config: Annotated[str | None, typer.Argument(
+        help="Experiment YAML file, or the name of a shipped config, whose robots the layout "
+        "plots [default: formation, the six robots of configs/formation.yaml].",
+        show_default=False, metavar="CONFIG")] = None,
+    out: Annotated[Path | None, typer.Option(
+        "--out", "-o", metavar="FILE.json", help="Layout file to write, or - for standard "
+        "output [default: fiedler-layout.json; its folder is created].")] = None,
+    *,
+    logs: Logs,
+) -> None:
+    """Write a Foxglove layout for CONFIG's robots, which Foxglove and Lichtblick import.
+
+    Its panels: the 3D view of the world frame (each robot's pose and frame, its r and R
+    circles, the goals and the communication graph), λ2 against every robot's λ̂2, d_min
+    against r and R, every robot's commanded v and ω against their limits, and the events.
+    Import it with "Layouts → Import from file", then open an MCAP log, or connect to a run
+    started with `fiedler run CONFIG --live 8765` at ws://127.0.0.1:8765.
+    """
+    from fiedler.agent.log.foxglove_layout import config_layout
+
+    logs.setup()
+    path, cfg = load_experiment(config or DEFAULT_LAYOUT_CONFIG)
+    text = json.dumps(config_layout(cfg), indent=2, ensure_ascii=False, allow_nan=False) + "\n"
+    if out is not None and str(out) == "-":
+        typer.echo(text, nl=False)
+        return
+    dest = out_file(out or LAYOUT_FILE, "--out")
+    dest.write_text(text, encoding="utf-8")
+    if not logs.quiet:
+        typer.echo(f"wrote {dest}: Foxglove layout for {cfg.name} ({len(cfg.robots)} robots: "
+                   f"{', '.join(map(str, cfg.robot_ids))}) from {path}")
+        typer.echo('import it with "Layouts → Import from file" in Foxglove or Lichtblick')
+
+
 # --- command registration -------------------------------------------------------------------
 # Each area defines its commands in its own module (processes, fleet, hardware, security); this
 # is the only place that joins agent, bridge and mocap. The commands in `fiedler --help`'s order.
