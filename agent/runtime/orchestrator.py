@@ -56,7 +56,8 @@ from typing import Any
 
 import yaml
 import zenoh
-from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.config import ConfigError, ExperimentConfig
+from fiedler.agent.log.live import check_serveable, live_url
 from fiedler.agent.net import wire
 from fiedler.agent.net.estop import EstopSender
 from fiedler.agent.net.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
@@ -506,6 +507,11 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     if problem:
         console.print(f"[red]error:[/] {escape(problem)}")
         return 2
+    try:  # a taken port: one line now, not a recorder dying under a starting fleet
+        live_at = check_serveable(opts.live) if opts.live else None
+    except ConfigError as err:
+        console.print(f"[red]error:[/] {escape(str(err))}")
+        return 2
     security = _check_credentials(cfg, opts)  # SecurityError (one line) before anything starts
     tls = security is not None
     out = opts.out or default_out(cfg)
@@ -578,6 +584,10 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         else:
             if own.session is None:
                 own.open()
+            if live_at is not None:
+                console.print(f"live view: {live_url(*live_at)} (Foxglove or Lichtblick: Open "
+                              "connection → Foxglove WebSocket)", markup=False, highlight=False,
+                              soft_wrap=True)
             outcome = _supervise(cfg, opts, fleet, watch, interrupted, deaths, console,
                                  emergency)
     finally:
