@@ -80,8 +80,9 @@ def test_animation_is_a_subsampled_gif_of_the_run(synthetic, tmp_path: Path) -> 
     _, m, out = synthetic
     gif = Image.open(out / "animation.gif")
     assert gif.format == "GIF"
-    assert gif.n_frames == m["animation"]["frames"] == 101  # 101 logged frames, below the cap
-    assert gif.size[0] >= 250
+    # every logged frame but the 20 before the release at 2.0 s, held as one (test_report_story)
+    assert gif.n_frames == m["animation"]["frames"] == 1 + 81
+    assert gif.size[0] >= 600
     first = np.asarray(gif.convert("RGB"))
     gif.seek(gif.n_frames - 1)
     last = np.asarray(gif.convert("RGB"))
@@ -188,8 +189,9 @@ def test_trajectories_plot_is_uncluttered(synthetic) -> None:
     assert "ρ2 = 2.3 m" in legend and "r = 0.4 m" in legend
 
 
-def test_health_counts_missing_frames(tmp_path: Path) -> None:
-    """Drop 10 poses of robot 2: health says 10 missing for that channel only."""
+def test_completeness_counts_missing_frames(tmp_path: Path) -> None:
+    """Drop 10 poses of robot 2: that channel alone misses 10 frames; no channel is logged
+    without estimator records at all, so none is counted (not a loss: not in this layout)."""
     cfg = config()
     path = tmp_path / "gaps.mcap"
     with LogWriter(path, cfg, source="simulate") as w:
@@ -202,18 +204,20 @@ def test_health_counts_missing_frames(tmp_path: Path) -> None:
             w.fleet(t, 1.0, 1.0, 1.0, (1, 2))
     log = read_log(path)
     m = compute_metrics(log)
-    h = m["health"]
-    assert h["expected_frames"] == 101
-    assert h["per_robot"]["2"]["pose"] == {"recorded": 91, "expected": 101, "missing": 10}
-    assert h["per_robot"]["1"]["pose"]["missing"] == 0
-    assert h["per_robot"]["2"]["command"]["missing"] == 0
-    assert h["min_frame_fraction"] == pytest.approx(0.0)  # no estimator at all
+    c = m["completeness"]
+    assert c["basis"] == "frames" and c["counted_span_s"] == [0.0, 10.0]
+    pose2 = c["channels"]["pose"]["2"]
+    assert (pose2["expected"], pose2["recorded"], pose2["missing"]) == (101, 91, 10)
+    assert c["channels"]["pose"]["1"]["missing"] == 0
+    assert c["channels"]["command"]["2"]["missing"] == 0
+    assert "estimator" not in c["channels"]
+    assert c["min_fraction"] == pytest.approx(91 / 101) and c["worst"] == "/robots/2/pose"
+    assert m["checks"]["log_complete"] is False
     ax = build_figures(log, m)["health.png"].axes[0]
-    heights = {round(p.get_height(), 6) for p in ax.patches}
-    assert round(100.0 * 91 / 101, 6) in heights
+    assert "90.0 %" in [t.get_text() for t in ax.texts if t.get_gid() == "cell"]
 
 
-def test_health_expects_a_state_every_state_every_frames_in_a_run(tmp_path: Path) -> None:
+def test_completeness_expects_a_state_every_state_every_frames_in_a_run(tmp_path: Path) -> None:
     """A run with state_every 2 logs the states the agents sent, one every 2nd frame: the
     estimator channel is complete with half the frames, and a gap in it still shows."""
     cfg = config().model_copy(update={"state_every": 2})
@@ -224,13 +228,16 @@ def test_health_expects_a_state_every_state_every_frames_in_a_run(tmp_path: Path
             for rid, y in ((1, 0.0), (2, 1.0), (3, 2.0)):
                 w.pose(t, rid, 0.0, y, 0.0)
                 w.command(t, rid, 0.0, 0.0)
-                if n % 2 == 0 and not (rid == 3 and n < 20):
+                if n % 2 == 0 and not (rid == 3 and 40 <= n < 60):
                     w.estimator(t, rid, (0.0,) * 5, 1.0, False)
             w.fleet(t, 1.0, 1.0, 1.0, (1, 2))
-    h = compute_metrics(read_log(path))["health"]
-    assert h["per_robot"]["1"]["estimator"] == {"recorded": 51, "expected": 51, "missing": 0}
-    assert h["per_robot"]["3"]["estimator"] == {"recorded": 41, "expected": 51, "missing": 10}
-    assert h["min_frame_fraction"] == pytest.approx(41 / 51)
+    c = compute_metrics(read_log(path))["completeness"]
+    assert c["basis"] == "frames" and c["method"] == "frames (no recorder accounting)"
+    est = c["channels"]["estimator"]
+    assert (est["1"]["recorded"], est["1"]["expected"], est["1"]["missing"]) == (51, 51, 0)
+    assert (est["3"]["recorded"], est["3"]["expected"], est["3"]["missing"]) == (41, 51, 10)
+    assert c["min_fraction"] == pytest.approx(41 / 51)
+    assert c["complete"] is False  # no recorder accounting: a run log cannot show it is whole
 
 
 def test_a_log_without_data_still_gets_a_whole_report(tmp_path: Path) -> None:
@@ -241,7 +248,8 @@ def test_a_log_without_data_still_gets_a_whole_report(tmp_path: Path) -> None:
     assert (tmp_path / "rep" / "index.html").is_file()
     assert all((tmp_path / "rep" / name).is_file() for name in m["plots"])
     assert 1 <= m["animation"]["fps"] <= 30 and m["animation"]["frames"] == 2
-    assert m["health"]["expected_frames"] == 0 and m["health"]["min_frame_fraction"] is None
+    assert m["completeness"]["channels"] == {} and m["completeness"]["min_fraction"] is None
+    assert m["health"]["tick_ms_max"] is None
     figs = build_figures(read_log(tmp_path / "empty.mcap"), m)
     said = [t.get_text() for t in figs["commands.png"].axes[0].texts]
     assert said == ["no commands in the log"]

@@ -13,6 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from fiedler.agent.log.reader import LogData
+from fiedler.agent.report import numbers
+from fiedler.agent.report.completeness import startup_phrase
 from fiedler.agent.report.drawing import (
     edge_width,
     graph_edges,
@@ -25,7 +27,6 @@ from fiedler.agent.report.drawing import (
 )
 from fiedler.agent.report.metrics import (
     GOAL_TOLERANCE_M,
-    HEALTH_CHANNELS,
     displacement,
     goal_error,
     pose_source,
@@ -55,8 +56,9 @@ FIGURES = {
     "beta2_neighbors.png": "The connectivity gain β2 and the number of neighbours within ρ2.",
     "graph_snapshots.png": "The communication graph at start, at minimum λ2, at the first "
     "release and at the end.",
-    "health.png": "Runtime health: frames the log holds per robot and channel, and the agents' "
-    "latency figures (runs only).",
+    "health.png": "Runtime health: the share of the expected records each stream holds (the "
+    "figure the summary and the completeness table give), and the agents' latency figures (runs "
+    "only).",
 }
 """Plot file → caption (index.html); the no-goal-robot plots come after these."""
 
@@ -474,46 +476,69 @@ def _fig_graph_snapshots(log: LogData, metrics: dict[str, Any]) -> Figure:
     return fig
 
 
-def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
-    """Log completeness per robot and channel, and the agents' latency figures over time."""
-    h = metrics["health"]
-    fig = new_figure(figsize=(9.0, 7.0), layout="constrained")
-    ax_c, ax_a, ax_t = fig.subplots(3, 1)
-    expected = h["expected_frames"]
-    if expected:
-        names = list(HEALTH_CHANNELS)
-        rids = list(h["per_robot"])
-        width = 0.8 / len(names)
-        for k, name in enumerate(names):
-            vals = [
-                100.0 * h["per_robot"][r][name]["recorded"]
-                / max(h["per_robot"][r][name].get("expected", expected), 1)
-                if name in h["per_robot"][r]
-                else np.nan
-                for r in rids
-            ]
-            ax_c.bar(
-                np.arange(len(rids)) + (k - (len(names) - 1) / 2) * width, vals, width, label=name
-            )
-        ax_c.axhline(
-            100.0 * h["fleet"]["recorded"] / expected,
-            color="black",
-            ls="--",
-            lw=1.0,
-            label="fleet λ2 frames",
-        )
-        ax_c.set_xticks(np.arange(len(rids)), [f"robot {r}" for r in rids])
-        lo = min(99.0, 100.0 * (h["min_frame_fraction"] or 1.0) - 1.0)
-        ax_c.set_ylim(max(lo, 0.0), 100.5)
-        ax_c.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=7)
-    else:
-        no_data(ax_c, "frames")
-    ax_c.set_ylabel("frames recorded [%]")
-    ax_c.set_title(
-        f"Log completeness: frames with a record, of {expected} expected "
-        f"(every {h['frame_period_s']:g} s)",
-        fontsize=10,
+GRID_ROWS = ("pose", "true_pose", "estimator", "command", "connectivity", "agent status",
+             "bridge status", "mocap status")
+"""Row order of the completeness grid in health.png (any other stream comes after these)."""
+
+
+def completeness_grid(comp: dict[str, Any]) -> tuple[list[str], list[str], dict[tuple[str, str],
+                                                                             dict[str, Any]]]:
+    """The completeness rows (agent.report.completeness) as a grid: channel × robot, with a
+    `fleet` column for what is not one robot's (the mocap's frames, λ2, process statuses)."""
+    cells: dict[tuple[str, str], dict[str, Any]] = {}
+    for kind, per in (comp.get("channels") or {}).items():
+        for who, row in per.items():
+            if kind == "status":
+                role, _, rid = who.rpartition("-")
+                key = (f"{role} status", rid) if rid.isdigit() else (f"{who} status", "fleet")
+            else:
+                key = (kind, who if who.isdigit() else "fleet")
+            cells[key] = row
+    rows = [r for r in GRID_ROWS if any(k[0] == r for k in cells)]
+    rows += sorted({k[0] for k in cells} - set(rows))
+    cols = sorted({k[1] for k in cells if k[1].isdigit()}, key=int)
+    cols += ["fleet"] if any(k[1] == "fleet" for k in cells) else []
+    return rows, cols, cells
+
+
+def _draw_completeness(ax: Axes, comp: dict[str, Any]) -> None:
+    """One cell per stream, coloured by whether it holds the threshold, with its share written
+    in: the same rounded figure as the summary and the page's table."""
+    rows, cols, cells = completeness_grid(comp)
+    if not cells:
+        no_data(ax, "frame-stamped records")
+        ax.set_axis_off()
+        return
+    thr = float(comp.get("threshold") or 1.0)
+    img = np.ones((len(rows), len(cols), 3)) * 0.93
+    for (r, c), row in cells.items():
+        f = row["fraction"]
+        rgb = (0.75, 0.9, 0.75) if f >= thr else (1.0, 0.85, 0.55) if f >= 0.9 else \
+            (0.97, 0.6, 0.6)
+        i, j = rows.index(r), cols.index(c)
+        img[i, j] = rgb
+        ax.text(j, i, numbers.percent(f), ha="center", va="center", fontsize=8, gid="cell")
+    ax.imshow(img, aspect="auto", interpolation="nearest")
+    ax.set_xticks(range(len(cols)), [f"robot {c}" if c.isdigit() else c for c in cols],
+                  fontsize=8)
+    ax.set_yticks(range(len(rows)), [r.replace("_", " ") for r in rows], fontsize=8)
+    ax.tick_params(length=0)
+    tot = comp["totals"]
+    ax.set_title(
+        f"Log completeness: share of the expected records each stream holds "
+        f"({comp.get('basis')}; green ≥ {numbers.percent(thr)})\n"
+        f"{numbers.count(tot['recorded'])} of {numbers.count(tot['expected'])} records; "
+        f"{startup_phrase(comp)}",
+        fontsize=9,
     )
+
+
+def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
+    """Log completeness per stream (the one figure the page and summary show), and the agents'
+    latency figures over time."""
+    fig = new_figure(figsize=(9.0, 8.0), layout="constrained")
+    ax_c, ax_a, ax_t = fig.subplots(3, 1, height_ratios=(1.3, 1.0, 1.0))
+    _draw_completeness(ax_c, metrics.get("completeness") or {})
     colors = robot_colors(log)
     any_status = False
     for st_name, field in (("age", "msg_age_frames"), ("tick", "tick_ms_max")):

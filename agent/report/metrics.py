@@ -358,48 +358,11 @@ def _robot_summary(log: LogData, rid: int, t_release: float | None) -> dict[str,
     }
 
 
-HEALTH_CHANNELS = ("pose", "true_pose", "estimator", "command")
-
-
 def _health(log: LogData) -> dict[str, Any]:
-    """Runtime health from the log alone.
-
-    frames: per robot and channel, how many of the expected logged frames hold a record
-    (expected: every frame between the first and the last logged one, at rate_hz / log_every
-    for `simulate`, rate_hz for runs); missing = expected − recorded. latency: from the
-    agents' status records, the largest age of the peer messages they used [frames] and the
-    largest tick compute time [ms]. completeness: whatever the recorder reported (metrics of
-    the recorder's own accounting, if the log has it), else None.
-    """
-    cfg = log.config
-    step = cfg.dt * (cfg.sim.log_every if log.source == "simulate" else 1)
-    firsts, lasts = [], []
-    for r in log.robots.values():
-        for name in HEALTH_CHANNELS:
-            s = getattr(r, name)
-            if len(s):
-                firsts.append(float(s.t[0]))
-                lasts.append(float(s.t[-1]))
-    if len(log.fleet):
-        firsts.append(float(log.fleet.t[0]))
-        lasts.append(float(log.fleet.t[-1]))
-    expected = int(round((max(lasts) - min(firsts)) / step)) + 1 if firsts else 0
-    # A run logs the states the agents sent: one every cfg.state_every frames.
-    every = {"estimator": cfg.state_every if log.source != "simulate" else 1}
-    per_robot: dict[str, Any] = {}
-    for rid, r in log.robots.items():
-        row = {}
-        for name in HEALTH_CHANNELS:
-            s = getattr(r, name)
-            if name == "true_pose" and not len(s):
-                continue  # absent on hardware by design, not missing
-            # Messages, not distinct frame stamps: the recorder stamps some records with its
-            # own clock (true poses in real time), which need not fall on frame boundaries.
-            n = len(s)
-            want = -(-expected // every.get(name, 1))
-            row[name] = {"recorded": n, "expected": want, "missing": max(want - n, 0)}
-        per_robot[str(rid)] = row
-    fleet_n = len(log.fleet)
+    """The agents' latency from their status records: the largest age of the peer messages
+    they used [frames] and the largest tick compute time [ms] (None without status records).
+    How many records the log holds is `completeness` (agent.report.completeness), the one count
+    the summary, the page, health.png and the check share."""
     ages: list[float] = []
     ticks: list[float] = []
     for st in log.statuses:
@@ -413,18 +376,6 @@ def _health(log: LogData) -> dict[str, Any]:
         if isinstance(tick, (int, float)) and not isinstance(tick, bool):
             ticks.append(float(tick))
     return {
-        "frame_period_s": step,
-        "expected_frames": expected,
-        "per_robot": per_robot,
-        "fleet": {"recorded": fleet_n, "missing": max(expected - fleet_n, 0)},
-        "min_frame_fraction": min(
-            [min(v["recorded"] / max(v["expected"], 1), 1.0)
-             for row in per_robot.values() for v in row.values()]
-            + [min(fleet_n / expected, 1.0)],
-            default=None,
-        )
-        if expected
-        else None,
         "status_records": len(log.statuses),
         "msg_age_frames_max": max(ages) if ages else None,
         "tick_ms_max": max(ticks) if ticks else None,

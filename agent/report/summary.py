@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from fiedler.agent.report.completeness import headline
+
 SUMMARY_COLUMNS = ("robot", "released at [s]", "final λ̂2", "goal error [m]", "path [m]")
 
 
@@ -40,13 +42,9 @@ def summary_lines(metrics: dict[str, Any]) -> list[str]:
         coll = "no collision" if checks.get("no_collision") else "COLLISION"
         pair = f" (robots {d['pair'][0]}–{d['pair'][1]})" if d.get("pair") else ""
         lines.append(f"closest pair {d['min_m']:.3f} m{pair} vs r = {d['r_m']:g} m ({coll})")
-    h = metrics.get("health") or {}
-    if h.get("expected_frames"):
-        worst = h.get("min_frame_fraction")
-        lines.append(
-            f"log: {h['expected_frames']} frames expected; worst channel holds "
-            f"{100 * worst:.1f} %" + (" (truncated)" if metrics.get("truncated") else "")
-        )
+    head = headline(metrics.get("completeness"))
+    if head:
+        lines.append(head + (" (truncated)" if metrics.get("truncated") else ""))
     return lines
 
 

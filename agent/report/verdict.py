@@ -12,8 +12,10 @@ A run is a clean result only when every check in `VERDICT_CHECKS` holds:
   not fails it when the log is long enough that it should have been (release.hold_s +
   `RELEASE_GRACE_S`), and leaves it unshown (None) in a shorter log.
 * ``log_complete``: the log is not truncated, covers the experiment's duration (to
-  `DURATION_TOLERANCE_S`) and every recorded stream holds at least `COMPLETENESS_MIN` of what
-  its publisher sent (by the publishers' sequence numbers, agent/net/streams.py).
+  `DURATION_TOLERANCE_S`) and every stream holds at least `COMPLETENESS_MIN` of what was
+  expected: by the publishers' sequence numbers when the recorder accounted for them
+  (agent/net/streams.py), else by frames after the start-up span (agent.report.completeness,
+  the figure the summary, the page and health.png show too).
 
 A check that cannot be computed (no fleet data at all) is ``None`` and fails the verdict too:
 a log that cannot show the fleet was safe is not a clean result.
@@ -25,17 +27,23 @@ import math
 from typing import Any
 
 import numpy as np
+from fiedler.agent.report import numbers
+
+# The log's completeness is counted in one place; `verdict.completeness` stays its name here.
+from fiedler.agent.report.completeness import (  # noqa: F401
+    COMPLETENESS_MIN,
+    DURATION_TOLERANCE_S,
+    completeness,
+    headline,
+    rows_of,
+)
 
 LAMBDA2_MIN = 1e-6
 """[-] smallest true λ2 that counts as connected (far above round-off, far below any λ2 the
 paper's formations reach: 2.0 for the hexagon of configs/formation.yaml)."""
-COMPLETENESS_MIN = 0.999
-"""[-] fraction of every published stream the log must hold for a clean result."""
 RELEASE_GRACE_S = 10.0
 """[s] after release.hold_s within which a robot should have been released (the estimator
 settling on a loaded machine)."""
-DURATION_TOLERANCE_S = 0.5
-"""[s] a log may end this much before duration_s and still cover the experiment."""
 
 VERDICT_CHECKS = ("lambda2_positive", "no_collision", "released", "log_complete")
 
@@ -48,73 +56,6 @@ def lambda2_ok(lambda2_min: float | None) -> bool | None:
     if lambda2_min is None or not math.isfinite(lambda2_min):
         return None
     return bool(lambda2_min > LAMBDA2_MIN)
-
-
-def completeness(log: Any) -> dict[str, Any]:
-    """How complete the log is: per channel and robot expected / recorded / recovered / missing.
-
-    A `fiedler run` log carries the recorder's accounting by sequence numbers (the
-    `completeness` metadata record); an in-process `fiedler simulate` log was written by the
-    simulator itself, record by record, so nothing could be lost on the way.
-    """
-    cfg = log.config
-    duration_ok = log.t_end >= cfg.duration_s - max(DURATION_TOLERANCE_S, 2 * cfg.dt)
-    out: dict[str, Any] = {
-        "threshold": COMPLETENESS_MIN,
-        "duration_s": cfg.duration_s,
-        "t_end_s": log.t_end,
-        "covers_duration": bool(duration_ok),
-        "truncated": bool(log.truncated),
-        "damage": getattr(log, "damage", None),
-    }
-    rec = log.completeness
-    if rec is None:
-        in_process = log.source == "simulate"
-        out.update(method="in-process writer" if in_process else "none (no recorder accounting)",
-                   channels={}, streams_below_threshold=[], min_fraction=None,
-                   accounted=in_process)
-        out["complete"] = bool(duration_ok and not log.truncated and in_process
-                               and out["damage"] is None)
-        return out
-    channels: dict[str, dict[str, Any]] = {}
-    below: list[str] = []
-    fractions: list[float] = []
-    totals = {"expected": 0, "recorded": 0, "recovered": 0, "missing": 0}
-    for key, s in (rec.get("streams") or {}).items():
-        topic = s.get("topic")
-        if topic is None:
-            continue
-        expected = int(s.get("expected") or 0)
-        recorded = int(s.get("recorded") or 0)
-        frac = 1.0 if expected <= 0 else min(1.0, recorded / expected)
-        kind, who = _channel_of(topic)
-        row = {
-            "key": key, "topic": topic, "expected": expected, "recorded": recorded,
-            "recovered": int(s.get("recovered") or 0), "missing": int(s.get("missing") or 0),
-            "fraction": frac, "missing_sn": s.get("missing_sn") or [],
-        }
-        channels.setdefault(kind, {})[who] = row
-        for k in totals:
-            totals[k] += row[k]
-        fractions.append(frac)
-        if frac < COMPLETENESS_MIN:
-            below.append(topic)
-    out.update(method=rec.get("method", "sequence numbers"), channels=channels,
-               totals=totals, streams_below_threshold=sorted(below),
-               min_fraction=min(fractions) if fractions else None, accounted=True)
-    out["complete"] = bool(duration_ok and not log.truncated and not below and fractions
-                           and out["damage"] is None)
-    return out
-
-
-def _channel_of(topic: str) -> tuple[str, str]:
-    """/robots/3/pose → ("pose", "3"); /processes/mocap/status → ("status", "mocap")."""
-    parts = topic.strip("/").split("/")
-    if len(parts) == 3 and parts[0] == "robots":
-        return parts[2], parts[1]
-    if len(parts) == 3 and parts[0] == "processes":
-        return "status", parts[1]
-    return topic, ""
 
 
 def released_check(log: Any, releases: dict[str, float | None]) -> bool | None:
@@ -155,32 +96,33 @@ def never_released(log: Any, releases: dict[str, float | None]) -> list[int]:
             if r.goal is not None and not r.pinned and releases.get(str(r.id)) is None]
 
 
+def missing_sn_text(ranges: list[Any], most: int) -> str:
+    """[[17, 17], [19, 23]] → "17, 19-23", the first `most` ranges and how many more."""
+    shown = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in ranges[:most])
+    more = len(ranges) - most
+    return shown + (f" and {more} more ranges" if more > 0 else "")
+
+
 def finite_min(a: np.ndarray) -> float | None:
     return float(np.nanmin(a)) if len(a) and np.isfinite(a).any() else None
 
 
 def completeness_lines(comp: dict[str, Any] | None) -> list[str]:
-    """What `run` and `report` print about the log's completeness (agent/report/verdict.py)."""
+    """What `run` and `report` print about the log's completeness: the headline the summary
+    and the page open with, then every stream that lost anything."""
     if not comp:
         return []
-    lines = []
-    tot = comp.get("totals")
-    if tot:
-        exp = max(int(tot["expected"]), 1)
-        lines.append(f"  log: {tot['recorded']}/{tot['expected']} published records "
-                     f"({100.0 * tot['recorded'] / exp:.2f} %), {tot['recovered']} recovered "
-                     "(dropped on the way and re-fetched from the publisher's cache), "
-                     f"{tot['missing']} missing; threshold {100 * comp['threshold']:.1f} % "
-                     "per stream")
-    else:
-        lines.append(f"  log: {comp.get('method')}")
-    rows = [row for per in (comp.get("channels") or {}).values() for row in per.values()]
-    for row in sorted(rows, key=lambda r: r["topic"]):
+    head = headline(comp)
+    lines = [f"  {head}" if head else f"  log: {comp.get('method')}, no records"]
+    for row in rows_of(comp):
         if row["missing"] or row["fraction"] < comp["threshold"]:
-            sns = ", ".join(f"{a}" if a == b else f"{a}-{b}"
-                            for a, b in row.get("missing_sn", [])[:8])
-            lines.append(f"    {row['topic']}: {row['recorded']}/{row['expected']} "
-                         f"({100 * row['fraction']:.2f} %), missing sn {sns or '-'}")
+            held = f"    {row['topic']}: {row['recorded']}/{row['expected']} " \
+                f"({numbers.percent(row['fraction'])})"
+            if comp.get("basis") == "frames":
+                lines.append(f"{held}, {row['missing']} frames without a record")
+                continue
+            sns = missing_sn_text(row.get("missing_sn", []), 8)
+            lines.append(f"{held}, {row['recovered']} recovered, missing sn {sns or '-'}")
     if not comp.get("covers_duration", True):
         lines.append(f"  log ends at {comp['t_end_s']:.2f} s of a {comp['duration_s']:.2f} s "
                      "experiment (incomplete)")
