@@ -219,9 +219,10 @@ def write_animation(log: LogData, path: Path) -> dict[str, Any]:
         for rid in ids:
             k = cur[rid]
             idx = kept[rid][: int(np.searchsorted(kept[rid], k, side="right"))]
-            trail = [tuple(q) for q in px[rid][idx]] + [tuple(px[rid][k])]
-            if len(trail) > 1:
-                draw.line(trail, fill=ink[_rgb(colors[rid])], width=2)
+            trail = px[rid][np.append(idx, k)]
+            trail = trail[np.isfinite(trail).all(axis=1)]
+            if len(trail) > 1:  # a flat list of numbers: Pillow's cheapest argument
+                draw.line(trail.ravel().tolist(), fill=ink[_rgb(colors[rid])], width=2)
         for rid in ids:
             x, y = px[rid][cur[rid]]
             if not (np.isfinite(x) and np.isfinite(y)):

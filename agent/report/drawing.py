@@ -30,6 +30,40 @@ def new_figure(**kwargs: Any) -> Figure:
     return Figure(**kwargs)
 
 
+def fix_layout(fig: Figure, rows: int = 1, cols: int = 1, *, left: float = 0.85,
+               right: float = 0.25, top: float = 0.45, bottom: float = 0.55, hgap: float = 0.55,
+               wgap: float = 0.6) -> Figure:
+    """Place the axes by margins and gaps in inches, once. Constrained layout measured every
+    tick label twice per figure before drawing it, a third of the report's PNG time; the
+    report's figures are few and fixed, so their margins can be too."""
+    w, h = fig.get_size_inches()
+    axes_h = (h - top - bottom - (rows - 1) * hgap) / rows
+    axes_w = (w - left - right - (cols - 1) * wgap) / cols
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h,
+                        hspace=hgap / axes_h, wspace=wgap / axes_w)
+    return fig
+
+
+_SUPERSCRIPT = str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def _power_of_ten(v: float, _pos: Any = None) -> str:
+    if v <= 0:
+        return ""
+    e = round(float(np.log10(v)))
+    return f"10{str(e).translate(_SUPERSCRIPT)}" if abs(np.log10(v) - e) < 1e-9 else ""
+
+
+def log_y(ax: Axes) -> None:
+    """A log y axis labelled 10⁻³ in plain text: matplotlib's default labels are mathtext,
+    parsed per label per draw, a fifth of such a figure's time."""
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(FuncFormatter(_power_of_ten))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
 def no_data(ax: Axes, what: str) -> None:
     ax.text(0.5, 0.5, f"no {what} in the log", transform=ax.transAxes, ha="center", va="center")
 

@@ -17,7 +17,9 @@ from fiedler.agent.report import numbers
 from fiedler.agent.report.completeness import startup_phrase
 from fiedler.agent.report.drawing import (
     edge_width,
+    fix_layout,
     graph_edges,
+    log_y,
     new_figure,
     no_data,
     position_at,
@@ -81,7 +83,7 @@ def build_figures(log: LogData, metrics: dict[str, Any]) -> dict[str, Figure]:
 def _fig_lambda2(log: LogData, metrics: dict[str, Any]) -> Figure:
     alpha_bar = log.config.control.alpha_bar
     colors = robot_colors(log)
-    fig = new_figure(figsize=(9.0, 5.0), layout="constrained")
+    fig = new_figure(figsize=(9.0, 5.0))
     ax = fig.add_subplot()
     tops = [alpha_bar]
     for rid, robot in log.robots.items():
@@ -118,12 +120,13 @@ def _fig_lambda2(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax.set_ylabel("λ2 [-]")
     ax.set_title("Algebraic connectivity: true λ2 and each robot's estimate λ̂2")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
+    fix_layout(fig)
     return fig
 
 
 def _fig_min_distance(log: LogData, metrics: dict[str, Any]) -> Figure:
     ctl = log.config.control
-    fig = new_figure(figsize=(9.0, 4.5), layout="constrained")
+    fig = new_figure(figsize=(9.0, 4.5))
     ax = fig.add_subplot()
     if len(log.fleet):
         ax.plot(log.fleet.t, log.fleet.d_min, color="black", lw=1.6, label="min pairwise distance")
@@ -148,13 +151,14 @@ def _fig_min_distance(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax.set_ylabel("distance [m]")
     ax.set_title("Minimum distance between any two robots")
     ax.legend(loc="best", fontsize=8)
+    fix_layout(fig)
     return fig
 
 
 def _fig_formation_error(log: LogData) -> Figure:
     cfg = log.config
     colors = robot_colors(log)
-    fig = new_figure(figsize=(9.0, 6.5), layout="constrained")
+    fig = new_figure(figsize=(9.0, 6.5))
     ax_lin, ax_log = fig.subplots(2, 1, sharex=True)
     plotted = False
     for robot_cfg in cfg.robots:
@@ -172,7 +176,7 @@ def _fig_formation_error(log: LogData) -> Figure:
         ax.grid(True, alpha=0.3, which="both")
         ax.set_ylabel("‖x − x_d‖ [m]")
     if plotted:
-        ax_log.set_yscale("log")
+        log_y(ax_log)
         ax_lin.legend(loc="upper right", fontsize=8, ncol=2)
     else:
         no_data(ax_lin, "robots with goals or poses")
@@ -180,6 +184,7 @@ def _fig_formation_error(log: LogData) -> Figure:
     ax_lin.set_title("Formation error per robot (distance to its goal)")
     ax_log.set_title(f"same, log scale (floor {LOG_ERROR_FLOOR_M:g} m)", fontsize=9)
     ax_log.set_xlabel("time [s]")
+    fix_layout(fig, rows=2, hgap=0.45)
     return fig
 
 
@@ -187,7 +192,7 @@ def plot_no_goal_robot(log: LogData, rid: int, path: Path, metrics: dict[str, An
     alpha_bar = log.config.control.alpha_bar
     robot = log.robots[rid]
     m = metrics["no_goal_robots"][str(rid)]
-    fig = new_figure(figsize=(9.0, 4.8), layout="constrained")
+    fig = new_figure(figsize=(9.0, 4.8))
     ax = fig.add_subplot()
     t, disp = displacement(robot)
     ax.plot(t, disp, color="tab:blue", lw=1.8, label=f"robot {rid} displacement")
@@ -220,6 +225,7 @@ def plot_no_goal_robot(log: LogData, rid: int, path: Path, metrics: dict[str, An
     before = m["displacement_before_m"]
     note = "" if before is None else f" — moved {1000 * before:.1f} mm before λ2 < ᾱ"
     ax.set_title(f"Robot {rid} (no goal): displacement and connectivity{note}")
+    fix_layout(fig, right=0.85)
     return save_figure(fig, path, log)
 
 
@@ -229,7 +235,7 @@ def _fig_trajectories(log: LogData) -> Figure:
     cfg = log.config
     ctl = cfg.control
     colors = robot_colors(log)
-    fig = new_figure(figsize=(9.5, 6.0), layout="constrained")
+    fig = new_figure(figsize=(9.5, 6.0))
     ax = fig.add_subplot()
     angles = np.linspace(0.0, 2.0 * math.pi, 91)
     finals = {rid: xy for rid, r in log.robots.items() if (xy := position_at(r, math.inf))}
@@ -309,6 +315,7 @@ def _fig_trajectories(log: LogData) -> Figure:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"Trajectories — {cfg.name} ({pose_source(log).replace('_', ' ')})")
+    fix_layout(fig, right=3.1)
     return fig
 
 
@@ -316,7 +323,7 @@ def _fig_commands(log: LogData) -> Figure:
     """v [m/s] and ω [rad/s] of every robot against ±v_max and ±ω_max (IV.20)."""
     ctl = log.config.limits
     colors = robot_colors(log)
-    fig = new_figure(figsize=(9.0, 6.0), layout="constrained")
+    fig = new_figure(figsize=(9.0, 6.0))
     ax_v, ax_w = fig.subplots(2, 1, sharex=True)
     plotted = False
     for rid, robot in log.robots.items():
@@ -342,13 +349,14 @@ def _fig_commands(log: LogData) -> Figure:
     ax_v.legend(loc="upper right", fontsize=8, ncol=4)
     ax_w.legend(loc="upper right", fontsize=8)
     ax_v.set_title("Commands per robot against the saturation limits (IV.20)")
+    fix_layout(fig, rows=2, hgap=0.25)
     return fig
 
 
 def _fig_estimator_error(log: LogData, metrics: dict[str, Any]) -> Figure:
     """|λ̂2 − λ2| per robot on a log axis, with release times."""
     colors = robot_colors(log)
-    fig = new_figure(figsize=(9.0, 4.8), layout="constrained")
+    fig = new_figure(figsize=(9.0, 4.8))
     ax = fig.add_subplot()
     plotted = False
     fleet = log.fleet
@@ -369,7 +377,7 @@ def _fig_estimator_error(log: LogData, metrics: dict[str, Any]) -> Figure:
         if t_rel is not None:
             ax.axvline(t_rel, color=colors[rid], ls=":", lw=1.0)
     if plotted:
-        ax.set_yscale("log")
+        log_y(ax)
         ax.legend(loc="upper right", fontsize=8, ncol=3)
     else:
         no_data(ax, "estimates or true λ2")
@@ -379,13 +387,14 @@ def _fig_estimator_error(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax.set_title(
         f"Estimator error per robot (log scale, floor {LOG_LAMBDA_ERROR_FLOOR:g}; dotted: release)"
     )
+    fix_layout(fig)
     return fig
 
 
 def _fig_beta2_neighbors(log: LogData) -> Figure:
     """β2 (IV.3b) and the number of neighbours within ρ2, per robot, from the diagnostics."""
     colors = robot_colors(log)
-    fig = new_figure(figsize=(9.0, 6.0), layout="constrained")
+    fig = new_figure(figsize=(9.0, 6.0))
     ax_b, ax_n = fig.subplots(2, 1, sharex=True)
     plotted = False
     for rid, robot in log.robots.items():
@@ -411,6 +420,7 @@ def _fig_beta2_neighbors(log: LogData) -> Figure:
     for ax in (ax_b, ax_n):
         ax.grid(True, alpha=0.3)
     ax_b.set_title("Connectivity gain β2 (IV.3b) and neighbour count per robot")
+    fix_layout(fig, rows=2, hgap=0.25)
     return fig
 
 
@@ -455,7 +465,7 @@ def _fig_graph_snapshots(log: LogData, metrics: dict[str, Any]) -> Figure:
     """The communication graph (edges ψ > 0, width ∝ ψ) at start, min λ2, release and end."""
     colors = robot_colors(log)
     moments = key_moments(log, metrics)
-    fig = new_figure(figsize=(3.2 * len(moments), 3.9), layout="constrained")
+    fig = new_figure(figsize=(3.2 * len(moments), 3.9))
     axes = fig.subplots(1, len(moments), squeeze=False)[0]
     fleet = log.fleet
     for ax, (label, t) in zip(axes, moments, strict=True):
@@ -473,6 +483,7 @@ def _fig_graph_snapshots(log: LogData, metrics: dict[str, Any]) -> Figure:
         f"{log.config.control.rho2:g} m)",
         fontsize=10,
     )
+    fix_layout(fig, cols=len(moments), left=0.7, top=0.8, wgap=0.55)
     return fig
 
 
@@ -536,7 +547,7 @@ def _draw_completeness(ax: Axes, comp: dict[str, Any]) -> None:
 def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
     """Log completeness per stream (the one figure the page and summary show), and the agents'
     latency figures over time."""
-    fig = new_figure(figsize=(9.0, 8.0), layout="constrained")
+    fig = new_figure(figsize=(9.0, 8.0))
     ax_c, ax_a, ax_t = fig.subplots(3, 1, height_ratios=(1.3, 1.0, 1.0))
     _draw_completeness(ax_c, metrics.get("completeness") or {})
     colors = robot_colors(log)
@@ -581,4 +592,5 @@ def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
     )
     if any_status:
         ax_a.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=7)
+    fix_layout(fig, rows=3, left=1.05, right=1.1, top=0.6, hgap=0.65)
     return fig
