@@ -12,16 +12,18 @@ LogData, writes
     commands.png              v and ω per robot against ±v_max, ±ω_max (IV.20)
     beta2_neighbors.png       β2 (IV.3b) and the neighbour count per robot
     graph_snapshots.png       the ψ-weighted graph at start, release, min λ2 and end
-    health.png                frames recorded per robot and channel; agents' latency figures
+    health.png                the share of its expected records each stream holds (the one
+                              completeness figure, agent.report.completeness); agents' latency
     no_goal_robot_<id>.png    for each robot without a goal: displacement from its start and λ2
-    animation.gif             the run, ≤ animation.ANIMATION_MAX_FRAMES frames
+    animation.gif             the run, ≤ animation.ANIMATION_MAX_FRAMES frames over its motion
     metrics.json              the numbers (agent.report.metrics.compute_metrics)
 
 and returns the metrics dict. Times are seconds of experiment time (t = 0 at frame 0), lengths
 metres. What the numbers check is docs/maths.md §7 (C1 λ2 > 0, C2 d_min > r, C3 formation errors,
 C5 the dragged robot, C7 estimator tracking). The parts: metrics (the numbers), figures and
 drawing (the PNGs), animation (the GIF), page (index.html), summary (the table that `fiedler
-simulate`, `fiedler report` and index.html share).
+simulate`, `fiedler report` and index.html share), completeness (how much of the log is there)
+and numbers (how every figure shown is rounded).
 """
 
 from __future__ import annotations
