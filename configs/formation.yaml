@@ -27,5 +27,5 @@ limits: {v_max: 0.3, omega_max: 3.0}
 # messages each agent hears; simulate, lockstep and the delay/loss grid hold the paper's
 # claims with it (docs/decisions.md §23).
 state_every: 2
-duration_s: 40.0
+duration_s: 20.0  # within 5 cm of the hexagon by 6.4 s (simulate), then holding it
 seed: 1

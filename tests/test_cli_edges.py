@@ -120,11 +120,11 @@ def test_rho1_above_rho2_names_the_rule_without_dumping_the_control_dict(
 
 
 @pytest.mark.parametrize("edit, fragments", [
-    (("duration_s: 40.0", "duration_s: 1e12"), ("duration_s", "less than or equal to 86400")),
-    (("duration_s: 40.0", "duration_s: .inf"), ("duration_s", "finite")),
-    (("duration_s: 40.0", "duration_s: 40.0\nrate_hz: 1e9"), ("rate_hz", "1000")),
-    (("duration_s: 40.0", "duration_s: 86400\nrate_hz: 1000"), ("ticks", "at most 1,000,000")),
-    (("duration_s: 40.0", "duration_s: 40.0\nbridge: {deadman_s: 5}"),
+    (("duration_s: 20.0", "duration_s: 1e12"), ("duration_s", "less than or equal to 86400")),
+    (("duration_s: 20.0", "duration_s: .inf"), ("duration_s", "finite")),
+    (("duration_s: 20.0", "duration_s: 20.0\nrate_hz: 1e9"), ("rate_hz", "1000")),
+    (("duration_s: 20.0", "duration_s: 86400\nrate_hz: 1000"), ("ticks", "at most 1,000,000")),
+    (("duration_s: 20.0", "duration_s: 20.0\nbridge: {deadman_s: 5}"),
      ("bridge.deadman_s", "less than or equal to 1")),
     (("R: 0.7", "R: 700"), ("control.R", "less than or equal to 100")),
 ])

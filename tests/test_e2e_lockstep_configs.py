@@ -2,8 +2,9 @@
 
 `fiedler run CONFIG --clock lockstep` must never stall: every agent waits for its live peers'
 states of the last state frame, so a robot that sends none must say so. Each shipped config
-runs its first SHORT_S seconds here (past the 9 s release hold) and equals `simulate` to
-1e-9; formation runs in full in test_e2e_runtime.py.
+runs its first SHORT_S seconds here and equals `simulate` to 1e-9 (a config that holds its
+robots longer, as Table V.1's 9 s, is held HELD_S here, so they move in lockstep too);
+formation runs in full in test_e2e_runtime.py.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from fiedler.agent.log.reader import read_log
 
 pytestmark = pytest.mark.e2e
 
-SHORT_S = 10.0
+SHORT_S = 5.0  # section3_logdet stalled at 1.12 s; every config moves for ≥ 3 s of it
+HELD_S = 2.0
 SHIPPED = sorted(p.stem for p in (REPO / "configs").glob("*.yaml") if p.stem != "formation")
 WAIT_S = 20.0
 """[s] each agent's lockstep wait here (the shipped 60 s would let a stalled run pass the
@@ -29,6 +31,9 @@ machine (tick_ms_max ≈ 70 ms in these runs), far below the run's own deadline 
 def _short(tmp: Path, name: str, **changes: object) -> Path:
     data = yaml.safe_load((REPO / "configs" / f"{name}.yaml").read_text())
     data["duration_s"] = SHORT_S
+    hold = (data.get("release") or {}).get("hold_s")
+    if hold is not None and hold > HELD_S:
+        data["release"] = {**data["release"], "hold_s": HELD_S}
     data.setdefault("runtime", {})["lockstep_timeout_s"] = WAIT_S
     for key, value in changes.items():
         data[key] = {**data.get(key, {}), **value} if isinstance(value, dict) else value

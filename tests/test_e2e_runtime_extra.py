@@ -45,9 +45,9 @@ DRAGGED = REPO / "configs" / "dragged.yaml"
 FORMATION = CONFIGS / "runtime_three.yaml"
 RT_COMPARE = CONFIGS / "runtime_rt_compare.yaml"
 
-# dragged.yaml in the simulator: true λ2 first < ᾱ at t = 12.4 s, its minimum 0.521 is reached
-# by t ≈ 23 s and held to the end; 25 s of the 50 s experiment show both.
-DRAGGED_S = 25.0
+# dragged.yaml in the simulator (released at 0.01 s): true λ2 first < ᾱ at t = 3.44 s, robot 4
+# dragged 10 cm by 3.9 s, λ2 within 1 % of its minimum 0.871 by 8.1 s; 12 s show all three.
+DRAGGED_S = 12.0
 
 
 def test_dragged_robot_waits_for_lambda2_below_alpha_bar(tmp_path: Path) -> None:
@@ -68,7 +68,7 @@ def test_dragged_robot_waits_for_lambda2_below_alpha_bar(tmp_path: Path) -> None
     below = np.flatnonzero(fl.lambda2 < alpha_bar)
     assert below.size, f"λ2 never dropped below ᾱ (min {fl.lambda2.min():.3f})"
     t_drop = fl.t[below[0]]
-    assert 5.0 < t_drop < DRAGGED_S - 5.0, t_drop
+    assert 1.0 < t_drop < DRAGGED_S - 5.0, t_drop
     for series in (log.robots[4].true_pose, log.robots[4].pose):  # truth and what mocap saw
         moved = np.hypot(series.x - series.x[0], series.y - series.y[0])
         before = moved[series.t <= t_drop]

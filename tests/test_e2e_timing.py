@@ -1,8 +1,9 @@
 """End to end under real timing (issue 7): real processes, real Zenoh, injected faults.
 
-- A real-time `fiedler run configs/formation.yaml` releases every robot within 1.5× of
-  `fiedler simulate`'s release time and reaches the hexagon; the same with 30 ms ± 15 ms of
-  delay and 20 % loss injected on every peer link (runtime.faults, applied on receipt).
+- A real-time `fiedler run configs/formation.yaml` releases every robot within 2 s of
+  `fiedler simulate`'s release time (issue 18: it moves at once) and reaches the hexagon;
+  the same with 30 ms ± 15 ms of delay and 20 % loss injected on every peer link
+  (runtime.faults, applied on receipt).
 - A lockstep run whose agent is frozen (SIGSTOP) for 2 s resumes, completes, and still equals
   the simulator to 1e-9.
 """
@@ -27,7 +28,11 @@ pytestmark = pytest.mark.e2e
 REPO_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 FORMATION = REPO_CONFIGS / "formation.yaml"
 THREE = CONFIGS / "runtime_three.yaml"
-RUN_S = 25.0  # release at ~9 s (hold_s), within 5 cm by ~16 s in the simulator
+RUN_S = 14.0  # released at 0.01 s, within 5 cm by 6.4 s in the simulator: twice that
+# [s] a real-time view is complete once a state from every peer is in (20 ms apart, 30 ms
+# more with the injected delay, a few lost), and the first frames are the slowest of a run:
+# the issue's "moves within 2 s of its first frame"
+RELEASE_SLACK_S = 2.0
 
 
 @pytest.mark.parametrize(
@@ -61,7 +66,7 @@ def test_real_time_formation_releases_like_the_simulator(tmp_path: Path, faults)
         tp = log.robots[r.id].true_pose
         err = math.hypot(tp.x[-1] - r.goal[0], tp.y[-1] - r.goal[1])
         assert err < 0.05, f"robot {r.id} ended {err:.3f} m from its goal"
-    assert max(released_at.values()) <= 1.5 * sim_release, (released_at, sim_release)
+    assert max(released_at.values()) <= sim_release + RELEASE_SLACK_S, (released_at, sim_release)
     assert np.all(log.fleet.lambda2 > 0.0)
     assert np.nanmin(log.fleet.d_min) > cfg.control.r
     print(f"released at {released_at} (simulate: {sim_release:.2f} s)")

@@ -172,7 +172,8 @@ def _tap_rows(path: Path) -> np.ndarray:
 
 
 @needs_netns
-@pytest.mark.parametrize("topology", ["peers", "router", "secure-peers", "secure-router",
+# Plain router mode is not its own case: secure-router runs the same topology with TLS on top.
+@pytest.mark.parametrize("topology", ["peers", "secure-peers", "secure-router",
                                       "peers-past-lease"])
 def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp_path: Path,
                                                                    topology: str) -> None:
@@ -183,7 +184,10 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
     fleet = f"n{uuid.uuid4().hex[:8]}"
     secure = topology.startswith("secure")
     cut_s = LONG_CUT_S if topology.endswith("past-lease") else CUT_S
-    run_s = "40" if topology.endswith("past-lease") else "25"  # room to finish after the cut
+    # Robot 1 drives from ~1 s (hold 1 s), is cut at once and reaches its goal ~3 s after the
+    # link returns (simulate: the formation is within 5 cm 2.9 s after its release): the cut's
+    # end plus twice that, and 4 s for processes on three hosts that start slowly under load
+    run_s = str(round(1.0 + cut_s + 2 * 2.9 + 4.0))
     if secure:
         data = yaml.safe_load(CONFIG.read_text())
         data["security"] = {"credentials": str(tmp_path / "creds")}

@@ -222,13 +222,18 @@ def test_eigenvalue_crossing_raises_the_audit_flag_and_the_robot_holds():
 
 
 @cache
-def _formation_release() -> float:
-    res = simulate(load_config(CONFIGS / "formation.yaml").with_overrides(duration_s=12.0))
+def _formation_release(**release: float) -> float:
+    cfg = load_config(CONFIGS / "formation.yaml").with_overrides(duration_s=10.0,
+                                                                 release=release)
+    res = simulate(cfg)
     return float(res.released.argmax(0).max() * res.config.dt)
 
 
-def test_linkstate_releases_the_formation_on_the_hold_time_alone():
-    assert _formation_release() == pytest.approx(9.0, abs=0.02)
+def test_linkstate_releases_the_formation_once_its_view_is_complete():
+    """No fixed hold by default (decisions §31): tick 0 knows no peer yet, tick 1 holds every
+    robot, and that is the release; a hold set in the config is kept to the tick."""
+    assert _formation_release() == pytest.approx(0.01, abs=1e-9)
+    assert _formation_release(hold_s=9.0) == pytest.approx(9.0, abs=0.02)
 
 
 def test_health_changes_are_events_in_the_log(tmp_path):
