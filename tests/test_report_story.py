@@ -102,14 +102,21 @@ def run_log(path: Path, recorded: int, expected: int = 10_000) -> None:
                     w.status(t, f"agent-{rid}", {"msg_age_frames": 1.0,
                                                  "counters": {"tick_ms_max": TICK_MS}})
             w.fleet(t, 1.5, 1.0, 1.0, (1, 2))
-        streams = {
-            "fiedler/t/mocap": {"topic": "/robots/all/pose", "robot_id": None, "expected": 101,
-                                "recorded": 101, "recovered": 0, "missing": 0, "missing_sn": []},
-            "fiedler/t/agent/2/out": {
-                "topic": "/robots/2/estimator", "robot_id": 2, "expected": expected,
-                "recorded": recorded, "recovered": 7, "missing": missing,
-                "missing_sn": [[100, 100 + missing - 1]] if missing else [],
-            },
+        # every stream the fleet owes (agent.net.streams.expected_keys) held whole...
+        whole = {"fiedler/t/mocap": "/robots/all/pose",
+                 "fiedler/t/status/mocap": "/processes/mocap/status"}
+        for rid in (1, 2, 3):
+            whole[f"fiedler/t/agent/{rid}/out"] = f"/robots/{rid}/estimator"
+            for proc in (f"agent-{rid}", f"bridge-{rid}"):
+                whole[f"fiedler/t/status/{proc}"] = f"/processes/{proc}/status"
+        streams = {key: {"topic": topic, "robot_id": None, "expected": 101, "recorded": 101,
+                         "recovered": 0, "missing": 0, "missing_sn": []}
+                   for key, topic in whole.items()}
+        # ...but robot 2's states
+        streams["fiedler/t/agent/2/out"] = {
+            "topic": "/robots/2/estimator", "robot_id": 2, "expected": expected,
+            "recorded": recorded, "recovered": 7, "missing": missing,
+            "missing_sn": [[100, 100 + missing - 1]] if missing else [],
         }
         w.completeness({"method": "zenoh-ext source sequence numbers", "streams": streams,
                         "totals": {}})

@@ -19,6 +19,7 @@ overflows the default two-batch queue; 17 % of `/tf` was lost that way in a 10 s
 from __future__ import annotations
 
 import threading
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -193,11 +194,18 @@ class StreamBook:
                 "recovered": sum(c.n_recovered for c in cs),
                 "missing": sum(c.n_missing for c in cs), "zenoh_misses": zm}
 
-    def summary(self, keys: Any, known: frozenset[int] | None = None) -> dict[str, Any]:
+    def heard(self) -> set[str]:
+        """Keys of which at least one record arrived."""
+        return {k for k, c in self.streams.items() if c.received}
+
+    def summary(self, keys: Any, known: frozenset[int] | None = None,
+                expect: Iterable[str] = ()) -> dict[str, Any]:
         """What the log's `completeness` metadata holds (docs/log_format.md): per stream the
         MCAP topic, robot id, expected, recorded, recovered, missing and the first missing
-        numbers; totals."""
+        numbers; totals. Every key of `expect` (expected_keys) of which no record arrived gets
+        a row too, `heard` false: its publisher's count is unknown, so it cannot be a share."""
         out: dict[str, Any] = {}
+        heard = self.heard()
         for key in sorted(self.streams):
             c = self.streams[key]
             topic, rid = stream_topic(keys, key)
@@ -207,10 +215,55 @@ class StreamBook:
                 "recorded": c.received - c.unsequenced, "recovered": c.n_recovered,
                 "missing": c.n_missing, "duplicates": c.duplicates,
                 "unsequenced": c.unsequenced, "first_sn": c.first, "last_sn": c.last,
-                "missing_sn": lost,
+                "missing_sn": lost, "heard": key in heard,
             }
-        return {"method": "zenoh-ext source sequence numbers", "streams": out,
-                "totals": self.totals()}
+        never = sorted(set(expect) - heard)
+        for key in never:
+            out[key] = never_heard_row(keys, key)
+        totals = {**self.totals(), "never_heard": len(never)}
+        return {"method": "zenoh-ext source sequence numbers", "streams": dict(sorted(out.items())),
+                "never_heard": never, "totals": totals}
+
+
+NEVER_HEARD = "never heard"
+
+
+def never_heard_row(keys: Any, key: str) -> dict[str, Any]:
+    """The accounting of an expected stream no record of which arrived."""
+    topic, rid = stream_topic(keys, key)
+    return {"topic": topic, "robot_id": rid, "expected": 0, "recorded": 0, "recovered": 0,
+            "missing": 0, "duplicates": 0, "unsequenced": 0, "first_sn": None, "last_sn": None,
+            "missing_sn": [], "heard": False, "note": NEVER_HEARD}
+
+
+def expected_keys(keys: Any, robot_ids: Iterable[int], heard: Iterable[str] = (),
+                  joined: Iterable[str] = ()) -> list[str]:
+    """The streams a run of the config's robots must hold, whoever was heard: the mocap's
+    frames and status, and per robot its agent's outputs and status and its bridge's status;
+    true poses and virtual-Create statuses of every robot once one robot's was heard (a
+    simulating backend publishes them all; hardware none); the status of every process that
+    joined (liveliness `<role>/<id>`). `cmd` is left out: an agent publishes on it only
+    between states (state_every > 1) and for zero commands.
+
+    The config's robots, not only the processes that joined: an agent that died before its
+    liveliness token is the case this is for (docs/decisions.md §33).
+    """
+    ids = sorted(set(robot_ids))
+    heard = set(heard)
+    want = {keys.mocap, keys.status("mocap")}
+    for rid in ids:
+        want |= {keys.out(rid), keys.status(f"agent-{rid}"), keys.status(f"bridge-{rid}")}
+    for who in joined:
+        role, _, ident = who.partition("/")
+        if role in ("agent", "bridge", "vcreate") and ident.isdigit() and int(ident) in ids:
+            want.add(keys.status(f"{role}-{ident}"))
+            if role == "vcreate":  # a virtual Create publishes its robot's true pose
+                want.add(keys.truth(ident))
+    for of in (keys.truth, lambda rid: keys.status(f"vcreate-{rid}")):
+        family = {of(rid) for rid in ids}
+        if family & (heard | want):
+            want |= family
+    return sorted(want)
 
 
 def _ranges(sns: list[int]) -> list[list[int]]:

@@ -5,7 +5,9 @@ Two ways to count, by what the log can tell:
 
 * sequence numbers, when the log carries the recorder's `completeness` record (`fiedler run`,
   `fiedler record`): per publisher, expected = its numbers from the first to the last the
-  recorder received, so each stream counts from the moment its publisher started;
+  recorder received, so each stream counts from the moment its publisher started; a stream the
+  config's fleet owes (agent.net.streams.expected_keys) of which nothing arrived is a row of
+  its own, "never heard", held 0: numbers alone cannot see a publisher that never published;
 * frames, for a log without one (`fiedler simulate` writes in-process; a recorder that never
   closed the file wrote none): per robot and channel, one record a frame (a run's states one
   every `state_every` frames) over the counted span, from the end of the start-up span to the
@@ -31,6 +33,8 @@ DURATION_TOLERANCE_S = 0.5
 FRAME_CHANNELS = ("pose", "true_pose", "estimator", "command")
 """Per-robot channels counted by frames (diagnostics come at diag_hz, not every frame)."""
 FLEET_TOPIC = "/fleet/connectivity"
+NEVER_HEARD = "never heard"
+"""A row's note: the run owed the stream (the config's fleet) and no record of it arrived."""
 
 
 def frame_period(log: Any) -> float:
@@ -65,13 +69,18 @@ def startup_span(log: Any) -> dict[str, Any]:
 
 
 def _row(key: str, topic: str, who: str, expected: int, recorded: int, recovered: int = 0,
-         missing: int | None = None, missing_sn: list[Any] | None = None) -> dict[str, Any]:
+         missing: int | None = None, missing_sn: list[Any] | None = None,
+         note: str | None = None) -> dict[str, Any]:
+    """One stream's row; `note` NEVER_HEARD: a stream the run owed and that left no record,
+    held 0 (its publisher's count is unknown, and 0/0 must not read as whole)."""
     return {
         "key": key, "topic": topic, "robot": who, "expected": expected, "recorded": recorded,
         "recovered": recovered,
         "missing": max(expected - recorded, 0) if missing is None else missing,
-        "fraction": 1.0 if expected <= 0 else min(1.0, recorded / expected),
+        "fraction": 0.0 if note == NEVER_HEARD else
+        1.0 if expected <= 0 else min(1.0, recorded / expected),
         "missing_sn": missing_sn or [],
+        "note": note,
     }
 
 
@@ -103,17 +112,50 @@ def _frame_rows(log: Any, span: tuple[float, float] | None) -> list[tuple[str, d
     return rows
 
 
-def _sequence_rows(rec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
-    """The recorder's accounting, one row per publisher's stream the log has a topic for."""
+def _heard(s: dict[str, Any]) -> bool:
+    """A record of the stream arrived (older recorders wrote no `heard`)."""
+    heard = s.get("heard")
+    if isinstance(heard, bool):
+        return heard
+    return int(s.get("recorded") or 0) + int(s.get("unsequenced") or 0) > 0
+
+
+def owed_streams(log: Any, streams: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Never-heard rows of the streams the config's fleet owes (agent.net.streams.expected_keys)
+    that the recorder's accounting lacks: a recorder older than that rule listed only what it
+    heard, so an agent that never published left no trace in it. Empty when the record names
+    no key (no fleet namespace to name the keys in) and for a record that has them all."""
+    prefix = next((k.split("/")[:2] for k in streams if k.startswith("fiedler/")), None)
+    fleet = prefix[1] if prefix and len(prefix) == 2 else log.config.runtime.fleet
+    if not fleet:
+        return {}
+    # zenoh-free for everything else: only a recorder's log needs the key space
+    from fiedler.agent.net import streams as net_streams
+    from fiedler.agent.net import wire
+
+    keys = wire.KeySpace(fleet)
+    heard = {k for k, s in streams.items() if _heard(s)}
+    joined = {e.message.rsplit(" ", 1)[0].replace(" ", "/", 1) for e in log.events
+              if e.kind == "join" and e.message.endswith(" joined")}
+    due = net_streams.expected_keys(keys, log.config.robot_ids, heard, joined)
+    return {k: net_streams.never_heard_row(keys, k) for k in due if k not in streams}
+
+
+def _sequence_rows(log: Any, rec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """The recorder's accounting, one row per publisher's stream the log has a topic for, and
+    one per owed stream it lacks."""
+    streams = dict(rec.get("streams") or {})
+    streams.update(owed_streams(log, streams))
     rows = []
-    for key, s in (rec.get("streams") or {}).items():
+    for key, s in streams.items():
         topic = s.get("topic")
         if topic is None:
             continue
         kind, who = channel_of(topic)
         rows.append((kind, _row(key, topic, who, int(s.get("expected") or 0),
                                 int(s.get("recorded") or 0), int(s.get("recovered") or 0),
-                                int(s.get("missing") or 0), s.get("missing_sn") or [])))
+                                int(s.get("missing") or 0), s.get("missing_sn") or [],
+                                None if _heard(s) else NEVER_HEARD)))
     return rows
 
 
@@ -140,7 +182,7 @@ def completeness(log: Any) -> dict[str, Any]:
     in_process = log.source == "simulate"
     if rec is not None:
         basis, method, accounted = "sequence numbers", rec.get("method", "sequence numbers"), True
-        rows = _sequence_rows(rec)
+        rows = _sequence_rows(log, rec)
     else:
         basis, accounted = "frames", in_process
         method = "frames (in-process writer)" if in_process else \
@@ -154,6 +196,7 @@ def completeness(log: Any) -> dict[str, Any]:
         for k in totals:
             totals[k] += row[k]
     below = sorted(row["topic"] for _, row in rows if row["fraction"] < COMPLETENESS_MIN)
+    never = [row["topic"] for _, row in rows if row["note"] == NEVER_HEARD]
     worst = min((row for _, row in rows), key=lambda r: r["fraction"], default=None)
     damage = getattr(log, "damage", None)
     return {
@@ -171,6 +214,7 @@ def completeness(log: Any) -> dict[str, Any]:
         "channels": channels,
         "totals": totals,
         "streams_below_threshold": below,
+        "never_heard": never,
         "min_fraction": worst["fraction"] if worst else None,
         "worst": worst["topic"] if worst else None,
         "accounted": accounted,
@@ -220,7 +264,11 @@ def headline(comp: dict[str, Any] | None) -> str | None:
     low = comp["min_fraction"]
     worst = f"every stream {numbers.percent(low)}" if low >= 1.0 else \
         f"worst {comp['worst']} {numbers.percent(low)}"
+    # a stream never heard adds nothing to the totals, so the sentence must name it
+    never = comp.get("never_heard") or []
+    more = f" and {len(never) - 3} more" if len(never) > 3 else ""
+    unheard = f"never heard: {', '.join(never[:3])}{more}; " if never else ""
     verdict = "complete" if comp.get("complete") else "NOT complete"
     return (f"log: {numbers.percent(min(frac, 1.0))} of {numbers.count(tot['expected'])} "
             f"{basis_phrase(comp)}; {worst} (threshold {numbers.percent(comp['threshold'])}); "
-            f"{startup_phrase(comp)}; {verdict}")
+            f"{unheard}{startup_phrase(comp)}; {verdict}")

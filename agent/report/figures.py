@@ -535,11 +535,15 @@ def _draw_completeness(ax: Axes, comp: dict[str, Any]) -> None:
     ax.set_yticks(range(len(rows)), [r.replace("_", " ") for r in rows], fontsize=8)
     ax.tick_params(length=0)
     tot = comp["totals"]
+    # a stream never heard adds nothing to the totals: the title names it
+    never = comp.get("never_heard") or []
+    unheard = f"never heard: {', '.join(never[:2])}{' …' if len(never) > 2 else ''}; " \
+        if never else ""
     ax.set_title(
         f"Log completeness: share of the expected records each stream holds "
         f"({comp.get('basis')}; green ≥ {numbers.percent(thr)})\n"
         f"{numbers.count(tot['recorded'])} of {numbers.count(tot['expected'])} records; "
-        f"{startup_phrase(comp)}",
+        f"{unheard}{startup_phrase(comp)}",
         fontsize=9,
     )
 

@@ -88,7 +88,8 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
     """The metrics of one run, from its log only (JSON-safe: None where undefined).
 
     Keys: experiment, source, fiedler_version, log, truncated, t_end_s, message_count, params,
-    lambda2, d_min, formation, release_s, estimator, no_goal_robots, checks. See
+    lambda2, d_min, formation, release_s, estimator, no_goal_robots, robots, health,
+    provenance, completeness, checks, verdict (write_report adds plots and animation). See
     docs/log_format.md ("Report metrics") for every field.
     """
     cfg = log.config
@@ -121,7 +122,7 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
             "provenance": {k: log.metadata.get(k) for k in PROVENANCE_KEYS},
             "completeness": complete,
             "checks": checks,
-            "verdict": _verdict(log, checks, releases),
+            "verdict": _verdict(log, checks, releases, complete),
         }
     )
 
@@ -304,7 +305,8 @@ def _checks(
 
 
 def _verdict(
-    log: LogData, checks: dict[str, Any], releases: dict[str, float | None]
+    log: LogData, checks: dict[str, Any], releases: dict[str, float | None],
+    complete: dict[str, Any],
 ) -> dict[str, Any]:
     """What the run exits with (agent.report.verdict): clean, and which checks failed."""
     failed = verdict.failed_checks(checks)
@@ -312,7 +314,7 @@ def _verdict(
         "clean": not failed,
         "failed": failed,
         "never_released": verdict.never_released(log, releases),
-        "reasons": verdict.failure_reasons(log, checks),
+        "reasons": verdict.failure_reasons(log, checks, complete),
         "release_expected": verdict.release_expected(log),
         "lambda2_min_threshold": verdict.LAMBDA2_MIN,
     }

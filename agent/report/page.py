@@ -137,7 +137,8 @@ def _completeness(metrics: dict[str, Any]) -> list[str]:
                    numbers.count(r["recorded"]), numbers.count(r["recovered"]),
                    numbers.count(r["missing"]), numbers.percent(r["fraction"])]
             if seq:
-                row.append(missing_sn_text(r.get("missing_sn") or [], MISSING_SN_SHOWN) or "—")
+                row.append(r.get("note") or
+                           missing_sn_text(r.get("missing_sn") or [], MISSING_SN_SHOWN) or "—")
             table.append(row)
         parts.append(_table(head_row, table, "llrrrrrw"))
     h = metrics.get("health") or {}

@@ -15,7 +15,8 @@ A run is a clean result only when every check in `VERDICT_CHECKS` holds:
   `DURATION_TOLERANCE_S`) and every stream holds at least `COMPLETENESS_MIN` of what was
   expected: by the publishers' sequence numbers when the recorder accounted for them
   (agent/net/streams.py), else by frames after the start-up span (agent.report.completeness,
-  the figure the summary, the page and health.png show too).
+  the figure the summary, the page and health.png show too). A stream the config's robots owe
+  and the recorder never heard holds 0 and fails it, named in `verdict.reasons`.
 
 A check that cannot be computed (no fleet data at all) is ``None`` and fails the verdict too:
 a log that cannot show the fleet was safe is not a clean result.
@@ -33,6 +34,7 @@ from fiedler.agent.report import numbers
 from fiedler.agent.report.completeness import (  # noqa: F401
     COMPLETENESS_MIN,
     DURATION_TOLERANCE_S,
+    NEVER_HEARD,
     completeness,
     headline,
     rows_of,
@@ -75,13 +77,19 @@ def release_expected(log: Any) -> bool:
     return bool(log.t_end >= log.config.hold_s + RELEASE_GRACE_S)
 
 
-def failure_reasons(log: Any, checks: dict[str, Any]) -> dict[str, str]:
-    """Why a check that could not be shown was not: what the terminal prints beside it."""
+def failure_reasons(log: Any, checks: dict[str, Any],
+                    comp: dict[str, Any] | None = None) -> dict[str, str]:
+    """Why a check that could not be shown was not, or failed for a reason no number of the
+    terminal's shows (a stream never heard): what the terminal prints beside it."""
     out: dict[str, str] = {}
     if checks.get("released") is None:
         out["released"] = (f"the log ends at {log.t_end:.1f} s, before the release hold of "
                            f"{log.config.hold_s:g} s + {RELEASE_GRACE_S:g} s, and not "
                            "every robot was released")
+    never = (comp or {}).get("never_heard") or []
+    if checks.get("log_complete") is not True and never:
+        out["log_complete"] = (f"never heard: {', '.join(never)} (owed by the config's robots; "
+                               "no record of them arrived)")
     return out
 
 
@@ -115,6 +123,9 @@ def completeness_lines(comp: dict[str, Any] | None) -> list[str]:
     head = headline(comp)
     lines = [f"  {head}" if head else f"  log: {comp.get('method')}, no records"]
     for row in rows_of(comp):
+        if row.get("note") == NEVER_HEARD:
+            lines.append(f"    {row['topic']}: never heard (0 records of its publisher)")
+            continue
         if row["missing"] or row["fraction"] < comp["threshold"]:
             held = f"    {row['topic']}: {row['recorded']}/{row['expected']} " \
                 f"({numbers.percent(row['fraction'])})"

@@ -43,6 +43,7 @@ from fiedler.agent.net.streams import (
     StreamBook,
     declare_logged_publisher,
     declare_recovering_subscriber,
+    expected_keys,
 )
 
 log = logging.getLogger(__name__)
@@ -115,6 +116,7 @@ class Recorder:
         self.counts: dict[str, int] = {}
         self.last_status = -math.inf
         self.health: dict[int, int] = {}  # last estimate-health bits per robot (events)
+        self.joined: set[str] = set()  # "<role>/<id>" of every liveliness token seen
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         item = (str(sample.key_expr), b"", True, sample.kind == zenoh.SampleKind.PUT)
@@ -162,7 +164,9 @@ class Recorder:
                 self._record(writer, sub, direct, pub_status)
                 self._finish_frame(writer)
                 writer.event(self.t_now, "stop", "recorder finalized the log")
-                writer.completeness(self.streams.summary(self.keys, self.known))
+                # the streams the config's fleet owes, so one never heard is in the record too
+                due = expected_keys(self.keys, self.known, self.streams.heard(), self.joined)
+                writer.completeness(self.streams.summary(self.keys, self.known, expect=due))
         finally:
             for ent in reversed(declared):
                 try:
@@ -252,6 +256,8 @@ class Recorder:
             _, chunk = self.keys.classify(key)
             if chunk is not None:
                 role, _, ident = chunk.partition("/")
+                if put:
+                    self.joined.add(chunk)
                 rid = wire.parse_id(ident, self.known)
                 kind = "join" if put else "leave"
                 w.event(self.t_now, kind, f"{role} {ident} {'joined' if put else 'left'}", rid)
