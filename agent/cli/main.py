@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from fiedler.agent.cli import fleet, hardware, processes, security
+from fiedler.agent.cli import fleet, hardware, processes, security, sweep
 from fiedler.agent.cli.common import (
     load_experiment,
     out_dir,
@@ -362,6 +362,7 @@ def layout_cmd(
 # --- command registration -------------------------------------------------------------------
 # Each area defines its commands in its own module (processes, fleet, hardware, security); this
 # is the only place that joins agent, bridge and mocap. The commands in `fiedler --help`'s order.
+app.command("sweep")(sweep.sweep_cmd)  # beside simulate, whose runs it makes
 security.register(app)  # keys init
 for _name, _command in (
     ("agent", processes.agent_cmd),
