@@ -63,6 +63,29 @@ STOP_DRAIN_MAX_S = 3.0
 """[s] after the stop request the log is closed even if samples keep coming."""
 
 
+DUPLICATE_WINDOW = 1000
+"""[records per robot and kind] how far back a re-sent record is still known as logged"""
+
+
+class RecentMarks:
+    """The last `size` marks (frames, steps) logged for one robot and kind."""
+
+    def __init__(self, size: int) -> None:
+        self._order: deque[Any] = deque()
+        self._set: set[Any] = set()
+        self._size = size
+
+    def add(self, mark: Any) -> bool:
+        """True when `mark` is new (and is now remembered), False when it was logged."""
+        if mark in self._set:
+            return False
+        self._set.add(mark)
+        self._order.append(mark)
+        if len(self._order) > self._size:
+            self._set.discard(self._order.popleft())
+        return True
+
+
 def fleet_connectivity(
     poses: dict[int, tuple[float, float]], rho1: float, rho2: float
 ) -> tuple[float, float, float, tuple[int, int] | None]:
@@ -95,6 +118,7 @@ class Recorder:
         self.live = live  # agent.live.LiveView: every message written is also served live
         self.lockstep = lockstep
         self.last_logged: dict[tuple[str, int], Any] = {}
+        self.recent: dict[tuple[str, int], RecentMarks] = {}
         self.session = session
         self.keys = keys
         self.cfg = cfg
@@ -312,7 +336,9 @@ class Recorder:
         self._count(type(rec).__name__)
 
     def _duplicate(self, rec: wire.Record) -> bool:
-        """Lockstep stall recovery re-sends records: log each (robot, frame) once."""
+        """Lockstep stall recovery re-sends records: log each (robot, frame) once. A record
+        that merely comes late (zenoh-ext delivers a recovered sample after newer ones) is no
+        duplicate and is logged: the stream accounting counted it as recorded."""
         if isinstance(rec, wire.TruePose):
             key, mark = ("truth", rec.robot_id), rec.step
         elif isinstance(rec, wire.MocapPose | wire.AgentState | wire.Diag):
@@ -325,11 +351,10 @@ class Recorder:
             return False
         else:
             return False
-        last = self.last_logged.get(key)
-        if last is not None and mark <= last and last - mark < 1000:
-            return True
-        self.last_logged[key] = mark
-        return False
+        seen = self.recent.get(key)
+        if seen is None:
+            seen = self.recent[key] = RecentMarks(DUPLICATE_WINDOW)
+        return not seen.add(mark)
 
     def _on_mocap(self, w: LogWriter, rec: wire.MocapPose) -> None:
         if self.frame0 is None:
