@@ -127,8 +127,22 @@ def test_a_fuzzing_outside_peer_kills_nothing_and_every_rejection_is_counted(
     final = summary["final_status"]
     recorder = final["recorder"]
     # Every mutated record the decoder refuses is refused and counted by the recorder (which
-    # hears every key); the fleet's own records are never refused.
-    assert recorder["rejects_total"] == expected.total, (recorder["rejects"], expected.as_dict())
+    # hears every key); the fleet's own records are never refused. The recorder's inbox is a
+    # ring that drops its oldest when the writer falls behind (a starved recorder on a loaded
+    # machine); the fleet's samples are interleaved with the fuzz, so a drop leaves gaps in
+    # their sequence numbers (recovered or missing). Without such a gap nothing was lost and
+    # the counts are equal; with one, the recorder can only have counted fewer, never more.
+    got = dict(recorder["rejects"])
+    want = expected.as_dict()
+    totals = recorder["streams"]
+    lost_on_the_way = totals["recovered"] + totals["missing"] > 0
+    if lost_on_the_way:
+        assert recorder["rejects_total"] <= expected.total, (got, want)
+        assert all(got.get(k, 0) <= v for k, v in want.items()), (got, want)
+        print(f"recorder fell behind ({totals}): {recorder['rejects_total']} of "
+              f"{expected.total} rejects counted")
+    else:
+        assert recorder["rejects_total"] == expected.total, (got, want)
     for r in cfg.robot_ids:
         assert final[f"agent-{r}"]["rejects_total"] > 0, final[f"agent-{r}"]
         assert final[f"bridge-{r}"]["rejects_total"] > 0, final[f"bridge-{r}"]

@@ -154,20 +154,28 @@ def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: P
         sub = mon.session.declare_subscriber(f"{mon.keys.ns}/agent/1/*", tap.on_sample)
         wait_for(lambda: mon.driving(1, 0.05), 40, "robot 1 driving")
         pid = fleet_pids(run.fleet)["agent-1"]
-        os.kill(pid, signal.SIGSTOP)
-        time.sleep(2.0)  # the fault under test: a 2 s freeze (nothing is waited on here)
-        t_cont = time.monotonic()
-        os.kill(pid, signal.SIGCONT)
-        wait_for(lambda: mon.status("agent-1").get("counters", {}).get("ticks", 0) > 0
-                 and len(tap.since(1, t_cont + 1.0)) > 20, 20, "agent 1 ticking again")
-        counters = mon.status("agent-1")["counters"]
+        # Whether stale frames are still queued at SIGCONT depends on who runs first then: on
+        # a loaded machine Zenoh's receive thread may replace them all with fresh ones before
+        # the agent's thread looks. The rule is exercised once one was queued: up to 3 tries.
+        t_first_cont = None
+        for _ in range(3):
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(2.0)  # the fault under test: a 2 s freeze (nothing is waited on here)
+            t_cont = time.monotonic()
+            t_first_cont = t_first_cont or t_cont
+            os.kill(pid, signal.SIGCONT)
+            wait_for(lambda t=t_cont: mon.status("agent-1").get("counters", {}).get("ticks", 0)
+                     > 0 and len(tap.since(1, t + 1.0)) > 20, 20, "agent 1 ticking again")
+            counters = mon.status("agent-1")["counters"]
+            if counters["stale_frames"] > 0:
+                break
         run.proc.send_signal(signal.SIGINT)
         rc = finish(run, 30)
         sub.undeclare()
     finally:
         gen.close()
     assert rc == 130
-    after: list[wire.Command] = [c for _, c in tap.since(1, t_cont)]
+    after: list[wire.Command] = [c for _, c in tap.since(1, t_first_cont)]
     assert after, "no command after SIGCONT"
     moving = [c for c in after if c.v != 0.0 or c.omega != 0.0]
     ages = [c.t_pub - c.t_capture for c in moving]
