@@ -464,7 +464,6 @@ def test_layout_help_reads_well(run_cli) -> None:
         assert needed in text, needed
     body = [p for p in out.split("Arguments:")[0].split("\n\n")[1:] if p.strip()]
     assert len(body) == 2 and all(p.strip().endswith(".") for p in body), body
-    code, out, _ = run_cli("--help")
-    line = " ".join(out.split("layout", 1)[1].split("agent", 1)[0].split())
-    assert line == "Write a Foxglove layout for CONFIG's robots, which Foxglove and Lichtblick " \
-        "import."
+    code, out, _ = run_cli("--help")  # the command list: its whole sentence, not cut short
+    assert "layout Write a Foxglove layout for CONFIG's robots, which Foxglove and Lichtblick " \
+        "import." in " ".join(out.replace("│", " ").split())

@@ -135,6 +135,9 @@ def run_pool(specs: list[RunSpec], jobs: int, work: Path, keep: bool, perturb_m:
              on_row: Callable[[dict[str, Any]], None]) -> bool:
     """Every run on `jobs` workers, on_row(row) as each finishes; True when Ctrl-C cut it
     (the workers are stopped by then, and SIGINT is left ignored)."""
+    # Ctrl-C must interrupt even when SIGINT came in ignored (a shell's background job, a
+    # test runner's worker): Python then installs no KeyboardInterrupt of its own
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     ctx = multiprocessing.get_context("forkserver")
     ctx.set_forkserver_preload(list(WORKER_MODULES))
     pool = ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_worker_init)
