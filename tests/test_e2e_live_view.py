@@ -367,6 +367,7 @@ def test_a_client_of_either_name_receives_live_poses_at_the_mocap_rate(
     t = sorted(set(v.times["/robots/1/pose"]))
     t0 = t[0]
     n = sum(1 for x in t if t0 <= x < t0 + WINDOW_S * 1e9)
+    print(f"{offer}: robot 1's pose at {n / WINDOW_S:.1f} Hz of log time")
     assert n / WINDOW_S >= RATE_MIN_HZ, f"{n} poses in {WINDOW_S} s of log time"
 
 
