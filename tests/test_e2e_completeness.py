@@ -73,10 +73,14 @@ def test_loaded_six_robot_run_records_every_stream_or_names_the_gaps(tmp_path: P
             sent = sum(streams.get(f"{ns}/agent/{rid}/{k}", {}).get("expected", 0)
                        for k in ("out", "cmd"))
             assert sent == c["ticks"] + c["zero_commands"]
-    # what the log holds matches what the accounting says was recorded (pose = mocap poses)
+    # what the log holds matches what the accounting says was recorded: every recorded mocap
+    # frame holds each robot's pose, or says it was unseen (on a starved machine the bridge's
+    # truth can be too old to show, docs/decisions.md §30)
+    unseen = log.completeness["mocap_unseen"]
     for rid in log.config.robot_ids:
         s = streams[f"{ns}/mocap"]
-        assert log.topic_counts.get(f"/robots/{rid}/pose", 0) == s["recorded"]
+        poses = log.topic_counts.get(f"/robots/{rid}/pose", 0)
+        assert poses + unseen.get(str(rid), 0) == s["recorded"], (rid, poses, unseen, s)
     # and the verdict agrees with the numbers
     assert comp["complete"] == (not comp["streams_below_threshold"] and comp["covers_duration"])
     print(f"completeness under load: {comp['totals']} min fraction {comp['min_fraction']:.5f}")

@@ -119,6 +119,7 @@ class Recorder:
         self.lockstep = lockstep
         self.last_logged: dict[tuple[str, int], Any] = {}
         self.recent: dict[tuple[str, int], RecentMarks] = {}
+        self.unseen: dict[int, int] = {}  # robot → mocap frames logged with it occluded
         self.session = session
         self.keys = keys
         self.cfg = cfg
@@ -190,7 +191,11 @@ class Recorder:
                 writer.event(self.t_now, "stop", "recorder finalized the log")
                 # the streams the config's fleet owes, so one never heard is in the record too
                 due = expected_keys(self.keys, self.known, self.streams.heard(), self.joined)
-                writer.completeness(self.streams.summary(self.keys, self.known, expect=due))
+                summary = self.streams.summary(self.keys, self.known, expect=due)
+                # a frame that saw a robot unseen is recorded but holds no pose of it: the
+                # count is what tells that apart from a lost pose
+                summary["mocap_unseen"] = {str(r): n for r, n in sorted(self.unseen.items())}
+                writer.completeness(summary)
         finally:
             for ent in reversed(declared):
                 try:
@@ -374,7 +379,9 @@ class Recorder:
         elif rec.frame < self.cur_frame:
             self._count("mocap_late")
         t = self.t_of(rec.frame)
-        if not rec.occluded:
+        if rec.occluded:
+            self.unseen[rec.robot_id] = self.unseen.get(rec.robot_id, 0) + 1
+        else:
             w.pose(t, rec.robot_id, rec.x, rec.y, rec.theta)
             if rec.frame == self.cur_frame:
                 self.frame_poses[rec.robot_id] = (rec.x, rec.y)
