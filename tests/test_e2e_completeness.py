@@ -76,11 +76,15 @@ def test_loaded_six_robot_run_records_every_stream_or_names_the_gaps(tmp_path: P
     # what the log holds matches what the accounting says was recorded: every recorded mocap
     # frame holds each robot's pose, or says it was unseen (on a starved machine the bridge's
     # truth can be too old to show, docs/decisions.md §30)
+    # (and a record older than t = 0, a first frame recovered after later ones, is counted)
     unseen = log.completeness["mocap_unseen"]
+    early = log.completeness["mocap_before_t0"]
     for rid in log.config.robot_ids:
         s = streams[f"{ns}/mocap"]
         poses = log.topic_counts.get(f"/robots/{rid}/pose", 0)
-        assert poses + unseen.get(str(rid), 0) == s["recorded"], (rid, poses, unseen, s)
+        assert poses + unseen.get(str(rid), 0) + early.get(str(rid), 0) == s["recorded"], \
+            (rid, poses, unseen, early, s)
+    print(f"unseen {unseen}, before t = 0 {early}")
     # and the verdict agrees with the numbers
     assert comp["complete"] == (not comp["streams_below_threshold"] and comp["covers_duration"])
     print(f"completeness under load: {comp['totals']} min fraction {comp['min_fraction']:.5f}")

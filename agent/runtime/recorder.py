@@ -120,6 +120,7 @@ class Recorder:
         self.last_logged: dict[tuple[str, int], Any] = {}
         self.recent: dict[tuple[str, int], RecentMarks] = {}
         self.unseen: dict[int, int] = {}  # robot → mocap frames logged with it occluded
+        self.before_t0: dict[int, int] = {}  # robot → mocap records older than frame 0
         self.session = session
         self.keys = keys
         self.cfg = cfg
@@ -195,6 +196,8 @@ class Recorder:
                 # a frame that saw a robot unseen is recorded but holds no pose of it: the
                 # count is what tells that apart from a lost pose
                 summary["mocap_unseen"] = {str(r): n for r, n in sorted(self.unseen.items())}
+                summary["mocap_before_t0"] = {str(r): n
+                                              for r, n in sorted(self.before_t0.items())}
                 writer.completeness(summary)
         finally:
             for ent in reversed(declared):
@@ -371,7 +374,8 @@ class Recorder:
             w.time_zero(rec.t_capture if real else rec.t_pub,
                         "capture time of frame 0" if real else "publication time of frame 0")
         assert self.cur_frame is not None
-        if rec.frame < self.frame0:
+        if rec.frame < self.frame0:  # older than t = 0 (a recovered first frame, late)
+            self.before_t0[rec.robot_id] = self.before_t0.get(rec.robot_id, 0) + 1
             return
         if rec.frame > self.cur_frame:
             self._finish_frame(w)
