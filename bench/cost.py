@@ -5,7 +5,7 @@ fleet moves, then reads /proc/<pid>/stat and /proc/<pid>/task/*/stat of every ch
 window: CPU [ms] per frame (1/rate_hz) per process, summed by role, and per thread name, so the
 share of Zenoh's own threads (rx-*, tx-*, net-*, app-*, acc-*) against the Python thread shows.
 
-    .venv/bin/python bench/cost.py configs/formation.yaml --window 10 --from 11 --floor
+    .venv/bin/python bench/cost.py configs/formation.yaml --window 10 --from 2 --floor
     .venv/bin/python bench/cost.py configs/formation.yaml --cpu-quota-us 1000 --period-us 20000
 
 --cpu-quota-us puts every agent, once it runs, in its own cgroup v1 `cpu` group with that quota
@@ -120,7 +120,8 @@ def release_cgroups() -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "formation.yaml"))
-    ap.add_argument("--from", dest="t_from", type=float, default=11.0,
+    # the shipped formation moves from its first frames (no hold) and ends at 20 s: 2–12 s
+    ap.add_argument("--from", dest="t_from", type=float, default=2.0,
                     help="seconds after the first command at which the window opens")
     ap.add_argument("--window", type=float, default=10.0)
     ap.add_argument("--duration", type=float, default=None)
