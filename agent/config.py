@@ -520,6 +520,11 @@ class ExperimentConfig(_Model):
     def robot_ids(self) -> list[int]:
         return [r.id for r in self.robots]
 
+    @property
+    def mover_ids(self) -> list[int]:
+        """Robots that are to be released: a goal, and not pinned (the `released` check)."""
+        return [r.id for r in self.robots if r.goal is not None and not r.pinned]
+
     def with_overrides(
         self, source: str = "<overrides>", **sections: dict[str, Any]
     ) -> ExperimentConfig:

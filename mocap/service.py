@@ -22,7 +22,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -318,6 +318,9 @@ class MocapService:
         ]
         self.source: PoseSource = source or SimMocapSource(
             session, keys, cfg, lockstep=lockstep, bridges=self.bridges)
+        # a source that re-acquires bodies (the simulated one) says where, once per frame
+        self._take_found: Callable[[], dict[int, Pose2D]] | None = getattr(
+            self.source, "take_found", None)
         self.subject_to_id = {r.subject: r.id for r in cfg.robots}
         extra: Mapping[str, Any] = cfg.mocap.model_extra or {}
         self.gate = SanityGate(
@@ -401,9 +404,8 @@ class MocapService:
                     log.debug("undeclare failed: %s", err)
 
     def _publish(self, frame: MocapFrame) -> None:
-        take_found = getattr(self.source, "take_found", None)
-        if take_found is not None:
-            for rid, pose in take_found().items():
+        if self._take_found is not None:
+            for rid, pose in self._take_found().items():
                 self.gate.reset(rid, pose)
         gated = {g.robot_id: g for g in self.gate.accept(frame)}
         t_pub = time.time()

@@ -112,7 +112,7 @@ def preflight(cfg: ExperimentConfig, source: str | Path) -> None:
 def warn_if_too_short(cfg: ExperimentConfig) -> None:
     """Say before a run starts that it ends before the release hold: nobody will move, and the
     verdict's `released` check will fail (issue 18)."""
-    movers = [r for r in cfg.robots if r.goal is not None and not r.pinned]
+    movers = cfg.mover_ids
     if movers and cfg.duration_s < cfg.hold_s:
         print(f"note: the experiment ends at {cfg.duration_s:g} s, before release.hold_s = "
               f"{cfg.hold_s:g} s: no robot will be released, and the verdict will "

@@ -66,7 +66,7 @@ def released_check(log: Any, releases: dict[str, float | None]) -> bool | None:
     fails the verdict too) when it is not: a run that ended before the hold moved nobody, and
     that is no clean result (issue 18)."""
     cfg = log.config
-    movers = [r.id for r in cfg.robots if r.goal is not None and not r.pinned]
+    movers = cfg.mover_ids
     if all(releases.get(str(rid)) is not None for rid in movers):
         return True  # every robot released (or nobody to release)
     return False if release_expected(log) else None
@@ -100,8 +100,7 @@ def failed_checks(checks: dict[str, Any]) -> list[str]:
 
 def never_released(log: Any, releases: dict[str, float | None]) -> list[int]:
     """Ids of robots with a goal that were never released."""
-    return [r.id for r in log.config.robots
-            if r.goal is not None and not r.pinned and releases.get(str(r.id)) is None]
+    return [rid for rid in log.config.mover_ids if releases.get(str(rid)) is None]
 
 
 def missing_sn_text(ranges: list[Any], most: int) -> str:

@@ -244,7 +244,7 @@ def latest_release(metrics: dict[str, Any], cfg: ExperimentConfig) -> float | No
     verdict's `released`) or none was. Robots without a goal count too: in Table V.1's Exp 1
     and Exp 3 nobody has one, and every robot moves once released."""
     releases = metrics.get("release_s", {})
-    movers = [r.id for r in cfg.robots if r.goal is not None and not r.pinned]
+    movers = cfg.mover_ids
     times = [t for t in releases.values() if t is not None]
     if not times or any(releases.get(str(rid)) is None for rid in movers):
         return None
