@@ -157,4 +157,10 @@ def test_a_fuzzing_outside_peer_kills_nothing_and_every_rejection_is_counted(
     streams = log.completeness["streams"]
     assert streams
     incomplete = {k: s for k, s in streams.items() if s["expected"] and s["missing"]}
-    assert not incomplete, incomplete
+    if lost_on_the_way:  # a starved recorder: what it lost, it names by sequence number
+        for key, s in incomplete.items():
+            named = sum(b - a + 1 for a, b in s["missing_sn"])
+            assert s["recorded"] + s["missing"] == s["expected"] and named == s["missing"], \
+                (key, s)
+    else:
+        assert not incomplete, incomplete

@@ -89,9 +89,11 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
     gen = monitor_for_run(tmp_path, FORMATION, "--duration", "40", "--backend",
                           "virtual-create")
     tap = TruthTap()
+    seen = RecordTap(wire.MsgType.MOCAP_POSE)  # the mocap's frames as the fleet hears them
     try:
         mon, run = next(gen)
         sub = mon.session.declare_subscriber(mon.keys.truth("*"), tap.on_sample)
+        mocap_sub = mon.session.declare_subscriber(mon.keys.mocap, seen.on_sample)
 
         def fastest() -> tuple[int, float]:
             speeds = {rid: abs(tap.of(rid)[-1, 1]) if len(tap.of(rid)) else 0.0
@@ -106,6 +108,7 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
         os.kill(pid, signal.SIGKILL)
         rc = finish(run, 60)
         sub.undeclare()
+        mocap_sub.undeclare()
     finally:
         gen.close()
     assert rc == 1, run.output()
@@ -133,8 +136,14 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
     assert len(log.fleet) > 0 and np.nanmin(log.fleet.d_min) > cfg.control.r
     left = [e for e in log.events if e.kind == "leave" and f"bridge {victim}" in e.message]
     assert left, "the bridge's death is not in the log"
-    poses = log.robots[victim].pose
-    assert (poses.t > left[0].t + 0.1).sum() > 5, "the mocap hid a body whose bridge died"
+    # The body stays in the world: from its truth's staleness bound (0.1 s, decisions §30)
+    # after the kill until the mocap stops, every frame shows it. Judged from the frames as
+    # published (a starved recorder may log only part of the run's last second), and the
+    # mocap stops after the agents and bridges, so frames do come after the bound.
+    late = [rec for t, rec in seen.since(victim, t_kill + 0.1)]
+    assert len(late) >= 3, f"only {len(late)} mocap frames came after the kill"
+    hidden = [rec.frame for rec in late if rec.occluded]
+    assert not hidden, f"the mocap hid a body whose bridge died, in frames {hidden[:10]}"
     assert any(e.kind == "estop" for e in log.events), "the emergency estop is not in the log"
 
 
