@@ -21,3 +21,20 @@ def pytest_sessionstart(session):
     from fiedler.agent.sim import kernels  # the agent's kernels and the simulator's
 
     kernels.warm()
+
+
+# Files whose tests start fleets of processes (real-time or lockstep runs, netns labs, the
+# sweep's workers). pytest-xdist runs them one after another on one worker, so a real-time
+# run shares the two cores with at most one single-process test, never with a second fleet:
+# two fleets at once put the load average near 10–18 and starved recorders and mocaps
+# beyond what the runs are built to hold (docs/decisions.md §34).
+FLEET_FILES = frozenset({"test_security.py", "test_sweep.py", "test_packaging.py"})
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        name = item.path.name
+        if item.get_closest_marker("e2e") is not None or name in FLEET_FILES:
+            item.add_marker(pytest.mark.xdist_group("fleet"))

@@ -38,8 +38,7 @@ from fiedler.agent.net import wire
 from fiedler.agent.net.security import identities, init_credentials, session_security
 from fiedler.agent.net.transport import zenoh_config
 
-# one worker runs them in turn (pytest-xdist): each lab is a switch and four namespaces
-pytestmark = [pytest.mark.e2e, pytest.mark.xdist_group("netns")]
+pytestmark = pytest.mark.e2e
 
 CONFIG = CONFIGS / "runtime_three.yaml"
 HOSTS = {"base": 1, "r1": 2, "r2": 3, "test": 254}  # host → last octet
