@@ -16,6 +16,7 @@ import os
 import sys
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 from fiedler.agent.config import ConfigError, ExperimentConfig, load_config
 from fiedler.agent.runtime.lab_lines import EVENTS
@@ -205,3 +206,24 @@ def link_path(path: Path, flag: str = "--link") -> Path:
     if not os.access(path.parent, os.W_OK):
         raise ConfigError(f"{flag} {path}: cannot write in {path.parent}")
     return path
+
+
+def simulate_logged(cfg: ExperimentConfig, log: Any, progress: Any = None) -> Any:
+    """`fiedler simulate`'s run into an open LogWriter: the start event, the simulation, then
+    `/events` of each robot's release and the end (Foxglove's Log panel). The sweep's runs
+    are made by this too, so their logs are simulate's."""
+    import numpy as np
+    from fiedler.agent.sim.simulator import simulate
+
+    log.event(0.0, "start", f"simulate {cfg.name}: {len(cfg.robots)} robots, "
+              f"{cfg.duration_s:g} s")
+    result = simulate(cfg, log=log, progress=progress)
+    t = result.t
+    for k, rid in enumerate(result.ids):
+        rel = result.released[:, k]
+        if rel.any():
+            log.event(float(t[int(np.argmax(rel))]), "release", f"robot {rid} released",
+                      robot_id=rid)
+    if len(t):
+        log.event(float(t[-1]), "stop", "simulation finished")
+    return result

@@ -18,6 +18,7 @@ from fiedler.agent.cli.common import (
     preflight,
     setup_logging,
     shipped_configs,
+    simulate_logged,
     warn_if_too_short,
 )
 from fiedler.agent.cli.common import log_level as effective_level
@@ -177,7 +178,6 @@ def simulate(
     Foxglove) and, unless --no-report, a report directory next to it.
     """
     from fiedler.agent.log.writer import LogWriter
-    from fiedler.agent.sim.simulator import simulate as run_simulation
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -221,11 +221,7 @@ def simulate(
             if done % 50 == 0 or done == total:
                 bar.update(task, completed=done, sim_t=done * cfg.dt)
 
-        log.event(
-            0.0, "start", f"simulate {cfg.name}: {len(cfg.robots)} robots, {cfg.duration_s:g} s"
-        )
-        result = run_simulation(cfg, log=log, progress=progress)
-        _log_sim_events(log, result)
+        simulate_logged(cfg, log, progress=progress)
     wall = time.perf_counter() - t0
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s", markup=False)
     # The summary is computed from the log just written, by the same code as `fiedler report`.
@@ -252,20 +248,6 @@ def simulate(
         for name, why in metrics["verdict"].get("reasons", {}).items():
             console.print(f"  {name}: {why}", style="red", markup=False, soft_wrap=True)
         raise typer.Exit(EXIT_FAILED)
-
-
-def _log_sim_events(log: object, result: object) -> None:
-    """`/events` of a simulated run (Foxglove's Log panel): each robot's release, the end."""
-    import numpy as np
-
-    t = result.t  # type: ignore[attr-defined]
-    for k, rid in enumerate(result.ids):  # type: ignore[attr-defined]
-        rel = result.released[:, k]  # type: ignore[attr-defined]
-        if rel.any():
-            t_rel = float(t[int(np.argmax(rel))])
-            log.event(t_rel, "release", f"robot {rid} released", robot_id=rid)  # type: ignore[attr-defined]
-    if len(t):
-        log.event(float(t[-1]), "stop", "simulation finished")  # type: ignore[attr-defined]
 
 
 @app.command()

@@ -32,7 +32,13 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from fiedler.agent.cli.common import load_experiment, out_dir, preflight, warn_if_too_short
+from fiedler.agent.cli.common import (
+    load_experiment,
+    out_dir,
+    preflight,
+    simulate_logged,
+    warn_if_too_short,
+)
 from fiedler.agent.cli.options import ConfigArg, Logs, grouped
 from fiedler.agent.report.verdict import EXIT_FAILED
 from fiedler.agent.sim.sweep import (
@@ -65,11 +71,9 @@ def _worker_init() -> None:
 def run_one(spec: RunSpec, work: str, keep: bool, perturb_m: float | None) -> dict[str, Any]:
     """One run as `fiedler simulate` makes it (MCAP, the same events, metrics read back from
     the file); its row of summary.csv."""
-    from fiedler.agent.cli.main import _log_sim_events  # simulate's /events, not a copy
     from fiedler.agent.log.reader import read_log
     from fiedler.agent.log.writer import LogWriter
     from fiedler.agent.report.metrics import compute_metrics
-    from fiedler.agent.sim.simulator import simulate
     from fiedler.agent.sim.sweep import summary_row
 
     cfg = spec.config
@@ -78,9 +82,7 @@ def run_one(spec: RunSpec, work: str, keep: bool, perturb_m: float | None) -> di
     part = final.with_name(final.name + PARTIAL)
     try:
         with LogWriter(part, cfg, source="simulate") as log:
-            log.event(0.0, "start",
-                      f"simulate {cfg.name}: {len(cfg.robots)} robots, {cfg.duration_s:g} s")
-            _log_sim_events(log, simulate(cfg, log=log))
+            simulate_logged(cfg, log)
         metrics = compute_metrics(read_log(part))
         if keep:
             os.replace(part, final)

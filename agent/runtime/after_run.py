@@ -33,10 +33,8 @@ POLL_S = 0.1  # [s] how often the foreground report's wait looks at the stop fla
 def report_after_run(out: Path, report_dir: Path, stop: StopFlag
                      ) -> tuple[dict[str, Any] | None, str | None, str | None]:
     """(metrics or None, a line for the terminal or None, an error or None); see module doc."""
-    if stop.count >= 2:
-        return None, _skipped(out, report_dir), None
     if stop.is_set():
-        return None, report_in_background(out, report_dir), None
+        return None, _elsewhere(out, report_dir, stop), None
     result: dict[str, Any] = {}
 
     def work() -> None:
@@ -54,9 +52,7 @@ def report_after_run(out: Path, report_dir: Path, stop: StopFlag
         worker.join(POLL_S)
         if stop.is_set() and worker.is_alive():
             # the half-written report dies with this process; a fresh one takes over
-            note = _skipped(out, report_dir) if stop.count >= 2 else \
-                report_in_background(out, report_dir)
-            return None, note, None
+            return None, _elsewhere(out, report_dir, stop), None
     return result.get("metrics"), None, result.get("error")
 
 
@@ -76,7 +72,10 @@ def report_in_background(out: Path, report_dir: Path) -> str:
             f"(pid {proc.pid}, a few seconds; its output in {report_dir / REPORT_LOG})")
 
 
-def _skipped(out: Path, report_dir: Path) -> str:
+def _elsewhere(out: Path, report_dir: Path, stop: StopFlag) -> str:
+    """After Ctrl-C: the report in the background, or after a second one none at all."""
+    if stop.count < 2:
+        return report_in_background(out, report_dir)
     return (f"report skipped (second Ctrl-C): `fiedler report {out} --out {report_dir}` "
             "writes it")
 

@@ -609,17 +609,15 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         "exit_codes": {c.name: c.rc for c in children},
         "final_status": statuses,
     }
-    metrics = None
-    if opts.report and out.exists():
-        try:  # the handlers stay: a Ctrl-C during the report hands it to the background
+    metrics, error = None, None
+    try:  # the handlers stay: a Ctrl-C during the report hands it to the background
+        if opts.report and out.exists():
             metrics, summary["report_note"], error = report_after_run(out, report_dir,
                                                                       interrupted)
-        finally:
-            signals.__exit__(None, None, None)
-        if error:
-            summary["report_error"] = error
-    else:
+    finally:
         signals.__exit__(None, None, None)
+    if error:
+        summary["report_error"] = error
     summary["interrupted"] = interrupted.is_set()
     checks = (metrics or {}).get("checks", {})
     summary["checks"] = checks

@@ -23,7 +23,7 @@ import math
 import struct
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from pathlib import Path
 from typing import Any
 
@@ -119,8 +119,8 @@ class Recorder:
         self.lockstep = lockstep
         self.last_logged: dict[tuple[str, int], Any] = {}
         self.recent: dict[tuple[str, int], RecentMarks] = {}
-        self.unseen: dict[int, int] = {}  # robot → mocap frames logged with it occluded
-        self.before_t0: dict[int, int] = {}  # robot → mocap records older than frame 0
+        self.unseen: Counter[int] = Counter()  # robot → mocap frames logged with it occluded
+        self.before_t0: Counter[int] = Counter()  # robot → mocap records older than frame 0
         self.session = session
         self.keys = keys
         self.cfg = cfg
@@ -195,9 +195,9 @@ class Recorder:
                 summary = self.streams.summary(self.keys, self.known, expect=due)
                 # a frame that saw a robot unseen is recorded but holds no pose of it: the
                 # count is what tells that apart from a lost pose
-                summary["mocap_unseen"] = {str(r): n for r, n in sorted(self.unseen.items())}
-                summary["mocap_before_t0"] = {str(r): n
-                                              for r, n in sorted(self.before_t0.items())}
+                for name, counts in (("mocap_unseen", self.unseen),
+                                     ("mocap_before_t0", self.before_t0)):
+                    summary[name] = {str(r): n for r, n in sorted(counts.items())}
                 writer.completeness(summary)
         finally:
             for ent in reversed(declared):
@@ -375,7 +375,7 @@ class Recorder:
                         "capture time of frame 0" if real else "publication time of frame 0")
         assert self.cur_frame is not None
         if rec.frame < self.frame0:  # older than t = 0 (a recovered first frame, late)
-            self.before_t0[rec.robot_id] = self.before_t0.get(rec.robot_id, 0) + 1
+            self.before_t0[rec.robot_id] += 1
             return
         if rec.frame > self.cur_frame:
             self._finish_frame(w)
@@ -384,7 +384,7 @@ class Recorder:
             self._count("mocap_late")
         t = self.t_of(rec.frame)
         if rec.occluded:
-            self.unseen[rec.robot_id] = self.unseen.get(rec.robot_id, 0) + 1
+            self.unseen[rec.robot_id] += 1
         else:
             w.pose(t, rec.robot_id, rec.x, rec.y, rec.theta)
             if rec.frame == self.cur_frame:
