@@ -26,7 +26,7 @@ import numpy as np
 import psutil
 import yaml
 from fiedler.agent.log.reader import read_log
-from fiedler.agent.report.verdict import completeness
+from fiedler.agent.report.completeness import completeness
 from fiedler.agent.runtime.forking import child_role
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from e2e_support import finish, start_run
 from fiedler.agent.log.reader import read_log
-from fiedler.agent.report.verdict import COMPLETENESS_MIN, completeness
+from fiedler.agent.report.completeness import COMPLETENESS_MIN, completeness
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 

@@ -16,6 +16,7 @@ import numpy as np
 from fiedler.agent.log.reader import LogData, RobotLog
 from fiedler.agent.net.plain_json import json_clean
 from fiedler.agent.report import verdict
+from fiedler.agent.report.completeness import completeness
 
 GOAL_TOLERANCE_M = 0.05
 """[m] "at the goal" for the time-to-goal metric (docs/maths.md §6 quotes < 5 cm)."""
@@ -97,7 +98,7 @@ def compute_metrics(log: LogData) -> dict[str, Any]:
     dmin = _d_min_metrics(log)
     releases = {str(rid): release_time(r) for rid, r in log.robots.items()}
     estimator = _estimator_metrics(log, releases)
-    complete = verdict.completeness(log)
+    complete = completeness(log)
     checks = _checks(log, lam, dmin, estimator, releases, complete)
     return json_clean(
         {

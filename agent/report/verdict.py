@@ -29,16 +29,7 @@ from typing import Any
 
 import numpy as np
 from fiedler.agent.report import numbers
-
-# The log's completeness is counted in one place; `verdict.completeness` stays its name here.
-from fiedler.agent.report.completeness import (  # noqa: F401
-    COMPLETENESS_MIN,
-    DURATION_TOLERANCE_S,
-    NEVER_HEARD,
-    completeness,
-    headline,
-    rows_of,
-)
+from fiedler.agent.report.completeness import NEVER_HEARD, headline, rows_of
 
 LAMBDA2_MIN = 1e-6
 """[-] smallest true λ2 that counts as connected (far above round-off, far below any λ2 the
