@@ -44,6 +44,8 @@ from fiedler.agent.core.tick import (
 from fiedler.agent.log.writer import TickBlock
 from fiedler.agent.params import fleet_params, stage_settings
 from fiedler.agent.sim import kernels as sim_kernels
+from fiedler.agent.sim.shared import SharedLambda2
+from fiedler.agent.sim.shared import linkstate_estimate as shared_linkstate_estimate
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -69,12 +71,14 @@ class FleetMetrics:
 
 
 def fleet_metrics(
-    xy: FloatArray, ids: list[int], rho1: float, rho2: float, *, with_det: bool = True
+    xy: FloatArray, ids: list[int], rho1: float, rho2: float, *, with_det: bool = True,
+    lambda2: float | None = None,
 ) -> FleetMetrics:
-    """True λ2, det M (NaN unless with_det) and the closest pair of xy (N, 2) [m]."""
+    """True λ2 (unless given), det M (NaN unless with_det) and the closest pair of xy (N, 2)."""
     xy = np.ascontiguousarray(xy, dtype=np.float64)
     n = xy.shape[0]
-    lam2 = float(kernels.view_lambda2(xy[None], np.ones((1, n), dtype=np.bool_), rho1, rho2)[0])
+    lam2 = (float(kernels.view_lambda2(xy[None], np.ones((1, n), dtype=np.bool_), rho1, rho2)[0])
+            if lambda2 is None else lambda2)
     det_m = sim_kernels.det_m(xy, rho1, rho2) if with_det else float("nan")
     d_min, i, j = sim_kernels.min_distance(xy)
     return FleetMetrics(
@@ -153,21 +157,23 @@ def simulate(
     rng_loss = np.random.default_rng([cfg.seed, LOSS_STREAM])
     series = _Series.empty(steps, n)
     with_det = log is not None
-    metrics = fleet_metrics(world.x[:, :2], ids, world.rho1, world.rho2, with_det=with_det)
+    metrics = None
     logged = None if log is None else _LogBuffer(log, ids, -(-steps // sim.log_every))
 
     for step in range(steps):
         t = step * cfg.dt
         series.pose[step] = world.x
-        if step % fleet_every == 0:
-            metrics = fleet_metrics(world.x[:, :2], ids, world.rho1, world.rho2,
-                                    with_det=with_det)
-            series.lambda2[step], series.d_min[step] = metrics.lambda2, metrics.d_min
         measured = _measure(world.x, sim.pose_noise_m, sim.pose_noise_rad, rng_mocap)
-        override = np.full(n, metrics.lambda2) if sim.oracle else None
         _deliver(wire, step, measured, agents, reach)
         fresh = (wire.rx_frame >= 0) & (step - 1 - wire.rx_frame < max_age)
-        estimate = _estimate(agents, step, measured)
+        # The true λ2 is solved with the agents' views: it is often one of their graphs.
+        truth = world.x[:, :2] if step % fleet_every == 0 else None
+        estimate, lam_true = _estimate(agents, step, measured, truth)
+        if truth is not None or metrics is None:
+            metrics = fleet_metrics(world.x[:, :2], ids, world.rho1, world.rho2,
+                                    with_det=with_det, lambda2=lam_true)
+            series.lambda2[step], series.d_min[step] = metrics.lambda2, metrics.d_min
+        override = np.full(n, metrics.lambda2) if sim.oracle else None
         out = (_tick_batched(agents, measured, wire.rx_xy, fresh, override, estimate)
                if agents.batched else
                _tick_per_agent(agents, ids, measured, wire.rx_xy, fresh, override, estimate))
@@ -228,6 +234,7 @@ class _Agents:
     batched: bool
     alive: list[frozenset[int]]  # the peers each agent's stage waits for (all, in simulation)
     others: npt.NDArray[np.intp]  # (N, N − 1): row k lists every robot but k, in id order
+    shared: SharedLambda2  # batched link state: the views' λ2, one solve per distinct graph
 
     @classmethod
     def start(cls, cfg: ExperimentConfig, p: TickParams, settings: StageSettings,
@@ -243,7 +250,8 @@ class _Agents:
         return cls(p=p, state=initial_agent_state(p, cfg.seed), params=params, states=states,
                    stages=stages, settings=settings, views=empty_views(n, n),
                    vectorized=vectorized, batched=engine == "batched",
-                   alive=[frozenset(ids) - {rid} for rid in ids], others=_peer_tables(n))
+                   alive=[frozenset(ids) - {rid} for rid in ids], others=_peer_tables(n),
+                   shared=SharedLambda2(p.rho1, p.rho2))
 
     def adopt(self, est: FloatArray) -> None:
         """Hand the tick's estimator states (N, 5) back to the stages (a diverged one restarts)."""
@@ -375,19 +383,23 @@ def _deliver(wire: _Wire, step: int, measured: FloatArray, agents: _Agents,
                         agents.views.stamp, wire.vxy, wire.vstamp)
 
 
-def _estimate(agents: _Agents, step: int, measured: FloatArray) -> EstimateInput:
-    """Every agent's estimator stage for this tick: the fleet's views, or stage by stage."""
+def _estimate(agents: _Agents, step: int, measured: FloatArray,
+              truth: FloatArray | None) -> tuple[EstimateInput, float | None]:
+    """Every agent's estimator stage for this tick: the fleet's views, or stage by stage.
+
+    With the fleet's views, the true λ2 of `truth` (N, 2) is solved in the same batch and
+    returned too (None otherwise: fleet_metrics solves it).
+    """
     if agents.vectorized:
         own = np.arange(measured.shape[0])
         agents.views.xy[own, own] = measured[:, :2]  # linkstate.with_own_pose, in place
         agents.views.stamp[own, own] = step
-        return _linkstate_estimates(agents.views, step, agents.settings, agents.p,
-                                    agents.state.released)
+        return _linkstate_estimates(agents, step, truth)
     return _stack_estimates([
         stage.step(step, (float(measured[k, 0]), float(measured[k, 1])), agents.alive[k],
                    agents.released(k))
         for k, stage in enumerate(agents.stages)
-    ])
+    ]), None
 
 
 def _tick_batched(agents: _Agents, measured: FloatArray, rx_xy: FloatArray,
@@ -472,16 +484,18 @@ def _publish(wire: _Wire, step: int, measured: FloatArray, agents: _Agents, out:
         due[:] = -1
 
 
-def _linkstate_estimates(views: LinkView, frame: int, settings: StageSettings, p: TickParams,
-                         released: npt.NDArray[np.bool_]) -> EstimateInput:
-    """`AgentEstimator.step` of kind linkstate for the whole fleet at once (one kernel)."""
-    lam, complete, health = kernels.linkstate_estimate(
-        views.xy, views.stamp, frame, settings.max_age_frames, p.rho1, p.rho2,
-        np.ascontiguousarray(released, dtype=np.bool_), LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
-        HEALTH_DISCONNECTED)
+def _linkstate_estimates(agents: _Agents, frame: int,
+                         truth: FloatArray | None) -> tuple[EstimateInput, float | None]:
+    """`AgentEstimator.step` of kind linkstate for the whole fleet at once, one eigen-solve per
+    distinct graph (agent.sim.shared), and the true λ2 of `truth` in the same batch."""
+    lam, complete, health, lam_true = shared_linkstate_estimate(
+        agents.shared, agents.views.xy, agents.views.stamp, frame,
+        agents.settings.max_age_frames, agents.state.released, LAMBDA2_SPLIT,
+        HEALTH_INCOMPLETE, HEALTH_DISCONNECTED, truth)
     n = lam.shape[0]
-    return EstimateInput(est=np.zeros((n, 5)), lam_hat=lam, advanced=np.ones(n, bool),
-                         agree=complete, health=health, settle=False)
+    est = EstimateInput(est=np.zeros((n, 5)), lam_hat=lam, advanced=np.ones(n, bool),
+                        agree=complete, health=health, settle=False)
+    return est, (None if truth is None else lam_true)
 
 
 def _stack_estimates(parts: list[EstimateInput]) -> EstimateInput:
