@@ -230,20 +230,24 @@ def _head(t: MsgType) -> bytes:
     return HEADER.pack(MAGIC, VERSION, int(t))
 
 
+# map / min / max run in C: a generator per check was a tenth of an agent's Python per frame.
 def _finite(*xs: float) -> bool:
-    return all(math.isfinite(x) for x in xs)
+    return all(map(math.isfinite, xs))
 
 
 def _counts_ok(*ns: int) -> bool:
-    return all(0 <= n <= MAX_FRAME for n in ns)
+    return min(ns) >= 0 and max(ns) <= MAX_FRAME
 
 
 def _times_ok(*ts: float) -> bool:
-    return all(0.0 <= t <= MAX_TIME_S for t in ts)
+    return _bounded(MAX_TIME_S, *ts) and min(ts) >= 0.0
 
 
 def _bounded(limit: float, *xs: float) -> bool:
-    return all(-limit <= x <= limit for x in xs)
+    """|x| ≤ limit for every x; False for a NaN, which min and max may pass over but a sum of
+    bounded numbers carries (it cannot overflow)."""
+    total = sum(xs)
+    return min(xs) >= -limit and max(xs) <= limit and total == total
 
 
 def encode(rec: Record) -> bytes:
@@ -563,17 +567,19 @@ def _decode_state(body: bytes, c: _Check) -> Decoded:
     if count and c.view_within is not None and \
             math.hypot(x - c.view_within[0], y - c.view_within[1]) >= c.view_within[2]:
         count = 0
-    entries = np.frombuffer(body, dtype=_VIEW_DTYPE, count=count, offset=head)
-    if count and not (np.isfinite(entries["x"]).all() and np.isfinite(entries["y"]).all()):
-        return None, "nonfinite"
-    if count and not (
-            (np.abs(entries["x"]) <= MAX_POSITION_M).all()
-            and (np.abs(entries["y"]) <= MAX_POSITION_M).all()
-            and (entries["stamp"] >= -1).all() and (entries["stamp"] <= MAX_FRAME).all()):
-        return None, "range"
-    if c.known_ids is not None and not frozenset(c.known_ids).issuperset(entries["id"].tolist()):
-        return None, "unknown_id"
-    view = tuple(entries.tolist()) if count else ()
+    view: tuple[tuple[int, int, float, float], ...] = ()
+    if count:
+        # one numpy call to unpack, then the checks on Python floats: at a few entries, each
+        # numpy reduction cost more than the whole check (issue 16)
+        view = tuple(np.frombuffer(body, dtype=_VIEW_DTYPE, count=count, offset=head).tolist())
+        ids, stamps, xs, ys = zip(*view, strict=True)
+        if not (_finite(*xs) and _finite(*ys)):
+            return None, "nonfinite"
+        if not (_bounded(MAX_POSITION_M, *xs, *ys) and min(stamps) >= -1
+                and max(stamps) <= MAX_FRAME):
+            return None, "range"
+        if c.known_ids is not None and not frozenset(c.known_ids).issuperset(ids):
+            return None, "unknown_id"
     est = tuple(vals[9:14])
     return AgentState(
         rid, seq, frame, t_cap, t_pub, x, y, th, est, vals[14],  # type: ignore[arg-type]
@@ -763,5 +769,6 @@ def __getattr__(name: str) -> Any:
     if name in _FRAMES:
         from fiedler.agent.net import frames
 
-        return getattr(frames, name)
+        value = globals()[name] = getattr(frames, name)  # resolved once, not per call
+        return value
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
