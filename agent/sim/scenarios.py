@@ -78,3 +78,21 @@ def grid_case(rows: int, cols: int, *, seed: int = 1, spacing: float = 0.75,
         "release": {"hold_s": 3.0},
         "seed": seed,
     }
+
+
+def formation_grid(base: dict, rows: int = 10, cols: int = 10, *, spacing: float = 0.75,
+                   shift: tuple[float, float] = (0.3, 0.0), duration: float = 30.0) -> dict:
+    """configs/formation.yaml's experiment (`base`, its YAML dict) with its robots replaced by a
+    rows × cols grid `spacing` apart, each robot's goal `shift` away: issue 19's 100 robots
+    (10 × 10, 0.75 m, 0.3 m, 30 s), as tests/test_gain_scope.py builds them."""
+    data = {key: value for key, value in base.items() if key not in ("robots", "paper")}
+    data["name"] = f"{base.get('name', 'formation')}-grid{rows}x{cols}"
+    data["description"] = (f"{base.get('name', 'formation')} with {rows * cols} robots on a "
+                           f"{rows} x {cols} grid {spacing:g} m apart")
+    data["robots"] = [
+        {"id": cols * i + j + 1, "start": {"x": spacing * i, "y": spacing * j},
+         "goal": [spacing * i + shift[0], spacing * j + shift[1]]}
+        for i in range(rows) for j in range(cols)
+    ]
+    data["duration_s"] = duration
+    return data

@@ -1,0 +1,114 @@
+"""Issue 19's speed figures of `fiedler simulate`, measured in one run.
+
+1. End to end: `fiedler simulate configs/formation.yaml --duration 60 --no-report` (a fresh
+   process: imports, kernels, simulation, log, summary) against the straightforward numpy
+   loop of the same experiment (bench/numpy_loop.py, its loop alone), as a ratio (target ≥ 3).
+2. The simulation loop alone (agent.sim.simulator.simulate, no log) in × real time (≥ 500).
+3. Grids of formation.yaml's robots (agent.sim.scenarios.formation_grid: 0.75 m apart, goals
+   0.3 m away), e.g. `--grid 10` (100 robots, target ≥ 20× real time over 30 s) and
+   `--grid 32` (1,024 robots): × real time, how many robots were released, min λ2, d_min,
+   and how many λ2 solves the shared solver made. `--grid-cli` runs the grid through
+   `fiedler simulate` (written to a temporary YAML, with its log) instead.
+
+    .venv/bin/python bench/sim_speed.py [--duration 60] [--grid 10 --grid-duration 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+from fiedler.agent.config import load_config, parse_config
+from fiedler.agent.sim import kernels
+from fiedler.agent.sim import simulator as sim
+from fiedler.agent.sim.scenarios import formation_grid
+
+ROOT = Path(__file__).resolve().parents[1]
+FORMATION = ROOT / "configs" / "formation.yaml"
+FIEDLER = Path(sys.executable).with_name("fiedler")
+sys.path.insert(0, str(ROOT / "bench"))
+import numpy_loop  # noqa: E402
+
+
+def end_to_end(duration: float) -> float:
+    """Wall seconds of the `fiedler simulate ... --no-report` command, from its start."""
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        subprocess.run([str(FIEDLER), "simulate", str(FORMATION), "--duration", f"{duration:g}",
+                        "--no-report", "-q", "-o", str(Path(tmp) / "f.mcap")], check=True,
+                       stdout=subprocess.DEVNULL)
+        return time.perf_counter() - t0
+
+
+def grid(side: int, duration: float, ticks: int | None, cli: bool) -> None:
+    cfg = parse_config(formation_grid(yaml.safe_load(FORMATION.read_text()), side, side,
+                                      duration=duration))
+    n, steps = len(cfg.robots), cfg.n_ticks if ticks is None else ticks
+    if cli:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "grid.yaml"
+            path.write_text(yaml.safe_dump(formation_grid(
+                yaml.safe_load(FORMATION.read_text()), side, side, duration=duration)))
+            t0 = time.perf_counter()
+            done = subprocess.run([str(FIEDLER), "simulate", str(path), "--no-report", "-o",
+                                   str(Path(tmp) / "g.mcap")], capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+        print(f"{n} robots, fiedler simulate {duration:g} s: {wall:.1f} s wall, "
+              f"{duration / wall:.2f}x real time, exit {done.returncode}")
+        print("\n".join(ln for ln in done.stderr.splitlines()
+                        if "λ2" in ln or "closest" in ln or "verdict" in ln))
+        return
+    shared = {}
+    start = sim._Agents.start
+
+    def keep(*args, **kw):  # the run's shared solver, for its counts
+        agents = start(*args, **kw)
+        shared["solver"] = agents.shared
+        return agents
+
+    sim._Agents.start = keep
+    t0 = time.perf_counter()
+    res = sim.simulate(cfg, n_ticks=steps)
+    wall = time.perf_counter() - t0
+    sim._Agents.start = start
+    solver = shared["solver"]
+    sim_s = steps * cfg.dt
+    print(f"{n} robots, {sim_s:g} s simulated (no log) in {wall:.1f} s: "
+          f"{sim_s / wall:.3g}x real time; released {int(res.released[-1].sum())}/{n}; "
+          f"min λ2 {res.lambda2.min():.3f}; d_min {res.d_min.min():.3f} m (r = "
+          f"{cfg.control.r:g}); λ2 solves {solver.solved:,} of {solver.asked:,} views")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--grid", type=int, action="append", default=[],
+                    help="also a side × side grid (repeatable)")
+    ap.add_argument("--grid-duration", type=float, default=30.0)
+    ap.add_argument("--grid-ticks", type=int, default=None, help="stop the grids early")
+    ap.add_argument("--grid-cli", action="store_true")
+    args = ap.parse_args()
+    kernels.warm()
+    cfg = load_config(FORMATION).with_overrides(duration_s=args.duration)
+    loop = numpy_loop.run(cfg).seconds
+    e2e = end_to_end(args.duration)
+    t0 = time.perf_counter()
+    sim.simulate(cfg)
+    alone = time.perf_counter() - t0
+    print(f"formation, {args.duration:g} s (measured while other work may run):")
+    print(f"  fiedler simulate --no-report, end to end  {e2e:6.2f} s")
+    print(f"  numpy loop (bench/numpy_loop.py)          {loop:6.2f} s")
+    print(f"  ratio numpy loop / simulate               {loop / e2e:6.2f}  (target >= 3)")
+    print(f"  simulation loop alone, no log             {alone:6.2f} s = "
+          f"{args.duration / alone:.0f}x real time (target >= 500)")
+    for side in args.grid:
+        grid(side, args.grid_duration, args.grid_ticks, args.grid_cli)
+
+
+if __name__ == "__main__":
+    main()
