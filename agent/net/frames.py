@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import struct
 
-import numpy as np
 from fiedler.agent.net import wire
 
 _OUTPUT_COUNT = struct.Struct("<B")
@@ -84,7 +83,6 @@ def output_part(payload: bytes, want: wire.MsgType,
     return parts.get(want)
 
 _FRAME_COUNT = struct.Struct("<H")
-_POSE_ID = struct.Struct("<H")
 
 
 def encode_mocap_frame(poses: list[bytes]) -> bytes:
@@ -95,9 +93,10 @@ def encode_mocap_frame(poses: list[bytes]) -> bytes:
                      *(p[head:] for p in poses)])
 
 
-def _frame_bodies(payload: bytes) -> tuple[list[int] | None, str | None]:
-    """Offsets of a MocapFrame's pose bodies, or (None, reason): the framing only (size,
-    header, count, no robot twice); each body is validated when it is decoded."""
+def _frame_entries(payload: bytes) -> tuple[list[tuple] | None, str | None]:
+    """A MocapFrame's pose bodies, unpacked (wire._MOCAP's fields), or (None, reason): the
+    framing only (size, header, count, no robot twice); each entry is validated when it is
+    read. One struct call for the whole frame, not one per robot."""
     n = len(payload)
     if n < wire.HEADER.size + 2 or n > wire.MAX_MOCAP_FRAME_BYTES:
         return None, "size"
@@ -112,24 +111,27 @@ def _frame_bodies(payload: bytes) -> tuple[list[int] | None, str | None]:
     at = wire.HEADER.size + 2
     if count > wire.MAX_FRAME_POSES or n != at + count * wire._MOCAP.size:
         return None, "size"
-    offsets = [at + k * wire._MOCAP.size for k in range(count)]
-    if len({_POSE_ID.unpack_from(payload, o)[0] for o in offsets}) != count:
+    entries = list(wire._MOCAP.iter_unpack(memoryview(payload)[at:]))
+    if len({e[0] for e in entries}) != count:
         return None, "repeat"
-    return offsets, None
+    return entries, None
 
 
 def mocap_frame_pose(payload: bytes, robot_id: int, known_ids: frozenset[int] | None = None
                      ) -> tuple[wire.MocapPose | None, str | None]:
-    """Robot `robot_id`'s pose in a MocapFrame (only that entry is decoded), or (None, reason);
-    "absent" when the frame has no entry for it."""
-    offsets, reason = _frame_bodies(payload)
-    if offsets is None:
+    """Robot `robot_id`'s pose in a MocapFrame (only that entry is validated), or
+    (None, reason); "absent" when the frame has no entry for it."""
+    entries, reason = _frame_entries(payload)
+    if entries is None:
         return None, reason
-    for o in offsets:
-        if _POSE_ID.unpack_from(payload, o)[0] == robot_id:
-            rec, why = wire._decode_mocap(payload[o:o + wire._MOCAP.size],
-                                          wire._Check(robot_id, known_ids, None))
-            return rec, why  # type: ignore[return-value]
+    return _own_pose(entries, robot_id, known_ids)
+
+
+def _own_pose(entries: list[tuple], robot_id: int, known_ids: frozenset[int] | None
+              ) -> tuple[wire.MocapPose | None, str | None]:
+    for e in entries:
+        if e[0] == robot_id:
+            return wire._mocap_record(e, wire._Check(robot_id, known_ids, None))  # type: ignore
     return None, "absent"
 
 
@@ -137,15 +139,15 @@ def mocap_frame_poses(payload: bytes, known_ids: frozenset[int] | None = None,
                       rejects: wire.RejectCounter | None = None) -> list[wire.MocapPose]:
     """Every valid pose of a MocapFrame (rejects counted: ``mocap_frame.<reason>`` for the
     framing, ``mocap_pose.<reason>`` for an entry, which costs only that entry)."""
-    offsets, reason = _frame_bodies(payload)
-    if offsets is None:
+    entries, reason = _frame_entries(payload)
+    if entries is None:
         if rejects is not None:
             rejects.add("mocap_frame", reason or "unknown")
         return []
     out: list[wire.MocapPose] = []
-    for o in offsets:
-        rec, why = wire._decode_mocap(payload[o:o + wire._MOCAP.size],
-                                      wire._Check(None, known_ids, None))
+    check = wire._Check(None, known_ids, None)
+    for e in entries:
+        rec, why = wire._mocap_record(e, check)
         if rec is None:
             if rejects is not None:
                 rejects.add("mocap_pose", why or "unknown")
@@ -154,10 +156,12 @@ def mocap_frame_poses(payload: bytes, known_ids: frozenset[int] | None = None,
     return out
 
 
-# A MocapFrame's pose bodies as numpy records (the layout of wire._MOCAP, "<HBQdd3d"), so an
-# agent reads the whole fleet's positions in one call, not one struct.unpack per robot.
-_POSE_DTYPE = np.dtype({"names": ["id", "flags", "x", "y"], "formats": ["<u2", "u1", "<f8", "<f8"],
-                        "offsets": [0, 2, 27, 35], "itemsize": wire._MOCAP.size})
+def _positions(entries: list[tuple], known_ids: frozenset[int]) -> dict[int, tuple[float, float]]:
+    """{id: (x, y)} of the entries that are a known robot, not occluded (no flag at all),
+    and finite within MAX_POSITION_M (a NaN fails both comparisons)."""
+    lim = wire.MAX_POSITION_M
+    return {e[0]: (e[5], e[6]) for e in entries
+            if e[1] == 0 and e[0] in known_ids and -lim <= e[5] <= lim and -lim <= e[6] <= lim}
 
 
 def mocap_frame_xy(payload: bytes, known_ids: frozenset[int]
@@ -165,17 +169,19 @@ def mocap_frame_xy(payload: bytes, known_ids: frozenset[int]
     """{robot id: (x, y)} of every entry of a MocapFrame that is a known robot, not occluded,
     finite and within MAX_POSITION_M, or (None, reason) for bad framing. Entries failing
     those checks are left out (they are no position at all), never fatal."""
-    offsets, reason = _frame_bodies(payload)
-    if offsets is None:
+    entries, reason = _frame_entries(payload)
+    if entries is None:
         return None, reason
-    at = wire.HEADER.size + 2
-    rec = np.frombuffer(payload, dtype=_POSE_DTYPE, count=len(offsets), offset=at)
-    x, y = rec["x"], rec["y"]
-    with np.errstate(invalid="ignore"):
-        ok = (rec["flags"] == 0) & (np.abs(x) <= wire.MAX_POSITION_M) & (
-            np.abs(y) <= wire.MAX_POSITION_M)
-    out: dict[int, tuple[float, float]] = {}
-    for rid, xi, yi in zip(rec["id"][ok].tolist(), x[ok].tolist(), y[ok].tolist(), strict=True):
-        if rid in known_ids:
-            out[rid] = (xi, yi)
-    return out, None
+    return _positions(entries, known_ids), None
+
+
+def mocap_frame_view(payload: bytes, robot_id: int, known_ids: frozenset[int] | None = None
+                     ) -> tuple[wire.MocapPose | None, str | None, dict[int, tuple[float, float]]]:
+    """What an agent reads in a MocapFrame, in one pass: its own pose or (None, reason) as
+    `mocap_frame_pose` gives them, and the positions `mocap_frame_xy` gives ({} for bad
+    framing)."""
+    entries, reason = _frame_entries(payload)
+    if entries is None:
+        return None, reason, {}
+    seen = {} if known_ids is None else _positions(entries, known_ids)
+    return (*_own_pose(entries, robot_id, known_ids), seen)

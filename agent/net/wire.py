@@ -75,6 +75,9 @@ class MsgType(IntEnum):
 # ----------------------------------------------------------------------------- records
 
 
+_HEADS = {t: HEADER.pack(MAGIC, VERSION, int(t)) for t in MsgType}  # packed once
+
+
 @dataclass(frozen=True, slots=True)
 class MocapPose:
     """One robot in one mocap frame. occluded: no pose (x, y, theta are NaN on the wire).
@@ -227,7 +230,7 @@ MAX_VALUE = 1e9
 
 
 def _head(t: MsgType) -> bytes:
-    return HEADER.pack(MAGIC, VERSION, int(t))
+    return _HEADS[t]
 
 
 # map / min / max run in C: a generator per check was a tenth of an agent's Python per frame.
@@ -280,8 +283,7 @@ def _encode_agent_state(rec: AgentState) -> bytes:
     rnd = (*rec.round_xy, *rec.round_est, *rec.prev_xy, *rec.prev_est)
     count = len(rec.view)
     flat = [v for entry in rec.view for v in entry]
-    if not _finite(*rnd) or (count and not np.isfinite(
-            np.array(flat, dtype=float).reshape(count, 4)[:, 2:]).all()):
+    if not _finite(*rnd) or (count and not (_finite(*flat[2::4]) and _finite(*flat[3::4]))):
         raise ValueError(f"non-finite round or view data for robot {rec.robot_id}")
     if count > MAX_VIEW:
         raise ValueError(f"view of robot {rec.robot_id} has {count} > {MAX_VIEW}")
@@ -524,7 +526,12 @@ class _Check:
 
 
 def _decode_mocap(body: bytes, c: _Check) -> Decoded:
-    rid, flags, frame, t_cap, t_pub, x, y, th = _MOCAP.unpack(body)
+    return _mocap_record(_MOCAP.unpack(body), c)
+
+
+def _mocap_record(values: tuple, c: _Check) -> Decoded:
+    """A MocapPose from its unpacked body (a MocapFrame unpacks all its entries at once)."""
+    rid, flags, frame, t_cap, t_pub, x, y, th = values
     if (bad := c.id_ok(rid)) is not None:
         return None, bad
     occluded = bool(flags & _F_OCCLUDED)
@@ -762,7 +769,8 @@ def decode_samples(
 # module may be imported first.
 _FRAMES = frozenset({"OUTPUT_PARTS", "encode_output", "split_output", "output_part",
                      "encode_mocap_frame",
-                     "mocap_frame_pose", "mocap_frame_poses", "mocap_frame_xy"})
+                     "mocap_frame_pose", "mocap_frame_poses", "mocap_frame_xy",
+                     "mocap_frame_view"})
 
 
 def __getattr__(name: str) -> Any:

@@ -373,13 +373,13 @@ class AgentLoop:
 
     def _on_frame(self, data: bytes, t_recv: float) -> None:
         """One own mocap frame: accept it, tick on it, publish, and show it in the status."""
-        rec = self._accept_frame(data)
+        rec, reason, seen = wire.mocap_frame_view(data, self.rid, self.known)
+        rec = self._accept_frame(rec, reason)
         if rec is None:
             return
         n = rec.frame
         self.last_pose_mono = t_recv
-        seen, _ = wire.mocap_frame_xy(data, self.known)  # framing already checked by the pose
-        self.seen_xy.update(seen or {})
+        self.seen_xy.update(seen)
         if self.scope is not None and n - self.last_scope >= SCOPE_EVERY:
             self.last_scope = n
             self._rescope((rec.x, rec.y))
@@ -392,9 +392,10 @@ class AgentLoop:
         self._publish_outputs(rec, out, v, om)
         self._show(rec, out, v, om, ids, age, obstacles, stale)
 
-    def _accept_frame(self, data: bytes) -> wire.MocapPose | None:
-        """The frame to tick on, or None: rejected, a re-sent or late frame, or occluded."""
-        rec, reason = wire.mocap_frame_pose(data, self.rid, self.known)
+    def _accept_frame(self, rec: wire.MocapPose | None, reason: str | None
+                      ) -> wire.MocapPose | None:
+        """The frame to tick on, or None: rejected (`reason`), a re-sent or late frame, or
+        occluded."""
         if rec is None:
             self.rejects.add("mocap", reason or "unknown")
             return None
@@ -457,13 +458,13 @@ class AgentLoop:
         n, now, diag = rec.frame, self.wall(), out.diag
         released = bool(diag.released)
         l2 = float(diag.lambda2_hat)
-        est_out = tuple(float(x) for x in np.asarray(out.est, dtype=float).reshape(5))
+        est_out = tuple(np.asarray(out.est, dtype=float).reshape(5).tolist())
         health_changed = int(diag.health) != self.health
         self.health = int(diag.health)
         if not diag.trusted:
             self.counters.untrusted_ticks += 1
         self.counters.late_rounds = self.stage.late_rounds
-        if not all(math.isfinite(x) for x in est_out):
+        if not all(map(math.isfinite, est_out)):
             log.error("agent %d: non-finite estimator state at frame %d", self.rid, n)
             self._no_tick(n, rec.t_capture)
             return
