@@ -55,20 +55,29 @@ def test_shared_lambda2_equals_each_views_own_solve_on_random_moving_fleets(
         seed: int, n_robots: int, n_views: int, max_age: int) -> None:
     solve = SharedLambda2(RHO1, RHO2)
     released = np.random.default_rng(seed).random(n_views) < 0.5
-    for t, xy, stamp in _moving_views(seed, n_robots, n_views, ticks=6):
-        lam, complete, health, _ = linkstate_estimate(solve, xy, stamp, t, max_age, released,
-                                                      1e-6, 16, 32)
-        ref_lam, ref_complete, ref_health = kernels.linkstate_estimate(
-            xy, stamp, t, max_age, RHO1, RHO2, released, 1e-6, 16, 32)
-        np.testing.assert_array_equal(lam, ref_lam)  # bit for bit
-        np.testing.assert_array_equal(complete, ref_complete)
-        np.testing.assert_array_equal(health, ref_health)
-        include = (stamp != -1) & (t - stamp <= max_age)
-        for b in range(n_views):
-            nodes = xy[b][include[b]]
-            exact = lambda2_of_positions(nodes, RHO1, RHO2) if len(nodes) >= 2 else 0.0
-            assert lam[b] == pytest.approx(exact, rel=1e-12, abs=1e-12 * len(nodes))
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(shared_mod, "SHARE_FROM", 0)  # share at every size
+        for t, xy, stamp in _moving_views(seed, n_robots, n_views, ticks=6):
+            _check_stage(solve, xy, stamp, t, max_age, released)
     assert solve.solved <= solve.asked
+
+
+def _check_stage(solve, xy, stamp, t, max_age, released) -> None:
+    truth = xy[0] + 0.001
+    lam, complete, health, lam_truth = linkstate_estimate(
+        solve, xy, stamp, t, max_age, released, 1e-6, 16, 32, truth)
+    assert lam_truth == kernels.view_lambda2(truth[None], np.ones((1, len(truth)), bool),
+                                             RHO1, RHO2)[0]
+    ref_lam, ref_complete, ref_health = kernels.linkstate_estimate(
+        xy, stamp, t, max_age, RHO1, RHO2, released, 1e-6, 16, 32)
+    np.testing.assert_array_equal(lam, ref_lam)  # bit for bit
+    np.testing.assert_array_equal(complete, ref_complete)
+    np.testing.assert_array_equal(health, ref_health)
+    include = (stamp != -1) & (t - stamp <= max_age)
+    for b in range(xy.shape[0]):
+        nodes = xy[b][include[b]]
+        exact = lambda2_of_positions(nodes, RHO1, RHO2) if len(nodes) >= 2 else 0.0
+        assert lam[b] == pytest.approx(exact, rel=1e-12, abs=1e-12 * len(nodes))
 
 
 def test_equal_graphs_are_solved_once_and_an_unchanged_graph_not_again() -> None:
@@ -110,10 +119,20 @@ def test_a_simulation_with_shared_solves_is_the_one_without(monkeypatch, sim_ove
     cfg = load_config(CONFIGS / "formation.yaml")
     if sim_over:
         cfg = cfg.with_overrides("test", sim=sim_over)
+    monkeypatch.setattr(shared_mod, "SHARE_FROM", 0)  # formation's 6 views shared too
     a = sim.simulate(cfg, n_ticks=400, fleet_every=3)
     with monkeypatch.context() as m:
         _unshared(m)
         b = sim.simulate(cfg, n_ticks=400, fleet_every=3)
+    for name in FIELDS:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_a_moving_grid_with_shared_solves_is_the_one_without(monkeypatch) -> None:
+    cfg = _grid(5)  # 25 robots, released at once: every view its own graph but some
+    a = sim.simulate(cfg, n_ticks=60)
+    _unshared(monkeypatch)
+    b = sim.simulate(cfg, n_ticks=60)
     for name in FIELDS:
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 

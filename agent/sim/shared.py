@@ -19,6 +19,9 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 
+SHARE_FROM = 16  # robots: below, every view is solved (~10 µs at 6) rather than compared
+
+
 class SharedLambda2:
     """λ2 of views (B, N, 2) with include masks (B, N), solving each distinct graph once.
 
@@ -67,8 +70,22 @@ def linkstate_estimate(solve: SharedLambda2, xy: FloatArray, stamp: npt.NDArray[
 
     extra_xy (N, 2): one more graph of every node solved in the same batch (the simulator's
     true λ2 of the fleet, often equal to the agents' graphs); its λ2 is returned last (NaN
-    without it).
+    without it). Under SHARE_FROM robots every view is solved by the stage's own kernel.
     """
+    n_b, n = stamp.shape
+    if n < SHARE_FROM:  # a small view costs less to solve than to compare
+        lam, complete, health = kernels.linkstate_estimate(
+            xy, stamp, frame, max_age, solve.rho1, solve.rho2,
+            np.ascontiguousarray(released, dtype=np.bool_), split, bit_incomplete,
+            bit_disconnected)
+        lam_extra = float("nan")
+        if extra_xy is not None:
+            lam_extra = float(kernels.view_lambda2(
+                np.ascontiguousarray(extra_xy)[None], np.ones((1, n), dtype=np.bool_),
+                solve.rho1, solve.rho2)[0])
+        solve.asked += n_b + (extra_xy is not None)
+        solve.solved += n_b + (extra_xy is not None)
+        return lam, complete, health, lam_extra
     include = (stamp != -1) & (frame - stamp <= max_age)
     complete = include.all(axis=1)
     if extra_xy is not None:
@@ -76,7 +93,7 @@ def linkstate_estimate(solve: SharedLambda2, xy: FloatArray, stamp: npt.NDArray[
         include = np.concatenate([include, np.ones((1, include.shape[1]), dtype=np.bool_)])
     lam = solve(xy, include)
     lam_extra = float(lam[-1]) if extra_xy is not None else float("nan")
-    lam = lam[:stamp.shape[0]]
+    lam = lam[:n_b]
     health = (np.where(~complete & ~released, bit_incomplete, 0)
               | np.where(lam <= split, bit_disconnected, 0)).astype(np.int64)
     return lam, complete, health, lam_extra
