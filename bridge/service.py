@@ -106,6 +106,13 @@ class BridgeService:
         self.sim: SimulatedRobot | None = backend if hasattr(backend, "step") else None  # type: ignore[assignment]
         if lockstep and self.sim is None:
             raise ValueError("lockstep needs a simulated backend (loopback)")
+        # The loopback in real time wakes for each command and publishes its true pose then
+        # (half a period old is due), else at the latest 1.5 periods after the last one: one
+        # wake-up per frame instead of three (the poll's and the truth's own timers; each
+        # wake-up costs more than the command's work, issue 16). Its integration runs in fixed
+        # steps up to now at every wake-up, so the wake-up rate does not change the motion.
+        self.wait_s = self.poll_period if self.sim is None or lockstep \
+            else 1.5 * self.truth_period
         self.rejects = wire.RejectCounter()
         self.counters = BridgeCounters()
         self.cond = threading.Condition()
@@ -208,7 +215,7 @@ class BridgeService:
             while not self.stop.is_set():
                 with self.cond:
                     if not self._inbox:
-                        self.cond.wait(self.poll_period)
+                        self.cond.wait(self.wait_s)
                     items = list(self._inbox)
                     self._inbox.clear()
                     estop, self._estop_slot = self._estop_slot, None
@@ -216,6 +223,8 @@ class BridgeService:
                 if estop is not None:
                     self._apply_estop(estop)
                 self._send_ack(now)
+                if items and self.sim is not None and not self.lockstep:
+                    self.backend.poll()  # the old command up to now, the new one from now on
                 for key, data, t_recv in items:
                     self._handle(key, data, t_recv)
                 if self.lockstep:
@@ -232,7 +241,8 @@ class BridgeService:
                 else:
                     self._deadman(now)
                     self.backend_status = self.backend.poll()
-                    if self.sim is not None and now - last_truth >= self.truth_period:
+                    due = self.truth_period / 2 if items else self.truth_period
+                    if self.sim is not None and now - last_truth >= due:
                         self._publish_truth()
                         last_truth = now
                 if now - last_status >= self.status_period:

@@ -357,6 +357,9 @@ _ENCODERS = {
 # ----------------------------------------------------------------------------- keys
 
 
+_CLASSIFIED: dict[tuple[str, str], tuple[MsgType | None, str | None]] = {}
+
+
 @dataclass(frozen=True, slots=True)
 class KeySpace:
     """The keys of one fleet. fleet: a single key chunk (no '/', '*', '$', '?', '#')."""
@@ -410,6 +413,16 @@ class KeySpace:
     def classify(self, key: str) -> tuple[MsgType | None, str | None]:
         """Key → (expected record type, id or process chunk). (None, None) if not ours;
         liveliness keys give (None, "<role>/<id>")."""
+        # A fleet has a few dozen keys, each seen at 100 Hz by the recorder: parse each once.
+        # Bounded, as any peer may publish under the namespace.
+        hit = _CLASSIFIED.get((self.fleet, key))
+        if hit is None:
+            if len(_CLASSIFIED) > 4096:
+                _CLASSIFIED.clear()
+            hit = _CLASSIFIED[(self.fleet, key)] = self._classify(key)
+        return hit
+
+    def _classify(self, key: str) -> tuple[MsgType | None, str | None]:
         prefix = self.ns + "/"
         if not key.startswith(prefix):
             return None, None
@@ -561,15 +574,16 @@ def _decode_state(body: bytes, c: _Check) -> Decoded:
     rid, flags, seq, frame, t_cap, t_pub = vals[:6]
     if (bad := c.id_ok(rid)) is not None:
         return None, bad
-    floats = vals[4:]
-    if not _finite(*floats):
-        return None, "nonfinite"
-    if not _finite(*rnd[1:-1]):
+    if not _finite(*vals[4:], *rnd[1:-1]):
         return None, "nonfinite"
     x, y, th = vals[6:9]
-    if not (_counts_ok(seq, frame, rnd[0]) and _times_ok(t_cap, t_pub)
-            and _bounded(MAX_POSITION_M, x, y, th, *rnd[1:3], *rnd[8:10])
-            and _bounded(MAX_VALUE, *vals[9:15], *rnd[3:8], *rnd[10:15])):
+    # every float is finite here, so plain min/max bounds suffice (the most-read record)
+    pos = (x, y, th, *rnd[1:3], *rnd[8:10])
+    val = (*vals[9:15], *rnd[3:8], *rnd[10:15])
+    if not (min(seq, frame, rnd[0]) >= 0 and max(seq, frame, rnd[0]) <= MAX_FRAME
+            and min(t_cap, t_pub) >= 0.0 and max(t_cap, t_pub) <= MAX_TIME_S
+            and min(pos) >= -MAX_POSITION_M and max(pos) <= MAX_POSITION_M
+            and min(val) >= -MAX_VALUE and max(val) <= MAX_VALUE):
         return None, "range"
     if count and c.view_within is not None and \
             math.hypot(x - c.view_within[0], y - c.view_within[1]) >= c.view_within[2]:
@@ -711,16 +725,24 @@ def decode_sample(
     return recs[0] if recs else None
 
 
+NO_VIEW = (0.0, 0.0, 0.0)
+"""`view_within` of a reader that never uses a state's view (the recorder, which logs no
+views): every view is left unparsed, as a sender out of reach has its view left."""
+
+
 def decode_samples(
     keys: KeySpace,
     key: str,
     payload: bytes,
     known_ids: frozenset[int] | None,
     rejects: RejectCounter | None = None,
+    *,
+    views: bool = True,
 ) -> list[Record]:
     """Every valid record of one sample: one, the parts of an Output, or none (rejects
     counted by kind and reason: an Output's framing as ``output.<reason>``, its parts as the
-    records they are, e.g. ``agent_state.nonfinite``)."""
+    records they are, e.g. ``agent_state.nonfinite``). views=False: AgentStates come with an
+    empty view, neither parsed nor checked."""
     mtype, chunk = keys.classify(key)
     if mtype is None:
         if rejects is not None and chunk is None:
@@ -754,8 +776,9 @@ def decode_samples(
     else:
         items = [(mtype, payload)]
     out: list[Record] = []
+    within = None if views else NO_VIEW
     for ptype, part in items:
-        rec, reason = decode(part, ptype, key_id, known_ids)
+        rec, reason = decode(part, ptype, key_id, known_ids, within)
         if rec is None:
             if rejects is not None:
                 rejects.add(ptype.name.lower(), reason or "unknown")
