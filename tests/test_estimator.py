@@ -15,6 +15,8 @@ from fiedler.agent.core.estimator import (
     estimator_step,
     initial_estimator_state,
     lambda2_estimate,
+    round_mean_gamma,
+    round_ticks,
     validate_gains,
 )
 from fiedler.agent.core.graph import (
@@ -287,3 +289,62 @@ def test_rejected_gamma_really_oscillates_and_accepted_one_converges():
     assert tail.max() - tail.min() > 1.0
     good = run_decentralized([xy], 30.0, gains=replace(RECOMMENDED, gamma=15.0))[:, 0]
     assert np.max(np.abs(good[-500:] - 6.0)) < 1e-3
+
+
+# ---------------------------------------------------------------------------------------------
+# rounds that integrate their wall-clock span (round_ticks, docs/decisions.md §36)
+
+
+def run_rounds(xy: np.ndarray, span: int, t_end: float, bounded: bool) -> np.ndarray:
+    """Synchronous rounds of `span` ticks: each agent integrates k ticks with its neighbours'
+    round-r states held (k = round_ticks if bounded, else span). Returns λ̂ (rounds, N)."""
+    n = xy.shape[0]
+    others = np.array([[j for j in range(n) if j != k] for k in range(n)])
+    d = np.take_along_axis(pairwise_distances(xy), others, 1)
+    a = bump(d, RHO1, RHO2)
+    c = consensus_weights(d, RHO1, RHO2, "smooth", RHO2 - 0.3) * (d < RHO2)
+    s = np.stack([initial_estimator_state(np.random.default_rng([0, k])) for k in range(n)])
+    mats = estimator_matrices(RECOMMENDED)
+    out = np.empty((int(round(t_end / (span * DT))), n))
+    for r in range(out.shape[0]):
+        nb = s[others]
+        rows = []
+        for i in range(n):
+            k = round_ticks(span, RECOMMENDED.k3 * (1.0 - s[i, 2]), float(c[i].sum()),
+                            RECOMMENDED, DT) if bounded else span
+            rows.append(estimator_step(s[i:i + 1], nb[i:i + 1], a[i:i + 1], c[i:i + 1],
+                                       RECOMMENDED, k * DT, k, mats)[0])
+        s = np.array(rows)
+        out[r] = lambda2_estimate(s, RECOMMENDED)
+    return out
+
+
+def test_round_ticks_bound_follows_the_mean_mode_condition():
+    g = RECOMMENDED
+    assert round_ticks(1, 0.0, 5.0, g, DT) == 1
+    assert round_ticks(6, 7.2, 5.0, g, DT) == 1  # dense (formation start, λ2 = 3.6): one tick
+    assert round_ticks(6, 0.84, 2.0, g, DT) == 6  # sparse (Table V.1 grid, λ2 = 0.42): all
+    assert round_ticks(500, 0.84, 2.0, g, DT) <= 16  # a stalled round is not integrated whole
+    for span in (3, 8, 12):
+        k = round_ticks(span, 2.0, 3.0, g, DT)
+        assert round_mean_gamma(np.array([k * DT]), np.array([3.0]), g)[0] >= 1.5 * 2.0
+        if k < span:
+            assert round_mean_gamma(np.array([(k + 1) * DT]), np.array([3.0]), g)[0] < 3.0
+
+
+def test_rounds_integrating_their_span_converge_where_whole_spans_do_not():
+    """Rounds of 6 ticks (5 ticks of delay). Integrating every round's whole span with the
+    neighbours held breaks the mean mode on dense graphs (γ_eff < k2 λ2: K6 never settles);
+    the bounded step settles two dense layouts and two sparse ones alike."""
+    assert lambda2_of_positions(connected_layout(4, box=1.2), RHO1, RHO2) > 3.0
+    dense = [np.random.default_rng(0).uniform(0.0, 0.4, (6, 2)), connected_layout(4, box=1.2)]
+    sparse = [connected_layout(11), connected_layout(5)]
+    for xy in dense + sparse:
+        lam2 = lambda2_of_positions(xy, RHO1, RHO2)
+        with np.errstate(all="ignore"):
+            good = run_rounds(xy, 6, 30.0, bounded=True)
+        assert np.isfinite(good).all()
+        assert time_to_5_percent(good, lam2, 6 * DT) < 20.0, lam2
+    with np.errstate(all="ignore"):
+        bad = run_rounds(dense[0], 6, 30.0, bounded=False)
+    assert time_to_5_percent(np.nan_to_num(bad, nan=0.0), 6.0, 6 * DT) == np.inf

@@ -9,6 +9,7 @@ within 5 cm, and track λ2 once released (p95 |λ̂2 − λ2|/λ2 ≤ 0.3 per ru
 
 from __future__ import annotations
 
+from dataclasses import replace
 from functools import cache
 from pathlib import Path
 
@@ -164,40 +165,64 @@ def _message(stage: AgentEstimator, frame: int, xy: tuple[float, float]) -> Peer
     return stage.message(frame, xy, 0.0, False)
 
 
-def test_rounds_make_the_yang_iteration_independent_of_delay():
-    """Two agents 1 m apart: with 0 and with 7 ticks of one-way delay, round r of each holds
-    the same state to the last bit; delay only changes when round r is reached."""
+def _two_agents(delay: int, ticks: int, integrate_span: bool, apart: float = 1.0
+                ) -> tuple[dict[int, list[np.ndarray]], dict[int, np.ndarray], int]:
+    """Two Yang stages `apart` metres apart, messages `delay` ticks late: each agent's state
+    after every round, its state at the last tick, and the window entries agent 1 made."""
     cfg = load_config(CONFIGS / "formation.yaml").with_overrides(estimator={"kind": "yang"},
                                                                   state_every=1)
     cfg = cfg.model_copy(update={"robots": cfg.robots[:2]})
-    settings = stage_settings(cfg)
+    settings = replace(stage_settings(cfg), integrate_span=integrate_span)
     fleet = tick_params(cfg, [1, 2])
-    pos = {1: (0.0, 0.0), 2: (1.0, 0.0)}
+    pos = {1: (0.0, 0.0), 2: (apart, 0.0)}
+    stages = {k: AgentEstimator(fleet.agent(k), [1, 2], settings,
+                                initial_agent_state(fleet.agent(k), cfg.seed).est)
+              for k in range(2)}
+    inflight: list[tuple[int, int, PeerMessage]] = []
+    by_round: dict[int, list[np.ndarray]] = {1: [], 2: []}
+    entries = 0
+    for t in range(ticks):
+        for _, to, msg in [m for m in inflight if m[0] == t]:
+            stages[to].receive(msg, pos[to + 1])
+        inflight = [m for m in inflight if m[0] > t]
+        for k, st in stages.items():
+            before = st.round
+            got = st.step(t, pos[k + 1], frozenset({2 - k}), False)
+            entries += int(k == 0 and got.advanced[0])
+            if st.round > before:
+                by_round[k + 1].append(st.est.copy())
+        for k, st in stages.items():
+            inflight.append((t + 1 + delay, 1 - k, _message(st, t, pos[k + 1])))
+    return by_round, {k + 1: st.est.copy() for k, st in stages.items()}, entries
 
-    def run(delay: int, ticks: int) -> dict[int, list[np.ndarray]]:
-        stages = {k: AgentEstimator(fleet.agent(k), [1, 2], settings,
-                                    initial_agent_state(fleet.agent(k), cfg.seed).est)
-                  for k in range(2)}
-        inflight: list[tuple[int, int, PeerMessage]] = []
-        by_round: dict[int, list[np.ndarray]] = {1: [], 2: []}
-        for t in range(ticks):
-            for _, to, msg in [m for m in inflight if m[0] == t]:
-                stages[to].receive(msg, pos[to + 1])
-            inflight = [m for m in inflight if m[0] > t]
-            for k, st in stages.items():
-                before = st.round
-                st.step(t, pos[k + 1], frozenset({2 - k}), False)
-                if st.round > before:
-                    by_round[k + 1].append(st.est.copy())
-            for k, st in stages.items():
-                inflight.append((t + 1 + delay, 1 - k, _message(st, t, pos[k + 1])))
-        return by_round
 
-    fast, slow = run(0, 60), run(7, 60 * 8)
+def test_rounds_make_the_yang_iteration_independent_of_delay():
+    """Rounds that integrate one tick each (integrate_span off): with 0 and with 7 ticks of
+    one-way delay, round r of each agent holds the same state to the last bit; delay only
+    changes when round r is reached (the α-synchronizer alone, decisions §17)."""
+    fast, _, _ = _two_agents(0, 60, integrate_span=False)
+    slow, _, _ = _two_agents(7, 60 * 8, integrate_span=False)
     r = min(len(slow[1]), len(fast[1]))
     assert r >= 40
     for k in (1, 2):
         np.testing.assert_array_equal(np.array(slow[k][:r]), np.array(fast[k][:r]))
+
+
+def test_a_round_integrates_the_wall_clock_time_it_spans():
+    """With 5 ticks of delay a round lasts 6 ticks. Integrating its span (round_ticks, decisions
+    §36) the estimate keeps the robots' pace: after 3 s it is where the undelayed one is, and
+    the release window holds an entry per tick of ODE time; at one tick a round it is 6× behind
+    and still far off. Two agents 2 m apart (λ2 = 0.143, a sparse edge: the bound allows it)."""
+    ticks = 300
+    _, ref, ref_entries = _two_agents(0, ticks, integrate_span=True, apart=2.0)
+    _, span, span_entries = _two_agents(5, ticks, integrate_span=True, apart=2.0)
+    _, one, one_entries = _two_agents(5, ticks, integrate_span=False, apart=2.0)
+    assert ref_entries == ticks - 1  # tick 0 has no peer round yet
+    assert one_entries <= ticks / 6 and span_entries >= 3 * one_entries
+    lam = {name: float(7.0 * (1.0 - s[1][0, 2])) for name, s in
+           (("ref", ref), ("span", span), ("one", one))}
+    assert abs(lam["span"] - lam["ref"]) <= 0.01 * lam["ref"], lam
+    assert abs(lam["one"] - lam["ref"]) > 0.2 * lam["ref"], lam  # the slowness it removes
 
 
 # ---------------------------------------------------------------------------------------------

@@ -176,6 +176,40 @@ def estimator_step(
     return s
 
 
+ROUND_MARGIN = 1.5  # γ_eff must exceed the mean mode's growth rate s by this factor
+ROUND_RATE_FLOOR = 1.0  # [1/s] s below this (λ̂2 ≈ 0, start-up) is taken as this
+ROUND_TICKS_MAX = 16  # ticks one round integrates at most (a longer wait is a late round)
+
+
+def round_mean_gamma(h: FloatArray, degree: FloatArray, gains: EstimatorGains) -> FloatArray:
+    """γ_eff [1/s] of the mean mode over a round of h [s] with neighbours held (§1.2).
+
+    Within a round the neighbours' round-r states are held, so −K_P Σ_j c_ij (z_i − z_j(r))
+    anchors z_i to its round start at rate K_P d_i (d_i = Σ_j c_ij): z's mean then moves by
+    F = γ/(γ + K_P d_i) · (1 − e^{−(γ + K_P d_i) h}) of (u − z) in a round, γ_eff = −ln(1 − F)/h.
+    """
+    rate = gains.gamma + gains.K_P * degree
+    frac = gains.gamma / rate * -np.expm1(-rate * h)
+    return -np.log1p(-frac) / h
+
+
+def round_ticks(span: int, s_rate: float, degree: float, gains: EstimatorGains,
+                dt: float) -> int:
+    """Ticks of ODE time a round that spanned `span` ticks integrates (docs/estimators.md, rounds).
+
+    The most k ≤ span with γ_eff(k·dt) ≥ ROUND_MARGIN · s, s = k3 (1 − z²_i) = k2 λ̂2,i the
+    mean mode's growth rate: the condition γ > k2 λ2 of §1.2 with the round's held neighbours.
+    One tick is always allowed (a single Euler step holds nothing, γ_eff = γ).
+    """
+    span = min(span, ROUND_TICKS_MAX)
+    if span <= 1:
+        return 1
+    need = ROUND_MARGIN * max(s_rate, ROUND_RATE_FLOOR)
+    h = np.arange(2, span + 1) * dt
+    ok = round_mean_gamma(h, np.full(h.shape, degree), gains) >= need
+    return 1 + int(np.argmin(ok)) if not ok.all() else span
+
+
 def lambda2_estimate(s: FloatArray, gains: EstimatorGains) -> FloatArray:
     """λ̂2 = (k3/k2)(1 − z²) for each agent (…, 5) → (…)."""
     return (gains.k3 / gains.k2) * (1.0 - s[..., 2])

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 from fiedler.agent.core import kernels
+from fiedler.agent.core.estimator import consensus_weights, round_ticks
 from fiedler.agent.core.linkstate import UNKNOWN, LinkView, fresh_entries, view_lambda2
 from fiedler.agent.core.rounds import RoundBook, RoundData
 from fiedler.agent.core.tick import (
@@ -70,6 +71,8 @@ class StageSettings:
     max_age_frames: int  # link-state entries older than this leave the graph
     timeout_ticks: int  # yang: longest wait for a silent candidate
     margin: float  # [m] candidate margin beyond ρ2 / R
+    integrate_span: bool = True  # yang: a round integrates the ticks it spanned (round_ticks)
+    release_wave: bool = True  # yang: a released neighbour vouches for an agreeing estimate
 
 
 class AgentEstimator:
@@ -98,11 +101,13 @@ class AgentEstimator:
         self.round_xy: tuple[float, float] | None = None
         self.prev_xy: tuple[float, float] | None = None
         self.peer_lam: dict[int, tuple[int, float]] = {}  # peer → (round, λ̂2 at that round)
+        self.peer_released: dict[int, tuple[int, bool]] = {}  # peer → (frame, released)
         self.late_rounds = 0  # rounds that went on without a silent candidate
         self.last_late = -(10**9)  # round number of the last late round
         self.lam_view = 0.0
         self.complete = False
         self.stale_ticks = 0
+        self.credit = 0  # ticks of the last round's ODE time not yet entered in the window
 
     # -- receiving --------------------------------------------------------------------------
     def receive(self, msg: PeerMessage, own_xy: tuple[float, float] | None) -> bool:
@@ -134,6 +139,8 @@ class AgentEstimator:
             lam = (self.p.gains.k3 / self.p.gains.k2) * (1.0 - msg.round_est[2])
             if r >= self.peer_lam.get(msg.robot_id, (-1, 0.0))[0]:
                 self.peer_lam[msg.robot_id] = (r, lam)
+            if msg.frame >= self.peer_released.get(msg.robot_id, (-1, False))[0]:
+                self.peer_released[msg.robot_id] = (msg.frame, msg.released)
         return True
 
     def forget(self, peer: int) -> None:
@@ -173,28 +180,36 @@ class AgentEstimator:
         inputs = self.book.inputs(self.round, self.round_xy, alive, self.reach,
                                   self.s.timeout_ticks)
         if inputs is not None:
+            ticks = self._round_ticks(inputs.xy)
             new = yang_round(
                 self.est, np.array([self.round_xy]), inputs.xy[None], inputs.est[None],
-                np.ones((1, len(inputs.ids)), bool), self.p,
+                np.ones((1, len(inputs.ids)), bool), self.p, ticks,
             )
             self.prev_est, self.est = self.est, new
             self.prev_xy, self.round_xy = self.round_xy, own_xy
             self.round += 1
-            advanced = True
+            self.credit = ticks
             self.stale_ticks = 0
             if inputs.late:
                 self.late_rounds += 1
                 self.last_late = self.round
         else:
             self.stale_ticks += 1
+        if self.credit > 0:  # one window entry per tick of ODE time the estimate integrated
+            advanced = True
+            self.credit -= 1
         lam = float((self.p.gains.k3 / self.p.gains.k2) * (1.0 - self.est[0, 2]))
         health = 0
         if self.round - self.last_late < STALE_ROUNDS or self.stale_ticks > self.s.timeout_ticks:
             health |= HEALTH_STALE
-        near = [pl for peer, (r, pl) in self.peer_lam.items()
+        near = [(peer, pl) for peer, (r, pl) in self.peer_lam.items()
                 if peer in alive and r >= self.round - 1 and self._is_neighbour(peer)]
-        agree = all(abs(pl - lam) <= self.p.neighbor_tolerance * abs(lam) for pl in near)
-        if any(abs(pl - lam) > self.p.health_tolerance * abs(lam) for pl in near):
+        agree = all(abs(pl - lam) <= self.p.neighbor_tolerance * abs(lam) for _, pl in near)
+        # A released neighbour's estimate passed its settling test; ours within
+        # neighbor_tolerance of every neighbour's is settled with it (no window of our own).
+        vouched = self.s.release_wave and agree and any(
+            self.peer_released.get(peer, (0, False))[1] for peer, _ in near)
+        if any(abs(pl - lam) > self.p.health_tolerance * abs(lam) for _, pl in near):
             health |= HEALTH_DISAGREE
         if self.p.audit and self.complete and \
                 abs(lam - self.lam_view) > self.p.audit_tolerance * max(self.lam_view, 1e-9):
@@ -204,7 +219,21 @@ class AgentEstimator:
         return EstimateInput(
             est=self.est, lam_hat=np.array([lam]), advanced=np.array([advanced]),
             agree=np.array([agree]), health=np.array([health], dtype=np.int64),
+            settle=not (vouched and health == 0),
         )
+
+    def _round_ticks(self, peer_xy: FloatArray) -> int:
+        """Ticks of ODE time this round integrates: its wall-clock span, within the bound."""
+        span = self.stale_ticks + 1
+        if not self.s.integrate_span or span == 1:
+            return 1
+        assert self.round_xy is not None
+        d = np.hypot(peer_xy[:, 0] - self.round_xy[0], peer_xy[:, 1] - self.round_xy[1])
+        c = consensus_weights(d, self.p.rho1, self.p.rho2, self.p.consensus,
+                              self.p.consensus_rho1) * (d < self.p.rho2)
+        g = self.p.gains
+        return round_ticks(span, g.k3 * (1.0 - float(self.est[0, 2])), float(c.sum()), g,
+                           self.p.dt)
 
     def _is_neighbour(self, peer: int) -> bool:
         last = self.book.last_xy(peer)

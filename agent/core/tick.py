@@ -288,17 +288,20 @@ def yang_round(
     peer_est: FloatArray,
     peer_ok: BoolArray,
     params: TickParams,
+    ticks: int = 1,
 ) -> FloatArray:
     """One round of the Yang et al. estimator for B agents (docs/maths.md §1.1), (B, 5).
 
     own_xy (B, 2) and peer_xy (B, M, 2) are the positions sent with the round's states, so two
     neighbours weigh their edge with the same ψ(d_ij) and the PI consensus keeps its sums.
+    ticks: control periods the round integrates, neighbours held (estimator.round_ticks).
     """
     p = params
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         nb, a, c = _yang_weights(own_xy, peer_xy, peer_ok, p)
         pest = np.where(nb[..., None], peer_est, 0.0)
-        return estimator_step(est, pest, a, c, p.gains, p.dt, p.substeps, p.est_matrices)
+        return estimator_step(est, pest, a, c, p.gains, p.dt * ticks, p.substeps * ticks,
+                              p.est_matrices)
 
 
 def _yang_weights(
