@@ -23,9 +23,9 @@ limits: {v_max: 0.3, omega_max: 3.0}
 # Released as soon as each robot's link-state view holds every robot (no fixed hold: the estimate
 # is exact from then on; docs/decisions.md §31). The paper held its robots about 9 s for Yang's
 # estimator to settle; configs/table_v1_*.yaml keep that timing.
-# States to peers at 50 Hz, commands at 100 Hz from each robot's own fresh pose: half the
-# messages each agent hears; simulate, lockstep and the delay/loss grid hold the paper's
-# claims with it (docs/decisions.md §23).
-state_every: 2
+# States to peers at 25 Hz, commands at 100 Hz from each robot's own fresh pose: a quarter
+# of the messages each agent hears; simulate, lockstep and the delay/loss grid hold the
+# paper's claims with it (docs/decisions.md §23).
+state_every: 4
 duration_s: 20.0  # within 5 cm of the hexagon by 6.4 s (simulate), then holding it
 seed: 1

@@ -137,7 +137,7 @@ def test_physical_bounds_in_the_yaml(run_cli, tmp_path: Path, edit: tuple[str, s
 
 
 def test_estimator_gains_one_line(run_cli, tmp_path: Path) -> None:
-    p = variant(tmp_path, "g.yaml", "state_every: 2", "state_every: 1",
+    p = variant(tmp_path, "g.yaml", "state_every: 4", "state_every: 1",
                 append="estimator: {kind: yang, k1: 1.0}\n")
     code, _, err = run_cli("config", "validate", str(p))
     one_error_line(code, err, "g.yaml", "estimator", "k1/k2 = 0.5 must exceed")
@@ -305,7 +305,7 @@ def test_run_duration_refused_before_any_process_starts(run_cli, tmp_path: Path)
 
 def test_run_refuses_estimator_gains_before_it_spawns_anything(run_cli, tmp_path: Path) -> None:
     # It used to spawn everything and die after 40 s with the reason only in agent-N.log.
-    p = variant(tmp_path, "g.yaml", "state_every: 2", "state_every: 1",
+    p = variant(tmp_path, "g.yaml", "state_every: 4", "state_every: 1",
                 append="estimator: {kind: yang, k1: 1.0}\n")
     code, _, err = run_cli("run", str(p), "--out", "o/x.mcap")
     one_error_line(code, err, "g.yaml", "estimator gains rejected", "k1/k2")
