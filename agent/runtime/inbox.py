@@ -4,6 +4,7 @@ thread's book of its peers (`PeerBook`). Used by agent/runtime/agent_loop.py onl
 from __future__ import annotations
 
 import heapq
+import operator
 import random
 import threading
 import time
@@ -19,6 +20,7 @@ PEER_HISTORY = 8  # states kept per peer (lockstep needs n−1 while n may alrea
 MOCAP_QUEUE = 16  # own mocap frames kept when the tick falls behind (oldest dropped)
 
 Liveness = tuple[int, bool]  # (robot id, alive)
+_FRAME = operator.attrgetter("frame")  # in C: a lambda per state was a call per comparison
 
 
 class Inbox:
@@ -167,4 +169,4 @@ class PeerBook:
 
     def latest(self, rid: int) -> wire.AgentState | None:
         slot = self.states.get(rid)
-        return max(slot, key=lambda s: s.frame) if slot else None
+        return max(slot, key=_FRAME) if slot else None
