@@ -31,12 +31,13 @@ from fiedler.agent.sim.simulator import simulate
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def tick_cost(n: int, kind: str, reps: int) -> tuple[float, int]:
+def tick_cost(n: int, kind: str, reps: int, audit: bool = True) -> tuple[float, int]:
     """Median µs per tick of one agent (stage + tick) in an N-robot grid, and message bytes."""
     side = int(np.ceil(np.sqrt(n)))
     data = grid_case(side, side)
     data["robots"] = data["robots"][:n]
     data["estimator"]["kind"] = kind
+    data["estimator"]["audit"] = audit
     cfg = parse_config(data)
     rid = cfg.robot_ids[min(n - 1, side + 1)]  # an inner robot: several neighbours
     params = agent_params(cfg, rid)
@@ -119,9 +120,10 @@ def main() -> None:
     print("| N | kind | tick + stage [µs] | message [B] |")
     print("|---|---|---|---|")
     for n in (6, 25, 100):
-        for kind in ("linkstate", "yang"):
-            us, size = tick_cost(n, kind, args.reps)
-            print(f"| {n} | {kind} | {us:.0f} | {size} |")
+        for kind, audit in (("linkstate", True), ("yang", True), ("yang", False)):
+            us, size = tick_cost(n, kind, args.reps, audit)
+            label = kind if kind == "linkstate" else f"{kind}, audit {'on' if audit else 'off'}"
+            print(f"| {n} | {label} | {us:.0f} | {size} |", flush=True)
     print()
     head = "| config | linkstate release [s] | yang release [s] |"
     print(head + (" run linkstate [s] | run yang [s] |" if args.run else ""))

@@ -7,8 +7,9 @@ agent.scenarios.random_case) and a 5 × 5 grid (N = 25); network: sim.delay_tick
 3, 5} × loss_probability ∈ {0, 0.2, 0.3} × pose_noise_m ∈ {0, 0.002, 0.01}. A run passes when
 every robot is released, the true λ2 stays > 0, d_min > r and feasible goals end within 5 cm.
 Prints one row per network cell and writes every run to bench/results/robustness-<kind>.json.
---quick: 4 random seeds and no N = 25. --only formation,dragged: those scenarios;
---duration S: every run that long; --rows: print every run as well.
+--quick: 4 random seeds and no N = 25 (--grid25: with it). --only formation,dragged: those
+scenarios; --cells 5:0.3:0.002,...: those network cells; --duration S: every run that long;
+--rows: print every run as well. Kind yang runs with state_every 1 (decisions §23).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ LOSSES = (0.0, 0.2, 0.3)
 NOISES = (0.0, 0.002, 0.01)
 
 
-def scenarios(quick: bool, duration: float | None) -> list[tuple[str, dict, bool]]:
+def scenarios(quick: bool, duration: float | None, grid25: bool = False
+              ) -> list[tuple[str, dict, bool]]:
     out = []
     for name, feasible in (("formation", True), ("dragged", False)):
         data = load_config(ROOT / "configs" / f"{name}.yaml").model_dump()
@@ -41,7 +43,7 @@ def scenarios(quick: bool, duration: float | None) -> list[tuple[str, dict, bool
         [(s, True) for s in range(10)] + [(s, False) for s in range(10, 20)]
     for seed, feasible in seeds:
         out.append((f"random-{seed}", random_case(seed, feasible), feasible))
-    if not quick:
+    if not quick or grid25:
         out.append(("grid25", grid_case(5, 5, duration=30.0), False))
     if duration is not None:
         for _, data, _ in out:
@@ -53,6 +55,8 @@ def run_one(job: tuple[str, dict, bool, str, int, float, float]) -> dict:
     name, data, feasible, kind, delay, loss, noise = job
     data = json.loads(json.dumps(data))
     data.setdefault("estimator", {})["kind"] = kind
+    if kind == "yang":
+        data["state_every"] = 1  # the Yang rounds need every tick's states (decisions §23)
     data.setdefault("sim", {}).update(delay_ticks=delay, loss_probability=loss,
                                       pose_noise_m=noise)
     cfg = parse_config(data)
@@ -84,15 +88,20 @@ def main() -> None:
     ap.add_argument("--only", default="", help="comma-separated scenario names")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--rows", action="store_true")
+    ap.add_argument("--grid25", action="store_true", help="with --quick: N = 25 as well")
+    ap.add_argument("--cells", default="", help="delay:loss:noise,... (default: all 45)")
     args = ap.parse_args()
     only = set(filter(None, args.only.split(",")))
-    chosen = [sc for sc in scenarios(args.quick, args.duration) if not only or sc[0] in only]
-    jobs = [(n, d, f, args.kind, dl, lo, no) for (n, d, f), dl, lo, no in
-            itertools.product(chosen, DELAYS, LOSSES, NOISES)]
+    chosen = [sc for sc in scenarios(args.quick, args.duration, args.grid25)
+              if not only or sc[0] in only]
+    cells = [tuple(float(v) for v in c.split(":")) for c in args.cells.split(",") if c] or \
+        list(itertools.product(DELAYS, LOSSES, NOISES))
+    jobs = [(n, d, f, args.kind, int(dl), lo, no) for (n, d, f), (dl, lo, no) in
+            itertools.product(chosen, cells)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(run_one, jobs, chunksize=1))
-    tag = f"{args.kind}{'-quick' if args.quick else ''}"
+    tag = f"{args.kind}{'-quick' if args.quick else ''}{'-' + args.only if only else ''}"
     out = ROOT / "bench" / "results" / f"robustness-{tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1) + "\n")
@@ -108,8 +117,10 @@ def main() -> None:
                   f"{r['p95_rel_error']:.3f} | {r['ok']} |")
     print("| delay | loss | noise [m] | pass | worst release [s] | median p95 | max p95 |")
     print("|---|---|---|---|---|---|---|")
-    for dl, lo, no in itertools.product(DELAYS, LOSSES, NOISES):
+    for dl, lo, no in cells:
         cell = [r for r in results if (r["delay_ticks"], r["loss"], r["noise_m"]) == (dl, lo, no)]
+        if not cell:
+            continue
         p95 = [r["p95_rel_error"] for r in cell]
         print(f"| {dl} | {lo} | {no} | {sum(r['ok'] for r in cell)}/{len(cell)} | "
               f"{max(r['release_max_s'] for r in cell):.2f} | {np.nanmedian(p95):.3f} | "
