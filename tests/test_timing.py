@@ -225,6 +225,33 @@ def test_a_round_integrates_the_wall_clock_time_it_spans():
     assert abs(lam["one"] - lam["ref"]) > 0.2 * lam["ref"], lam  # the slowness it removes
 
 
+def test_a_released_neighbour_vouches_for_an_estimate_that_agrees_with_it():
+    """The release wave (decisions §36): once a neighbour released, an agent whose λ̂2 agrees
+    with every neighbour's needs no settling window of its own (settle False); while no
+    neighbour is released, or when they disagree, the window applies."""
+    cfg = load_config(CONFIGS / "formation.yaml").with_overrides(estimator={"kind": "yang"},
+                                                                  state_every=1)
+    cfg = cfg.model_copy(update={"robots": cfg.robots[:2]})
+    fleet = tick_params(cfg, [1, 2])
+    pos = [(0.0, 0.0), (2.0, 0.0)]
+    stages = [AgentEstimator(fleet.agent(k), [1, 2], stage_settings(cfg),
+                             initial_agent_state(fleet.agent(k), cfg.seed).est) for k in range(2)]
+
+    def tick(t: int, released2: bool) -> bool:
+        msgs = [st.message(t - 1, pos[k], 0.0, released2 and k == 1)
+                for k, st in enumerate(stages)]
+        for k, st in enumerate(stages):
+            st.receive(msgs[1 - k], pos[k])
+        got = [st.step(t, pos[k], frozenset({2 - k}), False) for k, st in enumerate(stages)]
+        assert got[0].health[0] == 0 or t < 300, got[0].health  # healthy once converged
+        return got[0].settle
+
+    assert all(tick(t, False) for t in range(1, 400))  # converged, nobody released: window
+    assert not tick(400, True)  # neighbour released and agreeing: vouched for
+    stages[0].est[0, 2] += 0.0005  # λ̂2 2.4 % below the neighbour's (> 1 %): no vouching
+    assert tick(401, True)
+
+
 # ---------------------------------------------------------------------------------------------
 # health: an estimate that cannot be trusted is never acted on
 
