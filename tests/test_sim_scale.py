@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from fiedler.agent.cli.common import preflight
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.core import kernels
 from fiedler.agent.core.graph import lambda2_of_positions
@@ -167,6 +168,7 @@ def test_a_still_fleet_costs_one_solve_then_none(monkeypatch) -> None:
 
 def test_the_grid_of_a_hundred_is_formation_with_a_hundred_robots() -> None:
     cfg = _grid(10)
+    preflight(cfg, "formation_grid(10, 10)")  # what every command checks before it starts
     base = load_config(CONFIGS / "formation.yaml")
     assert len(cfg.robots) == 100 and cfg.duration_s == 30.0
     assert cfg.estimator.kind == "linkstate" and cfg.control == base.control
