@@ -211,7 +211,7 @@ class EstimateInput:
     advanced: BoolArray
     agree: BoolArray
     health: npt.NDArray[np.int64]
-    settle: bool = True  # False: exact estimate (link state), no settling window needed
+    settle: bool | BoolArray = True  # False: no settling window needed (link state; per agent)
 
 
 @dataclass(frozen=True, slots=True)
@@ -502,11 +502,13 @@ def _release_test(
         # The law does not use λ̂2 (oracle, IV.2, Section III): only the hold time applies.
         ready = np.full(lam_hat.shape, ticks >= p.hold_ticks)
     else:
-        if estimate is not None and not estimate.settle:
+        if estimate is not None and not np.any(estimate.settle):
             settled = np.ones(lam_hat.shape, dtype=bool)
         else:
             spread = np.max(hist, axis=-1) - np.min(hist, axis=-1)  # NaN until window is full
             settled = spread <= p.tolerance * np.abs(lam_hat)
+            if estimate is not None:  # per agent: a Yang estimate vouched for (exchange.py)
+                settled |= ~np.asarray(estimate.settle, dtype=bool)
         if estimate is None:
             nb_lam = lambda2_estimate(pest, p.gains)
             tol = p.neighbor_tolerance * np.abs(lam_hat)[:, None]

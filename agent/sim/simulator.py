@@ -505,13 +505,14 @@ def _stack_estimates(parts: list[EstimateInput]) -> EstimateInput:
         advanced=np.concatenate([e.advanced for e in parts]),
         agree=np.concatenate([e.agree for e in parts]),
         health=np.concatenate([e.health for e in parts]),
-        settle=parts[0].settle,
+        settle=np.array([e.settle for e in parts], dtype=bool),  # per agent (release wave)
     )
 
 
 def _row(e: EstimateInput, k: int) -> EstimateInput:
     return EstimateInput(e.est[k:k + 1], e.lam_hat[k:k + 1], e.advanced[k:k + 1],
-                         e.agree[k:k + 1], e.health[k:k + 1], e.settle)
+                         e.agree[k:k + 1], e.health[k:k + 1],
+                         e.settle if np.ndim(e.settle) == 0 else e.settle[k:k + 1])
 
 
 def _step_world(
