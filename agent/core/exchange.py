@@ -205,10 +205,13 @@ class AgentEstimator:
         near = [(peer, pl) for peer, (r, pl) in self.peer_lam.items()
                 if peer in alive and r >= self.round - 1 and self._is_neighbour(peer)]
         agree = all(abs(pl - lam) <= self.p.neighbor_tolerance * abs(lam) for _, pl in near)
-        # A released neighbour's estimate passed its settling test; ours within
-        # neighbor_tolerance of every neighbour's is settled with it (no window of our own).
-        vouched = self.s.release_wave and agree and any(
-            self.peer_released.get(peer, (0, False))[1] for peer, _ in near)
+        # A released neighbour's estimate passed its settling test: ours within
+        # neighbor_tolerance of it is settled with it (no window of our own, and that
+        # neighbour's agreement stands for the others', which health still bounds).
+        vouched = self.s.release_wave and any(
+            self.peer_released.get(peer, (0, False))[1]
+            and abs(pl - lam) <= self.p.neighbor_tolerance * abs(lam) for peer, pl in near)
+        agree = agree or vouched
         if any(abs(pl - lam) > self.p.health_tolerance * abs(lam) for _, pl in near):
             health |= HEALTH_DISAGREE
         if self.p.audit and self.complete and \
