@@ -5,12 +5,12 @@
    loop of the same experiment (bench/numpy_loop.py, its loop alone), as a ratio (target ≥ 3).
 2. The simulation loop alone (agent.sim.simulator.simulate, no log) in × real time (≥ 500).
 3. Grids of formation.yaml's robots (agent.sim.scenarios.formation_grid: 0.75 m apart, goals
-   0.3 m away), e.g. `--grid 10` (100 robots, target ≥ 20× real time over 30 s) and
-   `--grid 32` (1,024 robots): × real time, how many robots were released, min λ2, d_min,
-   and how many λ2 solves the shared solver made. `--grid-cli` runs the grid through
-   `fiedler simulate` (written to a temporary YAML, with its log) instead.
+   0.3 m away), e.g. `--grid 10x10` (100 robots, target ≥ 20× real time over 30 s) and
+   `--grid 27x37` (999 robots, the most a config holds: ids run 1–999): × real time, how
+   many robots were released, min λ2, d_min, and how many λ2 solves the shared solver made.
+   `--grid-cli` runs the grid through `fiedler simulate` (a temporary YAML, with its log).
 
-    .venv/bin/python bench/sim_speed.py [--duration 60] [--grid 10 --grid-duration 30]
+    .venv/bin/python bench/sim_speed.py [--duration 60] [--grid 10x10 --grid-duration 30]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import yaml
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.sim import kernels
@@ -45,15 +46,15 @@ def end_to_end(duration: float) -> float:
         return time.perf_counter() - t0
 
 
-def grid(side: int, duration: float, ticks: int | None, cli: bool) -> None:
-    cfg = parse_config(formation_grid(yaml.safe_load(FORMATION.read_text()), side, side,
-                                      duration=duration))
+def grid(shape: str, duration: float, ticks: int | None, cli: bool, fleet_every: int) -> None:
+    rows, cols = (int(k) for k in shape.split("x"))
+    data = formation_grid(yaml.safe_load(FORMATION.read_text()), rows, cols, duration=duration)
+    cfg = parse_config(data)
     n, steps = len(cfg.robots), cfg.n_ticks if ticks is None else ticks
     if cli:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "grid.yaml"
-            path.write_text(yaml.safe_dump(formation_grid(
-                yaml.safe_load(FORMATION.read_text()), side, side, duration=duration)))
+            path.write_text(yaml.safe_dump(data))
             t0 = time.perf_counter()
             done = subprocess.run([str(FIEDLER), "simulate", str(path), "--no-report", "-o",
                                    str(Path(tmp) / "g.mcap")], capture_output=True, text=True)
@@ -73,27 +74,34 @@ def grid(side: int, duration: float, ticks: int | None, cli: bool) -> None:
 
     sim._Agents.start = keep
     t0 = time.perf_counter()
-    res = sim.simulate(cfg, n_ticks=steps)
+    res = sim.simulate(cfg, n_ticks=steps, fleet_every=fleet_every)
     wall = time.perf_counter() - t0
     sim._Agents.start = start
     solver = shared["solver"]
     sim_s = steps * cfg.dt
     print(f"{n} robots, {sim_s:g} s simulated (no log) in {wall:.1f} s: "
           f"{sim_s / wall:.3g}x real time; released {int(res.released[-1].sum())}/{n}; "
-          f"min λ2 {res.lambda2.min():.3f}; d_min {res.d_min.min():.3f} m (r = "
+          f"min λ2 {np.nanmin(res.lambda2):.3f}; d_min {np.nanmin(res.d_min):.3f} m (r = "
           f"{cfg.control.r:g}); λ2 solves {solver.solved:,} of {solver.asked:,} views")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--grid", type=int, action="append", default=[],
-                    help="also a side × side grid (repeatable)")
+    ap.add_argument("--grid", action="append", default=[], metavar="ROWSxCOLS",
+                    help="also a grid, e.g. 10x10 or 27x37 (999 robots: ids stop at 999)")
     ap.add_argument("--grid-duration", type=float, default=30.0)
     ap.add_argument("--grid-ticks", type=int, default=None, help="stop the grids early")
     ap.add_argument("--grid-cli", action="store_true")
+    ap.add_argument("--fleet-every", type=int, default=1,
+                    help="the grids' true λ2 and d_min every that many ticks")
+    ap.add_argument("--skip-formation", action="store_true", help="only the grids")
     args = ap.parse_args()
     kernels.warm()
+    if args.skip_formation:
+        for shape in args.grid:
+            grid(shape, args.grid_duration, args.grid_ticks, args.grid_cli, args.fleet_every)
+        return
     cfg = load_config(FORMATION).with_overrides(duration_s=args.duration)
     loop = numpy_loop.run(cfg).seconds
     e2e = end_to_end(args.duration)
@@ -106,8 +114,8 @@ def main() -> None:
     print(f"  ratio numpy loop / simulate               {loop / e2e:6.2f}  (target >= 3)")
     print(f"  simulation loop alone, no log             {alone:6.2f} s = "
           f"{args.duration / alone:.0f}x real time (target >= 500)")
-    for side in args.grid:
-        grid(side, args.grid_duration, args.grid_ticks, args.grid_cli)
+    for shape in args.grid:
+        grid(shape, args.grid_duration, args.grid_ticks, args.grid_cli, args.fleet_every)
 
 
 if __name__ == "__main__":
