@@ -107,12 +107,13 @@ class BridgeService:
         if lockstep and self.sim is None:
             raise ValueError("lockstep needs a simulated backend (loopback)")
         # The loopback in real time wakes for each command and publishes its true pose then
-        # (half a period old is due), else at the latest 1.5 periods after the last one: one
-        # wake-up per frame instead of three (the poll's and the truth's own timers; each
-        # wake-up costs more than the command's work, issue 16). Its integration runs in fixed
-        # steps up to now at every wake-up, so the wake-up rate does not change the motion.
+        # (half a period old is due), else at the latest 1.2 periods after the last one (a
+        # command more than 2 ms late at 100 Hz): one wake-up per frame instead of three (the
+        # poll's and the truth's own timers; each wake-up costs more than the command's work,
+        # issue 16). Its integration runs in fixed steps up to now at every wake-up, so the
+        # wake-up rate does not change the motion.
         self.wait_s = self.poll_period if self.sim is None or lockstep \
-            else 1.5 * self.truth_period
+            else 1.2 * self.truth_period
         self.rejects = wire.RejectCounter()
         self.counters = BridgeCounters()
         self.cond = threading.Condition()
