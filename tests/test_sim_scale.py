@@ -11,6 +11,8 @@ without delay, loss and noise; and a still fleet costs one solve a tick, then no
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -177,3 +179,18 @@ def test_the_grid_of_a_hundred_is_formation_with_a_hundred_robots() -> None:
     np.testing.assert_allclose(np.linalg.norm(goals - xy, axis=1), 0.3)
     d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + 9 * np.eye(100)
     assert d.min() == pytest.approx(0.75)
+
+
+def test_the_numpy_loop_is_the_experiment_simulate_runs() -> None:
+    """bench/numpy_loop.py, the yardstick of simulate's speed, runs formation as simulate
+    does: the same poses to 1e-6 m and λ2 of each view to 1e-9 over 5 s."""
+    path = Path(__file__).resolve().parents[1] / "bench" / "numpy_loop.py"
+    spec = importlib.util.spec_from_file_location("numpy_loop", path)
+    loop = importlib.util.module_from_spec(spec)
+    sys.modules["numpy_loop"] = loop  # its dataclass looks its module up there
+    spec.loader.exec_module(loop)
+    cfg = load_config(CONFIGS / "formation.yaml").with_overrides(duration_s=5.0)
+    mine, ref = loop.run(cfg), sim.simulate(cfg)
+    np.testing.assert_allclose(mine.pose, ref.pose, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(mine.lambda2[1:], ref.lambda2_hat[1:], rtol=0, atol=1e-9)
+    assert ref.released[1:].all() and not ref.released[0].any()
