@@ -98,13 +98,16 @@ def main() -> None:
         list(itertools.product(DELAYS, LOSSES, NOISES))
     jobs = [(n, d, f, args.kind, int(dl), lo, no) for (n, d, f), (dl, lo, no) in
             itertools.product(chosen, cells)]
+    jobs.sort(key=lambda j: j[0] == "grid25")  # the long N = 25 runs last
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(args.jobs) as pool:
-        results = list(pool.map(run_one, jobs, chunksize=1))
     tag = f"{args.kind}{'-quick' if args.quick else ''}{'-' + args.only if only else ''}"
     out = ROOT / "bench" / "results" / f"robustness-{tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=1) + "\n")
+    results = []
+    with ProcessPoolExecutor(args.jobs) as pool:
+        for res in pool.map(run_one, jobs, chunksize=1):  # in order, each written as it ends
+            results.append(res)
+            out.write_text(json.dumps(results, indent=1) + "\n")
     print(f"{len(results)} runs of kind {args.kind} in {time.perf_counter() - t0:.0f} s -> {out}")
     if args.rows:
         print("| scenario | delay | loss | noise [m] | release [s] | min λ2 | d_min [m] | "
