@@ -15,13 +15,16 @@ part fiedler's own code decides: what the agent's thread does per mocap frame.
     .venv/bin/python bench/agent_replay.py --from-file /tmp/capture.pkl   (replay only)
 
 Prints µs of the agent thread's CPU per frame (median and mean over the replay, best of
---repeat) and, with --profile, the functions that take it (cProfile, by total time).
+--repeat) and, with --profile, the functions that take it (cProfile, by total time); then the
+recorder's CPU per frame for decoding and writing every sample of the capture into an MCAP
+(its Zenoh hand-over not included).
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
+import math
 import os
 import pickle
 import pstats
@@ -64,8 +67,7 @@ def capture(config: Path, seconds: float, skip: float) -> dict:
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
         session = zenoh.open(_alone([endpoint]))
         try:
-            subs = [session.declare_subscriber(f"{ns}/mocap", take),
-                    session.declare_subscriber(f"{ns}/agent/*/out", take)]
+            subs = [session.declare_subscriber(f"{ns}/**", take)]  # all: the recorder's too
             on.set()
             t0 = time.monotonic()
             while time.monotonic() - t0 < 60 and not any(k.endswith("/mocap") for k, _, _ in
@@ -126,6 +128,8 @@ def frames(cap: dict, robot: int) -> list[tuple[dict[int, list[bytes]], bytes, f
             out.append((peers, payload, t))
             peers = {}
             continue
+        if not key.endswith("/out") or "/agent/" not in key:
+            continue  # the peers' key only: what an agent subscribes to
         rid = int(key.rsplit("/", 2)[-2])
         if rid != robot:
             peers.setdefault(rid, []).append(payload)
@@ -171,6 +175,32 @@ def replay(cap: dict, robot: int, repeat: int, profile: bool) -> list[float]:
     return best
 
 
+def replay_recorder(cap: dict, repeat: int) -> float:
+    """µs of thread CPU per mocap frame for the recorder's decoding and writing of every
+    sample of the capture (the whole fleet namespace), best of `repeat`."""
+    from fiedler.agent.config import load_config
+    from fiedler.agent.log.writer import LogWriter
+    from fiedler.agent.net import wire
+    from fiedler.agent.runtime.recorder import Recorder, warm_connectivity
+
+    cfg = load_config(Path(cap["config"]))
+    keys = wire.KeySpace(cap["fleet"])
+    samples = [(k, p) for k, p, _ in cap["samples"] if "/alive/" not in k]
+    n_frames = sum(1 for k, _ in samples if k.endswith("/mocap"))
+    warm_connectivity()
+    best = math.inf
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(repeat):
+            rec = Recorder(None, keys, cfg, Path(tmp) / f"r{r}.mcap",  # type: ignore[arg-type]
+                           stop=threading.Event())
+            with LogWriter(rec.out, cfg, source="run") as w:
+                t0 = time.thread_time_ns()
+                for key, payload in samples:
+                    rec._write_or_count(w, key, payload, True)
+                best = min(best, (time.thread_time_ns() - t0) / 1e3 / max(1, n_frames))
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("config", nargs="?", type=Path, default=ROOT / "configs" / "formation.yaml")
@@ -196,6 +226,9 @@ def main() -> None:
     print(f"  agent thread CPU per frame: median {statistics.median(times):.0f} µs, "
           f"mean {statistics.fmean(times):.0f} µs, p90 "
           f"{statistics.quantiles(times, n=10)[-1]:.0f} µs (best of {args.repeat})")
+    if any("/sim/truth/" in k for k, _, _ in cap["samples"]):
+        per = replay_recorder(cap, args.repeat)
+        print(f"  recorder thread CPU per frame, decoding and writing every sample: {per:.0f} µs")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""The wire's two composite messages: one agent Output per frame, one MocapFrame per frame.
+"""The wire's two composite messages (one agent Output per frame, one MocapFrame per frame)
+and the decoding of any sample of the key space into its records (`decode_samples`).
 
 Part of the wire schema (`agent/net/wire.py` re-exports every name here, so callers use
 `wire.encode_output`, `wire.mocap_frame_pose`, ...): each carries complete records of
@@ -185,3 +186,74 @@ def mocap_frame_view(payload: bytes, robot_id: int, known_ids: frozenset[int] | 
         return None, reason, {}
     seen = {} if known_ids is None else _positions(entries, known_ids)
     return (*_own_pose(entries, robot_id, known_ids), seen)
+
+
+def decode_sample(
+    keys: wire.KeySpace,
+    key: str,
+    payload: bytes,
+    known_ids: frozenset[int] | None,
+    rejects: wire.RejectCounter | None = None,
+) -> wire.Record | None:
+    """Classify a key of the fleet, validate its payload, count the reject if any. An Output
+    gives its Command (or, without one, its first part); `decode_samples` gives every part."""
+    recs = decode_samples(keys, key, payload, known_ids, rejects)
+    return recs[0] if recs else None
+
+
+NO_VIEW = (0.0, 0.0, 0.0)
+"""`view_within` of a reader that never uses a state's view (the recorder, which logs no
+views): every view is left unparsed, as a sender out of reach has its view left."""
+
+
+def decode_samples(
+    keys: wire.KeySpace,
+    key: str,
+    payload: bytes,
+    known_ids: frozenset[int] | None,
+    rejects: wire.RejectCounter | None = None,
+    *,
+    views: bool = True,
+) -> list[wire.Record]:
+    """Every valid record of one sample: one, the parts of an Output, or none (rejects
+    counted by kind and reason: an Output's framing as ``output.<reason>``, its parts as the
+    records they are, e.g. ``agent_state.nonfinite``). views=False: AgentStates come with an
+    empty view, neither parsed nor checked."""
+    mtype, chunk = keys.classify(key)
+    if mtype is None:
+        if rejects is not None and chunk is None:
+            rejects.add("key", "unknown")
+        return []
+    kind = mtype.name.lower()
+    key_id: int | str | None
+    if mtype is wire.MsgType.STATUS:
+        key_id = chunk
+    elif mtype is wire.MsgType.ESTOP:
+        key_id = None
+    elif mtype is wire.MsgType.MOCAP_FRAME:
+        return mocap_frame_poses(payload, known_ids, rejects)  # type: ignore[return-value]
+    else:
+        key_id = wire.parse_id(chunk, known_ids)
+        if key_id is None:
+            if rejects is not None:
+                rejects.add(kind, "unknown_id")
+            return []
+    if mtype is wire.MsgType.OUTPUT:
+        parts, reason = split_output(payload)
+        if parts is None:
+            if rejects is not None:
+                rejects.add(kind, reason or "unknown")
+            return []
+        items = list(parts.items())
+    else:
+        items = [(mtype, payload)]
+    out: list[wire.Record] = []
+    within = None if views else NO_VIEW
+    for ptype, part in items:
+        rec, reason = wire.decode(part, ptype, key_id, known_ids, within)
+        if rec is None:
+            if rejects is not None:
+                rejects.add(ptype.name.lower(), reason or "unknown")
+        else:
+            out.append(rec)
+    return out

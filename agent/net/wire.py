@@ -712,88 +712,13 @@ class RejectCounter:
         return dict(self.counts)
 
 
-def decode_sample(
-    keys: KeySpace,
-    key: str,
-    payload: bytes,
-    known_ids: frozenset[int] | None,
-    rejects: RejectCounter | None = None,
-) -> Record | None:
-    """Classify a key of the fleet, validate its payload, count the reject if any. An Output
-    gives its Command (or, without one, its first part); `decode_samples` gives every part."""
-    recs = decode_samples(keys, key, payload, known_ids, rejects)
-    return recs[0] if recs else None
-
-
-NO_VIEW = (0.0, 0.0, 0.0)
-"""`view_within` of a reader that never uses a state's view (the recorder, which logs no
-views): every view is left unparsed, as a sender out of reach has its view left."""
-
-
-def decode_samples(
-    keys: KeySpace,
-    key: str,
-    payload: bytes,
-    known_ids: frozenset[int] | None,
-    rejects: RejectCounter | None = None,
-    *,
-    views: bool = True,
-) -> list[Record]:
-    """Every valid record of one sample: one, the parts of an Output, or none (rejects
-    counted by kind and reason: an Output's framing as ``output.<reason>``, its parts as the
-    records they are, e.g. ``agent_state.nonfinite``). views=False: AgentStates come with an
-    empty view, neither parsed nor checked."""
-    mtype, chunk = keys.classify(key)
-    if mtype is None:
-        if rejects is not None and chunk is None:
-            rejects.add("key", "unknown")
-        return []
-    kind = mtype.name.lower()
-    key_id: int | str | None
-    if mtype is MsgType.STATUS:
-        key_id = chunk
-    elif mtype is MsgType.ESTOP:
-        key_id = None
-    elif mtype is MsgType.MOCAP_FRAME:
-        from fiedler.agent.net.frames import mocap_frame_poses
-
-        return mocap_frame_poses(payload, known_ids, rejects)  # type: ignore[return-value]
-    else:
-        key_id = parse_id(chunk, known_ids)
-        if key_id is None:
-            if rejects is not None:
-                rejects.add(kind, "unknown_id")
-            return []
-    if mtype is MsgType.OUTPUT:
-        from fiedler.agent.net.frames import split_output
-
-        parts, reason = split_output(payload)
-        if parts is None:
-            if rejects is not None:
-                rejects.add(kind, reason or "unknown")
-            return []
-        items = list(parts.items())
-    else:
-        items = [(mtype, payload)]
-    out: list[Record] = []
-    within = None if views else NO_VIEW
-    for ptype, part in items:
-        rec, reason = decode(part, ptype, key_id, known_ids, within)
-        if rec is None:
-            if rejects is not None:
-                rejects.add(ptype.name.lower(), reason or "unknown")
-        else:
-            out.append(rec)
-    return out
-
-
-# The composite messages (Output, MocapFrame) live in agent/net/frames.py, built from the
-# records above; `wire.encode_output` etc. resolve there on first use (PEP 562), so either
-# module may be imported first.
+# The composite messages (Output, MocapFrame) and the decoding of any sample of the key
+# space live in agent/net/frames.py, built from the records above; `wire.encode_output` etc.
+# resolve there on first use (PEP 562), so either module may be imported first.
 _FRAMES = frozenset({"OUTPUT_PARTS", "encode_output", "split_output", "output_part",
                      "encode_mocap_frame",
                      "mocap_frame_pose", "mocap_frame_poses", "mocap_frame_xy",
-                     "mocap_frame_view"})
+                     "mocap_frame_view", "decode_sample", "decode_samples", "NO_VIEW"})
 
 
 def __getattr__(name: str) -> Any:
