@@ -428,7 +428,11 @@ class LogWriter:
         if fields.get("process", process) != process:
             raise ValueError("status mapping may not contain a different 'process' key")
         msg = {"process": str(process), **fields}
-        self._write(f"/processes/{process}/status", "fiedler.ProcessStatus", seconds_to_ns(t), msg)
+        # cleaned once above (json_clean is idempotent): the recorder writes every process's
+        # status four times a second, and `_write` would clean it again
+        data = json.dumps(msg, allow_nan=False, separators=(",", ":")).encode("utf-8")
+        self._write_raw(f"/processes/{process}/status", "fiedler.ProcessStatus",
+                        seconds_to_ns(t), data)
 
     def completeness(self, summary: Mapping[str, Any]) -> None:
         """The `completeness` metadata record (docs/log_format.md, "Completeness"): per
