@@ -166,7 +166,8 @@ class AgentLoop:
         self.status_period = 1.0 / cfg.runtime.status_hz
         self.diag_every = max(1, round(cfg.rate_hz / cfg.runtime.diag_hz))
         self.phase = "starting"
-        self.view: dict[str, Any] = {}
+        self._shown: tuple[Any, ...] | None = None  # the last frame's status fields (_show)
+        self._zeroed = False  # a zero command went out after that frame
         self._declared: list[Any] = []
 
     # -- setup / teardown -------------------------------------------------------------------
@@ -496,7 +497,8 @@ class AgentLoop:
 
     def _show(self, rec: wire.MocapPose, out: Any, v: float, om: float, ids: np.ndarray,
               age: int, obstacles: np.ndarray, stale: bool) -> None:
-        """The phase and the live view the status reports."""
+        """The phase, and what the status reports of this frame (built only when a status is
+        sent: a dict per frame was 15 µs of a 170 µs frame)."""
         diag = out.diag
         released = bool(diag.released)
         if stale:
@@ -505,15 +507,26 @@ class AgentLoop:
             self.phase = "holding"
         else:
             self.phase = "released" if released else "warm-up"
-        self.view = {
+        self._shown = (rec, diag, v, om, ids, age, int(obstacles.shape[0]), self.stage.round)
+        self._zeroed = False
+
+    def _view(self) -> dict[str, Any]:
+        """The live view of the last frame ticked, for the status."""
+        if self._shown is None:
+            return {}
+        rec, diag, v, om, ids, age, n_obstacles, rnd = self._shown
+        view = {
             "frame": rec.frame, "lambda2_hat": float(diag.lambda2_hat),
             "trusted": bool(diag.trusted), "health": health_names(int(diag.health)),
-            "round": self.stage.round, "pose": [rec.x, rec.y, rec.theta], "v": v,
+            "round": rnd, "pose": [rec.x, rec.y, rec.theta], "v": v,
             "omega": om, "n_neighbors": int(diag.n_neighbors),
             "peers_used": [int(i) for i in ids], "msg_age_frames": age,
-            "obstacles": int(obstacles.shape[0]),
+            "obstacles": n_obstacles,
             "peers_heard": len(self.peer_subs) if self.scope is not None else len(self.known) - 1,
         }
+        if self._zeroed:
+            view.update(v=0.0, omega=0.0)
+        return view
 
     def _stale(self, rec: wire.MocapPose, t_recv: float) -> bool:
         """Real time: never move on a frame older than runtime.frame_max_age_s (issue 10).
@@ -660,7 +673,7 @@ class AgentLoop:
         cmd = wire.Command(self.rid, self.seq, max(frame, 0), t_cap, self.wall(), 0.0, 0.0)
         out = wire.encode_output(wire.encode(cmd))
         (self.pub_out if to_peers else self.pub_cmd).put(out)
-        self.view.update(v=0.0, omega=0.0)
+        self._zeroed = True
         return out
 
     def status_body(self) -> dict[str, Any]:
@@ -671,7 +684,7 @@ class AgentLoop:
         return json_clean({
             "role": "agent", "robot_id": self.rid, "state": self.phase,
             "estimator": self.params.kind, "faults": faults,
-            "peers_alive": sorted(self.peers.alive), **self.view,
+            "peers_alive": sorted(self.peers.alive), **self._view(),
             "counters": {**dataclasses.asdict(self.counters), "mocap_overflow": overflow},
             "rejects": {**self.rejects.as_dict(), "key.peer": key_rejects},
             "rejects_total": self.rejects.total + key_rejects,
