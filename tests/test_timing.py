@@ -66,6 +66,8 @@ GRID = [
     ("dragged", "linkstate", 2, 0.0, 0.0, 40.0),
     ("formation", "yang", 2, 0.2, 0.0, 60.0),
     ("formation", "yang", 1, 0.3, 0.002, 40.0),
+    # 6-tick rounds: released at 15.2 s now, 15.4–51.4 s when a round integrated one tick
+    ("formation", "yang", 5, 0.0, 0.0, 40.0),
 ]
 
 
@@ -253,15 +255,16 @@ def test_a_released_neighbour_vouches_for_an_estimate_that_agrees_with_it():
 
 
 @pytest.mark.slow
-def test_table_v1_exp1_with_yang_releases_within_one_and_a_half_times_link_state():
-    """Table V.1 Exp 1 (the paper's 9 s hold; link state releases at 8.99 s): every robot
-    released by 1.5 × 8.99 s with kind yang (31.8 s before issue 20: the first robots to
-    settle moved and kept the last ones' windows from settling; the release wave, §36)."""
-    base = load_config(CONFIGS / "table_v1_exp1.yaml").with_overrides(duration_s=14.0)
+@pytest.mark.parametrize("name", ["table_v1_exp1", "table_v1_exp3"])
+def test_table_v1_with_yang_releases_within_one_and_a_half_times_link_state(name):
+    """Table V.1 Exp 1 and Exp 3 (the paper's 9 s hold; link state releases at 8.99 s): every
+    robot released by 1.5 × 8.99 s with kind yang (31.8 s and 35.3 s before issue 20: the first
+    robots to settle moved and kept the last ones' windows from settling; the release wave)."""
+    base = load_config(CONFIGS / f"{name}.yaml").with_overrides(duration_s=14.0)
     res = simulate(with_network(base, "yang", 0, 0.0, 0.0))
-    # robot by robot as the agent process runs it: the wave is per agent there and here
-    per_agent = simulate(with_network(base, "yang", 0, 0.0, 0.0), engine="per-agent")
-    np.testing.assert_array_equal(per_agent.released, res.released)
+    if name == "table_v1_exp1":  # robot by robot as the agent process runs it: the wave is
+        per_agent = simulate(with_network(base, "yang", 0, 0.0, 0.0), engine="per-agent")
+        np.testing.assert_array_equal(per_agent.released, res.released)  # per agent there too
     assert res.released[-1].all(), np.flatnonzero(~res.released[-1])
     assert res.released.argmax(0).max() * res.config.dt <= 1.5 * 8.99
     assert res.lambda2.min() > 0.0 and res.d_min.min() > base.control.r
