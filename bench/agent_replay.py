@@ -13,6 +13,7 @@ part fiedler's own code decides: what the agent's thread does per mocap frame.
 
     .venv/bin/python bench/agent_replay.py configs/formation.yaml [--robot 3] [--seconds 8]
     .venv/bin/python bench/agent_replay.py --from-file /tmp/capture.pkl   (replay only)
+    .venv/bin/python bench/agent_replay.py --from-file /tmp/capture.pkl --cold
 
 Prints µs of the agent thread's CPU per frame (median and mean over the replay, best of
 --repeat) and, with --profile, the functions that take it (cProfile, by total time); then the
@@ -136,8 +137,12 @@ def frames(cap: dict, robot: int) -> list[tuple[dict[int, list[bytes]], bytes, f
     return out
 
 
-def replay(cap: dict, robot: int, repeat: int, profile: bool) -> list[float]:
-    """µs of thread CPU per frame, for each frame of the best of `repeat` passes."""
+def replay(cap: dict, robot: int, repeat: int, profile: bool, cold: bool = False
+           ) -> list[float]:
+    """µs of thread CPU per frame, for each frame of the best of `repeat` passes. cold: a
+    32 MB array is written between frames, so each frame starts with the caches another
+    process would have left (in the fleet 14 processes take turns on two cores)."""
+    import numpy as np
     import zenoh
     from fiedler.agent.config import load_config
     from fiedler.agent.net import wire
@@ -157,8 +162,11 @@ def replay(cap: dict, robot: int, repeat: int, profile: bool) -> list[float]:
             times: list[float] = []
             if prof is not None:
                 prof.enable()
+            junk = np.ones(4_000_000) if cold else None
             for peers, frame, t_arrived in seq:
                 now[0] = t_arrived
+                if junk is not None:
+                    junk *= 1.0  # outside the timed span
                 t0 = time.thread_time_ns()
                 loop._absorb(peers, [])
                 loop._on_frame(frame, time.monotonic())
@@ -211,6 +219,8 @@ def main() -> None:
     ap.add_argument("--save", type=Path, help="keep the capture here")
     ap.add_argument("--from-file", type=Path, help="replay a saved capture")
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--cold", action="store_true",
+                    help="flush the caches between frames (a 32 MB array written)")
     args = ap.parse_args()
     if args.from_file:
         cap = pickle.loads(args.from_file.read_bytes())
@@ -220,7 +230,7 @@ def main() -> None:
             args.save.write_bytes(pickle.dumps(cap))
     seq = frames(cap, args.robot)
     n_states = sum(len(v) for p, _, _ in seq for v in p.values())
-    times = replay(cap, args.robot, args.repeat, args.profile)
+    times = replay(cap, args.robot, args.repeat, args.profile, args.cold)
     print(f"{Path(cap['config']).name}, robot {args.robot}: {len(seq)} frames, "
           f"{n_states / max(1, len(seq)):.2f} peer states per frame")
     print(f"  agent thread CPU per frame: median {statistics.median(times):.0f} µs, "
