@@ -577,13 +577,9 @@ def _decode_state(body: bytes, c: _Check) -> Decoded:
     if not _finite(*vals[4:], *rnd[1:-1]):
         return None, "nonfinite"
     x, y, th = vals[6:9]
-    # every float is finite here, so plain min/max bounds suffice (the most-read record)
-    pos = (x, y, th, *rnd[1:3], *rnd[8:10])
-    val = (*vals[9:15], *rnd[3:8], *rnd[10:15])
-    if not (min(seq, frame, rnd[0]) >= 0 and max(seq, frame, rnd[0]) <= MAX_FRAME
-            and min(t_cap, t_pub) >= 0.0 and max(t_cap, t_pub) <= MAX_TIME_S
-            and min(pos) >= -MAX_POSITION_M and max(pos) <= MAX_POSITION_M
-            and min(val) >= -MAX_VALUE and max(val) <= MAX_VALUE):
+    if not (_counts_ok(seq, frame, rnd[0]) and _times_ok(t_cap, t_pub)
+            and _bounded(MAX_POSITION_M, x, y, th, *rnd[1:3], *rnd[8:10])
+            and _bounded(MAX_VALUE, *vals[9:15], *rnd[3:8], *rnd[10:15])):
         return None, "range"
     if count and c.view_within is not None and \
             math.hypot(x - c.view_within[0], y - c.view_within[1]) >= c.view_within[2]:

@@ -167,7 +167,7 @@ class AgentLoop:
         self.diag_every = max(1, round(cfg.rate_hz / cfg.runtime.diag_hz))
         self.phase = "starting"
         self._shown: tuple[Any, ...] | None = None  # the last frame's status fields (_show)
-        self._zeroed = False  # a zero command went out after that frame
+        self._shown_cmd: tuple[float, float] | None = None  # the last (v, ω) sent, or a zero
         self._declared: list[Any] = []
 
     # -- setup / teardown -------------------------------------------------------------------
@@ -507,15 +507,18 @@ class AgentLoop:
             self.phase = "holding"
         else:
             self.phase = "released" if released else "warm-up"
-        self._shown = (rec, diag, v, om, ids, age, int(obstacles.shape[0]), self.stage.round)
-        self._zeroed = False
+        self._shown = (rec, diag, ids, age, int(obstacles.shape[0]), self.stage.round)
+        self._shown_cmd = (v, om)
 
     def _view(self) -> dict[str, Any]:
         """The live view of the last frame ticked, for the status."""
-        if self._shown is None:
+        if self._shown_cmd is None:
             return {}
-        rec, diag, v, om, ids, age, n_obstacles, rnd = self._shown
-        view = {
+        v, om = self._shown_cmd
+        if self._shown is None:  # only zero commands so far
+            return {"v": v, "omega": om}
+        rec, diag, ids, age, n_obstacles, rnd = self._shown
+        return {
             "frame": rec.frame, "lambda2_hat": float(diag.lambda2_hat),
             "trusted": bool(diag.trusted), "health": health_names(int(diag.health)),
             "round": rnd, "pose": [rec.x, rec.y, rec.theta], "v": v,
@@ -524,9 +527,6 @@ class AgentLoop:
             "obstacles": n_obstacles,
             "peers_heard": len(self.peer_subs) if self.scope is not None else len(self.known) - 1,
         }
-        if self._zeroed:
-            view.update(v=0.0, omega=0.0)
-        return view
 
     def _stale(self, rec: wire.MocapPose, t_recv: float) -> bool:
         """Real time: never move on a frame older than runtime.frame_max_age_s (issue 10).
@@ -673,7 +673,7 @@ class AgentLoop:
         cmd = wire.Command(self.rid, self.seq, max(frame, 0), t_cap, self.wall(), 0.0, 0.0)
         out = wire.encode_output(wire.encode(cmd))
         (self.pub_out if to_peers else self.pub_cmd).put(out)
-        self._zeroed = True
+        self._shown_cmd = (0.0, 0.0)
         return out
 
     def status_body(self) -> dict[str, Any]:
