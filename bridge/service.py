@@ -224,8 +224,11 @@ class BridgeService:
                 if estop is not None:
                     self._apply_estop(estop)
                 self._send_ack(now)
-                if items and self.sim is not None and not self.lockstep:
-                    self.backend.poll()  # the old command up to now, the new one from now on
+                # The loopback integrates once per wake-up, before the commands: the old one
+                # up to now, the new one from now on (a backend with hardware is read after).
+                integrate_first = self.sim is not None and not self.lockstep
+                if integrate_first:
+                    self.backend_status = self.backend.poll()
                 for key, data, t_recv in items:
                     self._handle(key, data, t_recv)
                 if self.lockstep:
@@ -241,7 +244,8 @@ class BridgeService:
                         last_truth = now
                 else:
                     self._deadman(now)
-                    self.backend_status = self.backend.poll()
+                    if not integrate_first:
+                        self.backend_status = self.backend.poll()
                     due = self.truth_period / 2 if items else self.truth_period
                     if self.sim is not None and now - last_truth >= due:
                         self._publish_truth()
