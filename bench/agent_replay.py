@@ -45,11 +45,12 @@ def capture(config: Path, seconds: float, skip: float) -> dict:
     """Raw (key, payload) of the fleet's mocap frames and peer states, in arrival order."""
     import zenoh
     from fiedler.agent.config import load_config
+    from fiedler.agent.net.transport import free_tcp_ports
     from fiedler.agent.runtime.process_shell import fleet_name
 
     cfg = load_config(config)
     fleet = f"replay{os.getpid()}"
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_tcp_ports(1)[0]}"
     ns = f"fiedler/{fleet_name(cfg, fleet)}"
     got: list[tuple[str, bytes, float]] = []
     lock = threading.Lock()
@@ -91,14 +92,6 @@ def capture(config: Path, seconds: float, skip: float) -> dict:
             except subprocess.TimeoutExpired:
                 proc.kill()
     return {"config": str(config), "ns": ns, "fleet": fleet_name(cfg, fleet), "samples": got}
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _alone(listen: list[str]) -> object:

@@ -15,7 +15,6 @@ import argparse
 import dataclasses
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -36,6 +35,7 @@ from fiedler.agent.core.tick import (  # noqa: E402
     agent_tick,
     initial_agent_state,
 )
+from fiedler.agent.net.transport import free_tcp_ports  # noqa: E402
 from fiedler.agent.params import agent_params  # noqa: E402
 from fiedler.agent.sim.simulator import simulate  # noqa: E402
 
@@ -135,12 +135,6 @@ def bench_sim() -> None:
 
 
 # --------------------------------------------------------------------------- the runtime
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def bench_latency() -> None:
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "latency.py"), "--robots", "6",
                           "--seconds", "15", "--json"], capture_output=True, text=True, cwd=ROOT,
@@ -189,7 +183,7 @@ def bench_start() -> None:
     """Seconds from `fiedler run` (6 robots) to the first command a bridge receives."""
     import zenoh
 
-    port = free_port()
+    (port,) = free_tcp_ports(1)
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))

@@ -30,9 +30,10 @@ from fiedler.agent.report.completeness import completeness
 from fiedler.agent.runtime.forking import child_role
 
 ROOT = Path(__file__).resolve().parents[1]
+STATE_EVERY = 4  # as configs/formation.yaml
 
 
-def ring(n: int, rate: float, seconds: float, state_every: int = 4,
+def ring(n: int, rate: float, seconds: float, state_every: int = STATE_EVERY,
          peer_scope: float | None = 0.5) -> dict:
     radius = max(0.9, 0.5 * n / np.pi)  # ≥ 1 m between neighbours on the ring for large n
     robots = []
@@ -96,7 +97,7 @@ def per_role(stats: dict[int, dict], role: str) -> tuple[float | None, float | N
             float(np.mean(rss)) / 2**20 if rss else None)
 
 
-def run_one(n: int, rate: float, seconds: float, state_every: int = 4,
+def run_one(n: int, rate: float, seconds: float, state_every: int = STATE_EVERY,
             peer_scope: float | None = 0.5) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix=f"fiedler-cap{n}-"))
     cfg = tmp / "ring.yaml"
@@ -173,8 +174,8 @@ def main() -> None:
     ap.add_argument("--robots", type=int, nargs="+", default=[6, 10, 20])
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--seconds", type=float, default=15.0)
-    ap.add_argument("--state-every", type=int, default=4,
-                    help="agents send states every n-th frame (configs/formation.yaml: 4)")
+    ap.add_argument("--state-every", type=int, default=STATE_EVERY,
+                    help="agents send states every n-th frame (configs/formation.yaml's)")
     ap.add_argument("--peer-scope", default="0.5",
                     help="runtime.peer_scope_m [m], or 'none' to hear every peer")
     args = ap.parse_args()
