@@ -32,6 +32,15 @@ def summary_rows(metrics: dict[str, Any]) -> list[tuple[str, ...]]:
 
 def summary_lines(metrics: dict[str, Any]) -> list[str]:
     """The fleet lines under the table: connectivity, closest pair, log completeness."""
+    lines = fleet_lines(metrics)
+    head = headline(metrics.get("completeness"))
+    if head:
+        lines.append(head + (" (truncated)" if metrics.get("truncated") else ""))
+    return lines
+
+
+def fleet_lines(metrics: dict[str, Any]) -> list[str]:
+    """Connectivity and the closest pair, from the true poses."""
     lam, d = metrics.get("lambda2", {}), metrics.get("d_min", {})
     checks = metrics.get("checks", {})
     lines = []
@@ -42,14 +51,13 @@ def summary_lines(metrics: dict[str, Any]) -> list[str]:
         coll = "no collision" if checks.get("no_collision") else "COLLISION"
         pair = f" (robots {d['pair'][0]}–{d['pair'][1]})" if d.get("pair") else ""
         lines.append(f"closest pair {d['min_m']:.3f} m{pair} vs r = {d['r_m']:g} m ({coll})")
-    head = headline(metrics.get("completeness"))
-    if head:
-        lines.append(head + (" (truncated)" if metrics.get("truncated") else ""))
     return lines
 
 
-def print_summary(console: Any, metrics: dict[str, Any], title: str) -> None:
-    """Print the summary table and fleet lines on a rich Console (units kept: no markup)."""
+def print_summary(console: Any, metrics: dict[str, Any], title: str, *,
+                  completeness: bool = True) -> None:
+    """Print the summary table and fleet lines on a rich Console (units kept: no markup).
+    completeness=False: without the log's line (`fiedler run` prints it with its gaps)."""
     from rich.markup import escape
     from rich.table import Table
 
@@ -59,5 +67,5 @@ def print_summary(console: Any, metrics: dict[str, Any], title: str) -> None:
     for row in summary_rows(metrics):
         table.add_row(*(escape(c) for c in row))
     console.print(table)
-    for line in summary_lines(metrics):
+    for line in summary_lines(metrics) if completeness else fleet_lines(metrics):
         console.print(line, markup=False, highlight=False)

@@ -631,6 +631,11 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     summary["completeness"] = (metrics or {}).get("completeness")
     report_dir.mkdir(parents=True, exist_ok=True)
     (report_dir / "run.json").write_text(json.dumps(wire.json_clean(summary), indent=2) + "\n")
+    if metrics is not None:  # the robots' table `fiedler simulate` and the report show
+        from fiedler.agent.report.summary import print_summary as print_robots
+
+        print_robots(console, metrics, f"{cfg.name}: {summary['wall_s']:.1f} s in real time",
+                     completeness=False)
     print_summary(console, summary, report_dir)
     if interrupted.is_set():
         return EXIT_INTERRUPTED
