@@ -41,6 +41,8 @@ from fiedler.agent.net.streams import declare_logged_publisher
 log = logging.getLogger(__name__)
 
 REPUBLISH_S = 0.1  # [s] lockstep: re-send the current true pose while nothing advances
+LOCKSTEP_AHEAD = 4  # lockstep: commands kept for frames this far past the next step (the
+# agent's exit zero is one frame ahead; a forged far-future frame must not grow the table)
 ACK_REPEAT_S = 0.01  # [s] shortest interval between two acks of the same Estop
 
 
@@ -129,6 +131,10 @@ class BridgeService:
         self.last_cmd_mono = -math.inf
         self.driving = False
         self.mocap_frame = -1  # lockstep: highest mocap frame seen for this robot
+        # Lockstep: each frame's own command until its step. The agent's exit zero (stamped
+        # with the frame after its last) can arrive in the same wake-up as the last command;
+        # stepping with "the newest command" then drove the last step with the zero.
+        self._frame_cmds: dict[int, wire.Command] = {}
         self.state = "idle"
         self.backend_status = BackendStatus(ok=True)
         self._seen = (-1, 0.0)  # lockstep: (frame, when its mocap pose was first seen)
@@ -312,7 +318,10 @@ class BridgeService:
                 return
             self.last_cmd = rec
             self.last_cmd_mono = t_recv
-            if not self.lockstep and not self.estop:
+            if self.lockstep:
+                if self.sim is not None and 0 <= rec.frame - self.sim.steps < LOCKSTEP_AHEAD:
+                    self._frame_cmds[rec.frame] = rec
+            elif not self.estop:
                 self.backend.drive(rec.v, rec.omega)
                 self.driving = rec.v != 0.0 or rec.omega != 0.0
                 self.state = "driving" if self.driving else "zero"
@@ -348,8 +357,9 @@ class BridgeService:
             if self.mocap_frame < n:
                 return  # frame n not out yet
             cmd = self.last_cmd
-            if cmd is not None and cmd.frame == n:
-                v, om = cmd.v, cmd.omega
+            own = self._frame_cmds.pop(n, None)
+            if own is not None:
+                v, om = own.v, own.omega
             else:
                 with self.cond:
                     agent_alive = self._agent_alive
