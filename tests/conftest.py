@@ -23,18 +23,20 @@ def pytest_sessionstart(session):
     kernels.warm()
 
 
-# Files whose tests start fleets of processes (real-time or lockstep runs, netns labs, the
-# sweep's workers). pytest-xdist runs them one after another on one worker, so a real-time
-# run shares the two cores with at most one single-process test, never with a second fleet:
-# two fleets at once put the load average near 10–18 and starved recorders and mocaps
-# beyond what the runs are built to hold (docs/decisions.md §34).
-FLEET_FILES = frozenset({"test_security.py", "test_sweep.py", "test_packaging.py"})
+# The tests that start fleets of processes (e2e: real-time or lockstep runs, netns labs; and
+# the sweep's workers) run one after another on one pytest-xdist worker, so a real-time run
+# shares the two cores with at most one single-process test, never with a second fleet: two
+# fleets at once put the load average near 10–18 and starved recorders and mocaps beyond
+# what the runs are built to hold (docs/decisions.md §34). An e2e test marked `light` starts
+# no fleet (one short-lived process, or none) and runs beside them.
+FLEET_FILES = frozenset({"test_sweep.py"})
 
 
 def pytest_collection_modifyitems(config, items):
     import pytest
 
     for item in items:
-        name = item.path.name
-        if item.get_closest_marker("e2e") is not None or name in FLEET_FILES:
+        fleet = item.get_closest_marker("e2e") is not None \
+            and item.get_closest_marker("light") is None
+        if fleet or item.path.name in FLEET_FILES:
             item.add_marker(pytest.mark.xdist_group("fleet"))

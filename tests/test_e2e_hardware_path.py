@@ -237,6 +237,7 @@ def test_occluded_body_gets_no_pose_and_its_robot_stops(tmp_path: Path) -> None:
     assert rc == 0, output  # the fleet stayed connected and collision-free throughout
 
 
+@pytest.mark.light
 def test_emulator_leaves_out_a_body_whose_truth_is_stale() -> None:
     """A stalled world must look like an occlusion, not like a fresh pose followed by a jump
     (which the gate would quarantine): the cache drops truths older than max_age_s."""
@@ -256,6 +257,7 @@ def test_emulator_leaves_out_a_body_whose_truth_is_stale() -> None:
     assert cache.poses() == {"create1": Pose2D(1.5, 0, 0)} and cache.stale == 1
 
 
+@pytest.mark.light
 def test_lockstep_with_hardware_backends_is_refused_clearly() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "fiedler.agent.cli", "run", str(THREE), *HW, "--clock", "lockstep",
@@ -267,6 +269,7 @@ def test_lockstep_with_hardware_backends_is_refused_clearly() -> None:
     assert "Traceback" not in text
 
 
+@pytest.mark.light
 def test_virtual_create_config_without_id_is_a_clear_error(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "fiedler.agent.cli", "virtual-create", str(THREE),

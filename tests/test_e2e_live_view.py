@@ -39,6 +39,7 @@ RATE_MIN_HZ = 90.0  # the mocap publishes at 100 Hz
 DURATION_S = 12.0
 
 
+@pytest.mark.light
 def test_parse_address_defaults_to_loopback() -> None:
     assert parse_address("8765") == ("127.0.0.1", 8765)
     assert parse_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
@@ -83,6 +84,7 @@ def _closed(s: socket.socket) -> bool:
     return True
 
 
+@pytest.mark.light
 def test_front_end_renames_the_old_subprotocol_and_survives_garbage() -> None:
     (port,) = free_tcp_ports(1)
     view = LiveView("127.0.0.1", port)
@@ -194,6 +196,7 @@ def test_a_client_that_never_reads_never_slows_the_publisher() -> None:
         view.close()
 
 
+@pytest.mark.light
 def test_a_taken_port_fails_the_run_in_one_line_before_it_starts(tmp_path: Path) -> None:
     with socket.create_server(("127.0.0.1", 0)) as taken:
         port = taken.getsockname()[1]

@@ -64,7 +64,7 @@ def test_sigkill_of_an_agent_is_survived_and_reported(tmp_path: Path) -> None:
     """Real-time clock. Its bridge zeros within the deadman, its neighbours see it leave and
     stop using it, every other process keeps running, and `run` exits non-zero naming it."""
     fleet_cfg = load_config(FORMATION)
-    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "7")
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "7", "--no-report")
     try:
         mon, run = next(gen)
         wait_for(lambda: mon.status("agent-3").get("state") == "released", 40,
@@ -146,7 +146,7 @@ def _garbage(keys: wire.KeySpace) -> list[tuple[str, bytes]]:
 
 
 def test_foreign_garbage_on_every_key_is_rejected_and_moves_nothing(tmp_path: Path) -> None:
-    gen = monitor_for_run(tmp_path, HOLD)
+    gen = monitor_for_run(tmp_path, HOLD, "--no-report")
     try:
         mon, run = next(gen)
         wait_for(lambda: mon.status("mocap").get("frame", -1) > 50, 40, "the run to start")
@@ -217,7 +217,7 @@ def test_lockstep_with_robots_out_of_reach_skips_their_views_and_equals_the_simu
             "release": {"hold_s": 1.0, "window_s": 1.0}}
     config = tmp_path / "line_reach.yaml"
     config.write_text(yaml.safe_dump(data, sort_keys=False))
-    run = start_run(tmp_path, config, "--clock", "lockstep")
+    run = start_run(tmp_path, config, "--clock", "lockstep", "--no-report")
     rc = finish(run, 120)
     assert rc == 0, run.output()
     cfg = load_config(config)
@@ -242,7 +242,7 @@ def test_lockstep_with_states_every_third_frame_equals_the_simulator(tmp_path: P
     data.update(name="every_third", state_every=3, duration_s=4)
     config = tmp_path / "every_third.yaml"
     config.write_text(yaml.safe_dump(data, sort_keys=False))
-    run = start_run(tmp_path, config, "--clock", "lockstep")
+    run = start_run(tmp_path, config, "--clock", "lockstep", "--no-report")
     rc = finish(run, 120)
     assert rc == 0, run.output()
     cfg = load_config(config)

@@ -87,7 +87,7 @@ def test_sigkill_of_a_bridge_zeroes_its_virtual_create_and_ends_the_run(tmp_path
     the orchestrator's watchdog must zero the wheels through the serial port within the bound,
     estop the fleet, keep the body in the world and end the run with an emergency (rc 1)."""
     gen = monitor_for_run(tmp_path, FORMATION, "--duration", "40", "--backend",
-                          "virtual-create")
+                          "virtual-create", "--no-report")
     tap = TruthTap()
     seen = RecordTap(wire.MsgType.MOCAP_POSE)  # the mocap's frames as the fleet hears them
     try:
@@ -156,7 +156,7 @@ def test_a_frozen_agent_never_drives_on_stale_frames_and_is_reported(tmp_path: P
     orchestrator reports the silent agent while it is frozen."""
     cfg = load_config(FORMATION)
     limit = cfg.runtime.frame_max_age_s
-    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "40")
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", "40", "--no-report")
     tap = RecordTap(wire.MsgType.COMMAND)  # robot 1's commands as they arrive here
     try:
         mon, run = next(gen)
@@ -213,7 +213,7 @@ def test_a_forged_done_does_not_end_the_run(tmp_path: Path) -> None:
     """Anyone on the network can publish a mocap status saying "done" (the attack of issue 10
     ended a run at once, rc 0). The run ends on its own clock instead."""
     duration = 8.0
-    gen = monitor_for_run(tmp_path, FORMATION, "--duration", str(duration))
+    gen = monitor_for_run(tmp_path, FORMATION, "--duration", str(duration), "--no-report")
     try:
         mon, run = next(gen)
         wait_for(lambda: mon.status("mocap").get("state") == "running", 40, "mocap running")

@@ -74,7 +74,7 @@ def test_real_time_formation_releases_like_the_simulator(tmp_path: Path, faults)
 
 def test_lockstep_survives_a_frozen_agent_and_still_equals_the_simulator(tmp_path: Path) -> None:
     cfg = load_config(THREE)
-    gen = monitor_for_run(tmp_path, THREE, "--clock", "lockstep")
+    gen = monitor_for_run(tmp_path, THREE, "--clock", "lockstep", "--no-report")
     try:
         mon, run = next(gen)
         wait_for(lambda: (mon.status("mocap").get("frame") or 0) > 150, 90, "the run to move")

@@ -143,6 +143,7 @@ def test_estop_lands_30_of_30_under_a_40k_per_s_flood(tmp_path: Path) -> None:
     assert rate > 0.5 * FLOOD_RATE, flood_out
 
 
+@pytest.mark.light
 def test_estop_ack_record_round_trips_and_is_validated() -> None:
     keys = wire.KeySpace("fl")
     ack = wire.EstopAck(2, True, 1765800000.125, 1765800000.5)
@@ -154,6 +155,7 @@ def test_estop_ack_record_round_trips_and_is_validated() -> None:
     assert rejects.as_dict() == {"estop_ack.id": 1, "estop_ack.size": 1}
 
 
+@pytest.mark.light
 def test_fiedler_estop_names_the_bridges_that_did_not_answer() -> None:
     """No bridge is up: the sender repeats for --timeout, then says so in one line, rc 1."""
     fleet = f"f{uuid.uuid4().hex[:10]}"
@@ -165,6 +167,7 @@ def test_fiedler_estop_names_the_bridges_that_did_not_answer() -> None:
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.light
 def test_live_table_shows_who_is_estopped() -> None:
     from fiedler.agent.runtime.status_view import status_table
     from rich.console import Console

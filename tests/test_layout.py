@@ -151,3 +151,16 @@ def test_the_reference_tick_is_frozen():
     assert not any(m.startswith(("fiedler.agent.core.tick", "fiedler.agent.core.kernels"))
                    for m in mods), sorted(mods)
     assert used <= {"core"}, used
+
+
+def test_what_bridges_and_the_mocap_are_forked_from_carries_no_numba():
+    """`fiedler run` forks the recorder, mocap and bridges from PRELOAD, the agents after
+    PRELOAD_AGENTS: numba (~0.4 s of import, tens of MB per process) stays in the agents and
+    the recorder, which import it themselves (the recorder's import once put it in every child)."""
+    code = ("import sys; from fiedler.agent.runtime import forking; forking.preload(); "
+            "print([m for m in ('numba', 'llvmlite', 'matplotlib') if m in sys.modules])")
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=120)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -183,6 +183,7 @@ def _rendezvous(out: Path) -> list[str]:
     return [argv[name][argv[name].index("--listen") + 1] for name in ("recorder", "mocap")]
 
 
+@pytest.mark.e2e
 def test_only_credentialed_roles_act_on_a_secured_fleet(fleet_dir: Path,
                                                          tmp_path: Path) -> None:
     config = fleet_dir / "secure_hold.yaml"

@@ -39,7 +39,6 @@ from fiedler.agent.net.streams import (
     declare_recovering_subscriber,
     expected_keys,
 )
-from fiedler.agent.sim.simulator import fleet_metrics
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +86,10 @@ def fleet_connectivity(
     """(λ2, det M, d_min [m], closest pair) of the given positions (ids ascending): the
     simulator's compiled `fleet_metrics`, so a run's log and simulate's count alike (and
     20× faster than the numpy graph functions at six robots: 9 against 197 µs a frame)."""
+    # numba is imported here, in the recorder, not at module import: `fiedler run` preloads
+    # this module before it forks the mocap and the bridges, which would then carry numba.
+    from fiedler.agent.sim.simulator import fleet_metrics
+
     ids = sorted(poses)
     if len(ids) < 2:
         return math.nan, math.nan, math.nan, None
