@@ -51,6 +51,8 @@ LONG_CUT_S = 12.0
 # the agent does, the bridge's deadman zeroes the wheels deadman_s (0.2 s) after the last
 # command, + one bridge poll (5 ms) + one true-pose period (10 ms) until the tap sees it.
 PARTITION_STOP_BOUND_S = 0.2 + 0.005 + 0.01 + 0.085  # = 0.3 s, with 85 ms for scheduling
+ARRIVE_S = 60.0  # [s] deadline for robot 1 at its goal after the link returns (~3–5 s here)
+ARRIVED_M = 0.03  # [m] "at its goal" for ending the run; the log's final check is 5 cm
 
 
 def _netns_problem() -> str | None:
@@ -184,10 +186,12 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
     fleet = f"n{uuid.uuid4().hex[:8]}"
     secure = topology.startswith("secure")
     cut_s = LONG_CUT_S if topology.endswith("past-lease") else CUT_S
-    # Robot 1 drives from ~1 s (hold 1 s), is cut at once and reaches its goal ~3 s after the
-    # link returns (simulate: the formation is within 5 cm 2.9 s after its release): the cut's
-    # end plus twice that, and 4 s for processes on three hosts that start slowly under load
-    run_s = str(round(1.0 + cut_s + 2 * 2.9 + 4.0))
+    # Robot 1 drives from ~1 s (hold 1 s), is cut at once and reaches its goal ~3 s after it
+    # rejoins (simulate: the formation is within 5 cm 2.9 s after its release). The run ends
+    # when the tap sees it there, not on a fixed clock: a run of 1 + cut + 2 × 2.9 + 4 s ended
+    # with robot 1 0.35 m short on a loaded CI machine (it rejoined 2.1 s after a cut past the
+    # lease, and its release had come late). The mocap's own end is only the backstop.
+    run_s = str(round(1.0 + cut_s + ARRIVE_S + 10.0))
     if secure:
         data = yaml.safe_load(CONFIG.read_text())
         data["security"] = {"credentials": str(tmp_path / "creds")}
@@ -253,7 +257,13 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         t_up = time.monotonic()
         frame_up = int(watch.status("mocap").get("frame") or 0)  # status at 4 Hz
         lab.link("r1", up=True)
-        wait_for(lambda: watch.status("mocap").get("state") == "done", 60, "the run's end")
+        goal = next(r.goal for r in cfg.robots if r.id == 1)
+
+        def arrived() -> bool:
+            rows = _tap_rows(tap_file)
+            return bool(len(rows)) and rows[-1, 0] > t_up and \
+                float(np.hypot(rows[-1, 3] - goal[0], rows[-1, 4] - goal[1])) < ARRIVED_M
+        wait_for(arrived, ARRIVE_S, "robot 1 at its goal after the link returned")
         lab.stop(("agent",))
         lab.stop(("bridge",))
         lab.stop(("mocap", "tap"))
