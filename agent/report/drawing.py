@@ -64,6 +64,13 @@ def log_y(ax: Axes) -> None:
     ax.yaxis.set_minor_formatter(NullFormatter())
 
 
+def title(ax: Axes, text: str, **kwargs: Any) -> None:
+    """An axes title at its fixed place (y = 1): matplotlib otherwise moves an unplaced title
+    above any top tick labels, measuring the axes' tight box at every draw for it (18 such
+    measurements per report); these figures have no top labels, and the PNGs are identical."""
+    ax.set_title(text, y=1.0, **kwargs)
+
+
 def no_data(ax: Axes, what: str) -> None:
     ax.text(0.5, 0.5, f"no {what} in the log", transform=ax.transAxes, ha="center", va="center")
 

@@ -26,6 +26,7 @@ from fiedler.agent.report.drawing import (
     robot_colors,
     save_figure,
     set_arena,
+    title,
 )
 from fiedler.agent.report.metrics import (
     GOAL_TOLERANCE_M,
@@ -118,7 +119,7 @@ def _fig_lambda2(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax.grid(True, alpha=0.3)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("λ2 [-]")
-    ax.set_title("Algebraic connectivity: true λ2 and each robot's estimate λ̂2")
+    title(ax, "Algebraic connectivity: true λ2 and each robot's estimate λ̂2")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
     fix_layout(fig)
     return fig
@@ -149,7 +150,7 @@ def _fig_min_distance(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax.grid(True, alpha=0.3)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("distance [m]")
-    ax.set_title("Minimum distance between any two robots")
+    title(ax, "Minimum distance between any two robots")
     ax.legend(loc="best", fontsize=8)
     fix_layout(fig)
     return fig
@@ -181,8 +182,8 @@ def _fig_formation_error(log: LogData) -> Figure:
     else:
         no_data(ax_lin, "robots with goals or poses")
     ax_lin.set_ylim(bottom=0.0)
-    ax_lin.set_title("Formation error per robot (distance to its goal)")
-    ax_log.set_title(f"same, log scale (floor {LOG_ERROR_FLOOR_M:g} m)", fontsize=9)
+    title(ax_lin, "Formation error per robot (distance to its goal)")
+    title(ax_log, f"same, log scale (floor {LOG_ERROR_FLOOR_M:g} m)", fontsize=9)
     ax_log.set_xlabel("time [s]")
     fix_layout(fig, rows=2, hgap=0.45)
     return fig
@@ -224,7 +225,7 @@ def plot_no_goal_robot(log: LogData, rid: int, path: Path, metrics: dict[str, An
     ax.legend(h1 + h2, l1 + l2, loc="center left", fontsize=8)
     before = m["displacement_before_m"]
     note = "" if before is None else f" — moved {1000 * before:.1f} mm before λ2 < ᾱ"
-    ax.set_title(f"Robot {rid} (no goal): displacement and connectivity{note}")
+    title(ax, f"Robot {rid} (no goal): displacement and connectivity{note}")
     fix_layout(fig, right=0.85)
     return save_figure(fig, path, log)
 
@@ -314,7 +315,7 @@ def _fig_trajectories(log: LogData) -> Figure:
     set_arena(ax, log)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"Trajectories — {cfg.name} ({pose_source(log).replace('_', ' ')})")
+    title(ax, f"Trajectories — {cfg.name} ({pose_source(log).replace('_', ' ')})")
     fix_layout(fig, right=3.1)
     return fig
 
@@ -348,7 +349,7 @@ def _fig_commands(log: LogData) -> Figure:
     ax_w.set_xlabel("time [s]")
     ax_v.legend(loc="upper right", fontsize=8, ncol=4)
     ax_w.legend(loc="upper right", fontsize=8)
-    ax_v.set_title("Commands per robot against the saturation limits (IV.20)")
+    title(ax_v, "Commands per robot against the saturation limits (IV.20)")
     fix_layout(fig, rows=2, hgap=0.25)
     return fig
 
@@ -384,7 +385,7 @@ def _fig_estimator_error(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax.grid(True, alpha=0.3, which="both")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("|λ̂2 − λ2| [-]")
-    ax.set_title(
+    title(ax,
         f"Estimator error per robot (log scale, floor {LOG_LAMBDA_ERROR_FLOOR:g}; dotted: release)"
     )
     fix_layout(fig)
@@ -419,7 +420,7 @@ def _fig_beta2_neighbors(log: LogData) -> Figure:
     ax_n.set_xlabel("time [s]")
     for ax in (ax_b, ax_n):
         ax.grid(True, alpha=0.3)
-    ax_b.set_title("Connectivity gain β2 (IV.3b) and neighbour count per robot")
+    title(ax_b, "Connectivity gain β2 (IV.3b) and neighbour count per robot")
     fix_layout(fig, rows=2, hgap=0.25)
     return fig
 
@@ -474,7 +475,7 @@ def _fig_graph_snapshots(log: LogData, metrics: dict[str, Any]) -> Figure:
         if len(fleet):
             k = int(np.clip(np.searchsorted(fleet.t, t), 0, len(fleet) - 1))
             lam = f", λ2 = {fleet.lambda2[k]:.3f}"
-        ax.set_title(f"{label}: t = {t:.2f} s{lam}\n{n_edges} edges", fontsize=9)
+        title(ax, f"{label}: t = {t:.2f} s{lam}\n{n_edges} edges", fontsize=9)
         set_arena(ax, log)
         ax.set_xlabel("x [m]")
     axes[0].set_ylabel("y [m]")
@@ -539,7 +540,7 @@ def _draw_completeness(ax: Axes, comp: dict[str, Any]) -> None:
     never = comp.get("never_heard") or []
     unheard = f"never heard: {', '.join(never[:2])}{' …' if len(never) > 2 else ''}; " \
         if never else ""
-    ax.set_title(
+    title(ax,
         f"Log completeness: share of the expected records each stream holds "
         f"({comp.get('basis')}; green ≥ {numbers.percent(thr)})\n"
         f"{numbers.count(tot['recorded'])} of {numbers.count(tot['expected'])} records; "
@@ -591,7 +592,7 @@ def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax_a.set_ylabel("peer message age [frames]")
     ax_t.set_ylabel("slowest tick so far [ms]")
     ax_t.set_xlabel("time [s]")
-    ax_a.set_title(
+    title(ax_a,
         "Latency: age of the peer messages each agent used; its slowest tick", fontsize=10
     )
     if any_status:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from fiedler.agent.report import numbers
+from fiedler.agent.report.drawing import title as axes_title
 
 PLOT_NAME = "sweep.png"
 PANELS = (
@@ -71,7 +72,7 @@ def plot_sweep(rows: list[dict[str, Any]], keys: list[str], path: Path) -> bool:
     h = 6.6 + bottom
     fig = Figure(figsize=(w, h))
     axes = fig.subplots(len(PANELS), 1, sharex=True)
-    for ax, (key, title) in zip(axes, PANELS, strict=True):
+    for ax, (key, label) in zip(axes, PANELS, strict=True):
         for clean in (True, False):
             xs, ys = [], []
             for i, r in enumerate(rows):
@@ -83,7 +84,7 @@ def plot_sweep(rows: list[dict[str, Any]], keys: list[str], path: Path) -> bool:
             if xs:
                 ax.plot(xs, ys, "o" if clean else "x", color="tab:blue" if clean else "tab:red",
                         ms=5, ls="none", label="clean" if clean else "verdict failed")
-        ax.set_title(title, fontsize=9, loc="left")
+        axes_title(ax, label, fontsize=9, loc="left")
         ax.grid(True, alpha=0.3)
         ax.tick_params(labelsize=8)
     axes[0].legend(fontsize=8, loc="best")
