@@ -114,3 +114,44 @@ def test_a_child_that_misses_its_stop_deadline_logs_its_stacks_before_the_kill(t
         proc.kill()
         _, err = proc.communicate(timeout=10)
     assert "stuck_in_teardown" in err, err
+
+
+@pytest.mark.e2e
+@pytest.mark.light
+def test_children_late_to_stop_are_dumped_and_killed_together(tmp_path) -> None:
+    """A starved 40-robot run never ended: each agent late to stop got its stack dump, 0.3 s
+    and its kill one after another, then the bridges. Twelve children that ignore SIGTERM are
+    all dumped (each log names where it hangs) and killed within one deadline, one dump wait
+    and one reaping second (serially: at least 12 × 0.3 s more)."""
+    from fiedler.agent.runtime.orchestrator import DUMP_WAIT_S, Child, Fleet
+
+    script = textwrap.dedent("""
+        import signal, time
+        from fiedler.agent.runtime.signals import dump_stacks_on
+        dump_stacks_on()
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        def stuck_in_undeclare():
+            print("ready", flush=True)
+            time.sleep(60)
+        stuck_in_undeclare()
+    """)
+    children = [Child(f"agent-{i}", "agent", [sys.executable, "-c", script],
+                      tmp_path / f"agent-{i}.log") for i in range(12)]
+    fleet = Fleet(children)
+    fleet.start()
+    try:
+        deadline = time.monotonic() + 60
+        while not all("ready" in c.log_path.read_text() for c in children):
+            assert time.monotonic() < deadline, "the children did not start"
+            time.sleep(0.05)
+        timeout = 0.5
+        t0 = time.monotonic()
+        fleet.stop_role("agent", timeout)
+        took = time.monotonic() - t0
+    finally:
+        fleet.kill_group()
+    assert all(c.killed and c.proc.poll() is not None for c in children)
+    assert all("stuck_in_undeclare" in c.log_path.read_text() for c in children)
+    # one deadline + one dump wait + one reaping second, and 0.9 s for a loaded machine;
+    # serially it was ≥ 0.5 + 12 × 0.3 = 4.1 s
+    assert took < timeout + DUMP_WAIT_S + 1.0 + 0.9, took

@@ -425,20 +425,34 @@ class Fleet:
             if c.role in roles:
                 c.stopped_by_us = True
         deadline = time.monotonic() + timeout
+        late = []
         for c in group:
             assert c.proc is not None
             try:
                 c.proc.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.warning("%s did not stop within %.1f s: stacks in its log, then SIGKILL",
-                            c.name, timeout)
-                with contextlib.suppress(ProcessLookupError):
-                    c.proc.send_signal(DUMP_SIGNAL)  # faulthandler: where it hangs
+                late.append(c)
+        # The late ones together: one dump wait and one kill for the group. One after another
+        # (dump, 0.3 s, kill, up to 1 s each), 40 agents starved on two cores took a minute
+        # past their deadline, then the bridges another, and a 40-robot run never ended.
+        for c in late:
+            log.warning("%s did not stop within %.1f s: stacks in its log, then SIGKILL",
+                        c.name, timeout)
+            with contextlib.suppress(ProcessLookupError):
+                c.proc.send_signal(DUMP_SIGNAL)  # faulthandler: where it hangs
+        if late:
+            dump_end = time.monotonic() + DUMP_WAIT_S
+            for c in late:
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    c.proc.wait(DUMP_WAIT_S)
-                c.killed = True
+                    c.proc.wait(max(0.0, dump_end - time.monotonic()))
+        for c in late:
+            c.killed = True
+            with contextlib.suppress(ProcessLookupError):
                 c.proc.kill()
-                c.proc.wait(1.0)
+        reaped = time.monotonic() + 1.0
+        for c in late:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                c.proc.wait(max(0.0, reaped - time.monotonic()))
 
     def stop_all(self, fast: bool) -> None:
         """Stop in STOP_ORDER (fast: Ctrl-C deadlines, 3 s in all), then SIGKILL the rest."""
