@@ -312,16 +312,16 @@ class BridgeService:
             rec = wire.decode_sample(self.keys, key, data, self.known, self.rejects)
         if isinstance(rec, wire.Command):
             self.counters.commands += 1
+            if self.lockstep and self.sim is not None \
+                    and 0 <= rec.frame - self.sim.steps < LOCKSTEP_AHEAD:
+                self._frame_cmds[rec.frame] = rec  # its own frame's, in whatever order
             if self.last_cmd is not None and rec.frame < self.last_cmd.frame \
                     and self.last_cmd.frame - rec.frame < 100:
                 self.counters.stale_frames += 1  # out of order: keep the newer one
                 return
             self.last_cmd = rec
             self.last_cmd_mono = t_recv
-            if self.lockstep:
-                if self.sim is not None and 0 <= rec.frame - self.sim.steps < LOCKSTEP_AHEAD:
-                    self._frame_cmds[rec.frame] = rec
-            elif not self.estop:
+            if not self.lockstep and not self.estop:
                 self.backend.drive(rec.v, rec.omega)
                 self.driving = rec.v != 0.0 or rec.omega != 0.0
                 self.state = "driving" if self.driving else "zero"

@@ -57,6 +57,8 @@ def test_the_last_step_takes_the_last_command_when_the_exit_zero_arrives_with_it
     together = _steps_with([[c] for c in drive[:2]] + [[drive[2], (3, 0.0, 0.0)]])
     assert apart[0] > 0.005  # three steps of 0.2 m/s were taken
     assert together == apart
+    zero_first = _steps_with([[c] for c in drive[:2]] + [[(3, 0.0, 0.0), drive[2]]])
+    assert zero_first == apart  # the exit zero overtaking the last command changes nothing
 
 
 def test_a_far_future_command_is_not_kept() -> None:

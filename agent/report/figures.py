@@ -385,7 +385,8 @@ def _fig_estimator_error(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax.grid(True, alpha=0.3, which="both")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("|λ̂2 − λ2| [-]")
-    title(ax,
+    title(
+        ax,
         f"Estimator error per robot (log scale, floor {LOG_LAMBDA_ERROR_FLOOR:g}; dotted: release)"
     )
     fix_layout(fig)
@@ -540,7 +541,8 @@ def _draw_completeness(ax: Axes, comp: dict[str, Any]) -> None:
     never = comp.get("never_heard") or []
     unheard = f"never heard: {', '.join(never[:2])}{' …' if len(never) > 2 else ''}; " \
         if never else ""
-    title(ax,
+    title(
+        ax,
         f"Log completeness: share of the expected records each stream holds "
         f"({comp.get('basis')}; green ≥ {numbers.percent(thr)})\n"
         f"{numbers.count(tot['recorded'])} of {numbers.count(tot['expected'])} records; "
@@ -592,7 +594,8 @@ def _fig_health(log: LogData, metrics: dict[str, Any]) -> Figure:
     ax_a.set_ylabel("peer message age [frames]")
     ax_t.set_ylabel("slowest tick so far [ms]")
     ax_t.set_xlabel("time [s]")
-    title(ax_a,
+    title(
+        ax_a,
         "Latency: age of the peer messages each agent used; its slowest tick", fontsize=10
     )
     if any_status:
