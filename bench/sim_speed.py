@@ -7,7 +7,7 @@
 3. Grids of formation.yaml's robots (agent.sim.scenarios.formation_grid: 0.75 m apart, goals
    0.3 m away), e.g. `--grid 10x10` (100 robots, target ≥ 20× real time over 30 s) and
    `--grid 27x37` (999 robots, the most a config holds: ids run 1–999): × real time, how
-   many robots were released, min λ2, d_min, and how many λ2 solves the shared solver made.
+   many robots were released, min λ2, d_min, and how many exact λ2 solves the tracker made.
    `--grid-cli` runs the grid through `fiedler simulate` (a temporary YAML, with its log).
 
     .venv/bin/python bench/sim_speed.py [--duration 60] [--grid 10x10 --grid-duration 30]
@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 from fiedler.agent.config import load_config, parse_config
+from fiedler.agent.core import linkstate
 from fiedler.agent.sim import kernels
 from fiedler.agent.sim import simulator as sim
 from fiedler.agent.sim.scenarios import formation_grid
@@ -67,9 +68,9 @@ def grid(shape: str, duration: float, ticks: int | None, cli: bool, fleet_every:
     shared = {}
     start = sim._Agents.start
 
-    def keep(*args, **kw):  # the run's shared solver, for its counts
+    def keep(*args, **kw):  # the run's λ2 tracker, for its counts
         agents = start(*args, **kw)
-        shared["solver"] = agents.shared
+        shared["solver"] = agents.tracker
         return agents
 
     sim._Agents.start = keep
@@ -82,7 +83,9 @@ def grid(shape: str, duration: float, ticks: int | None, cli: bool, fleet_every:
     print(f"{n} robots, {sim_s:g} s simulated (no log) in {wall:.1f} s: "
           f"{sim_s / wall:.3g}x real time; released {int(res.released[-1].sum())}/{n}; "
           f"min λ2 {np.nanmin(res.lambda2):.3f}; d_min {np.nanmin(res.d_min):.3f} m (r = "
-          f"{cfg.control.r:g}); λ2 solves {solver.solved:,} of {solver.asked:,} views")
+          f"{cfg.control.r:g}); "
+          + (f"exact λ2 solves {solver.solves:,} of {solver.asked:,} views" if solver else
+             "every view solved exactly"))
 
 
 def main() -> None:
@@ -96,7 +99,11 @@ def main() -> None:
     ap.add_argument("--fleet-every", type=int, default=1,
                     help="the grids' true λ2 and d_min every that many ticks")
     ap.add_argument("--skip-formation", action="store_true", help="only the grids")
+    ap.add_argument("--lambda2-tol", type=float, default=None,
+                    help="the tracked λ2's certified tolerance (default linkstate.LAMBDA2_TOL)")
     args = ap.parse_args()
+    if args.lambda2_tol is not None:
+        linkstate.LAMBDA2_TOL = args.lambda2_tol
     kernels.warm()
     if args.skip_formation:
         for shape in args.grid:

@@ -1,12 +1,13 @@
-"""Issue 19, λ2 at scale: simulate's shared solves give each agent the λ2 of its own view.
+"""Issue 19, λ2 at scale: a tracked λ2 is the exact one within its certified tolerance.
 
-agent.sim.shared solves each distinct link-state graph once (and not again while it is
-unchanged from the last call). On random moving fleets, whose views share some graphs and
-not others, every agent's λ2 must be the bits `kernels.view_lambda2` gives for its view alone
-(what `fiedler agent` computes) and equal numpy's eigvalsh to ~1e-12; the stage's complete
-flags and health bits must be `kernels.linkstate_estimate`'s. A whole simulation with the
-shared solver equals one where every view is solved on its own, bit for bit, with and
-without delay, loss and noise; and a still fleet costs one solve a tick, then none.
+From TRACK_FROM robots on, each link-state view's λ2 is tracked (agent.core.linkstate,
+kernels.tracked_lambda2): last tick's Ritz vectors refined by LOBPCG on the sparse Laplacian
+and accepted only under a Temple or Lehmann bound, else solved exactly. On random moving
+fleets with views that gain and lose nodes, and on the symmetric grid whose λ2 is double, each
+value must lie in [λ2, λ2·(1 + LAMBDA2_TOL)] of numpy's eigvalsh (up to rounding); rows of a
+batch are the bits each view's own tracker gives (so `simulate` equals `fiedler agent`); a
+split graph is solved exactly; and tracking must actually spare solves where the fleet moves
+smoothly, which is what it is for.
 """
 
 from __future__ import annotations
@@ -21,11 +22,10 @@ import yaml
 from fiedler.agent.cli.common import preflight
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.core import kernels
-from fiedler.agent.core.graph import lambda2_of_positions
-from fiedler.agent.sim import shared as shared_mod
+from fiedler.agent.core.graph import lambda2_of_positions, laplacian, weight_matrix
+from fiedler.agent.core.linkstate import LAMBDA2_TOL, TRACK_FROM, Lambda2Tracker
 from fiedler.agent.sim import simulator as sim
 from fiedler.agent.sim.scenarios import formation_grid
-from fiedler.agent.sim.shared import SharedLambda2, linkstate_estimate
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -33,111 +33,73 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 RHO1, RHO2 = 0.7, 2.3
 
 
-def _moving_views(seed: int, n_robots: int, n_views: int, ticks: int):
-    """Views of a random fleet over `ticks` ticks: a random walk of the positions; each view
-    copies one of a few sources (so some views share a graph), with random stale entries."""
+def _exact(xy: np.ndarray, include: np.ndarray) -> np.ndarray:
+    return np.array([lambda2_of_positions(xy[b][include[b]], RHO1, RHO2)
+                     if include[b].sum() >= 2 else 0.0 for b in range(xy.shape[0])])
+
+
+def _assert_certified(lam: np.ndarray, exact: np.ndarray, n: int) -> None:
+    rounding = 1e-12 * n
+    assert np.all(lam >= exact - rounding), lam - exact  # a Ritz value: never below λ2
+    assert np.all(lam <= exact * (1 + LAMBDA2_TOL) + rounding), (lam - exact) / exact
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_robots=st.integers(2, 40), n_views=st.integers(1, 5),
+       step_m=st.sampled_from([0.0, 0.001, 0.01, 0.05]))
+def test_tracked_lambda2_is_exact_within_its_tolerance_on_random_moving_fleets(
+        seed: int, n_robots: int, n_views: int, step_m: float) -> None:
     rng = np.random.default_rng(seed)
-    pos = rng.uniform(0.0, 1.2 * np.sqrt(n_robots), (n_robots, 2))
-    stamp = np.zeros((n_views, n_robots), dtype=np.int64)
-    for t in range(ticks):
-        moved = rng.random(n_robots) < 0.5  # some robots still this tick
-        pos = pos + moved[:, None] * rng.normal(0.0, 0.05, pos.shape)
-        sources = rng.integers(0, max(1, n_views // 2), n_views)
-        xy = np.repeat(pos[None], n_views, axis=0)
-        xy += rng.normal(0.0, 0.01, xy.shape)[sources] * (rng.random(n_views) < 0.5)[:, None,
-                                                                                    None]
-        stamp = np.where(rng.random((n_views, n_robots)) < 0.7, t, stamp)
-        stamp[rng.random((n_views, n_robots)) < 0.05] = -1
-        yield t, xy, stamp
+    pos = rng.uniform(0.0, 1.0 * np.sqrt(n_robots), (n_robots, 2))
+    vel = rng.normal(0.0, step_m, pos.shape)
+    batch = Lambda2Tracker(n_views, n_robots, RHO1, RHO2)
+    own = [Lambda2Tracker(1, n_robots, RHO1, RHO2) for _ in range(n_views)]
+    include = np.ones((n_views, n_robots), dtype=bool)
+    for _ in range(25):
+        pos = pos + vel + rng.normal(0.0, step_m / 4, pos.shape)
+        xy = pos[None] + rng.normal(0.0, 0.002, (n_views, n_robots, 2))
+        flip = rng.random((n_views, n_robots)) < 0.03  # nodes leave and come back
+        include = np.where(flip, ~include, include)
+        lam = batch(xy, include)
+        _assert_certified(lam, _exact(xy, include), n_robots)
+        for b in range(n_views):  # a row of the batch is that view's own tracker
+            assert own[b](xy[b:b + 1], include[b:b + 1])[0] == lam[b]
 
 
-@settings(max_examples=60)
-@given(seed=st.integers(0, 2**32 - 1), n_robots=st.integers(2, 14), n_views=st.integers(1, 9),
-       max_age=st.integers(0, 3))
-def test_shared_lambda2_equals_each_views_own_solve_on_random_moving_fleets(
-        seed: int, n_robots: int, n_views: int, max_age: int) -> None:
-    solve = SharedLambda2(RHO1, RHO2)
-    released = np.random.default_rng(seed).random(n_views) < 0.5
-    with pytest.MonkeyPatch.context() as m:
-        m.setattr(shared_mod, "SHARE_FROM", 0)  # share at every size
-        for t, xy, stamp in _moving_views(seed, n_robots, n_views, ticks=6):
-            _check_stage(solve, xy, stamp, t, max_age, released)
-    assert solve.solved <= solve.asked
+def test_the_double_lambda2_of_a_moving_grid_is_tracked_without_solves() -> None:
+    """A square grid's λ2 is double (its x and y modes): Temple's bound cannot separate it,
+    Lehmann's for the pair does. Over 200 ticks of a smooth drift with 2 mm of noise, one
+    exact solve (the first) and then none, each value certified."""
+    rng = np.random.default_rng(7)
+    pos = np.array([[0.75 * i, 0.75 * j] for i in range(8) for j in range(8)], float)
+    exact0 = np.linalg.eigvalsh(_laplacian(pos))
+    assert exact0[2] - exact0[1] < 1e-9  # double, as the test claims
+    tracker = Lambda2Tracker(1, 64, RHO1, RHO2)
+    include = np.ones((1, 64), dtype=bool)
+    for t in range(200):
+        xy = (pos + np.array([0.002 * t, 0.001 * t]))[None] + rng.normal(0.0, 0.002, (1, 64, 2))
+        lam = tracker(xy, include)
+        if t % 20 == 0:
+            _assert_certified(lam, _exact(xy, include), 64)
+    assert tracker.solves <= 2
 
 
-def _check_stage(solve, xy, stamp, t, max_age, released) -> None:
-    truth = xy[0] + 0.001
-    lam, complete, health, lam_truth = linkstate_estimate(
-        solve, xy, stamp, t, max_age, released, 1e-6, 16, 32, truth)
-    assert lam_truth == kernels.view_lambda2(truth[None], np.ones((1, len(truth)), bool),
-                                             RHO1, RHO2)[0]
-    ref_lam, ref_complete, ref_health = kernels.linkstate_estimate(
-        xy, stamp, t, max_age, RHO1, RHO2, released, 1e-6, 16, 32)
-    np.testing.assert_array_equal(lam, ref_lam)  # bit for bit
-    np.testing.assert_array_equal(complete, ref_complete)
-    np.testing.assert_array_equal(health, ref_health)
-    include = (stamp != -1) & (t - stamp <= max_age)
-    for b in range(xy.shape[0]):
-        nodes = xy[b][include[b]]
-        exact = lambda2_of_positions(nodes, RHO1, RHO2) if len(nodes) >= 2 else 0.0
-        assert lam[b] == pytest.approx(exact, rel=1e-12, abs=1e-12 * len(nodes))
+def _laplacian(xy: np.ndarray) -> np.ndarray:
+    return laplacian(weight_matrix(xy, RHO1, RHO2))
 
 
-def test_equal_graphs_are_solved_once_and_an_unchanged_graph_not_again() -> None:
-    rng = np.random.default_rng(4)
-    pos = rng.uniform(0, 3, (8, 2))
-    xy = np.repeat(pos[None], 5, axis=0)
-    include = np.ones((5, 8), dtype=bool)
-    include[4, 3] = False
-    xy[4, 3] = 99.0  # what a left-out entry holds does not matter
-    xy[3, 3] = 99.0  # ... and a graph with it is another graph
-    solve = SharedLambda2(RHO1, RHO2)
-    lam = solve(xy, include)
-    assert solve.solved == 3 and solve.asked == 5
-    np.testing.assert_array_equal(lam, kernels.view_lambda2(xy, include, RHO1, RHO2))
-    again = solve(xy.copy(), include.copy())
-    assert solve.solved == 3  # nothing new
-    np.testing.assert_array_equal(again, lam)
-
-
-def _unshared(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every view solved on its own (the simulator before the shared solver)."""
-    def each(self, xy, include):
-        self.asked += xy.shape[0]
-        self.solved += xy.shape[0]
-        return kernels.view_lambda2(np.ascontiguousarray(xy), include, self.rho1, self.rho2)
-    monkeypatch.setattr(shared_mod.SharedLambda2, "__call__", each)
-
-
-FIELDS = ("pose", "lambda2", "d_min", "lambda2_hat", "released", "command", "health",
-          "final_pose")
-
-
-@pytest.mark.parametrize("sim_over", [
-    {},
-    {"delay_ticks": 3, "loss_probability": 0.2, "pose_noise_m": 0.005},
-    {"oracle": True},
-])
-def test_a_simulation_with_shared_solves_is_the_one_without(monkeypatch, sim_over) -> None:
-    cfg = load_config(CONFIGS / "formation.yaml")
-    if sim_over:
-        cfg = cfg.with_overrides("test", sim=sim_over)
-    monkeypatch.setattr(shared_mod, "SHARE_FROM", 0)  # formation's 6 views shared too
-    a = sim.simulate(cfg, n_ticks=400, fleet_every=3)
-    with monkeypatch.context() as m:
-        _unshared(m)
-        b = sim.simulate(cfg, n_ticks=400, fleet_every=3)
-    for name in FIELDS:
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-
-
-def test_a_moving_grid_with_shared_solves_is_the_one_without(monkeypatch) -> None:
-    cfg = _grid(5)  # 25 robots, released at once: every view its own graph but some
-    a = sim.simulate(cfg, n_ticks=60)
-    _unshared(monkeypatch)
-    b = sim.simulate(cfg, n_ticks=60)
-    for name in FIELDS:
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+def test_a_split_graph_is_solved_exactly_every_time() -> None:
+    rng = np.random.default_rng(3)
+    left = rng.uniform(0, 2, (10, 2))
+    xy0 = np.concatenate([left, left + np.array([30.0, 0.0])])  # two clusters 28 m apart
+    tracker = Lambda2Tracker(1, 20, RHO1, RHO2)
+    include = np.ones((1, 20), dtype=bool)
+    for t in range(5):
+        xy = xy0[None] + 0.001 * t
+        lam = tracker(xy, include)
+        assert lam[0] == kernels.view_lambda2(xy, include, RHO1, RHO2)[0]
+        assert lam[0] <= 1e-9
+    assert tracker.solves == 5
 
 
 def _grid(side: int, **over: object):
@@ -146,26 +108,29 @@ def _grid(side: int, **over: object):
     return parse_config(data)
 
 
-def test_a_still_fleet_costs_one_solve_then_none(monkeypatch) -> None:
-    cfg = _grid(4, release={"hold_s": 1.0})  # held 100 ticks: nobody moves
-    solvers = []
+def test_a_still_fleet_is_solved_while_its_views_fill_in_and_then_never(monkeypatch) -> None:
+    cfg = _grid(6, release={"hold_s": 1.0})  # held 100 ticks: nobody moves
+    assert len(cfg.robots) >= TRACK_FROM
+    made = []
     start = sim._Agents.start
 
     def keep(*args, **kw):
         agents = start(*args, **kw)
-        solvers.append(agents.shared)
+        made.append((agents.tracker, agents.truth))
         return agents
 
     monkeypatch.setattr(sim._Agents, "start", keep)
-    sim.simulate(cfg, n_ticks=10)
+    short = sim.simulate(cfg, n_ticks=30)
     res = sim.simulate(cfg, n_ticks=60)
-    early, solver = solvers
+    (early, early_truth), (tracker, truth) = made
     assert not res.released.any()
-    assert solver.asked == 60 * 17  # 16 views and the true positions a tick
-    # The views fill in over the first few ticks (each a new graph); from then on the 16 views
-    # and the truth are one graph, solved once, and then not again.
-    assert solver.solved == early.solved < 17 * 5
-    assert np.all(np.diff(res.lambda2) == 0)
+    assert tracker.asked == 60 * 36
+    # Each view is solved when its set of nodes changes (the first few ticks), then tracked.
+    assert tracker.solves == early.solves < 36 * 5
+    assert truth.solves == early_truth.solves == 1
+    exact = lambda2_of_positions(res.pose[0, :, :2], RHO1, RHO2)
+    np.testing.assert_allclose(res.lambda2, exact, rtol=LAMBDA2_TOL, atol=0)
+    assert short.lambda2_hat.shape[0] == 30
 
 
 def test_the_grid_of_a_hundred_is_formation_with_a_hundred_robots() -> None:
@@ -194,3 +159,27 @@ def test_the_numpy_loop_is_the_experiment_simulate_runs() -> None:
     np.testing.assert_allclose(mine.pose, ref.pose, rtol=0, atol=1e-6)
     np.testing.assert_allclose(mine.lambda2[1:], ref.lambda2_hat[1:], rtol=0, atol=1e-9)
     assert ref.released[1:].all() and not ref.released[0].any()
+
+
+FIELDS = ("pose", "lambda2", "d_min", "lambda2_hat", "released", "command", "health",
+          "final_pose")
+
+
+def test_the_batched_simulator_tracks_each_view_as_the_agent_process_does() -> None:
+    """`simulate`'s batched views and the per-agent engine (each agent its own
+    AgentEstimator, as in `fiedler agent`) give the same run, bit for bit, while tracking."""
+    cfg = _grid(6, sim={"pose_noise_m": 0.002})
+    a = sim.simulate(cfg, n_ticks=80)
+    b = sim.simulate(cfg, engine="per-agent", n_ticks=80)
+    for name in FIELDS:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_a_tracked_run_stays_with_the_exactly_solved_one(monkeypatch) -> None:
+    cfg = _grid(6)
+    a = sim.simulate(cfg, n_ticks=150)
+    monkeypatch.setattr(sim, "TRACK_FROM", 10**6)  # every view and the truth solved exactly
+    b = sim.simulate(cfg, n_ticks=150)
+    assert a.released[-1].all() and b.released[-1].all()
+    np.testing.assert_allclose(a.lambda2_hat, b.lambda2_hat, rtol=2 * LAMBDA2_TOL, atol=1e-12)
+    np.testing.assert_allclose(a.pose, b.pose, rtol=0, atol=1e-6)

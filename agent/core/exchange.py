@@ -4,8 +4,9 @@
 tick, and says what the agent sends next (`PeerMessage`). Two kinds (estimator.kind):
 
 - linkstate: merge the peers' views of the fleet (agent.core.linkstate), compute λ2 of the
-  fresh part exactly. Untrusted while the view is incomplete before the first release, or
-  when it shows a split graph.
+  fresh part exactly (from TRACK_FROM robots on, tracked within a certified LAMBDA2_TOL).
+  Untrusted while the view is incomplete before the first release, or when it shows a split
+  graph.
 - yang: the Yang et al. estimator in numbered rounds (agent.core.rounds). Untrusted when a
   round is late, when neighbours' λ̂2 disagree by more than health_tolerance, or (audit on)
   when λ̂2 is far from λ2 of the link-state view, which the agent keeps as well.
@@ -24,7 +25,15 @@ import numpy as np
 import numpy.typing as npt
 from fiedler.agent.core import kernels
 from fiedler.agent.core.estimator import consensus_weights, round_ticks
-from fiedler.agent.core.linkstate import UNKNOWN, LinkView, fresh_entries, view_lambda2
+from fiedler.agent.core.linkstate import (
+    TRACK_FROM,
+    UNKNOWN,
+    Lambda2Tracker,
+    LinkView,
+    fresh_entries,
+    tracked_estimate,
+    view_lambda2,
+)
 from fiedler.agent.core.rounds import RoundBook, RoundData
 from fiedler.agent.core.tick import (
     HEALTH_AUDIT,
@@ -94,6 +103,9 @@ class AgentEstimator:
         self._view_index: dict[tuple[int, ...], list[int]] = {}  # view_ids → view rows
         # Yang without the audit uses nothing of the view: neither merge nor λ2 of it.
         self.needs_view = params.kind == "linkstate" or params.audit
+        # Large views: λ2 tracked from tick to tick within a certified LAMBDA2_TOL (issue 19).
+        self.tracker = (Lambda2Tracker(1, n, params.rho1, params.rho2)
+                        if params.kind == "linkstate" and n >= TRACK_FROM else None)
         self.book = RoundBook()
         self.round = 0
         self.est = np.asarray(est0, dtype=float).reshape(1, 5)
@@ -157,10 +169,15 @@ class AgentEstimator:
         self.view.stamp[0, k] = frame
         self._stamps = self.view.stamp[0].tolist()
         if self.p.kind == "linkstate":
-            lam, complete, health = kernels.linkstate_estimate(
-                self.view.xy, self.view.stamp, frame, self.s.max_age_frames, self.p.rho1,
-                self.p.rho2, np.array([released]), LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
-                HEALTH_DISCONNECTED)
+            if self.tracker is not None:
+                lam, complete, health = tracked_estimate(
+                    self.tracker, self.view, frame, self.s.max_age_frames, np.array([released]),
+                    LAMBDA2_SPLIT, HEALTH_INCOMPLETE, HEALTH_DISCONNECTED)
+            else:
+                lam, complete, health = kernels.linkstate_estimate(
+                    self.view.xy, self.view.stamp, frame, self.s.max_age_frames, self.p.rho1,
+                    self.p.rho2, np.array([released]), LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
+                    HEALTH_DISCONNECTED)
             self.lam_view, self.complete = float(lam[0]), bool(complete[0])
             return EstimateInput(
                 est=self.est, lam_hat=lam, advanced=np.ones(1, bool), agree=complete,

@@ -78,3 +78,51 @@ def view_lambda2(xy: FloatArray, include: BoolArray, rho1: float, rho2: float) -
         np.ascontiguousarray(xy, dtype=np.float64), np.ascontiguousarray(include, dtype=np.bool_),
         float(rho1), float(rho2),
     )
+
+
+TRACK_FROM = 32  # robots: below, an exact solve costs less than tracking (decisions §39)
+LAMBDA2_TOL = 1e-6  # relative error a tracked λ2 may have, certified (docs/decisions.md §39)
+TRACK_ITERS = 6  # LOBPCG steps a tracked view may take in a tick before the full solve
+
+
+class Lambda2Tracker:
+    """λ2 of B views of N robots, tracked from call to call (kernels.tracked_lambda2).
+
+    Each call returns, for every view, a value within LAMBDA2_TOL·λ2 of the exact λ2 of its
+    included nodes, never below it by more than rounding: the last call's Ritz vectors are
+    refined on the sparse Laplacian until a Temple or Lehmann bound certifies them, or the view
+    is solved exactly. The state is the last vectors and the graph of each view's last exact
+    solve; views are independent, so row b of a batch gets the bits a tracker of its own would.
+    """
+
+    def __init__(self, n_views: int, n_robots: int, rho1: float, rho2: float) -> None:
+        self.rho1, self.rho2 = float(rho1), float(rho2)
+        self.vec = np.zeros((n_views, kernels.TRACK_BLOCK, n_robots))
+        self.ref_xy = np.zeros((n_views, n_robots, 2))
+        self.ref_include = np.zeros((n_views, n_robots), dtype=np.bool_)
+        self.ref_lam = np.full((n_views, 2), -1.0)
+        self.solved = np.zeros(n_views, dtype=np.bool_)
+        self.asked = 0  # views asked for, over all calls
+        self.solves = 0  # exact solves made
+
+    def __call__(self, xy: FloatArray, include: BoolArray) -> FloatArray:
+        """(B,) λ2 of each view's included nodes, as view_lambda2 within LAMBDA2_TOL."""
+        lam = kernels.tracked_lambda2(
+            np.ascontiguousarray(xy, dtype=np.float64),
+            np.ascontiguousarray(include, dtype=np.bool_), self.rho1, self.rho2, LAMBDA2_TOL,
+            TRACK_ITERS, self.vec, self.ref_xy, self.ref_include, self.ref_lam, self.solved)
+        self.asked += lam.shape[0]
+        self.solves += int(self.solved.sum())
+        return lam
+
+
+def tracked_estimate(tracker: Lambda2Tracker, view: LinkView, frame: int, max_age: int,
+                     released: BoolArray, split: float, bit_incomplete: int,
+                     bit_disconnected: int) -> tuple[FloatArray, BoolArray, IntArray]:
+    """kernels.linkstate_estimate (the link-state stage of B agents) with tracked λ2."""
+    include = fresh_entries(view, frame, max_age)
+    complete = include.all(axis=1)
+    lam = tracker(view.xy, include)
+    health = (np.where(~complete & ~np.asarray(released, dtype=bool), bit_incomplete, 0)
+              | np.where(lam <= split, bit_disconnected, 0)).astype(np.int64)
+    return lam, complete, health

@@ -23,9 +23,12 @@ from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import LAMBDA2_SPLIT, AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.linkstate import (
+    TRACK_FROM,
     UNKNOWN,
+    Lambda2Tracker,
     LinkView,
     empty_views,
+    tracked_estimate,
 )
 from fiedler.agent.core.tick import (
     HEALTH_DISCONNECTED,
@@ -44,8 +47,6 @@ from fiedler.agent.core.tick import (
 from fiedler.agent.log.writer import TickBlock
 from fiedler.agent.params import fleet_params, stage_settings
 from fiedler.agent.sim import kernels as sim_kernels
-from fiedler.agent.sim.shared import SharedLambda2
-from fiedler.agent.sim.shared import linkstate_estimate as shared_linkstate_estimate
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -166,9 +167,11 @@ def simulate(
         measured = _measure(world.x, sim.pose_noise_m, sim.pose_noise_rad, rng_mocap)
         _deliver(wire, step, measured, agents, reach)
         fresh = (wire.rx_frame >= 0) & (step - 1 - wire.rx_frame < max_age)
-        # The true λ2 is solved with the agents' views: it is often one of their graphs.
         truth = world.x[:, :2] if step % fleet_every == 0 else None
-        estimate, lam_true = _estimate(agents, step, measured, truth)
+        estimate = _estimate(agents, step, measured)
+        lam_true = None
+        if agents.truth is not None and (truth is not None or metrics is None):
+            lam_true = float(agents.truth(world.x[None, :, :2], np.ones((1, n), bool))[0])
         if truth is not None or metrics is None:
             metrics = fleet_metrics(world.x[:, :2], ids, world.rho1, world.rho2,
                                     with_det=with_det, lambda2=lam_true)
@@ -234,7 +237,8 @@ class _Agents:
     batched: bool
     alive: list[frozenset[int]]  # the peers each agent's stage waits for (all, in simulation)
     others: npt.NDArray[np.intp]  # (N, N − 1): row k lists every robot but k, in id order
-    shared: SharedLambda2  # batched link state: the views' λ2, one solve per distinct graph
+    tracker: Lambda2Tracker | None  # batched link state from TRACK_FROM robots: the views' λ2
+    truth: Lambda2Tracker | None  # the true λ2, tracked from TRACK_FROM robots
 
     @classmethod
     def start(cls, cfg: ExperimentConfig, p: TickParams, settings: StageSettings,
@@ -251,7 +255,9 @@ class _Agents:
                    stages=stages, settings=settings, views=empty_views(n, n),
                    vectorized=vectorized, batched=engine == "batched",
                    alive=[frozenset(ids) - {rid} for rid in ids], others=_peer_tables(n),
-                   shared=SharedLambda2(p.rho1, p.rho2))
+                   tracker=(Lambda2Tracker(n, n, p.rho1, p.rho2)
+                            if vectorized and n >= TRACK_FROM else None),
+                   truth=Lambda2Tracker(1, n, p.rho1, p.rho2) if n >= TRACK_FROM else None)
 
     def adopt(self, est: FloatArray) -> None:
         """Hand the tick's estimator states (N, 5) back to the stages (a diverged one restarts)."""
@@ -383,23 +389,18 @@ def _deliver(wire: _Wire, step: int, measured: FloatArray, agents: _Agents,
                         agents.views.stamp, wire.vxy, wire.vstamp)
 
 
-def _estimate(agents: _Agents, step: int, measured: FloatArray,
-              truth: FloatArray | None) -> tuple[EstimateInput, float | None]:
-    """Every agent's estimator stage for this tick: the fleet's views, or stage by stage.
-
-    With the fleet's views, the true λ2 of `truth` (N, 2) is solved in the same batch and
-    returned too (None otherwise: fleet_metrics solves it).
-    """
+def _estimate(agents: _Agents, step: int, measured: FloatArray) -> EstimateInput:
+    """Every agent's estimator stage for this tick: the fleet's views, or stage by stage."""
     if agents.vectorized:
         own = np.arange(measured.shape[0])
         agents.views.xy[own, own] = measured[:, :2]  # linkstate.with_own_pose, in place
         agents.views.stamp[own, own] = step
-        return _linkstate_estimates(agents, step, truth)
+        return _linkstate_estimates(agents, step)
     return _stack_estimates([
         stage.step(step, (float(measured[k, 0]), float(measured[k, 1])), agents.alive[k],
                    agents.released(k))
         for k, stage in enumerate(agents.stages)
-    ]), None
+    ])
 
 
 def _tick_batched(agents: _Agents, measured: FloatArray, rx_xy: FloatArray,
@@ -484,18 +485,22 @@ def _publish(wire: _Wire, step: int, measured: FloatArray, agents: _Agents, out:
         due[:] = -1
 
 
-def _linkstate_estimates(agents: _Agents, frame: int,
-                         truth: FloatArray | None) -> tuple[EstimateInput, float | None]:
-    """`AgentEstimator.step` of kind linkstate for the whole fleet at once, one eigen-solve per
-    distinct graph (agent.sim.shared), and the true λ2 of `truth` in the same batch."""
-    lam, complete, health, lam_true = shared_linkstate_estimate(
-        agents.shared, agents.views.xy, agents.views.stamp, frame,
-        agents.settings.max_age_frames, agents.state.released, LAMBDA2_SPLIT,
-        HEALTH_INCOMPLETE, HEALTH_DISCONNECTED, truth)
+def _linkstate_estimates(agents: _Agents, frame: int) -> EstimateInput:
+    """`AgentEstimator.step` of kind linkstate for the whole fleet at once (the same kernels,
+    batched: each view's λ2 exact below TRACK_FROM robots, tracked from there on)."""
+    released = agents.state.released
+    if agents.tracker is not None:
+        lam, complete, health = tracked_estimate(
+            agents.tracker, agents.views, frame, agents.settings.max_age_frames, released,
+            LAMBDA2_SPLIT, HEALTH_INCOMPLETE, HEALTH_DISCONNECTED)
+    else:
+        lam, complete, health = kernels.linkstate_estimate(
+            agents.views.xy, agents.views.stamp, frame, agents.settings.max_age_frames,
+            agents.p.rho1, agents.p.rho2, np.ascontiguousarray(released, dtype=np.bool_),
+            LAMBDA2_SPLIT, HEALTH_INCOMPLETE, HEALTH_DISCONNECTED)
     n = lam.shape[0]
-    est = EstimateInput(est=np.zeros((n, 5)), lam_hat=lam, advanced=np.ones(n, bool),
-                        agree=complete, health=health, settle=False)
-    return est, (None if truth is None else lam_true)
+    return EstimateInput(est=np.zeros((n, 5)), lam_hat=lam, advanced=np.ones(n, bool),
+                         agree=complete, health=health, settle=False)
 
 
 def _stack_estimates(parts: list[EstimateInput]) -> EstimateInput:
