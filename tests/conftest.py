@@ -20,7 +20,7 @@ def pytest_sessionstart(session):
     jit_cache.use_project_cache()  # the cache the agents' CLI uses, before numba is imported
     from fiedler.agent.sim import kernels  # the agent's kernels and the simulator's
 
-    kernels.warm()
+    kernels.warm(tracked=True)  # tests of large fleets too, before two workers race to compile
 
 
 # The tests that start fleets of processes (e2e: real-time or lockstep runs, netns labs; and

@@ -155,9 +155,10 @@ def deliver(step: int, arrive: np.ndarray, ring_tick: np.ndarray, ring_pos: np.n
                             view_xy[i, r, 1] = ring_vxy[slot, j, r, 1]
 
 
-def warm() -> None:
-    """Compile (or load from the cache) the agent's kernels and the simulator's."""
-    core_kernels.warm()
+def warm(tracked: bool = False) -> None:
+    """Compile (or load from the cache) the agent's kernels and the simulator's (tracked: also
+    the tracked λ2 of large views, core_kernels.warm)."""
+    core_kernels.warm(tracked)
     min_distance(np.zeros((3, 2)))
     det_m(np.zeros((3, 2)), 0.7, 2.3)
     ar = np.full((2, 2, 2), -1, dtype=np.int64)
