@@ -48,7 +48,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[16, 25, 36, 50, 100])
     ap.add_argument("--ticks", type=int, default=300)
     args = ap.parse_args()
-    kernels.warm()
+    kernels.warm(tracked=True)
     print("| robots | pose noise | tracked [µs] | exact [µs] | exact solves of the tracker |")
     print("|---|---|---|---|---|")
     for n in args.sizes:

@@ -104,7 +104,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.lambda2_tol is not None:
         linkstate.LAMBDA2_TOL = args.lambda2_tol
-    kernels.warm()
+    kernels.warm(tracked=True)
     if args.skip_formation:
         for shape in args.grid:
             grid(shape, args.grid_duration, args.grid_ticks, args.grid_cli, args.fleet_every)
