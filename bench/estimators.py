@@ -4,7 +4,8 @@
 
 Per-tick cost: one agent's estimator stage (AgentEstimator.step, i.e. merge of what arrived,
 λ2 of the view or one Yang round and its audit) plus the control tick, in thread CPU time,
-for an agent with 5 neighbours in a fleet of N (every robot in the view). Message: the
+for an agent with 5 neighbours in a fleet of N (every robot in the view, fresh, with 2 mm of
+pose noise each frame: from 32 robots on link state tracks λ2, docs/decisions.md §39). Message: the
 encoded AgentState record (agent.wire) with a full view. Release: `simulate` of every shipped
 config, each kind; with --run also a real-time `fiedler run` of each (from its MCAP).
 """
@@ -58,9 +59,14 @@ def tick_cost(n: int, kind: str, reps: int, audit: bool = True) -> tuple[float, 
         msgs[p] = ps.message(0, xy[p], 1.0, False)
     near = [p for p in peers if np.hypot(xy[p][0] - own[0], xy[p][1] - own[1]) < 2.3]
     samples = []
+    rng = np.random.default_rng(0)
+    base = np.array([xy[r] for r in cfg.robot_ids])
     for k in range(reps):
         for p in near:
             stage.receive(msgs[p], own)
+        if stage.needs_view:  # a fresh view of a fleet in motion: 2 mm of noise each frame
+            stage.view.stamp[0] = k
+            stage.view.xy[0] = base + rng.normal(0.0, 0.002, base.shape)
         t0 = time.thread_time_ns()
         est = stage.step(k, own, frozenset(near), True)
         agent_tick(np.array([*own, 0.0]), np.array(near), np.array([xy[p] for p in near]),

@@ -21,9 +21,12 @@ import pytest
 import yaml
 from fiedler.agent.cli.common import preflight
 from fiedler.agent.config import load_config, parse_config
-from fiedler.agent.core import kernels
+from fiedler.agent.core import exchange, kernels
+from fiedler.agent.core.exchange import AgentEstimator
 from fiedler.agent.core.graph import lambda2_of_positions, laplacian, weight_matrix
 from fiedler.agent.core.linkstate import LAMBDA2_TOL, TRACK_FROM, Lambda2Tracker
+from fiedler.agent.core.tick import initial_agent_state
+from fiedler.agent.params import agent_params, stage_settings
 from fiedler.agent.sim import simulator as sim
 from fiedler.agent.sim.scenarios import formation_grid
 from hypothesis import given, settings
@@ -183,3 +186,28 @@ def test_a_tracked_run_stays_with_the_exactly_solved_one(monkeypatch) -> None:
     assert a.released[-1].all() and b.released[-1].all()
     np.testing.assert_allclose(a.lambda2_hat, b.lambda2_hat, rtol=2 * LAMBDA2_TOL, atol=1e-12)
     np.testing.assert_allclose(a.pose, b.pose, rtol=0, atol=1e-6)
+
+
+def test_yangs_audit_tracks_the_reference_lambda2_of_a_large_view(monkeypatch) -> None:
+    """The audit's reference (λ2 of the agent's link-state view) is tracked as link state's is:
+    within the certified tolerance of eigvalsh, with the exact solve only at the first tick.
+    (Formation's six robots, tracked as from TRACK_FROM: the Yang gains of formation.yaml are
+    validated for its six, not for a 36-robot grid.)"""
+    monkeypatch.setattr(exchange, "TRACK_FROM", 6)
+    cfg = load_config(CONFIGS / "formation.yaml").with_overrides(
+        "test", estimator={"kind": "yang", "audit": True}, state_every=1)
+    rid = cfg.robot_ids[0]
+    params = agent_params(cfg, rid)
+    stage = AgentEstimator(params, cfg.robot_ids, stage_settings(cfg),
+                           initial_agent_state(params, cfg.seed).est)
+    assert stage.tracker is not None
+    base = np.array([[r.start.x, r.start.y] for r in cfg.robots])
+    rng = np.random.default_rng(2)
+    for k in range(40):
+        stage.view.xy[0] = base + np.array([0.001 * k, 0.0]) + rng.normal(0.0, 0.002, base.shape)
+        stage.view.stamp[0] = k
+        own = stage.view.xy[0, stage.index[rid]]
+        stage.step(k, (float(own[0]), float(own[1])), frozenset(), False)
+        exact = lambda2_of_positions(stage.view.xy[0], RHO1, RHO2)
+        _assert_certified(np.array([stage.lam_view]), np.array([exact]), 6)
+    assert stage.tracker.solves == 1

@@ -103,9 +103,10 @@ class AgentEstimator:
         self._view_index: dict[tuple[int, ...], list[int]] = {}  # view_ids → view rows
         # Yang without the audit uses nothing of the view: neither merge nor λ2 of it.
         self.needs_view = params.kind == "linkstate" or params.audit
-        # Large views: λ2 tracked from tick to tick within a certified LAMBDA2_TOL (issue 19).
+        # Large views (link state, or Yang's audit): λ2 tracked from tick to tick within a
+        # certified LAMBDA2_TOL (issue 19).
         self.tracker = (Lambda2Tracker(1, n, params.rho1, params.rho2)
-                        if params.kind == "linkstate" and n >= TRACK_FROM else None)
+                        if self.needs_view and n >= TRACK_FROM else None)
         self.book = RoundBook()
         self.round = 0
         self.est = np.asarray(est0, dtype=float).reshape(1, 5)
@@ -186,7 +187,9 @@ class AgentEstimator:
         if self.needs_view:  # the audit's reference
             fresh = fresh_entries(self.view, frame, self.s.max_age_frames)
             self.complete = bool(fresh.all())
-            self.lam_view = float(view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2)[0])
+            lam = (self.tracker(self.view.xy, fresh) if self.tracker is not None
+                   else view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2))
+            self.lam_view = float(lam[0])
         return self._yang_step(own_xy, alive)
 
     def _yang_step(self, own_xy: tuple[float, float], alive: set[int] | frozenset[int]
