@@ -75,3 +75,25 @@ def test_before_the_first_frame_every_view_is_parsed() -> None:
     loop._absorb({3: [state(3, 50.0)]}, [])
     assert loop.counters.views_skipped == 0
     assert loop.pending[0][0].view != ()
+
+
+def test_in_lockstep_a_peer_that_left_still_counts_at_the_frames_it_sent_states_for() -> None:
+    """A peer done with its last frame leaves (its liveliness ends) before a slower agent's
+    last tick; the simulator's agents use its last state there, so lockstep must too (a run of
+    section3_logdet ended 2.6e-4 off simulate when the leave dropped it a frame early). At the
+    first frame it has no state for, it is forgotten and avoided where it was last seen."""
+    loop = intake((0.0, 0.0))
+    loop.lockstep = True
+    loop.state_every = 1
+    loop.scope = None
+    loop.seen_xy = {}
+    loop.leaving = set()
+    loop._absorb({2: [state(2, 0.9)], 3: [state(3, 0.5)]}, [(3, False)])  # state, then gone
+    ids, xy, _, _, obstacles = loop._peer_arrays(6)  # uses the states of frame 5
+    assert ids.tolist() == [2, 3] and obstacles.shape[0] == 0
+    np.testing.assert_allclose(xy, [[0.9, 0.0], [0.5, 0.0]])
+    assert loop.counters.peers_left == 1 and 3 not in loop.peers.alive
+    loop._absorb({2: [state(2, 0.9, frame=6)]}, [])
+    ids, _, _, _, obstacles = loop._peer_arrays(7)  # frame 6: robot 3 sent nothing more
+    assert ids.tolist() == [2] and 3 not in loop.leaving
+    np.testing.assert_allclose(obstacles, [[0.5, 0.0]])  # its last place, avoided

@@ -461,11 +461,12 @@ def _certified_ritz(ei: np.ndarray, ej: np.ndarray, ew: np.ndarray, n_e: int, m:
 @numba.njit(cache=True)
 def _solve_and_reference(xy: np.ndarray, include: np.ndarray, b: int, idx: np.ndarray, m: int,
                          rho1: float, rho2: float, vec: np.ndarray, ref_xy: np.ndarray,
-                         ref_include: np.ndarray, ref_lam: np.ndarray, a: np.ndarray,
-                         hv: np.ndarray) -> float:
+                         ref_include: np.ndarray, ref_lam: np.ndarray) -> float:
     """view_lambda2's exact solve of view b (the same bits), plus λ3, λ4 and the vectors
     (inverse iteration on the tridiagonal, back through the reflectors) as its reference."""
     n = include.shape[1]
+    a = np.empty((m, m))
+    hv = np.empty((m, m))
     hb = np.empty(m)
     p = np.empty(m)
     d = np.empty(m)
@@ -513,8 +514,6 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
     """
     n_b, n = include.shape
     out = np.zeros(n_b)
-    a = np.empty((n, n))
-    hv = np.empty((n, n))
     idx = np.empty(n, dtype=np.int64)
     cap = max(n * (n - 1) // 2, 1)
     ei = np.empty(cap, dtype=np.int64)
@@ -554,7 +553,7 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
                             vec[b, c, idx[i]] = xs[i, c]
                     continue
         out[b] = _solve_and_reference(xy, include, b, idx, m, rho1, rho2, vec, ref_xy,
-                                      ref_include, ref_lam, a, hv)
+                                      ref_include, ref_lam)
         solved[b] = True
     return out
 

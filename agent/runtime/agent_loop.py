@@ -10,7 +10,8 @@ Per mocap frame n (docs/runtime.md, "Agent"):
 1. decode and validate the own pose; occluded / invalid / absent → publish a zero command;
 2. drop neighbour states by the age policy: a peer state computed from mocap frame f is used
    at frame n only if n − f ≤ round(neighbor_max_age_s · rate_hz) (counter `stale_dropped`);
-   peers whose liveliness token disappeared are forgotten at once (counter `peers_left`);
+   peers whose liveliness token disappeared are forgotten at once (counter `peers_left`),
+   in lockstep at the first frame they have no state for (their last ones still count);
 3. lockstep only: wait (with a deadline) until every live peer's state of frame f is in, f
    the last frame before n on which states are sent (n − 1 when cfg.state_every is 1), and
    use exactly that one (the simulator's one-tick-old information);
@@ -153,6 +154,10 @@ class AgentLoop:
         self.rejects = wire.RejectCounter()
         self.counters = AgentCounters()
         self.peers = PeerBook()
+        # Lockstep: peers whose liveliness ended but whose last states are still to be used at
+        # their frames, as the simulator's agents use them (a peer done with its last frame
+        # leaves before a slower agent's last tick): forgotten at the first frame they lack.
+        self.leaving: set[int] = set()
         self.max_age_frames = max(1, round(cfg.runtime.neighbor_max_age_s * cfg.rate_hz))
         self.state_every = cfg.state_every
         self.seq = 0
@@ -335,11 +340,14 @@ class AgentLoop:
                 continue
             if up and rid not in self.peers.alive:
                 self.peers.alive.add(rid)
+                self.leaving.discard(rid)
                 self.counters.peers_joined += 1
             elif not up and rid in self.peers.alive:
                 self.peers.alive.discard(rid)
-                self.peers.forget(rid)
-                self.stage.forget(rid)
+                if self.lockstep:
+                    self.leaving.add(rid)
+                else:
+                    self._forget_peer(rid)
                 self.counters.peers_left += 1
                 log.info("agent %d: peer %d left", self.rid, rid)
         # A sender this far from where we stood at the last frame is out of the stage's reach
@@ -357,19 +365,23 @@ class AgentLoop:
                 rec, reason = wire.decode(data, wire.MsgType.AGENT_STATE, rid, self.known, near)
                 if rec is None:
                     self.rejects.add("agent_state", reason or "unknown")
-                elif rid in self.peers.alive:
+                elif rid in self.peers.alive or rid in self.leaving:
                     assert isinstance(rec, wire.AgentState)
                     self.peers.add(rec)
                     skipped = near is not None and not rec.view and wire.state_view_count(data) > 0
                     self.counters.views_skipped += skipped
                     self.pending.append((rec, data if skipped else None))
 
+    def _forget_peer(self, rid: int) -> None:
+        self.peers.forget(rid)
+        self.stage.forget(rid)
+
     def _note_no_state(self, rid: int, out: bytes) -> None:
         """Lockstep: a peer's Output without a state on the peers' key is its word that it has
         no state for that frame (it had no pose: _accept_frame), so nobody waits for one."""
         cmd = wire.output_part(out, wire.MsgType.COMMAND)
         rec = None if cmd is None else wire.decode(cmd, wire.MsgType.COMMAND, rid, self.known)[0]
-        if isinstance(rec, wire.Command) and rid in self.peers.alive:
+        if isinstance(rec, wire.Command) and (rid in self.peers.alive or rid in self.leaving):
             self.peers.has_none(rid, rec.frame)
 
     def _on_frame(self, data: bytes, t_recv: float) -> None:
@@ -430,7 +442,7 @@ class AgentLoop:
         t0 = time.perf_counter()
         own_xy = (rec.x, rec.y)
         self._feed_stage(n, own_xy)
-        estimate = self.stage.step(n, own_xy, frozenset(self.peers.alive),
+        estimate = self.stage.step(n, own_xy, frozenset(self.peers.alive | self.leaving),
                                    bool(self.state.released[0]))
         out = agent_tick(
             np.array([rec.x, rec.y, rec.theta]), ids, xy, est, self.params, self.state,
@@ -575,9 +587,12 @@ class AgentLoop:
         xy: list[tuple[float, float]] = []
         est: list[tuple[float, ...]] = []
         age = 0
-        for rid in sorted(self.peers.alive):
+        for rid in sorted(self.peers.alive | self.leaving):
             if self.lockstep:
                 st = self.peers.at_frame(rid, self._state_frame(n))
+                if st is None and rid in self.leaving:
+                    self.leaving.discard(rid)
+                    self._forget_peer(rid)
             else:
                 st = self.peers.latest(rid)
                 if st is not None and n - st.frame > self.max_age_frames:
