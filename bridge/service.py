@@ -356,11 +356,11 @@ class BridgeService:
             n = self.sim.steps  # the true pose published is that of frame n
             if self.mocap_frame < n:
                 return  # frame n not out yet
-            cmd = self.last_cmd
             own = self._frame_cmds.pop(n, None)
             if own is not None:
                 v, om = own.v, own.omega
             else:
+                cmd = self.last_cmd
                 with self.cond:
                     agent_alive = self._agent_alive
                 waited = now - self._frame_seen_mono(n, now)

@@ -94,6 +94,7 @@ def test_in_lockstep_a_peer_that_left_still_counts_at_the_frames_it_sent_states_
     np.testing.assert_allclose(xy, [[0.9, 0.0], [0.5, 0.0]])
     assert loop.counters.peers_left == 1 and 3 not in loop.peers.alive
     loop._absorb({2: [state(2, 0.9, frame=6)]}, [])
-    ids, _, _, _, obstacles = loop._peer_arrays(7)  # frame 6: robot 3 sent nothing more
+    loop._retire_departed(6)  # frame 6: robot 3 sent nothing more
+    ids, _, _, _, obstacles = loop._peer_arrays(7)
     assert ids.tolist() == [2] and 3 not in loop.leaving
     np.testing.assert_allclose(obstacles, [[0.5, 0.0]])  # its last place, avoided

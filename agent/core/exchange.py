@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from fiedler.agent.core import kernels
 from fiedler.agent.core.estimator import consensus_weights, round_ticks
 from fiedler.agent.core.linkstate import (
     TRACK_FROM,
@@ -31,7 +30,7 @@ from fiedler.agent.core.linkstate import (
     Lambda2Tracker,
     LinkView,
     fresh_entries,
-    tracked_estimate,
+    stage_estimate,
     view_lambda2,
 )
 from fiedler.agent.core.rounds import RoundBook, RoundData
@@ -170,15 +169,9 @@ class AgentEstimator:
         self.view.stamp[0, k] = frame
         self._stamps = self.view.stamp[0].tolist()
         if self.p.kind == "linkstate":
-            if self.tracker is not None:
-                lam, complete, health = tracked_estimate(
-                    self.tracker, self.view, frame, self.s.max_age_frames, np.array([released]),
-                    LAMBDA2_SPLIT, HEALTH_INCOMPLETE, HEALTH_DISCONNECTED)
-            else:
-                lam, complete, health = kernels.linkstate_estimate(
-                    self.view.xy, self.view.stamp, frame, self.s.max_age_frames, self.p.rho1,
-                    self.p.rho2, np.array([released]), LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
-                    HEALTH_DISCONNECTED)
+            lam, complete, health = stage_estimate(
+                self.tracker, self.view, frame, self.s.max_age_frames, self.p.rho1, self.p.rho2,
+                np.array([released]), LAMBDA2_SPLIT, HEALTH_INCOMPLETE, HEALTH_DISCONNECTED)
             self.lam_view, self.complete = float(lam[0]), bool(complete[0])
             return EstimateInput(
                 est=self.est, lam_hat=lam, advanced=np.ones(1, bool), agree=complete,

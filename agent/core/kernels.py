@@ -267,9 +267,9 @@ def warm(tracked: bool = False) -> None:
     view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
     linkstate_estimate(np.zeros((1, 3, 2)), np.zeros((1, 3), dtype=np.int64), 0, 1, 0.7, 2.3,
                        np.zeros(1, dtype=np.bool_), 1e-6, 16, 32)
-    five = np.array([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0], [1.5, 0.0], [2.0, 0.0]]])
     if not tracked:
         return
+    five = np.array([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0], [1.5, 0.0], [2.0, 0.0]]])
     state = (np.zeros((1, TRACK_BLOCK, 5)), np.zeros((1, 5, 2)), np.zeros((1, 5), dtype=np.bool_),
              np.full((1, 2), -1.0), np.zeros(1, dtype=np.bool_))
     for _ in range(2):  # the full solve, then a tracked one

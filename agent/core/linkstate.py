@@ -116,10 +116,17 @@ class Lambda2Tracker:
         return lam
 
 
-def tracked_estimate(tracker: Lambda2Tracker, view: LinkView, frame: int, max_age: int,
-                     released: BoolArray, split: float, bit_incomplete: int,
-                     bit_disconnected: int) -> tuple[FloatArray, BoolArray, IntArray]:
-    """kernels.linkstate_estimate (the link-state stage of B agents) with tracked λ2."""
+def stage_estimate(tracker: Lambda2Tracker | None, view: LinkView, frame: int, max_age: int,
+                   rho1: float, rho2: float, released: BoolArray, split: float,
+                   bit_incomplete: int, bit_disconnected: int
+                   ) -> tuple[FloatArray, BoolArray, IntArray]:
+    """The link-state stage of B agents: λ2 of each fresh view, whether it is complete, and the
+    health bits (incomplete before the first release, disconnected when λ2 ≤ split). Without a
+    tracker, kernels.linkstate_estimate solves each view exactly; with one, λ2 is tracked."""
+    released = np.ascontiguousarray(released, dtype=np.bool_)
+    if tracker is None:
+        return kernels.linkstate_estimate(view.xy, view.stamp, frame, max_age, rho1, rho2,
+                                          released, split, bit_incomplete, bit_disconnected)
     include = fresh_entries(view, frame, max_age)
     complete = include.all(axis=1)
     lam = tracker(view.xy, include)

@@ -376,6 +376,17 @@ class AgentLoop:
         self.peers.forget(rid)
         self.stage.forget(rid)
 
+    def _heard(self) -> set[int]:
+        """The peers whose states count: the live ones and, in lockstep, those leaving."""
+        return self.peers.alive | self.leaving if self.leaving else self.peers.alive
+
+    def _retire_departed(self, frame: int) -> None:
+        """Lockstep: a peer that left is forgotten at the first state frame it has no state
+        for (from then on it is an obstacle where it was last seen)."""
+        for rid in [r for r in self.leaving if self.peers.at_frame(r, frame) is None]:
+            self.leaving.discard(rid)
+            self._forget_peer(rid)
+
     def _note_no_state(self, rid: int, out: bytes) -> None:
         """Lockstep: a peer's Output without a state on the peers' key is its word that it has
         no state for that frame (it had no pose: _accept_frame), so nobody waits for one."""
@@ -399,6 +410,7 @@ class AgentLoop:
         stale = not self.lockstep and self._stale(rec, t_recv)
         if self.lockstep:
             self._wait_for_peers(self._state_frame(n))
+            self._retire_departed(self._state_frame(n))
         ids, xy, est, age, obstacles = self._peer_arrays(n)
         out = self._tick(rec, ids, xy, est, obstacles)
         v, om = self._command(out, n, stale)
@@ -442,7 +454,7 @@ class AgentLoop:
         t0 = time.perf_counter()
         own_xy = (rec.x, rec.y)
         self._feed_stage(n, own_xy)
-        estimate = self.stage.step(n, own_xy, frozenset(self.peers.alive | self.leaving),
+        estimate = self.stage.step(n, own_xy, frozenset(self._heard()),
                                    bool(self.state.released[0]))
         out = agent_tick(
             np.array([rec.x, rec.y, rec.theta]), ids, xy, est, self.params, self.state,
@@ -587,12 +599,9 @@ class AgentLoop:
         xy: list[tuple[float, float]] = []
         est: list[tuple[float, ...]] = []
         age = 0
-        for rid in sorted(self.peers.alive | self.leaving):
+        for rid in sorted(self._heard()):
             if self.lockstep:
                 st = self.peers.at_frame(rid, self._state_frame(n))
-                if st is None and rid in self.leaving:
-                    self.leaving.discard(rid)
-                    self._forget_peer(rid)
             else:
                 st = self.peers.latest(rid)
                 if st is not None and n - st.frame > self.max_age_frames:

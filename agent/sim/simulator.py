@@ -28,7 +28,7 @@ from fiedler.agent.core.linkstate import (
     Lambda2Tracker,
     LinkView,
     empty_views,
-    tracked_estimate,
+    stage_estimate,
 )
 from fiedler.agent.core.tick import (
     HEALTH_DISCONNECTED,
@@ -488,16 +488,10 @@ def _publish(wire: _Wire, step: int, measured: FloatArray, agents: _Agents, out:
 def _linkstate_estimates(agents: _Agents, frame: int) -> EstimateInput:
     """`AgentEstimator.step` of kind linkstate for the whole fleet at once (the same kernels,
     batched: each view's λ2 exact below TRACK_FROM robots, tracked from there on)."""
-    released = agents.state.released
-    if agents.tracker is not None:
-        lam, complete, health = tracked_estimate(
-            agents.tracker, agents.views, frame, agents.settings.max_age_frames, released,
-            LAMBDA2_SPLIT, HEALTH_INCOMPLETE, HEALTH_DISCONNECTED)
-    else:
-        lam, complete, health = kernels.linkstate_estimate(
-            agents.views.xy, agents.views.stamp, frame, agents.settings.max_age_frames,
-            agents.p.rho1, agents.p.rho2, np.ascontiguousarray(released, dtype=np.bool_),
-            LAMBDA2_SPLIT, HEALTH_INCOMPLETE, HEALTH_DISCONNECTED)
+    lam, complete, health = stage_estimate(
+        agents.tracker, agents.views, frame, agents.settings.max_age_frames, agents.p.rho1,
+        agents.p.rho2, agents.state.released, LAMBDA2_SPLIT, HEALTH_INCOMPLETE,
+        HEALTH_DISCONNECTED)
     n = lam.shape[0]
     return EstimateInput(est=np.zeros((n, 5)), lam_hat=lam, advanced=np.ones(n, bool),
                          agree=complete, health=health, settle=False)
