@@ -561,7 +561,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
         from fiedler.agent.runtime.agent_loop import warm_up
 
         if not jit_cache.is_warm(key):  # say what the wait is for before it starts
-            console.print("compiling the tick for this checkout (once; up to ~10 s) …")
+            console.print("compiling the tick for this checkout (once; ~10–20 s) …")
         warm_s = warm_up(cfg)
         jit_cache.mark_warm(key)
         if warm_s > 2.0:
