@@ -43,6 +43,7 @@ from fiedler.agent.core.health import (  # noqa: F401  (re-exported: tick's publ
     health_event,
     health_names,
 )
+from fiedler.agent.core.record import record
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
@@ -147,7 +148,7 @@ class TickParams:
         return replace(self, v_sign=-1.0)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AgentState:
     """What an agent carries from one tick to the next (batched over B agents)."""
 
@@ -173,7 +174,7 @@ def initial_agent_state(params: TickParams, seed: int) -> AgentState:
     )
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class FleetDiagnostics:
     """Per-agent diagnostics of one tick, batched (arrays of length B)."""
 
@@ -196,7 +197,7 @@ class FleetDiagnostics:
     packed: FloatArray | None = None  # (B, kernels.N_OUT): the rows the fields above slice
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EstimateInput:
     """What an estimator stage (Yang rounds or link state) hands the control step, batched.
 
@@ -214,7 +215,7 @@ class EstimateInput:
     settle: bool | BoolArray = True  # False: no settling window needed (link state; per agent)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class FleetOutput:
     v: FloatArray  # (B,) [m/s]
     omega: FloatArray  # (B,) [rad/s]
@@ -223,7 +224,7 @@ class FleetOutput:
     diag: FleetDiagnostics
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Diagnostics:
     """One agent's diagnostics of one tick (published on its diagnostics channel)."""
 
@@ -245,7 +246,7 @@ class Diagnostics:
     health: int = 0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class TickOutput:
     v: float  # [m/s]
     omega: float  # [rad/s]
@@ -410,7 +411,7 @@ def _fleet_tick(
     return _TickCore(out, new_state, lam_hat, lam_used, own_ok, est_reset, trusted, health)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class _TickCore:
     """What _fleet_tick computes: the kernel's packed rows (B, kernels.N_OUT) and the rest."""
 

@@ -46,6 +46,7 @@ from enum import IntEnum
 from typing import Any
 
 import numpy as np
+from fiedler.agent.core.record import record
 from fiedler.agent.net.plain_json import json_clean
 
 MAGIC = b"FD"
@@ -78,7 +79,7 @@ class MsgType(IntEnum):
 _HEADS = {t: HEADER.pack(MAGIC, VERSION, int(t)) for t in MsgType}  # packed once
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class MocapPose:
     """One robot in one mocap frame. occluded: no pose (x, y, theta are NaN on the wire).
 
@@ -96,7 +97,7 @@ class MocapPose:
     occluded: bool = False
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AgentState:
     """What an agent tells its peers after its tick of mocap frame `frame`.
 
@@ -123,7 +124,7 @@ class AgentState:
     view: tuple[tuple[int, int, float, float], ...] = ()  # link state: (id, stamp, x, y)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Command:
     """(v [m/s], ω [rad/s]) for one robot, computed from mocap frame `frame`."""
 
@@ -136,7 +137,7 @@ class Command:
     omega: float
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class TruePose:
     """Simulated ground truth of a loopback robot after `step` integration steps.
 
@@ -180,7 +181,7 @@ class Status:
     body: dict[str, Any]
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Diag:
     """An agent's per-tick diagnostics (fields of agent.tick.Diagnostics, JSON)."""
 
@@ -522,7 +523,7 @@ def decode(
 Decoded = tuple["Record | None", "str | None"]
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class _Check:
     """What a record's body is checked against: the key's id, the fleet, the view's reach."""
 
