@@ -23,7 +23,27 @@ def json_clean(value: Any) -> Any:
     fields. Anything else becomes a float if it has one (Decimal, Fraction), else its `str()`,
     so that one odd field cannot stop a status or a recording.
     """
-    if value is None or isinstance(value, bool | str):
+    kind = type(value)  # exact types first: these bodies are mostly floats, dicts, tuples
+    if kind is float:
+        return value if math.isfinite(value) else None
+    if kind is bool or kind is str or kind is int or value is None:
+        return value
+    if kind is dict:
+        return {k if type(k) is str else str(k): json_clean(v) for k, v in value.items()}
+    if kind is tuple or kind is list:
+        return [json_clean(v) for v in value]
+    names = _FIELD_NAMES.get(kind)
+    if names is not None:
+        return {name: json_clean(getattr(value, name)) for name in names}
+    return _json_clean_other(value)
+
+
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+"""Field names of the dataclasses met so far (dataclasses.fields builds its tuple per call)."""
+
+
+def _json_clean_other(value: Any) -> Any:
+    if isinstance(value, bool | str):  # subclasses of the exact types above
         return value
     if isinstance(value, float | np.floating):  # before int: the common case in these bodies
         f = float(value)
@@ -37,7 +57,8 @@ def json_clean(value: Any) -> Any:
     if isinstance(value, Mapping):
         return {str(k): json_clean(v) for k, v in value.items()}
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: json_clean(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        names = _FIELD_NAMES[type(value)] = tuple(f.name for f in dataclasses.fields(value))
+        return {name: json_clean(getattr(value, name)) for name in names}
     if isinstance(value, np.ndarray):
         return json_clean(value.tolist())
     if isinstance(value, list | tuple):
