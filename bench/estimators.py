@@ -74,9 +74,7 @@ def tick_cost(n: int, kind: str, reps: int, audit: bool = True) -> tuple[float, 
         samples.append((time.thread_time_ns() - t0) / 1e3)
     m = stage.message(0, own, 1.0, True)
     rec = wire.AgentState(rid, 1, 0, 0.0, 0.0, own[0], own[1], 0.0, (0.0,) * 5, 1.0, True,
-                          m.round, m.round_xy, m.round_est, m.prev_xy, m.prev_est,
-                          tuple(zip(m.view_ids, m.view_stamp, *zip(*m.view_xy, strict=True),
-                                    strict=True)))
+                          m.round, m.round_xy, m.round_est, m.prev_xy, m.prev_est, m.view)
     return statistics.median(samples), len(wire.encode(rec))
 
 

@@ -167,13 +167,12 @@ def test_an_accepted_mutated_state_never_breaks_the_estimator_stage(case):
         return
     from fiedler.agent.config import ExperimentConfig
     from fiedler.agent.params import agent_params, stage_settings
-    from fiedler.agent.runtime.agent_loop import _peer_message
 
     cfg = ExperimentConfig.model_validate({"name": "fuzz", "robots": [
         {"id": i, "start": {"x": 0.8 * i, "y": 0.0, "theta_deg": 0.0}, "goal": [0.8 * i, 0.0]}
         for i in (1, 2, 3)]})
     params = agent_params(cfg, 1)
     stage = AgentEstimator(params, cfg.robot_ids, stage_settings(cfg), np.zeros(5))
-    stage.receive(_peer_message(rec), (0.8, 0.0))
+    stage.receive(rec, (0.8, 0.0))  # as the agent hands it over: the decoded record itself
     est = stage.step(rec.frame + 1, (0.8, 0.0), frozenset({2}), False)
     assert est is not None

@@ -33,6 +33,7 @@ from fiedler.agent.core.linkstate import (
     stage_estimate,
     view_lambda2,
 )
+from fiedler.agent.core.record import record
 from fiedler.agent.core.rounds import RoundBook, RoundData
 from fiedler.agent.core.tick import (
     HEALTH_AUDIT,
@@ -52,7 +53,7 @@ STALE_ROUNDS = 10  # rounds after a late one during which the estimate stays fla
 LAMBDA2_SPLIT = 1e-6  # λ2 at or below this: the graph is split (a meaningful tolerance)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class PeerMessage:
     """What an agent sends with its state after a tick (the wire schema encodes it)."""
 
@@ -67,9 +68,9 @@ class PeerMessage:
     round_est: Est  # s(r)
     prev_xy: tuple[float, float]  # x(r − 1)
     prev_est: Est  # s(r − 1)
-    view_ids: tuple[int, ...]  # the link-state view: robots with a known entry
-    view_xy: tuple[tuple[float, float], ...]
-    view_stamp: tuple[int, ...]
+    # The link-state view, one (robot id, stamp, x, y) per robot with a known entry: the
+    # wire's layout, so a decoded AgentState (agent/net/wire.py) is a PeerMessage as it is.
+    view: tuple[tuple[int, int, float, float], ...]
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,7 +100,6 @@ class AgentEstimator:
         n = len(self.ids)
         self.view = LinkView(np.zeros((1, n, 2)), np.full((1, n), UNKNOWN, dtype=np.int64))
         self._stamps: list[int] = [UNKNOWN] * n  # view.stamp[0] as a list (receive's compares)
-        self._view_index: dict[tuple[int, ...], list[int]] = {}  # view_ids → view rows
         # Yang without the audit uses nothing of the view: neither merge nor λ2 of it.
         self.needs_view = params.kind == "linkstate" or params.audit
         # Large views (link state, or Yang's audit): λ2 tracked from tick to tick within a
@@ -123,26 +123,25 @@ class AgentEstimator:
 
     # -- receiving --------------------------------------------------------------------------
     def receive(self, msg: PeerMessage, own_xy: tuple[float, float] | None) -> bool:
-        """Take one peer message; False when it was ignored (sender out of reach)."""
+        """Take one peer message; False when it was ignored (sender out of reach).
+
+        Anything with PeerMessage's fields will do: the agent hands over the wire's decoded
+        AgentState as it is (no copy per message)."""
         if msg.robot_id == self.rid or msg.robot_id not in self.index:
             return False
         if own_xy is not None and np.hypot(msg.x - own_xy[0], msg.y - own_xy[1]) >= self.reach:
             self.book.saw(msg.robot_id, msg.x, msg.y)  # known, and not a neighbour to wait for
             return False
-        if msg.view_ids and self.needs_view:
-            idx = self._view_index.get(msg.view_ids)
-            if idx is None:
-                if len(self._view_index) > 64:  # ids of messages from another fleet config
-                    self._view_index.clear()
-                idx = self._view_index[msg.view_ids] = [self.index.get(i, -1)
-                                                        for i in msg.view_ids]
+        if msg.view and self.needs_view:
+            index = self.index
             known = self._stamps  # a list mirror of view.stamp[0]: cheap compares per entry
             vxy, vst = self.view.xy[0], self.view.stamp[0]
-            for i, stamp, xy in zip(idx, msg.view_stamp, msg.view_xy, strict=True):
+            for vid, stamp, x, y in msg.view:
+                i = index.get(vid, -1)
                 if i >= 0 and stamp > known[i]:
                     known[i] = stamp
                     vst[i] = stamp
-                    vxy[i] = xy
+                    vxy[i] = (x, y)
         if self.p.kind == "yang":
             r = msg.round
             self.book.add(msg.robot_id, r, RoundData(*msg.round_xy, msg.round_est))
@@ -279,9 +278,7 @@ class AgentEstimator:
             round_est=tuple(self.est[0].tolist()),  # type: ignore[arg-type]
             prev_xy=(float(pxy[0]), float(pxy[1])),
             prev_est=tuple(self.prev_est[0].tolist()),  # type: ignore[arg-type]
-            view_ids=tuple(ids[i] for i in known),
-            view_xy=tuple((vxy[i][0], vxy[i][1]) for i in known),
-            view_stamp=tuple(stamps[i] for i in known),
+            view=tuple((ids[i], stamps[i], vxy[i][0], vxy[i][1]) for i in known),
         )
 
 

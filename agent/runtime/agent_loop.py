@@ -35,7 +35,7 @@ import numpy as np
 import zenoh
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
-from fiedler.agent.core.exchange import AgentEstimator, PeerMessage, peer_scope
+from fiedler.agent.core.exchange import AgentEstimator, peer_scope
 from fiedler.agent.core.tick import agent_tick, health_names, initial_agent_state
 from fiedler.agent.net import wire
 from fiedler.agent.net.plain_json import json_clean
@@ -103,6 +103,9 @@ def warm_up(cfg: ExperimentConfig) -> float:
 
 class AgentLoop:
     """One agent: owns its publishers and runs the tick on the calling thread."""
+
+    # (obstacles, states used, their arrays) of the last frame, reused by _peer_arrays
+    _last_arrays: tuple[list[Any], list[wire.AgentState], tuple[np.ndarray, ...]] | None = None
 
     def __init__(
         self,
@@ -501,9 +504,7 @@ class AgentLoop:
             state_msg = wire.encode(wire.AgentState(
                 self.rid, self.seq, n, rec.t_capture, now, rec.x, rec.y, rec.theta,
                 est_out, m.lambda2_hat, released, m.round, m.round_xy,  # type: ignore[arg-type]
-                m.round_est, m.prev_xy, m.prev_est,
-                tuple(zip(m.view_ids, m.view_stamp, *zip(*m.view_xy, strict=True),
-                          strict=True)) if m.view_ids else (),
+                m.round_est, m.prev_xy, m.prev_est, m.view,
             ))
         diag_msg = None
         # Diagnostics (JSON) at diag_hz, not every frame: they are for people and logs, and
@@ -595,13 +596,12 @@ class AgentLoop:
         self, n: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, np.ndarray]:
         """Peers usable at frame n (id order) and the obstacles: last known places of the rest."""
-        ids: list[int] = []
-        xy: list[tuple[float, float]] = []
-        est: list[tuple[float, ...]] = []
+        used: list[wire.AgentState] = []
         age = 0
+        state_frame = self._state_frame(n) if self.lockstep else 0
         for rid in sorted(self._heard()):
             if self.lockstep:
-                st = self.peers.at_frame(rid, self._state_frame(n))
+                st = self.peers.at_frame(rid, state_frame)
             else:
                 st = self.peers.latest(rid)
                 if st is not None and n - st.frame > self.max_age_frames:
@@ -609,24 +609,34 @@ class AgentLoop:
                     st = None
             if st is None:
                 continue
-            ids.append(rid)
-            xy.append((st.x, st.y))
-            est.append(st.est)
+            used.append(st)
             age = max(age, n - st.frame)
         # Obstacles: the robots not used, where the mocap last saw them (a peer's last state
         # would be a ghost of where it stood). Scoped, that is every robot not heard; else the
         # peers once heard (a dead agent's robot, stopped by its bridge, stays avoided).
-        used = {*ids, self.rid}
+        ids = [st.robot_id for st in used]
+        used_ids = {*ids, self.rid}
         cand = {*self.peers.last_xy, *self.seen_xy} if self.scope is not None \
             else set(self.peers.last_xy)
-        ghosts = [self.seen_xy.get(r) or self.peers.last_xy[r] for r in sorted(cand - used)]
-        return (
+        ghosts = [self.seen_xy.get(r) or self.peers.last_xy[r] for r in sorted(cand - used_ids)]
+        # The same states and obstacles as at the last frame (most frames: a peer sends a
+        # state every state_every frames) give the same arrays: built once, not every frame.
+        last = self._last_arrays
+        if last is not None and last[0] == ghosts and len(last[1]) == len(used) \
+                and all(a is b for a, b in zip(last[1], used, strict=True)):
+            ids_a, xy_a, est_a, ghosts_a = last[2]
+            return ids_a, xy_a, est_a, age, ghosts_a
+        arrays = (
             np.array(ids, dtype=int),
-            np.array(xy, dtype=float).reshape(-1, 2),
-            np.array(est, dtype=float).reshape(-1, 5),
-            age,
+            np.array([(st.x, st.y) for st in used], dtype=float).reshape(-1, 2),
+            np.array([st.est for st in used], dtype=float).reshape(-1, 5),
             np.array(ghosts, dtype=float).reshape(-1, 2),
         )
+        # Shared by the frames that reuse them: the core never writes its inputs (and kept
+        # writeable, as the warm-up compiled the kernels for: numba types a read-only array
+        # apart, and would compile again at the first frame).
+        self._last_arrays = (ghosts, used, arrays)
+        return arrays[0], arrays[1], arrays[2], age, arrays[3]
 
     def _put_last_out(self) -> None:
         """An Output with a state goes to the peers' key, one without to the bridge's only."""
@@ -657,7 +667,7 @@ class AgentLoop:
                 assert isinstance(full, wire.AgentState)
                 st = full
                 self.counters.views_redecoded += 1
-            self.stage.receive(_peer_message(st), own_xy)
+            self.stage.receive(st, own_xy)  # a decoded AgentState is a PeerMessage
         self.pending = keep
         self.own_xy = own_xy
 
@@ -723,14 +733,3 @@ class AgentLoop:
             self.pub_status.put(wire.encode(wire.Status(f"agent-{self.rid}", self.status_body())))
         except ValueError as err:
             log.warning("status not published: %s", err)
-
-
-def _peer_message(st: wire.AgentState) -> PeerMessage:
-    """The estimator stage's view of a decoded AgentState record."""
-    ids, stamps, xs, ys = zip(*st.view, strict=True) if st.view else ((), (), (), ())
-    return PeerMessage(
-        robot_id=st.robot_id, frame=st.frame, x=st.x, y=st.y, lambda2_hat=st.lambda2_hat,
-        released=st.released, round=st.round, round_xy=st.round_xy, round_est=st.round_est,
-        prev_xy=st.prev_xy, prev_est=st.prev_est,
-        view_ids=ids, view_xy=tuple(zip(xs, ys, strict=True)), view_stamp=stamps,
-    )

@@ -139,6 +139,9 @@ class PeerBook:
     # Lockstep: the last few state frames for which each peer said it has no state (no pose of
     # its own that frame: occluded or rejected by the mocap's gate), so nobody waits for one.
     no_state: dict[int, deque[int]] = field(default_factory=dict)
+    # The state of the highest frame in each peer's slot: `latest`, kept as states come in
+    # (about one a frame) instead of searched for on every frame for every peer.
+    newest: dict[int, wire.AgentState] = field(default_factory=dict)
 
     def add(self, st: wire.AgentState) -> None:
         slot = self.states.setdefault(st.robot_id, deque(maxlen=PEER_HISTORY))
@@ -147,10 +150,12 @@ class PeerBook:
         if slot and any(s.frame == st.frame for s in slot):
             return  # a re-publication (lockstep stall recovery)
         slot.append(st)
+        self.newest[st.robot_id] = max(slot, key=_FRAME)
         self.last_xy[st.robot_id] = (st.x, st.y)
 
     def forget(self, rid: int) -> None:
         self.states.pop(rid, None)
+        self.newest.pop(rid, None)
         self.no_state.pop(rid, None)
 
     def settled(self, rid: int, frame: int) -> bool:
@@ -168,5 +173,4 @@ class PeerBook:
         return None
 
     def latest(self, rid: int) -> wire.AgentState | None:
-        slot = self.states.get(rid)
-        return max(slot, key=_FRAME) if slot else None
+        return self.newest.get(rid)
