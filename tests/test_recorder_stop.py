@@ -71,3 +71,68 @@ def test_a_recorder_behind_its_channel_stops_and_writes_its_footer(
         summary = make_reader(f).get_summary()  # the stock reader: needs the footer
     assert summary is not None and summary.statistics is not None
     assert summary.statistics.message_count > 0
+
+
+def _record_frames(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, frames: int,
+                   leave: bool) -> tuple[bool, dict[str, int]]:
+    """A real recorder hears `frames` MocapFrames from an outside session that holds the
+    mocap's liveliness token, then is asked to stop, with that token gone (leave) or still
+    declared. The drain after a stop is made a minute long, so only the early end can end it
+    within the join below. Returns (the recorder ended, its counts)."""
+    monkeypatch.setattr(rec_mod, "STOP_DRAIN_S", 60.0)
+    monkeypatch.setattr(rec_mod, "STOP_DRAIN_MAX_S", 60.0)
+    cfg = load_config(CONFIG)
+    keys = wire.KeySpace(f"quiet{time.monotonic_ns()}")
+    ep = transport.tcp_endpoint(transport.free_tcp_ports(1)[0])
+    stop = threading.Event()
+    rs = zenoh.open(plain_config(listen=[ep]))
+    mocap = zenoh.open(plain_config(listen=[], connect=[ep]))
+    recorder = rec_mod.Recorder(rs, keys, cfg, tmp_path / "quiet.mcap", stop=stop)
+    worker = threading.Thread(target=recorder.run, daemon=True)
+    try:
+        token = mocap.liveliness().declare_token(keys.alive("mocap", "0"))
+        worker.start()
+        while recorder.counts.get("event.join", 0) < 1:  # the recorder hears the mocap
+            time.sleep(0.01)
+        pub = mocap.declare_publisher(keys.mocap)
+        for frame in range(frames):
+            pub.put(wire.encode_mocap_frame([wire.encode(wire.MocapPose(
+                1, frame, frame * 0.01, time.time(), 0.0, 0.0, 0.0))]))
+            time.sleep(0.002)
+        if leave:  # as `fiedler run` does: every other process has ended before the recorder
+            token.undeclare()
+            mocap.close()
+        stop.set()
+        # 10 s: 100 times the quiet window, a sixth of the drain it would otherwise wait
+        worker.join(10.0)
+        ended = not worker.is_alive()
+    finally:
+        if not mocap.is_closed():
+            mocap.close()  # the token goes: the early end lets the recorder finish now
+        worker.join(30.0)
+        rs.close()
+    return ended, dict(recorder.counts)
+
+
+@pytest.mark.e2e
+@pytest.mark.light
+def test_a_stopped_recorder_ends_at_once_when_every_publisher_is_gone_and_keeps_every_frame(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`fiedler run` stops the recorder last: with every token gone and nothing arriving,
+    nothing is left in flight, and the recorder need not wait out its drain (0.5 s a run)."""
+    ended, counts = _record_frames(tmp_path, monkeypatch, 200, leave=True)
+    assert ended, "the recorder waited out its drain with every publisher gone"
+    assert counts.get("MocapPose") == 200, counts  # every frame made it into the log
+    with (tmp_path / "quiet.mcap").open("rb") as f:
+        assert make_reader(f).get_summary() is not None  # the footer is written
+
+
+@pytest.mark.e2e
+@pytest.mark.light
+def test_a_stopped_recorder_keeps_draining_while_a_publisher_is_alive(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`fiedler record` stopped beside a running fleet: recoveries may still come, so the
+    recorder drains for STOP_DRAIN_S (a minute here) rather than ending at the first lull."""
+    ended, counts = _record_frames(tmp_path, monkeypatch, 50, leave=False)
+    assert not ended, "the recorder ended early although the mocap was still alive"
+    assert counts.get("MocapPose") == 50, counts

@@ -53,6 +53,10 @@ DRAIN_BATCH = 2000
 IDLE_SLEEP_S = 0.002
 STOP_DRAIN_S = 0.5
 """[s] the recorder keeps draining after the stop request (recoveries in flight)."""
+STOP_QUIET_S = 0.1
+"""[s] ...unless every other process's liveliness token is gone (`fiedler run` stops the
+recorder last) and nothing arrived for this long: then nothing is left in flight, as every
+publisher, and with it every cache a recovery could come from, has closed its session."""
 STOP_DRAIN_MAX_S = 3.0
 """[s] after the stop request the log is closed even if samples keep coming."""
 
@@ -142,6 +146,7 @@ class Recorder:
         self.last_status = -math.inf
         self.health: dict[int, int] = {}  # last estimate-health bits per robot (events)
         self.joined: set[str] = set()  # "<role>/<id>" of every liveliness token seen
+        self.alive: set[str] = set()  # ... of those still declared, the recorder's own aside
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         item = (str(sample.key_expr), b"", True, sample.kind == zenoh.SampleKind.PUT)
@@ -210,6 +215,7 @@ class Recorder:
     def _record(self, writer: LogWriter, sub: Any, direct: Any, pub_status: Any) -> None:
         """Write what arrives until the stop, then what is still in flight (recoveries too)."""
         stop_at: float | None = None
+        last_in = time.monotonic()
         while True:
             with self.cond:
                 events = list(self._q)
@@ -226,10 +232,14 @@ class Recorder:
                 payload = wire.encode(wire.Status("recorder", self.status_body()))
                 pub_status.put(payload)
                 self._write_or_count(writer, self.keys.status("recorder"), payload, True)
+            if n or events:
+                last_in = now
             if self.stop.is_set():
                 stop_at = stop_at or now
                 if now - stop_at >= STOP_DRAIN_S and n < DRAIN_BATCH:
                     return
+                if not self.alive and self.joined and now - last_in >= STOP_QUIET_S:
+                    return  # every publisher gone, nothing in flight: no need to wait on
                 if now - stop_at >= STOP_DRAIN_MAX_S:  # a flood never lets up
                     log.warning("recorder: still receiving %.0f s after the stop; "
                                 "closing the log", STOP_DRAIN_MAX_S)
@@ -290,6 +300,10 @@ class Recorder:
                 role, _, ident = chunk.partition("/")
                 if put:
                     self.joined.add(chunk)
+                    if role != "recorder":
+                        self.alive.add(chunk)
+                else:
+                    self.alive.discard(chunk)
                 rid = wire.parse_id(ident, self.known)
                 kind = "join" if put else "leave"
                 w.event(self.t_now, kind, f"{role} {ident} {'joined' if put else 'left'}", rid)
