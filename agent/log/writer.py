@@ -22,6 +22,7 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+import orjson
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core.graph import weight_matrix
 from fiedler.agent.log.layout import (
@@ -60,9 +61,9 @@ _SCENE_CIRCLE_POINTS = 32  # per circle: smooth enough on screen, small enough f
 
 
 def _num(x: float) -> str:
-    """One JSON number exactly as json.dumps writes it (float repr); non-finite → null."""
-    f = float(x)
-    return repr(f) if f - f == 0.0 else "null"  # inf − inf and nan − nan are nan
+    """One JSON number as orjson writes it (the shortest text that reads back as the same
+    float); non-finite → null."""
+    return orjson.dumps(float(x)).decode()  # orjson writes NaN and ±inf as null
 
 
 def _sin(a: float) -> float:
@@ -85,7 +86,7 @@ def _fast_json(value: Any) -> str | None:
         if key is None:
             if not isinstance(k, str):
                 return None
-            key = keys[k] = json.dumps(k) + ":"
+            key = keys[k] = orjson.dumps(k).decode() + ":"
         if v is True:
             s = "true"
         elif v is False:
@@ -110,8 +111,13 @@ _JSON_KEYS: dict[str, str] = {}  # key → its JSON text and ":" (diagnostics fi
 
 
 def _dumps(value: Any) -> bytes:
-    # allow_nan=False: after json_clean there is nothing non-finite left; fail loudly otherwise.
-    return json.dumps(json_clean(value), allow_nan=False, separators=(",", ":")).encode("utf-8")
+    """Compact JSON of any message, numbers as `_num` writes them (orjson)."""
+    clean = json_clean(value)
+    try:
+        return orjson.dumps(clean)
+    except TypeError:  # an integer beyond 64 bits, which only the json module writes
+        # allow_nan=False: after json_clean nothing non-finite is left; fail loudly otherwise.
+        return json.dumps(clean, allow_nan=False, separators=(",", ":")).encode("utf-8")
 
 
 def seconds_to_ns(t: float) -> int:
@@ -142,10 +148,13 @@ def _texts(a: np.ndarray) -> list[str]:
         return ["true" if b else "false" for b in flat.tolist()]
     if flat.dtype.kind in "iu":
         return list(map(str, flat.tolist()))
-    out = list(map(repr, flat.astype(float).tolist()))
-    for i in np.flatnonzero(~np.isfinite(flat)).tolist():
-        out[i] = "null"
-    return out
+    if flat.size == 0:
+        return []
+    # One C call for the whole array (NaN and ±inf as null): a repr per float was a third
+    # of the simulator's log path.
+    text = orjson.dumps(np.ascontiguousarray(flat, dtype=np.float64),
+                        option=orjson.OPT_SERIALIZE_NUMPY)
+    return text[1:-1].decode().split(",")
 
 
 # The fixed-shape messages, written as text (not through json_clean: this is the hottest path
@@ -466,7 +475,7 @@ class LogWriter:
         v, om = _texts(block.v), _texts(block.omega)
         diag_keys = list(block.diagnostics)
         diag_cols = [_texts(block.diagnostics[k]) for k in diag_keys]
-        diag_tmpl = "{" + ",".join(f"{json.dumps(k)}:%s" for k in diag_keys) + "}"
+        diag_tmpl = "{" + ",".join(f"{orjson.dumps(k).decode()}:%s" for k in diag_keys) + "}"
         chan = self._channel
         c_pose = [chan(f"/robots/{r}/pose", "foxglove.PoseInFrame", r) for r in ids]
         c_tf = chan("/tf", "foxglove.FrameTransforms", None)
