@@ -8,11 +8,16 @@ the convergence conditions of docs/maths.md §1.2/§1.4 (EstimatorGainError) bef
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from fiedler.agent.config import EstimatorConfig, ExperimentConfig
 from fiedler.agent.core.estimator import EstimatorGains, validate_gains
-from fiedler.agent.core.exchange import StageSettings
-from fiedler.agent.core.tick import TickParams
+
+if TYPE_CHECKING:  # imported where they are built: they load numba (the tick's kernels), and
+    # `check_gains` runs in `fiedler run` before its bridges, mocap and recorder are forked
+    from fiedler.agent.core.exchange import StageSettings
+    from fiedler.agent.core.tick import TickParams
 
 
 def estimator_gains(est: EstimatorConfig) -> EstimatorGains:
@@ -21,18 +26,25 @@ def estimator_gains(est: EstimatorConfig) -> EstimatorGains:
                           K_I=est.K_I)
 
 
+def check_gains(cfg: ExperimentConfig) -> EstimatorGains:
+    """The estimator's gains, validated when the Yang estimator runs (estimator.kind yang;
+    EstimatorGainError): what `tick_params` checks, without building anything."""
+    est, n = cfg.estimator, len(cfg.robots)
+    gains = estimator_gains(est)
+    if est.kind == "yang":  # link state runs no iteration: its gains would bind nothing
+        validate_gains(gains, dt=cfg.dt / est.substeps, lambda2_max=est.lambda2_max or float(n),
+                       lambda_max=est.lambda_max or float(n))
+    return gains
+
+
 def tick_params(cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
     """Parameters for a batch of robots; validates the Yang estimator's gains when it runs
     (estimator.kind yang; EstimatorGainError)."""
+    from fiedler.agent.core.tick import TickParams
+
     c, est = cfg.control, cfg.estimator
     robots = [cfg.robot(i) for i in robot_ids]
-    n = len(cfg.robots)
-    gains = estimator_gains(est)
-    lambda2_max = est.lambda2_max or float(n)
-    lambda_max = est.lambda_max or float(n)
-    if est.kind == "yang":  # link state runs no iteration: its gains would bind nothing
-        validate_gains(gains, dt=cfg.dt / est.substeps, lambda2_max=lambda2_max,
-                       lambda_max=lambda_max)
+    gains = check_gains(cfg)
     return TickParams(
         robot_ids=tuple(robot_ids),
         goals=np.array([r.goal if r.goal is not None else (0.0, 0.0) for r in robots], float),
@@ -84,6 +96,8 @@ def fleet_params(cfg: ExperimentConfig) -> TickParams:
 
 def stage_settings(cfg: ExperimentConfig) -> StageSettings:
     """Timing of the estimator stage in ticks (exchange.AgentEstimator)."""
+    from fiedler.agent.core.exchange import StageSettings
+
     est, rate = cfg.estimator, cfg.rate_hz
     return StageSettings(
         max_age_frames=max(1, round(est.linkstate_max_age_s * rate)),

@@ -101,3 +101,24 @@ def test_a_run_with_forked_or_execd_children_completes_the_same(tmp_path: Path,
     assert not log.truncated
     for rid in (1, 2, 3):
         assert len(log.robots[rid].command.t) > 100  # every agent commanded for seconds
+
+
+def test_what_is_loaded_before_the_bridges_mocap_and_recorder_fork_holds_no_numba() -> None:
+    """`fiedler run` checks the config (preflight) and preloads every child's modules before
+    it forks the bridges, the mocap and the recorder; none of that may load numba and its
+    LLVM, or every one of those children carries them (a bridge's RSS 78 MB instead of 59)."""
+    code = (
+        "import sys\n"
+        "from fiedler.agent.cli import main\n"
+        "from fiedler.agent.cli.common import load_experiment, preflight\n"
+        "from fiedler.agent.runtime import forking\n"
+        "for name in ('formation', 'table_v1_exp1'):\n"
+        "    path, cfg = load_experiment(name)\n"
+        "    preflight(cfg, path)\n"
+        "    preflight(cfg.with_overrides(estimator={'kind': 'yang'}, state_every=1), path)\n"
+        "forking.preload()\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]", p.stdout

@@ -101,10 +101,10 @@ def preflight(cfg: ExperimentConfig, source: str | Path) -> None:
     """What every process of the experiment will check at start, checked now: the estimator
     gains (EstimatorGainError) of every robot."""
     from fiedler.agent.core.estimator import EstimatorGainError
-    from fiedler.agent.params import fleet_params
+    from fiedler.agent.params import check_gains
 
     try:
-        fleet_params(cfg)
+        check_gains(cfg)
     except EstimatorGainError as err:
         msg = str(err).replace(":\n  - ", ": ").replace("\n  - ", "; ")
         raise ConfigError(f"{source}: estimator: {msg}") from None
