@@ -11,6 +11,7 @@ workers running or the CSV broken.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import signal
@@ -305,3 +306,30 @@ def test_ctrl_c_keeps_the_finished_rows_writes_the_page_and_stops_the_workers(
     while time.monotonic() < end and any(running(p) for p in tree):
         time.sleep(0.1)
     assert not [p for p in tree if running(p)], "workers left running after Ctrl-C"
+
+
+def test_a_log_finished_as_ctrl_c_came_but_without_its_row_is_not_left(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A worker can finish a run (its MCAP renamed into place) just as Ctrl-C stops the pool,
+    before its row reaches the sweep: the fresh-clone CI of 2026-12-24 found such a log
+    without a row. The pool is played here: run 0 finished and reported, run 1 finished but
+    cut off, run 2 still being written."""
+    from fiedler.agent.cli import sweep as cli_sweep
+    from rich.console import Console
+
+    specs = expand(load_config(THREE), "t", [parse_set("sim.delay_ticks=0,1,2")], 1)
+    work = tmp_path / "runs"
+    work.mkdir()
+
+    def pool(specs_, jobs, work_, keep, perturb_m, on_row):
+        for s in specs_[:2]:
+            (work_ / f"{s.run_id}.mcap").write_bytes(b"a finished log")
+        (work_ / f"{specs_[2].run_id}.mcap{cli_sweep.PARTIAL}").write_bytes(b"half")
+        on_row({"run": specs_[0].run_id, "verdict": "clean"})
+        return True  # interrupted
+
+    monkeypatch.setattr(cli_sweep, "run_pool", pool)
+    rows, interrupted = cli_sweep._sweep(specs, 2, work, True, None, tmp_path, ["run", "verdict"],
+                                         Console(file=io.StringIO()))
+    assert interrupted and [r["run"] for r in rows] == [specs[0].run_id]
+    assert sorted(p.name for p in work.iterdir()) == [f"{specs[0].run_id}.mcap"]

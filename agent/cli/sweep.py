@@ -309,4 +309,11 @@ def _sweep(specs: list[RunSpec], jobs: int, work: Path, keep: bool, perturb_m: f
         for p in work.glob(f"*{PARTIAL}"):
             with contextlib.suppress(OSError):
                 p.unlink()
+        # ...nor is a log whose run finished while Ctrl-C came, before its row reached this
+        # process: every log left has its row in summary.csv
+        listed = {row["run"] for row in rows}
+        for p in work.glob("*.mcap"):
+            if p.stem not in listed:
+                with contextlib.suppress(OSError):
+                    p.unlink()
     return rows, interrupted
