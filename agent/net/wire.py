@@ -46,6 +46,7 @@ from enum import IntEnum
 from typing import Any
 
 import numpy as np
+import orjson
 from fiedler.agent.core.record import record
 from fiedler.agent.net.plain_json import json_clean
 
@@ -327,16 +328,25 @@ def _encode_estop_ack(rec: EstopAck) -> bytes:
         rec.robot_id, 1 if rec.engaged else 0, rec.estop_t_pub, rec.t_pub)
 
 
+def _json_bytes(obj: Any) -> bytes:
+    """Compact JSON of a json_clean'ed value: orjson (a status body 5–10× faster than the json
+    module), the json module for an integer beyond 64 bits, which orjson refuses."""
+    try:
+        return orjson.dumps(obj)
+    except TypeError:
+        return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+
+
 def _encode_status(rec: Status) -> bytes:
     obj = json_clean({"process": rec.process, **rec.body})
-    data = json.dumps(obj, allow_nan=False).encode()
+    data = _json_bytes(obj)
     if len(data) > MAX_JSON_BYTES:
         raise ValueError(f"status of {rec.process} is {len(data)} B > {MAX_JSON_BYTES}")
     return _head(MsgType.STATUS) + data
 
 
 def _encode_diag(rec: Diag) -> bytes:
-    data = json.dumps(json_clean(rec.body), allow_nan=False).encode()
+    data = _json_bytes(json_clean(rec.body))
     if len(data) > MAX_JSON_BYTES:
         raise ValueError(f"diag of robot {rec.robot_id} is {len(data)} B")
     return _head(MsgType.DIAG) + _DIAG_HEAD.pack(rec.robot_id, rec.frame) + data
