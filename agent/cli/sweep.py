@@ -305,15 +305,12 @@ def _sweep(specs: list[RunSpec], jobs: int, work: Path, keep: bool, perturb_m: f
             bar.update(task, advance=1, bad=sum(map(row_failed, rows)))
 
         interrupted = run_pool(specs, jobs, work, keep, perturb_m, on_row)
-    if interrupted:  # what killed workers were writing is no run's log
-        for p in work.glob(f"*{PARTIAL}"):
-            with contextlib.suppress(OSError):
-                p.unlink()
-        # ...nor is a log whose run finished while Ctrl-C came, before its row reached this
-        # process: every log left has its row in summary.csv
-        listed = {row["run"] for row in rows}
-        for p in work.glob("*.mcap"):
-            if p.stem not in listed:
+    if interrupted:
+        # What killed workers were writing is no run's log, nor is a log whose run finished
+        # as Ctrl-C came, before its row reached this process: every log left has its row.
+        listed = {f"{row['run']}.mcap" for row in rows}
+        for p in work.iterdir():
+            if p.name.endswith(PARTIAL) or (p.suffix == ".mcap" and p.name not in listed):
                 with contextlib.suppress(OSError):
                     p.unlink()
     return rows, interrupted

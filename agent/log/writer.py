@@ -44,7 +44,7 @@ from fiedler.agent.log.layout import (
     yaw_quaternion,
 )
 from fiedler.agent.log.mcap_writer import COMPRESSIONS, ChunkedWriter
-from fiedler.agent.net.plain_json import json_clean
+from fiedler.agent.net.plain_json import json_bytes, json_clean
 from mcap.well_known import MessageEncoding, SchemaEncoding
 
 logger = logging.getLogger(__name__)
@@ -110,14 +110,7 @@ def _fast_json(value: Any) -> str | None:
 _JSON_KEYS: dict[str, str] = {}  # key → its JSON text and ":" (diagnostics field names)
 
 
-def _dumps(value: Any) -> bytes:
-    """Compact JSON of any message, numbers as `_num` writes them (orjson)."""
-    clean = json_clean(value)
-    try:
-        return orjson.dumps(clean)
-    except TypeError:  # an integer beyond 64 bits, which only the json module writes
-        # allow_nan=False: after json_clean nothing non-finite is left; fail loudly otherwise.
-        return json.dumps(clean, allow_nan=False, separators=(",", ":")).encode("utf-8")
+_dumps = json_bytes  # the general path: any message, numbers as `_num` writes them
 
 
 def seconds_to_ns(t: float) -> int:
@@ -138,7 +131,7 @@ def _stamp(ns: int) -> dict[str, int]:
 
 
 def _texts(a: np.ndarray) -> list[str]:
-    """Each entry of `a`, flattened, as `_dumps` writes it: floats as repr (non-finite: null),
+    """Each entry of `a`, flattened, as `_dumps` writes it: floats as orjson (non-finite: null),
     integers in decimal, bools as true/false; a trailing axis of length 2 as [a,b]."""
     if a.ndim == 3:
         first, second = _texts(a[..., 0]), _texts(a[..., 1])
@@ -437,9 +430,9 @@ class LogWriter:
         if fields.get("process", process) != process:
             raise ValueError("status mapping may not contain a different 'process' key")
         msg = {"process": str(process), **fields}
-        # cleaned once above (json_clean is idempotent): the recorder writes every process's
-        # status four times a second, and `_write` would clean it again
-        data = json.dumps(msg, allow_nan=False, separators=(",", ":")).encode("utf-8")
+        # cleaned once above: the recorder writes every process's status four times a second,
+        # and `_write` would clean it again
+        data = json_bytes(msg, cleaned=True)
         self._write_raw(f"/processes/{process}/status", "fiedler.ProcessStatus",
                         seconds_to_ns(t), data)
 

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import json
 import math
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+import orjson
 
 
 def json_clean(value: Any) -> Any:
@@ -68,3 +70,19 @@ def _json_clean_other(value: Any) -> Any:
     except (TypeError, ValueError):
         return str(value)
     return f if math.isfinite(f) else None
+
+
+def json_bytes(value: Any, *, cleaned: bool = False) -> bytes:
+    """Compact JSON of `json_clean(value)`, as the wire's JSON bodies and the log write it
+    (cleaned: `value` is json_clean's output already, and is not cleaned again).
+
+    orjson (a 20-counter status 47 → 13 µs against the json module; the shortest text that
+    reads back as the same double); the json module only for an integer beyond 64 bits, which
+    orjson refuses.
+    """
+    clean = value if cleaned else json_clean(value)
+    try:
+        return orjson.dumps(clean)
+    except TypeError:
+        # allow_nan=False: after json_clean nothing non-finite is left; fail loudly otherwise.
+        return json.dumps(clean, allow_nan=False, separators=(",", ":")).encode("utf-8")

@@ -46,9 +46,8 @@ from enum import IntEnum
 from typing import Any
 
 import numpy as np
-import orjson
 from fiedler.agent.core.record import record
-from fiedler.agent.net.plain_json import json_clean
+from fiedler.agent.net.plain_json import json_bytes
 
 MAGIC = b"FD"
 VERSION = 1
@@ -328,25 +327,15 @@ def _encode_estop_ack(rec: EstopAck) -> bytes:
         rec.robot_id, 1 if rec.engaged else 0, rec.estop_t_pub, rec.t_pub)
 
 
-def _json_bytes(obj: Any) -> bytes:
-    """Compact JSON of a json_clean'ed value: orjson (a status body 5–10× faster than the json
-    module), the json module for an integer beyond 64 bits, which orjson refuses."""
-    try:
-        return orjson.dumps(obj)
-    except TypeError:
-        return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
-
-
 def _encode_status(rec: Status) -> bytes:
-    obj = json_clean({"process": rec.process, **rec.body})
-    data = _json_bytes(obj)
+    data = json_bytes({"process": rec.process, **rec.body})
     if len(data) > MAX_JSON_BYTES:
         raise ValueError(f"status of {rec.process} is {len(data)} B > {MAX_JSON_BYTES}")
     return _head(MsgType.STATUS) + data
 
 
 def _encode_diag(rec: Diag) -> bytes:
-    data = _json_bytes(json_clean(rec.body))
+    data = json_bytes(rec.body)
     if len(data) > MAX_JSON_BYTES:
         raise ValueError(f"diag of robot {rec.robot_id} is {len(data)} B")
     return _head(MsgType.DIAG) + _DIAG_HEAD.pack(rec.robot_id, rec.frame) + data

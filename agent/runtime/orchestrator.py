@@ -60,6 +60,7 @@ from fiedler.agent.config import ConfigError, ExperimentConfig
 from fiedler.agent.log.live import check_serveable, live_url
 from fiedler.agent.net import wire
 from fiedler.agent.net.estop import EstopSender
+from fiedler.agent.net.plain_json import json_clean
 from fiedler.agent.net.transport import close_session, free_tcp_ports, tcp_endpoint, zenoh_config
 from fiedler.agent.runtime import forking
 from fiedler.agent.runtime.after_run import print_summary, report_after_run
@@ -644,7 +645,7 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
     summary["safety_failed"] = safety_failed
     summary["completeness"] = (metrics or {}).get("completeness")
     report_dir.mkdir(parents=True, exist_ok=True)
-    (report_dir / "run.json").write_text(json.dumps(wire.json_clean(summary), indent=2) + "\n")
+    (report_dir / "run.json").write_text(json.dumps(json_clean(summary), indent=2) + "\n")
     if metrics is not None:  # the robots' table `fiedler simulate` and the report show
         from fiedler.agent.report.summary import print_summary as print_robots
 
