@@ -214,11 +214,9 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         rendezvous = [rec_ep, mocap_ep]
 
     def zargs(host: str, port: int) -> list[str]:
-        out = ["--listen", lab.ep(host, port)]
-        for ep in rendezvous:
-            if ep != lab.ep(host, port):
-                out += ["--connect", ep]
-        return out
+        own = lab.ep(host, port)  # a rendezvous dials those before it only (decisions §45)
+        dial = rendezvous[:rendezvous.index(own)] if own in rendezvous else rendezvous
+        return ["--listen", own, *[a for ep in dial for a in ("--connect", ep)]]
 
     out = tmp_path / "run.mcap"
     lab.start("base", "recorder", [*py, "record", str(config), "--out", str(out), *common,

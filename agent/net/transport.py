@@ -90,6 +90,12 @@ def zenoh_config(
         if rt.multicast_interface:
             _insert(cfg, "scouting/multicast/interface", rt.multicast_interface)
         _insert(cfg, "scouting/gossip/enabled", rt.gossip)
+        # One dialer per pair of peers: with Zenoh's default ("always") both peers dial, and
+        # 72 % of a fleet's transports carried two links. A partition past the lease then
+        # expires the links one at a time, the reconnect is merged into the stale transport
+        # and declarations are never re-sent: a one-way split that never heals (zenoh#2806;
+        # docs/decisions.md §45).
+        _insert(cfg, "scouting/gossip/autoconnect_strategy", AUTOCONNECT_STRATEGY)
         _insert(cfg, "transport/link/tx/lease", rt.lease_ms)
         # Zenoh's default is 2 batches per priority and a drop after 1 ms: a burst of six
         # express mocap poses into the recorder's link on a loaded 2-core machine overflowed
@@ -113,6 +119,8 @@ def zenoh_config(
 TX_QUEUE_BATCHES = 16
 MAX_MESSAGE_BYTES = 64 * 1024
 """[B] largest Zenoh message a fiedler process accepts (fiedler's largest: ≈ 51 kB)."""
+AUTOCONNECT_STRATEGY = {"peer": {"to_router": "always", "to_peer": "greater-zid"}}
+"""Gossip dials a discovered peer only from the side with the greater Zenoh id."""
 _PRIORITIES = ("control", "real_time", "interactive_high", "interactive_low", "data_high", "data",
                "data_low", "background")
 

@@ -235,6 +235,13 @@ def n_zenoh_ports(cfg: ExperimentConfig, opts: RunOptions) -> int:
         (1 if opts.mocap == "vicon-udp" else 0)
 
 
+def rendezvous_connects(i: int, rendezvous: list[str]) -> list[str]:
+    """The rendezvous child i dials: those before it. The second rendezvous dials the first,
+    not both each other: two peers that dial each other share a transport of two links, which
+    a partition past the lease can split for good (zenoh#2806; docs/decisions.md §45)."""
+    return rendezvous[:i]
+
+
 def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: Path,
                   ports: list[int], *, link_dir: Path | None = None,
                   udp_port: int | None = None) -> tuple[list[Child], list[str]]:
@@ -251,9 +258,8 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
 
     def zargs(i: int) -> list[str]:
         args = ["--listen", tcp_endpoint(ports[i], tls=tls)]
-        for j, ep in enumerate(rendezvous):
-            if j != i:
-                args += ["--connect", ep]
+        for ep in rendezvous_connects(i, rendezvous):
+            args += ["--connect", ep]
         for ep in opts.connect:
             args += ["--connect", ep]
         return args

@@ -1,0 +1,59 @@
+"""One link per transport in the fleet's Zenoh mesh (docs/decisions.md §45).
+
+Two peers that both dial each other share one transport of two links. A partition past the
+lease expires those links one at a time; the reconnect is merged into the stale transport and
+its declarations are never sent again, so data flows one way only, for good (zenoh#2806; the
+netns partition test lost robot 1's true poses that way). With Zenoh's default gossip strategy
+most of a fleet's transports had two links; with fiedler's config none may.
+"""
+
+from __future__ import annotations
+
+import collections
+import socket
+import time
+from contextlib import ExitStack
+
+import zenoh
+from fiedler.agent.config import RuntimeConfig
+from fiedler.agent.net.transport import zenoh_config
+from fiedler.agent.runtime.orchestrator import rendezvous_connects
+
+N_PROCESSES = 14  # six robots' agents and bridges, the recorder and the mocap
+MESH_TIMEOUT_S = 30.0  # a full mesh forms in ~1 s here; gossip retries every 1–4 s
+
+
+def _free_ports(n: int) -> list[int]:
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def test_every_pair_of_a_fleets_processes_shares_a_single_link() -> None:
+    ports = _free_ports(N_PROCESSES)
+    eps = [f"tcp/127.0.0.1:{p}" for p in ports]
+    rendezvous = eps[:2]  # the recorder's and the mocap's, as `fiedler run` plans them
+    with ExitStack() as stack:
+        sessions = []
+        for i, ep in enumerate(eps):
+            cfg = zenoh_config(RuntimeConfig(), listen=[ep],
+                               connect=rendezvous_connects(i, rendezvous))
+            s = zenoh.open(cfg)
+            stack.callback(s.close)
+            sessions.append(s)
+        deadline = time.monotonic() + MESH_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if all(len(list(s.info.transports())) == N_PROCESSES - 1 for s in sessions):
+                break
+            time.sleep(0.05)
+        per_session = [collections.Counter(str(link.zid) for link in s.info.links())
+                       for s in sessions]
+    assert all(len(c) == N_PROCESSES - 1 for c in per_session), \
+        f"no full mesh: {[len(c) for c in per_session]} peers each"
+    doubled = sum(1 for c in per_session for n in c.values() if n > 1)
+    assert doubled == 0, f"{doubled} of {N_PROCESSES * (N_PROCESSES - 1)} transports have 2 links"
