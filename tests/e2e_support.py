@@ -28,13 +28,16 @@ CONFIGS = Path(__file__).parent / "configs"
 REPO = Path(__file__).resolve().parents[1]
 
 
-def wait_for(pred: Callable[[], bool], timeout: float, what: str) -> None:
+def wait_for(pred: Callable[[], bool], timeout: float, what: str,
+             detail: Callable[[], str] | None = None) -> None:
+    """Poll pred until true; on timeout fail with `what` and, if given, detail() (the logs)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if pred():
             return
         time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+    more = f"\n{detail()}" if detail is not None else ""
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}{more}")
 
 
 def fleet_pids(fleet: str) -> dict[str, int]:

@@ -25,6 +25,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -245,10 +246,11 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
     watch = StatusBoard()
     try:
         sub = session.declare_subscriber(wire.KeySpace(fleet).status("*"), watch.on_status)
+        logs = partial(_logs, lab, tap_file)  # what a timeout reports
         wait_for(lambda: watch.status("mocap").get("state") == "running", 90,
-                 "the mocap running on three hosts")
+                 "the mocap running on three hosts", logs)
         wait_for(lambda: tap_file.exists() and len(_tap_rows(tap_file))
-                 and _tap_rows(tap_file)[-1, 1] > 0.05, 40, "robot 1 driving")
+                 and _tap_rows(tap_file)[-1, 1] > 0.05, 40, "robot 1 driving", logs)
         t_cut = time.monotonic()
         lab.link("r1", up=False)
         time.sleep(cut_s)  # the partition under test (nothing is waited on here)
@@ -261,7 +263,7 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
             rows = _tap_rows(tap_file)
             return bool(len(rows)) and rows[-1, 0] > t_up and \
                 float(np.hypot(rows[-1, 3] - goal[0], rows[-1, 4] - goal[1])) < ARRIVED_M
-        wait_for(arrived, ARRIVE_S, "robot 1 at its goal after the link returned")
+        wait_for(arrived, ARRIVE_S, "robot 1 at its goal after the link returned", logs)
         lab.stop(("agent",))
         lab.stop(("bridge",))
         lab.stop(("mocap", "tap"))
@@ -313,7 +315,11 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         assert err < 0.05, f"robot {r.id} ended {err:.3f} m from its goal"
 
 
-def _logs(lab: Lab) -> str:
-    return "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}"
-                     for p in sorted(lab.log_dir.glob("*.log")))
+def _logs(lab: Lab, tap_file: Path | None = None) -> str:
+    """The tail of every process's log (and the tap's last row): what a failure shows."""
+    tap = ""
+    if tap_file is not None and tap_file.exists() and len(rows := _tap_rows(tap_file)):
+        tap = f"tap's last row (t, v, ω, x, y): {rows[-1].tolist()}\n"
+    return tap + "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}"
+                           for p in sorted(lab.log_dir.glob("*.log")))
 
