@@ -94,8 +94,11 @@ def zenoh_config(
         # 72 % of a fleet's transports carried two links. A partition past the lease then
         # expires the links one at a time, the reconnect is merged into the stale transport
         # and declarations are never re-sent: a one-way split that never heals (zenoh#2806;
-        # docs/decisions.md §45).
-        _insert(cfg, "scouting/gossip/autoconnect_strategy", AUTOCONNECT_STRATEGY)
+        # docs/decisions.md §45). Only a process that listens where it says can wait to be
+        # dialed: a tool on Zenoh's default listener (plain tcp/[::]:0, no use to a TLS
+        # fleet) keeps dialing everyone it hears of.
+        if listen_eps:
+            _insert(cfg, "scouting/gossip/autoconnect_strategy", AUTOCONNECT_STRATEGY)
         _insert(cfg, "transport/link/tx/lease", rt.lease_ms)
         # Zenoh's default is 2 batches per priority and a drop after 1 ms: a burst of six
         # express mocap poses into the recorder's link on a loaded 2-core machine overflowed
