@@ -11,32 +11,20 @@ between the two rendezvous may.
 from __future__ import annotations
 
 import collections
-import socket
 import time
 from contextlib import ExitStack
 
 import zenoh
 from fiedler.agent.config import RuntimeConfig
-from fiedler.agent.net.transport import zenoh_config
+from fiedler.agent.net.transport import free_tcp_ports, zenoh_config
 from fiedler.agent.runtime.orchestrator import rendezvous_connects
 
 N_PROCESSES = 14  # six robots' agents and bridges, the recorder and the mocap
 MESH_TIMEOUT_S = 30.0  # a full mesh forms in ~1 s here; gossip retries every 1–4 s
 
 
-def _free_ports(n: int) -> list[int]:
-    socks = [socket.socket() for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
 def test_every_pair_of_a_fleets_processes_shares_a_single_link() -> None:
-    ports = _free_ports(N_PROCESSES)
+    ports = free_tcp_ports(N_PROCESSES)
     eps = [f"tcp/127.0.0.1:{p}" for p in ports]
     rendezvous = eps[:2]  # the recorder's and the mocap's, as `fiedler run` plans them
     with ExitStack() as stack:

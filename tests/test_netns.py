@@ -38,6 +38,7 @@ from fiedler.agent.log.reader import read_log
 from fiedler.agent.net import wire
 from fiedler.agent.net.security import identities, init_credentials, session_security
 from fiedler.agent.net.transport import zenoh_config
+from fiedler.agent.runtime.orchestrator import rendezvous_connects
 
 pytestmark = pytest.mark.e2e
 
@@ -215,8 +216,9 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         rendezvous = [rec_ep, mocap_ep]
 
     def zargs(host: str, port: int) -> list[str]:
-        own = lab.ep(host, port)  # a rendezvous dials those before it only (decisions §45)
-        dial = rendezvous[:rendezvous.index(own)] if own in rendezvous else rendezvous
+        own = lab.ep(host, port)  # a rendezvous dials those before it only, as in `fiedler run`
+        dial = rendezvous_connects(rendezvous.index(own), rendezvous) if own in rendezvous \
+            else rendezvous
         return ["--listen", own, *[a for ep in dial for a in ("--connect", ep)]]
 
     out = tmp_path / "run.mcap"
