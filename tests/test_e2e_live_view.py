@@ -305,14 +305,22 @@ def _stall(port: int, run: Run, done: threading.Event, v: Viewer) -> None:
                      open_timeout=5, max_queue=2, close_timeout=1) as ws:
             v.subprotocol = ws.subprotocol
             subs: dict[int, tuple[str, int]] = {}
-            until = time.monotonic() + 3  # channels come as the recorder first writes them
-            while time.monotonic() < until:
+            # Channels come as the recorder first writes them, which a loaded machine delays
+            # by seconds (a fixed 3 s after connecting once saw none): read until the wanted
+            # ones are subscribed and no advertise came for a second, then never again.
+            deadline, quiet_since = time.monotonic() + 60, time.monotonic()
+            while time.monotonic() < deadline and run.proc.poll() is None and not (
+                    {t for t, _ in subs.values()} >= WANTED
+                    and time.monotonic() - quiet_since > 1.0):
                 try:
                     frame = ws.recv(timeout=0.2)
                 except TimeoutError:
                     continue
                 if isinstance(frame, str):
-                    _subscribe(ws, json.loads(frame), None, subs)
+                    msg = json.loads(frame)
+                    if msg.get("op") == "advertise":
+                        quiet_since = time.monotonic()
+                    _subscribe(ws, msg, None, subs)
             v.got = {topic: {} for topic, _ in subs.values()}
             done.wait(120)
     except Exception as err:
