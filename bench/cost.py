@@ -75,8 +75,21 @@ def children(fleet: str) -> dict[int, str]:
     return out
 
 
+def _blocks(path: str) -> int:
+    """Voluntary context switches of a thread: each is one sleep, so one wake-up to come."""
+    try:
+        for line in Path(path).read_text().splitlines():
+            if line.startswith("voluntary_ctxt_switches:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
 def snapshot(pids: dict[int, str]) -> dict[int, dict[str, float]]:
-    """pid → {thread name: CPU seconds} (threads of one name summed) and "_total"."""
+    """pid → {thread name: CPU seconds} (threads of one name summed), "_total", and
+    "_wakes" (wake-ups of all its threads: on this machine each costs 70–130 µs of CPU,
+    docs/decisions.md §46)."""
     snap: dict[int, dict[str, float]] = {}
     for pid in pids:
         threads: dict[str, float] = defaultdict(float)
@@ -90,6 +103,7 @@ def snapshot(pids: dict[int, str]) -> dict[int, dict[str, float]]:
                 name = st[0].rstrip("0123456789-")
                 # a forked child's Python threads carry its name (agent-3), not "python"
                 threads["python" if name in FORKED_NAMES else name] += st[1]
+                threads["_wakes"] += _blocks(f"/proc/{pid}/task/{tid}/status")
         tot = _stat(f"/proc/{pid}/stat")
         if tot is not None:
             threads["_total"] = tot[1]
@@ -197,11 +211,15 @@ def main() -> None:
                          key=lambda k: -sum(r.get(k, 0.0) for r in rows))
         share = ", ".join(f"{k} {sum(r.get(k, 0.0) for r in rows) / len(rows):.3f}"
                           for k in threads[:6])
+        # wake-ups are counted, not timed: _wakes is in thousandths per frame here (d's scale)
+        wakes = sum(r.get("_wakes", 0.0) for r in rows) / len(rows) / 1e3
         result[role] = {"ms_per_frame_mean": sum(tot) / len(tot), "ms_per_frame_max": max(tot),
+                        "wakeups_per_frame": wakes,
                         "rss_mb_max": max(r["_rss_mb"] for r in rows),
                         "threads": max(r["_threads"] for r in rows), "n": len(rows)}
         print(f"  {role:8s} ×{len(rows):2d}: {sum(tot) / len(tot):.3f} ms mean, {max(tot):.3f} max;"
-              f" RSS ≤ {result[role]['rss_mb_max']:.0f} MB; {int(result[role]['threads'])} threads;"
+              f" {wakes:.1f} wake-ups; RSS ≤ {result[role]['rss_mb_max']:.0f} MB;"
+              f" {int(result[role]['threads'])} threads;"
               f" by thread: {share}")
     total = sum(r["_total"] for rows in by_role.values() for r in rows) * frames / (t1 - t0) / 1e3
     print(f"  all processes: {total:.2f} cores")

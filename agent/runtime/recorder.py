@@ -50,7 +50,11 @@ RING_CAPACITY × 64 KiB whatever arrives, and only payloads of at most MAX_SAMPL
 copied out: the recorder's memory stays bounded. When the ring is full its oldest sample goes:
 Zenoh never waits on the recorder, and the gap shows in the sequence numbers."""
 DRAIN_BATCH = 2000
-IDLE_SLEEP_S = 0.002
+IDLE_SLEEP_S = 0.02
+"""[s] the writer's nap when nothing waits: samples gather meanwhile and are written in one pass.
+Every wake-up costs this machine 40–130 µs of CPU (bench/wakeup.py); at 2 ms the recorder woke
+~5 times a frame and its Python thread cost 1.7–1.9 ms a frame, at 20 ms 1.4–1.6 ms
+(bench/cost.py, interleaved; docs/decisions.md §46). The rings hold seconds of samples."""
 STOP_DRAIN_S = 0.5
 """[s] the recorder keeps draining after the stop request (recoveries in flight)."""
 STOP_QUIET_S = 0.1
