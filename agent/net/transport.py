@@ -38,12 +38,16 @@ log = logging.getLogger(__name__)
 
 LEAN_RUNTIME = (
     "(rx:(handover: app),acc:(handover: app),net:(handover: app),"
-    "app:(worker_threads: 1,max_blocking_threads: 1),"
-    "tx:(worker_threads: 1,max_blocking_threads: 1))"
+    "app:(worker_threads: 1),tx:(worker_threads: 1))"
 )
 """Zenoh's runtime pools for one robot's process: receive, accept and network work handed to one
 `app` worker, one `tx` worker (zenoh's ZENOH_RUNTIME syntax; read when the first session opens).
-Set ZENOH_RUNTIME (e.g. to "()") to use Zenoh's defaults instead."""
+Set ZENOH_RUNTIME (e.g. to "()") to use Zenoh's defaults instead. The blocking pools keep Zenoh's
+default bound: closing a transport parks its worker in `block_in_place` until tasks end, and those
+tasks need a worker that a new blocking thread provides. With `max_blocking_threads: 1`, two
+transports closing at once (peers stopping) took the last thread, and the recorder's stop hung in
+4 of 4 runs of 20 robots (docs/decisions.md §46); the extra threads exist only while a close
+waits."""
 
 
 def zenoh_config(
