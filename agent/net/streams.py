@@ -40,15 +40,39 @@ def cache_samples(rate_hz: float) -> int:
     return max(MIN_CACHE_SAMPLES, min(MAX_CACHE_SAMPLES, n))
 
 
+class LoggedPublisher:
+    """A zenoh-ext advanced publisher whose `undeclare` drops it instead of calling its own.
+
+    zenoh-python's `AdvancedPublisher.undeclare()` ends the publisher's heartbeat task while it
+    still holds the GIL; that task needs a runtime worker, and a worker may be waiting for the
+    GIL to run a subscriber callback. With one worker (`FIEDLER_ZENOH_THREADS=lean`) that hung
+    stops (docs/decisions.md §46). Dropping the last reference undeclares the same way, with
+    the GIL released first.
+    """
+
+    __slots__ = ("_pub",)
+
+    def __init__(self, pub: Any) -> None:
+        self._pub = pub
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(payload)
+
+    def undeclare(self) -> None:
+        if self._pub is None:
+            raise zenoh.ZError("Undeclared publisher")
+        self._pub = None  # the drop undeclares it, with the GIL released
+
+
 def declare_logged_publisher(
     session: zenoh.Session, key: str, *, rate_hz: float = 100.0, **kwargs: Any
-) -> Any:
+) -> LoggedPublisher:
     """A publisher of records the log must hold: numbered, cached for `CACHE_S`, heartbeat.
 
     kwargs (priority, express, congestion_control) go to the publisher as they would to
     `session.declare_publisher`; `put(payload)` works the same way.
     """
-    return zext.declare_advanced_publisher(
+    return LoggedPublisher(zext.declare_advanced_publisher(
         session,
         key,
         # Replies BLOCK: a retransmission is what the recorder asked for because the first copy
@@ -60,7 +84,7 @@ def declare_logged_publisher(
         sample_miss_detection=zext.MissDetectionConfig(heartbeat=HEARTBEAT_S),
         publisher_detection=True,
         **kwargs,
-    )
+    ))
 
 
 def declare_recovering_subscriber(session: zenoh.Session, key: str, handler: Any) -> Any:

@@ -1,0 +1,91 @@
+"""A logged publisher's undeclare never waits on the GIL it holds (docs/decisions.md §46).
+
+zenoh-python's `AdvancedPublisher.undeclare()` ends the publisher's heartbeat task while it holds
+the GIL. With Zenoh's runtime capped to one worker (`FIEDLER_ZENOH_THREADS=lean`) that worker
+may be waiting for the GIL to run a subscriber callback, and then neither moves: agents' stops
+hung so in a suite run and in 20-robot runs. Here a real outside process floods a subscriber
+whose callback runs on Zenoh's thread (as the agent's mocap subscriber does), while the child
+declares, uses and undeclares logged publishers over and over. The raw `undeclare()` hangs
+within a few rounds; `LoggedPublisher.undeclare` must not.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from fiedler.agent.net import transport
+
+ROUNDS = 40
+ROUND_LIMIT_S = 20.0
+"""[s] one round takes ~0.05 s (20 puts 2 ms apart, then the undeclare); a hung one never
+ends. 400× a round, so a loaded 2-core machine cannot pass for a hang."""
+
+CHILD = textwrap.dedent("""
+    import faulthandler, json, os, subprocess, sys, time
+    os.environ["ZENOH_RUNTIME"] = {runtime!r}
+    import zenoh
+    from fiedler.agent.net.streams import declare_logged_publisher
+    port, flood_port, rounds, limit = {port}, {flood_port}, {rounds}, {limit}
+
+    def session(listen, connect=None):
+        c = zenoh.Config()
+        c.insert_json5("mode", '"peer"')
+        c.insert_json5("scouting/multicast/enabled", "false")
+        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{{listen}}"]))
+        if connect:
+            c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{{connect}}"]))
+        return zenoh.open(c)
+
+    if sys.argv[1:2] == ["flood"]:
+        parent = int(sys.argv[2])
+        s = session(flood_port, port)
+        pub = s.declare_publisher("lps/flood")
+        while os.getppid() == parent:  # a hung parent leaves through faulthandler: so do we
+            pub.put(b"x" * 100)
+            time.sleep(0.0005)
+        os._exit(0)
+    s = session(port)
+    flood = subprocess.Popen([sys.executable, __file__, "flood", str(os.getpid())],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    calls = [0]
+
+    def on_sample(sample):
+        calls[0] += sum(range(200))  # Python work, under the GIL, on Zenoh's thread
+
+    sub = s.declare_subscriber("lps/flood", zenoh.handlers.Callback(on_sample, indirect=False))
+    deadline = time.monotonic() + 60
+    while calls[0] == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert calls[0], "the flood never arrived"
+    try:
+        for r in range(rounds):
+            faulthandler.dump_traceback_later(limit, exit=True)  # C thread: needs no GIL
+            pub = declare_logged_publisher(s, f"lps/logged/{{r}}")
+            for _ in range(20):
+                pub.put(b"y")
+                time.sleep(0.002)
+            pub.undeclare()
+            faulthandler.cancel_dump_traceback_later()
+        print("rounds done", flush=True)
+    finally:
+        flood.kill()
+        sub.undeclare()
+        s.close()
+""")
+
+
+@pytest.mark.e2e
+@pytest.mark.light
+def test_a_logged_publisher_undeclares_while_a_callback_waits_for_the_gil(
+        tmp_path: Path) -> None:
+    port, flood_port = transport.free_tcp_ports(2)
+    script = tmp_path / "child.py"
+    script.write_text(CHILD.format(runtime=transport.LEAN_RUNTIME, port=port,
+                                   flood_port=flood_port, rounds=ROUNDS, limit=ROUND_LIMIT_S))
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=ROUNDS * ROUND_LIMIT_S + 60)
+    assert proc.returncode == 0 and "rounds done" in proc.stdout, proc.stderr[-3000:]
