@@ -88,8 +88,8 @@ def _blocks(path: str) -> int:
 
 def snapshot(pids: dict[int, str]) -> dict[int, dict[str, float]]:
     """pid → {thread name: CPU seconds} (threads of one name summed), "_total", and
-    "_wakes" (wake-ups of all its threads: on this machine each costs 70–130 µs of CPU,
-    docs/decisions.md §46)."""
+    "_wakes" (wake-ups of all its threads: on this machine each costs 44–110 µs of CPU,
+    bench/wakeup.py; docs/decisions.md §46)."""
     snap: dict[int, dict[str, float]] = {}
     for pid in pids:
         threads: dict[str, float] = defaultdict(float)

@@ -4,7 +4,7 @@
 A thread that sleeps until the next 10 ms tick and wakes is timed with `time.thread_time` over
 --frames ticks, for a plain sleep and for a `threading.Condition` wait (how an agent waits for
 its frame), with and without a Zenoh session open in the process. On a desktop a wake-up costs
-a few µs; on this project's nested-virtualised 2-core machine it cost 70–130 µs (2026-12-24),
+a few µs; on this project's nested-virtualised 2-core machine it cost 44–110 µs (2026-12-24),
 which is why `bench/cost.py` counts wake-ups per frame beside CPU (docs/decisions.md §46).
 
 usage: .venv/bin/python bench/wakeup.py [--frames 500]

@@ -25,20 +25,17 @@ ROUND_LIMIT_S = 20.0
 ends. 400× a round, so a loaded 2-core machine cannot pass for a hang."""
 
 CHILD = textwrap.dedent("""
-    import faulthandler, json, os, subprocess, sys, time
+    import faulthandler, os, subprocess, sys, time
     os.environ["ZENOH_RUNTIME"] = {runtime!r}
     import zenoh
+    from fiedler.agent.config import RuntimeConfig
     from fiedler.agent.net.streams import declare_logged_publisher
+    from fiedler.agent.net.transport import tcp_endpoint, zenoh_config
     port, flood_port, rounds, limit = {port}, {flood_port}, {rounds}, {limit}
 
     def session(listen, connect=None):
-        c = zenoh.Config()
-        c.insert_json5("mode", '"peer"')
-        c.insert_json5("scouting/multicast/enabled", "false")
-        c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{{listen}}"]))
-        if connect:
-            c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{{connect}}"]))
-        return zenoh.open(c)
+        return zenoh.open(zenoh_config(RuntimeConfig(), listen=[tcp_endpoint(listen)],
+                                       connect=[tcp_endpoint(connect)] if connect else []))
 
     if sys.argv[1:2] == ["flood"]:
         parent = int(sys.argv[2])

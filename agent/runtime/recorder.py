@@ -52,7 +52,7 @@ Zenoh never waits on the recorder, and the gap shows in the sequence numbers."""
 DRAIN_BATCH = 2000
 IDLE_SLEEP_S = 0.02
 """[s] the writer's nap when nothing waits: samples gather meanwhile and are written in one pass.
-Every wake-up costs this machine 40–130 µs of CPU (bench/wakeup.py); at 2 ms the recorder woke
+Every wake-up costs this machine 44–110 µs of CPU (bench/wakeup.py); at 2 ms the recorder woke
 ~5 times a frame and its Python thread cost 1.7–1.9 ms a frame, at 20 ms 1.4–1.6 ms
 (bench/cost.py, interleaved; docs/decisions.md §46). The rings hold seconds of samples."""
 STOP_DRAIN_S = 0.5
