@@ -23,7 +23,9 @@ from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import LAMBDA2_SPLIT, AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.linkstate import (
+    LAMBDA2_TOL,
     TRACK_FROM,
+    TRACK_ITERS,
     UNKNOWN,
     Lambda2Tracker,
     LinkView,
@@ -139,11 +141,14 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     fleet_every: int = 1,
     n_ticks: int | None = None,
+    compiled: bool = True,
 ) -> SimResult:
     """Run the experiment `cfg` for cfg.duration_s (or n_ticks) and return its time series.
 
     params overrides the tick parameters (e.g. fleet_params(cfg).with_printed_iv20_sign() for
     the negative test). fleet_every computes the true λ2 every that many ticks (large N).
+    compiled: once a batched link-state fleet is released, run its ticks in compiled blocks
+    (sim.kernels.released_block, the same arithmetic); False keeps every tick in Python.
     """
     sim, ids = cfg.sim, cfg.robot_ids
     n = len(ids)
@@ -161,7 +166,16 @@ def simulate(
     metrics = None
     logged = None if log is None else _LogBuffer(log, ids, -(-steps // sim.log_every))
 
-    for step in range(steps):
+    block = (_ReleasedBlock.start(cfg, p, agents, reach, max_age, with_det, fleet_every)
+             if compiled else None)
+    step = 0
+    while step < steps:
+        if block is not None and block.ready(agents, world):
+            step, metrics = block.run(step, steps, world, wire, agents, series, logged, metrics,
+                                      rng_mocap, rng_loss)
+            if progress is not None:
+                progress(step, steps)
+            continue
         t = step * cfg.dt
         series.pose[step] = world.x
         measured = _measure(world.x, sim.pose_noise_m, sim.pose_noise_rad, rng_mocap)
@@ -188,8 +202,9 @@ def simulate(
                  rng_loss, sent=step % cfg.state_every == 0)
         world.x = _step_world(cfg, world.x, out.v, out.omega, out.tau, world.wheel_base,
                               world.wheel_max, cfg.dt)
+        step += 1
         if progress is not None:
-            progress(step + 1, steps)
+            progress(step, steps)
     if logged is not None:
         logged.flush()
     return series.result(cfg, ids, steps, world.x)
@@ -538,6 +553,135 @@ def _step_world(
                                   float(wheel_max), float(dt))
 
 
+RELEASED_BLOCK_TICKS = 500  # ticks per compiled call (fewer for large fleets: its buffers)
+BLOCK_BUFFER_FLOATS = 4_000_000  # the per-tick buffers' (K, N, N) bound
+
+
+@dataclass
+class _ReleasedBlock:
+    """The released fleet's ticks in compiled blocks (sim.kernels.released_block).
+
+    Only a batched link-state run whose law is decentralized, with no oracle, no jitter and
+    unicycles, and only once every robot is released: from then on no tick changes what the
+    next one decides in Python (a released link-state robot stays released; its health bits
+    are λ2's split alone). The mocap noise and the loss draws of a block are taken at once
+    from the run's generators, which gives the bits of tick-by-tick draws; a block cut short
+    (a true pose not finite) puts the generators back where its last tick left them.
+    """
+
+    cfg: ExperimentConfig
+    p: TickParams
+    ids: list[int]
+    reach2: float
+    max_age: int
+    with_det: bool
+    ka: FloatArray
+    metrics: FloatArray  # λ2, det M, d_min, pair i, pair j of the last fleet metrics
+    draws: tuple[int, int]  # standard normals per tick: positions (2N or 0), headings (N or 0)
+    fleet_every: int
+
+    @classmethod
+    def start(cls, cfg: ExperimentConfig, p: TickParams, agents: _Agents, reach: float,
+              max_age: int, with_det: bool, fleet_every: int) -> _ReleasedBlock | None:
+        sim = cfg.sim
+        if not (agents.vectorized and not sim.oracle and sim.jitter_ticks == 0
+                and sim.dynamics == "unicycle" and p.mode == "decentralized"):
+            return None
+        n = len(cfg.robot_ids)
+        return cls(cfg=cfg, p=p, ids=cfg.robot_ids, reach2=reach * reach, max_age=max_age,
+                   with_det=with_det, ka=np.array(p.kernel_args, dtype=np.float64),
+                   metrics=np.zeros(5),
+                   draws=(2 * n if sim.pose_noise_m > 0.0 else 0,
+                          n if sim.pose_noise_rad > 0.0 else 0),
+                   fleet_every=fleet_every)
+
+    def ready(self, agents: _Agents, world: _World) -> bool:
+        return bool(agents.state.released.all()) and bool(np.isfinite(world.x).all())
+
+    def run(self, step: int, steps: int, world: _World, wire: _Wire, agents: _Agents,
+            series: _Series, logged: _LogBuffer | None, metrics: FleetMetrics | None,
+            rng_mocap: np.random.Generator, rng_loss: np.random.Generator
+            ) -> tuple[int, FleetMetrics | None]:
+        """One compiled block from `step`: returns the next step and the last fleet metrics."""
+        cfg, sim, p, n = self.cfg, self.cfg.sim, self.p, len(self.ids)
+        k = max(1, min(steps - step, RELEASED_BLOCK_TICKS, BLOCK_BUFFER_FLOATS // (n * n)))
+        states = (rng_mocap.bit_generator.state, rng_loss.bit_generator.state)
+        noise = self._noise(rng_mocap, k, n)
+        loss_u = (rng_loss.random((k, n, n)) if sim.loss_probability > 0.0
+                  else np.zeros((1, 1, 1)))
+        if metrics is not None:
+            i, j = self.ids.index(metrics.d_min_pair[0]), self.ids.index(metrics.d_min_pair[1])
+            self.metrics[:] = metrics.lambda2, metrics.det_m, metrics.d_min, i, j
+        with_log = logged is not None
+        rows = k if with_log else 1
+        meas = np.zeros((rows, n, 3))
+        packed = np.zeros((k, n, kernels.N_OUT))
+        fleet = np.zeros((rows, 3))
+        pair = np.zeros((rows, 2), dtype=np.int64)
+        cmd = np.zeros((k, n, 2))
+        tracker, truth = agents.tracker, agents.truth
+        frame = (noise, self.draws[0] > 0, self.draws[1] > 0, self.reach2,
+                 agents.settings.max_age_frames)
+        wire_arrays = (wire.arrive, wire.pos_tick, wire.pos, wire.vxy, wire.vstamp,
+                       wire.latency, wire.rx_xy, wire.rx_frame)
+        law = (LAMBDA2_SPLIT, HEALTH_DISCONNECTED, self.max_age, agents.others,
+               agents.state.released, p.goals, p.fgain, p.movable, p.no_obstacles, p.no_tau_c,
+               p.no_beta, p.local_graph == "induced", self.ka)
+        world_args = (cfg.state_every, loss_u, float(sim.loss_probability), world.wheel_base,
+                      float(world.wheel_max), float(cfg.dt))
+        rho = (float(p.rho1), float(p.rho2), float(world.rho1), float(world.rho2))
+        outs = (meas, series.lam_hat[step:step + k], series.health[step:step + k], cmd, packed,
+                fleet, pair, series.lambda2[step:step + k], series.d_min[step:step + k])
+        args = (step, k, self.fleet_every, world.x, frame, wire_arrays, agents.views.xy,
+                agents.views.stamp, law, world_args, rho, self.with_det, with_log, self.metrics,
+                series.pose[step:step + k], outs)
+        if tracker is None:
+            done, solves = sim_kernels.released_block(*args), 0
+        else:
+            done, solves = sim_kernels.released_block_tracked(
+                *args, (LAMBDA2_TOL, TRACK_ITERS), _tracker_state(tracker),
+                _tracker_state(truth))
+        if done < k:  # the generators as if only `done` ticks had drawn
+            rng_mocap.bit_generator.state, rng_loss.bit_generator.state = states
+            self._noise(rng_mocap, done, n)
+            if sim.loss_probability > 0.0:
+                rng_loss.random((done, n, n))
+        if tracker is not None:
+            tracker.asked += done * n
+            tracker.solves += solves
+        series.released[step:step + done] = True
+        series.command[step:step + done] = cmd[:done]
+        st = agents.state
+        agents.state = AgentState(est=np.zeros((n, 5)), released=st.released, hist=st.hist,
+                                  ticks=st.ticks + done, n_new=st.n_new + done)
+        ids = self.ids
+        metrics = FleetMetrics(lambda2=float(self.metrics[0]), det_m=float(self.metrics[1]),
+                               d_min=float(self.metrics[2]),
+                               d_min_pair=(ids[int(self.metrics[3])], ids[int(self.metrics[4])]))
+        if logged is not None and done > 0:
+            logged.block(step, done, cfg.dt, sim.log_every, series, meas, cmd, packed, fleet,
+                         pair)
+        return step + done, metrics
+
+    def _noise(self, rng: np.random.Generator, k: int, n: int) -> FloatArray:
+        """k ticks of _measure's draws: position noise (k, N, 0:2), heading noise (k, N, 2)."""
+        a, b = self.draws
+        if a + b == 0 or k == 0:
+            return np.zeros((max(k, 1), n, 3))
+        z = rng.standard_normal((k, a + b))
+        noise = np.zeros((k, n, 3))
+        if a:
+            noise[:, :, :2] = 0.0 + self.cfg.sim.pose_noise_m * z[:, :a].reshape(k, n, 2)
+        if b:
+            noise[:, :, 2] = 0.0 + self.cfg.sim.pose_noise_rad * z[:, a:]
+        return noise
+
+
+def _tracker_state(tracker: Lambda2Tracker) -> tuple:
+    """A tracker's arrays as released_block_tracked takes them."""
+    return tracker.vec, tracker.ref_xy, tracker.ref_include, tracker.ref_lam, tracker.solved
+
+
 LOG_BLOCK_TICKS = 100  # logged ticks encoded per LogWriter.ticks call
 
 
@@ -573,6 +717,73 @@ class _LogBuffer:
         self.used = i + 1
         if self.used == self.size:
             self.flush()
+
+    def block(self, start: int, done: int, dt: float, log_every: int, series: _Series,
+              meas: FloatArray, cmd: FloatArray, packed: FloatArray, fleet: FloatArray,
+              pair: npt.NDArray[np.int64]) -> None:
+        """`tick` for the `done` ticks of a released block from `start` (rows of its buffers),
+        the logged ones copied a run at a time, each health event after its tick's row."""
+        steps = np.arange(start, start + done)
+        health = series.health[start:start + done]
+        before = series.health[start - 1] if start > 0 else np.zeros(health.shape[1], np.int64)
+        changed = np.flatnonzero((np.diff(health, axis=0, prepend=before[None]) != 0).any(1))
+        lo = 0
+        for hi, s in [*((int(c) + 1, int(c)) for c in changed), (done, -1)]:
+            rows = np.flatnonzero(steps[lo:hi] % log_every == 0) + lo
+            if rows.size:
+                self._rows(rows, steps * dt, series, start, meas, cmd, packed, fleet, pair)
+            if s >= 0:
+                prev = health[s - 1] if s > 0 else before
+                for k in np.flatnonzero(health[s] != prev):
+                    msg = health_event(int(prev[k]), int(health[s, k]))
+                    if msg is not None:
+                        self.flush()
+                        self.log.event(float(steps[s] * dt), "estimate", msg, self.ids[k])
+            lo = hi
+
+    def _rows(self, rows: npt.NDArray[np.intp], t: FloatArray, series: _Series, start: int,
+              meas: FloatArray, cmd: FloatArray, packed: FloatArray, fleet: FloatArray,
+              pair: npt.NDArray[np.int64]) -> None:
+        """Append block rows `rows` (a tick's row as `add` makes it), flushing when full."""
+        lam = series.lam_hat[start + rows]
+        health = series.health[start + rows]
+        n = lam.shape[1]
+        out = packed[rows]
+        diag = {
+            "lambda2_hat": lam, "lambda2_used": lam, "beta2": out[..., kernels.BETA2],
+            "n_neighbors": out[..., kernels.N_NB].astype(np.int64),
+            "released": np.ones((rows.size, n), dtype=bool),
+            "pose_ok": np.ones((rows.size, n), dtype=bool),
+            "tau_c": out[..., kernels.TAU_C:kernels.TAU_C + 2],
+            "tau_f": out[..., kernels.TAU_F:kernels.TAU_F + 2],
+            "tau_a": out[..., kernels.TAU_A:kernels.TAU_A + 2],
+            "tau": out[..., kernels.TAU:kernels.TAU + 2],
+            "e_theta": out[..., kernels.E_THETA], "v": cmd[rows, :, 0], "omega": cmd[rows, :, 1],
+            "estimator_reset": np.zeros((rows.size, n), dtype=bool),
+            "trusted": health == 0, "health": health,
+        }
+        ids = np.asarray(self.ids)
+        i = 0
+        while i < rows.size:
+            take = min(self.size - self.used, rows.size - i)
+            dst, src = slice(self.used, self.used + take), slice(i, i + take)
+            r = rows[src]
+            self.t[dst] = t[r]
+            self.pose[dst], self.true_pose[dst] = meas[r], series.pose[start + r]
+            self.est[dst] = 0.0
+            self.lam_hat[dst], self.released[dst] = lam[src], True
+            self.v[dst], self.omega[dst] = cmd[r, :, 0], cmd[r, :, 1]
+            self.fleet[dst] = fleet[r]
+            self.pair[dst] = ids[pair[r]]
+            for name in _DIAG_FIELDS:
+                col = diag[name]
+                if name not in self.diag:
+                    self.diag[name] = np.zeros((self.size, *col.shape[1:]), dtype=col.dtype)
+                self.diag[name][dst] = col[src]
+            self.used += take
+            i += take
+            if self.used == self.size:
+                self.flush()
 
     def tick(self, step: int, t: float, x: FloatArray, measured: FloatArray, out: _TickResult,
              metrics: FleetMetrics, health: npt.NDArray[np.int64], log_every: int) -> None:
