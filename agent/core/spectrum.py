@@ -30,7 +30,13 @@ def _bump(d: float, rho1: float, rho2: float) -> float:
 @numba.njit(cache=True)
 def _kth_smallest_tridiagonal(diag: np.ndarray, off: np.ndarray, n: int, k: int) -> float:
     """The k-th smallest eigenvalue of the symmetric tridiagonal (diag, off), k ≥ 1, by
-    Sturm-count bisection to full precision."""
+    Sturm-count bisection, then Newton on det(T − μI) once λ_k is alone in the bracket, to
+    full precision.
+
+    Newton's step μ − det/det' = μ − 1/Σ q_i'/q_i comes with the Sturm count of the same
+    LDLᵀ pivots q_i, so each step also narrows the bracket; a step that leaves the bracket
+    is a bisection instead. A multiple λ_k is never alone: it is bisected to the end.
+    """
     lo, hi = math.inf, -math.inf
     for i in range(n):  # Gershgorin: every eigenvalue lies in [lo, hi]
         rad = (abs(off[i - 1]) if i > 0 else 0.0) + (abs(off[i]) if i < n - 1 else 0.0)
@@ -40,27 +46,42 @@ def _kth_smallest_tridiagonal(diag: np.ndarray, off: np.ndarray, n: int, k: int)
     hi += 1e-300 + 1e-15 * abs(hi)
     scale = max(abs(lo), abs(hi), 1e-300)
     pivmin = 1e-300
+    below_lo, below_hi = 0, n  # eigenvalues < lo, < hi
+    mid = 0.5 * (lo + hi)
     for _ in range(200):
-        mid = 0.5 * (lo + hi)
+        if not lo < mid < hi:
+            mid = 0.5 * (lo + hi)
         if mid <= lo or mid >= hi or hi - lo <= 4e-16 * scale:
             break
-        # number of eigenvalues < mid (LDLᵀ pivots of T − mid I)
+        # number of eigenvalues < mid (LDLᵀ pivots of T − mid I) and Σ q_i'/q_i
         count = 0
         q = diag[0] - mid
+        dq = -1.0
         if abs(q) < pivmin:
             q = -pivmin
         if q < 0.0:
             count += 1
+        slope = dq / q
         for i in range(1, n):
-            q = diag[i] - mid - off[i - 1] * off[i - 1] / q
+            r = off[i - 1] * off[i - 1] / q
+            dq = -1.0 + r * dq / q
+            q = diag[i] - mid - r
             if abs(q) < pivmin:
                 q = -pivmin
             if q < 0.0:
                 count += 1
+            slope += dq / q
         if count >= k:
-            hi = mid
+            hi, below_hi = mid, count
         else:
-            lo = mid
+            lo, below_lo = mid, count
+        if below_lo == k - 1 and below_hi == k and slope != 0.0 and math.isfinite(slope):
+            step = -1.0 / slope
+            if abs(step) <= 1e-16 * scale:
+                return min(max(mid + step, lo), hi)
+            mid += step
+        else:
+            mid = 0.5 * (lo + hi)
     return 0.5 * (lo + hi)
 
 
