@@ -1,7 +1,7 @@
 """A logged publisher's undeclare never waits on the GIL it holds (docs/decisions.md §46).
 
 zenoh-python's `AdvancedPublisher.undeclare()` ends the publisher's heartbeat task while it holds
-the GIL. With Zenoh's runtime capped to one worker (`FIEDLER_ZENOH_THREADS=lean`) that worker
+the GIL. With Zenoh's runtime capped to one worker (the default since session 12) that worker
 may be waiting for the GIL to run a subscriber callback, and then neither moves: agents' stops
 hung so in a suite run and in 20-robot runs. Here a real outside process floods a subscriber
 whose callback runs on Zenoh's thread (as the agent's mocap subscriber does), while the child
@@ -86,3 +86,44 @@ def test_a_logged_publisher_undeclares_while_a_callback_waits_for_the_gil(
     proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
                           timeout=ROUNDS * ROUND_LIMIT_S + 60)
     assert proc.returncode == 0 and "rounds done" in proc.stdout, proc.stderr[-3000:]
+
+
+
+RUNTIME_CHILD = textwrap.dedent("""
+    import os, time
+    from fiedler.agent.config import RuntimeConfig
+    from fiedler.agent.net.transport import open_session, tcp_endpoint, zenoh_config
+    with open_session(zenoh_config(RuntimeConfig(), listen=[tcp_endpoint({port})])) as s:
+        s.declare_publisher("fiedler/test/x").put(b"1")
+        time.sleep(0.5)
+        print("RUNTIME", os.environ.get("ZENOH_RUNTIME") is not None,
+              len(os.listdir("/proc/self/task")))
+""")
+
+
+def _session_threads(tmp_path: Path, choice: str | None) -> tuple[bool, int]:
+    """(whether ZENOH_RUNTIME was set, the process's threads) of a child with one session."""
+    import os
+
+    script = tmp_path / f"child-{choice}.py"
+    script.write_text(RUNTIME_CHILD.format(port=transport.free_tcp_ports(1)[0]))
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("ZENOH_RUNTIME", "FIEDLER_ZENOH_THREADS")}
+    if choice is not None:
+        env["FIEDLER_ZENOH_THREADS"] = choice
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         env=env, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    _, capped, threads = next(ln for ln in out.stdout.splitlines()
+                              if ln.startswith("RUNTIME")).split()
+    return capped == "True", int(threads)
+
+
+@pytest.mark.e2e
+@pytest.mark.light
+def test_every_process_caps_zenohs_threads_unless_told_otherwise(tmp_path: Path) -> None:
+    """The capped runtime is the default (decisions §46) and leaves a session fewer threads;
+    FIEDLER_ZENOH_THREADS=zenoh keeps Zenoh's own pools."""
+    default, lean, pools = (_session_threads(tmp_path, c) for c in (None, "lean", "zenoh"))
+    assert default[0] and lean[0] and not pools[0]
+    assert default[1] < pools[1] and lean[1] < pools[1], (default, lean, pools)

@@ -45,7 +45,7 @@ class LoggedPublisher:
 
     zenoh-python's `AdvancedPublisher.undeclare()` ends the publisher's heartbeat task while it
     still holds the GIL; that task needs a runtime worker, and a worker may be waiting for the
-    GIL to run a subscriber callback. With one worker (`FIEDLER_ZENOH_THREADS=lean`) that hung
+    GIL to run a subscriber callback. With one worker (the capped runtime, the default) that hung
     stops (docs/decisions.md §46). Dropping the last reference undeclares the same way, with
     the GIL released first.
     """

@@ -7,11 +7,10 @@ on (docs/libraries.md §1.1: a peer does not forward between two others; gossip 
 
 `open_session` is a context manager that always closes the session: an open session with
 callback subscribers hangs interpreter exit, and atexit cannot close it (docs/libraries.md §1.6).
-With FIEDLER_ZENOH_THREADS=lean, before the process's first session, it caps Zenoh's own
-runtime threads (`LEAN_RUNTIME`) unless ZENOH_RUNTIME is set. Opt-in, because it pays only on a
-saturated machine: with both cores loaded an agent fell from 1.76 to 1.15 ms of CPU per frame,
-on a quiet machine it rose from 1.51 to 1.65 ms (bench/cost.py, docs/runtime.md "Zenoh's own
-threads").
+Before the process's first session it caps Zenoh's own runtime threads (`LEAN_RUNTIME`)
+unless ZENOH_RUNTIME is set or FIEDLER_ZENOH_THREADS=zenoh asks for Zenoh's own pools: the cap
+halves every process's wake-ups, which is most of what a frame costs on a small computer
+(docs/decisions.md §46, docs/runtime.md "Zenoh's own threads").
 """
 
 from __future__ import annotations
@@ -173,7 +172,7 @@ def zenoh_message(err: BaseException) -> str:
 @contextmanager
 def open_session(cfg: zenoh.Config) -> Iterator[zenoh.Session]:
     """Open a Zenoh session and close it on every exit path."""
-    if os.environ.get("FIEDLER_ZENOH_THREADS") == "lean":
+    if os.environ.get("FIEDLER_ZENOH_THREADS", "lean") != "zenoh":
         os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
     try:
         session = zenoh.open(cfg)
