@@ -131,3 +131,19 @@ def test_a_compiled_block_is_keyed_on_the_kernels_it_calls() -> None:
         for module in (core_kernels, spectrum):
             digest = hashlib.sha256(Path(module.__file__).read_bytes()).digest()
             assert digest in stamp[1:], module.__name__
+
+
+@pytest.mark.parametrize("name", ["formation.yaml", "table_v1_exp1.yaml"])
+def test_warming_the_blocks_compiles_the_types_a_run_uses(name) -> None:
+    """sweep's warm-up (simulator.warm_blocks) must compile the block for the argument types
+    of a real run, or every worker of a sweep compiles it again."""
+    cfg = load_config(ROOT / "configs" / name)
+    sim.warm_blocks(cfg, tracked=True)
+    before = (len(sim_kernels.released_block.signatures),
+              len(sim_kernels.released_block_tracked.signatures))
+    assert before[0] >= 1 and before[1] >= 1
+    res = sim.simulate(cfg.with_overrides("short", release={"hold_s": 0.2}), n_ticks=60,
+                       log=Recorded())
+    assert res.released[-1].all()
+    assert (len(sim_kernels.released_block.signatures),
+            len(sim_kernels.released_block_tracked.signatures)) == before

@@ -107,11 +107,13 @@ def _warm(specs: list[RunSpec], say: Callable[[str], None]) -> None:
     cold = {k: s for k, s in cells.items() if not jit_cache.is_warm(k)}
     if not cold:
         return
-    from fiedler.agent.sim.simulator import simulate
+    from fiedler.agent.core.linkstate import TRACK_FROM
+    from fiedler.agent.sim.simulator import simulate, warm_blocks
 
     t0 = time.perf_counter()
     for key, s in cold.items():
         simulate(s.config, n_ticks=2)
+        warm_blocks(s.config, tracked=len(s.config.robots) >= TRACK_FROM)
         jit_cache.mark_warm(key)
     if time.perf_counter() - t0 > 2.0:
         say(f"compiled the simulator in {time.perf_counter() - t0:.1f} s (once; cached in "

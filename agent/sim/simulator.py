@@ -14,12 +14,12 @@ exactly what `fiedler agent` does, so the distributed lockstep run can be compar
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
 import numpy.typing as npt
-from fiedler.agent.config import ExperimentConfig
+from fiedler.agent.config import ExperimentConfig, parse_config
 from fiedler.agent.core import kernels
 from fiedler.agent.core.exchange import LAMBDA2_SPLIT, AgentEstimator, PeerMessage, StageSettings
 from fiedler.agent.core.linkstate import (
@@ -43,12 +43,12 @@ from fiedler.agent.core.tick import (
     TickParams,
     agent_tick,
     fleet_tick,
-    health_event,
     initial_agent_state,
 )
 from fiedler.agent.log.writer import TickBlock
 from fiedler.agent.params import fleet_params, stage_settings
 from fiedler.agent.sim import kernels as sim_kernels
+from fiedler.agent.sim.log_buffer import LogBuffer
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -164,7 +164,7 @@ def simulate(
     series = _Series.empty(steps, n)
     with_det = log is not None
     metrics = None
-    logged = None if log is None else _LogBuffer(log, ids, -(-steps // sim.log_every))
+    logged = None if log is None else LogBuffer(log, ids, -(-steps // sim.log_every))
 
     block = (_ReleasedBlock.start(cfg, p, agents, reach, max_age, with_det, fleet_every)
              if compiled else None)
@@ -599,7 +599,7 @@ class _ReleasedBlock:
         return bool(agents.state.released.all()) and bool(np.isfinite(world.x).all())
 
     def run(self, step: int, steps: int, world: _World, wire: _Wire, agents: _Agents,
-            series: _Series, logged: _LogBuffer | None, metrics: FleetMetrics | None,
+            series: _Series, logged: LogBuffer | None, metrics: FleetMetrics | None,
             rng_mocap: np.random.Generator, rng_loss: np.random.Generator
             ) -> tuple[int, FleetMetrics | None]:
         """One compiled block from `step`: returns the next step and the last fleet metrics."""
@@ -677,146 +677,20 @@ class _ReleasedBlock:
         return noise
 
 
+def warm_blocks(base: ExperimentConfig, tracked: bool = False) -> None:
+    """Compile (or load from numba's cache) the released fleet's compiled ticks: a few ticks of
+    `base`'s law on two robots (released at once), and with `tracked` on a 6 × 6 grid, whose
+    views are tracked. A sweep's workers would otherwise compile them at once (numba #4807)."""
+    from fiedler.agent.sim.scenarios import formation_grid
+
+    data = base.model_dump(mode="json")
+    data.update(release={"hold_s": 0.0}, estimator={"kind": "linkstate"}, sim={})
+    data["control"]["mode"] = "decentralized"
+    simulate(parse_config(formation_grid(data, 1, 2, duration=1.0)), n_ticks=4)
+    if tracked:
+        simulate(parse_config(formation_grid(data, 6, 6, duration=1.0)), n_ticks=40)
+
+
 def _tracker_state(tracker: Lambda2Tracker) -> tuple:
     """A tracker's arrays as released_block_tracked takes them."""
     return tracker.vec, tracker.ref_xy, tracker.ref_include, tracker.ref_lam, tracker.solved
-
-
-LOG_BLOCK_TICKS = 100  # logged ticks encoded per LogWriter.ticks call
-
-
-class _LogBuffer:
-    """The logged ticks of the fleet, kept in arrays and written a block at a time."""
-
-    def __init__(self, log: SimLog, ids: list[int], n_logged: int) -> None:
-        self.log, self.ids = log, ids
-        b, n = max(1, min(LOG_BLOCK_TICKS, n_logged)), len(ids)
-        self.size, self.used = b, 0
-        self.t = np.zeros(b)
-        self.pose, self.true_pose = np.zeros((b, n, 3)), np.zeros((b, n, 3))
-        self.est = np.zeros((b, n, 5))
-        self.lam_hat, self.released = np.zeros((b, n)), np.zeros((b, n), dtype=bool)
-        self.v, self.omega = np.zeros((b, n)), np.zeros((b, n))
-        self.fleet = np.zeros((b, 3))  # λ2, det M, d_min
-        self.pair = np.zeros((b, 2), dtype=np.int64)
-        self.diag: dict[str, npt.NDArray] = {}
-
-    def add(self, t: float, x: FloatArray, measured: FloatArray, est: FloatArray,
-            lam_hat: FloatArray, released: npt.NDArray[np.bool_], v: FloatArray,
-            omega: FloatArray, diag: dict[str, npt.NDArray], metrics: FleetMetrics) -> None:
-        i = self.used
-        self.t[i] = t
-        self.pose[i], self.true_pose[i], self.est[i] = measured, x, est
-        self.lam_hat[i], self.released[i], self.v[i], self.omega[i] = lam_hat, released, v, omega
-        self.fleet[i] = metrics.lambda2, metrics.det_m, metrics.d_min
-        self.pair[i] = metrics.d_min_pair
-        for name, col in diag.items():
-            if name not in self.diag:
-                self.diag[name] = np.zeros((self.size, *np.shape(col)), dtype=np.asarray(col).dtype)
-            self.diag[name][i] = col
-        self.used = i + 1
-        if self.used == self.size:
-            self.flush()
-
-    def block(self, start: int, done: int, dt: float, log_every: int, series: _Series,
-              meas: FloatArray, cmd: FloatArray, packed: FloatArray, fleet: FloatArray,
-              pair: npt.NDArray[np.int64]) -> None:
-        """`tick` for the `done` ticks of a released block from `start` (rows of its buffers),
-        the logged ones copied a run at a time, each health event after its tick's row."""
-        steps = np.arange(start, start + done)
-        health = series.health[start:start + done]
-        before = series.health[start - 1] if start > 0 else np.zeros(health.shape[1], np.int64)
-        changed = np.flatnonzero((np.diff(health, axis=0, prepend=before[None]) != 0).any(1))
-        lo = 0
-        for hi, s in [*((int(c) + 1, int(c)) for c in changed), (done, -1)]:
-            rows = np.flatnonzero(steps[lo:hi] % log_every == 0) + lo
-            if rows.size:
-                self._rows(rows, steps * dt, series, start, meas, cmd, packed, fleet, pair)
-            if s >= 0:
-                prev = health[s - 1] if s > 0 else before
-                for k in np.flatnonzero(health[s] != prev):
-                    msg = health_event(int(prev[k]), int(health[s, k]))
-                    if msg is not None:
-                        self.flush()
-                        self.log.event(float(steps[s] * dt), "estimate", msg, self.ids[k])
-            lo = hi
-
-    def _rows(self, rows: npt.NDArray[np.intp], t: FloatArray, series: _Series, start: int,
-              meas: FloatArray, cmd: FloatArray, packed: FloatArray, fleet: FloatArray,
-              pair: npt.NDArray[np.int64]) -> None:
-        """Append block rows `rows` (a tick's row as `add` makes it), flushing when full."""
-        lam = series.lam_hat[start + rows]
-        health = series.health[start + rows]
-        n = lam.shape[1]
-        out = packed[rows]
-        diag = {
-            "lambda2_hat": lam, "lambda2_used": lam, "beta2": out[..., kernels.BETA2],
-            "n_neighbors": out[..., kernels.N_NB].astype(np.int64),
-            "released": np.ones((rows.size, n), dtype=bool),
-            "pose_ok": np.ones((rows.size, n), dtype=bool),
-            "tau_c": out[..., kernels.TAU_C:kernels.TAU_C + 2],
-            "tau_f": out[..., kernels.TAU_F:kernels.TAU_F + 2],
-            "tau_a": out[..., kernels.TAU_A:kernels.TAU_A + 2],
-            "tau": out[..., kernels.TAU:kernels.TAU + 2],
-            "e_theta": out[..., kernels.E_THETA], "v": cmd[rows, :, 0], "omega": cmd[rows, :, 1],
-            "estimator_reset": np.zeros((rows.size, n), dtype=bool),
-            "trusted": health == 0, "health": health,
-        }
-        ids = np.asarray(self.ids)
-        i = 0
-        while i < rows.size:
-            take = min(self.size - self.used, rows.size - i)
-            dst, src = slice(self.used, self.used + take), slice(i, i + take)
-            r = rows[src]
-            self.t[dst] = t[r]
-            self.pose[dst], self.true_pose[dst] = meas[r], series.pose[start + r]
-            self.est[dst] = 0.0
-            self.lam_hat[dst], self.released[dst] = lam[src], True
-            self.v[dst], self.omega[dst] = cmd[r, :, 0], cmd[r, :, 1]
-            self.fleet[dst] = fleet[r]
-            self.pair[dst] = ids[pair[r]]
-            for name in _DIAG_FIELDS:
-                col = diag[name]
-                if name not in self.diag:
-                    self.diag[name] = np.zeros((self.size, *col.shape[1:]), dtype=col.dtype)
-                self.diag[name][dst] = col[src]
-            self.used += take
-            i += take
-            if self.used == self.size:
-                self.flush()
-
-    def tick(self, step: int, t: float, x: FloatArray, measured: FloatArray, out: _TickResult,
-             metrics: FleetMetrics, health: npt.NDArray[np.int64], log_every: int) -> None:
-        """Log tick `step` (every log_every-th) and each change of a robot's estimate health."""
-        if step % log_every == 0:
-            self.add(t, x, measured, out.est, out.lam_hat, out.released, out.v, out.omega,
-                     _diag_columns(out.diags), metrics)
-        prev = health[step - 1] if step > 0 else np.zeros(health.shape[1], dtype=np.int64)
-        for k in np.flatnonzero(health[step] != prev):
-            msg = health_event(int(prev[k]), int(health[step, k]))
-            if msg is not None:
-                self.flush()  # the file stays in time order
-                self.log.event(t, "estimate", msg, self.ids[k])
-
-    def flush(self) -> None:
-        u = self.used
-        if u == 0:
-            return
-        self.log.ticks(TickBlock(
-            t=self.t[:u], ids=self.ids, pose=self.pose[:u], true_pose=self.true_pose[:u],
-            est=self.est[:u], lambda2_hat=self.lam_hat[:u], released=self.released[:u],
-            v=self.v[:u], omega=self.omega[:u],
-            diagnostics={k: a[:u] for k, a in self.diag.items()},
-            lambda2=self.fleet[:u, 0], det_m=self.fleet[:u, 1], d_min=self.fleet[:u, 2],
-            d_min_pair=self.pair[:u]))
-        self.used = 0
-
-
-_DIAG_FIELDS = tuple(f.name for f in fields(Diagnostics))  # the order of a message's keys
-
-
-def _diag_columns(diag: FleetDiagnostics | list[Diagnostics]) -> dict[str, npt.NDArray]:
-    """The per-robot diagnostics of one tick as columns, in `Diagnostics` field order."""
-    if isinstance(diag, list):
-        return {name: np.array([getattr(d, name) for d in diag]) for name in _DIAG_FIELDS}
-    return {name: getattr(diag, name) for name in _DIAG_FIELDS}
