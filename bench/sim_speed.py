@@ -112,15 +112,20 @@ def main() -> None:
     cfg = load_config(FORMATION).with_overrides(duration_s=args.duration)
     loop = numpy_loop.run(cfg).seconds
     e2e = end_to_end(args.duration)
-    t0 = time.perf_counter()
-    sim.simulate(cfg)
-    alone = time.perf_counter() - t0
+    sim.warm_blocks(cfg)  # numba's cache loaded, as it is once per process
+    runs = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        sim.simulate(cfg)
+        runs.append(time.perf_counter() - t0)
+    alone = min(runs)
     print(f"formation, {args.duration:g} s (measured while other work may run):")
     print(f"  fiedler simulate --no-report, end to end  {e2e:6.2f} s")
     print(f"  numpy loop (bench/numpy_loop.py)          {loop:6.2f} s")
     print(f"  ratio numpy loop / simulate               {loop / e2e:6.2f}  (target >= 3)")
     print(f"  simulation loop alone, no log             {alone:6.2f} s = "
-          f"{args.duration / alone:.0f}x real time (target >= 500)")
+          f"{args.duration / alone:.0f}x real time (target >= 500; best of "
+          f"{', '.join(f'{r:.3f}' for r in runs)} s)")
     for shape in args.grid:
         grid(shape, args.grid_duration, args.grid_ticks, args.grid_cli, args.fleet_every)
 

@@ -177,6 +177,7 @@ def simulate(
     and the messages its peers published one tick earlier. Writes an MCAP log (open it in
     Foxglove) and, unless --no-report, a report directory next to it.
     """
+    from fiedler.agent.core.linkstate import TRACK_FROM
     from fiedler.agent.log.writer import LogWriter
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
@@ -203,6 +204,12 @@ def simulate(
     if report:
         out_dir(out.with_name(out.stem + "_report"), "--out (its report folder)")
     console = Console(stderr=True, quiet=logs.quiet)
+    from fiedler.agent.runtime import jit_cache
+
+    warm_key = "simulate " + ("tracked" if len(cfg.robots) >= TRACK_FROM else "exact")
+    if not jit_cache.is_warm(warm_key):  # numba compiles on first use: say what the wait is
+        console.print("compiling the simulator for this checkout (once; ~15–40 s) …",
+                      markup=False)
     t0 = time.perf_counter()
     with (
         LogWriter(out, cfg, source="simulate") as log,
@@ -222,6 +229,7 @@ def simulate(
                 bar.update(task, completed=done, sim_t=done * cfg.dt)
 
         simulate_logged(cfg, log, progress=progress)
+    jit_cache.mark_warm(warm_key)
     wall = time.perf_counter() - t0
     console.print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {wall:.1f} s", markup=False)
     # The summary is computed from the log just written, by the same code as `fiedler report`.

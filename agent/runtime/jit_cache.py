@@ -33,6 +33,7 @@ CACHE_DIR = Path(
 )
 MARKER_NAME = "fiedler-warm.json"
 _CORE = Path(__file__).resolve().parents[1] / "core"  # the kernels and every caller's types
+_SIM_KERNELS = _CORE.parent / "sim" / "kernels.py"  # the simulator's, compiled with the core's
 
 
 def use_project_cache() -> None:
@@ -69,7 +70,7 @@ def fingerprint() -> str:
         except metadata.PackageNotFoundError:
             h.update(f"{dist}=?".encode())
     h.update(str(_CORE).encode())
-    for src in sorted(_CORE.glob("*.py")):
+    for src in [*sorted(_CORE.glob("*.py")), _SIM_KERNELS]:
         st = src.stat()
         h.update(f"{src.name} {st.st_mtime_ns} {st.st_size}".encode())
         h.update(src.read_bytes())
