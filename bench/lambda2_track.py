@@ -26,7 +26,8 @@ def one(n: int, noise: float, ticks: int) -> tuple[float, float, int]:
     side = int(np.ceil(np.sqrt(n)))
     pos = np.array([[0.75 * i, 0.75 * j] for i in range(side) for j in range(side)], float)[:n]
     state = (np.zeros((1, kernels.TRACK_BLOCK, n)), np.zeros((1, n, 2)),
-             np.zeros((1, n), dtype=np.bool_), np.full((1, 2), -1.0), np.zeros(1, dtype=bool))
+             np.zeros((1, n), dtype=np.bool_), np.full((1, 2), -1.0), np.zeros(1, dtype=bool),
+             np.zeros((1, n, n)))
     include = np.ones((1, n), dtype=bool)
     tracked = exact = 0.0
     solves = 0

@@ -65,6 +65,7 @@ def grid(shape: str, duration: float, ticks: int | None, cli: bool, fleet_every:
         print("\n".join(ln for ln in done.stderr.splitlines()
                         if "λ2" in ln or "closest" in ln or "verdict" in ln))
         return
+    sim.warm_blocks(cfg, tracked=n >= linkstate.TRACK_FROM)  # compiled before the clock starts
     shared = {}
     start = sim._Agents.start
 

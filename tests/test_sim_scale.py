@@ -21,7 +21,7 @@ import pytest
 import yaml
 from fiedler.agent.cli.common import preflight
 from fiedler.agent.config import load_config, parse_config
-from fiedler.agent.core import exchange, kernels
+from fiedler.agent.core import exchange, kernels, linkstate
 from fiedler.agent.core.exchange import AgentEstimator
 from fiedler.agent.core.graph import lambda2_of_positions, laplacian, weight_matrix
 from fiedler.agent.core.linkstate import LAMBDA2_TOL, TRACK_FROM, Lambda2Tracker
@@ -211,3 +211,22 @@ def test_yangs_audit_tracks_the_reference_lambda2_of_a_large_view(monkeypatch) -
         exact = lambda2_of_positions(stage.view.xy[0], RHO1, RHO2)
         _assert_certified(np.array([stage.lam_view]), np.array([exact]), 6)
     assert stage.tracker.solves == 1
+
+
+def test_a_tracker_keeping_its_references_weights_gives_the_same_bits(monkeypatch) -> None:
+    """The reference's pair weights kept (linkstate.REF_WEIGHTS_MAX) or computed again from its
+    positions each call: the same λ2, bit for bit, and the same exact solves."""
+    rng = np.random.default_rng(5)
+    side = 7
+    base = np.array([[0.75 * i, 0.75 * j] for i in range(side) for j in range(side)], float)
+    n = base.shape[0]
+    include = np.ones((3, n), dtype=bool)
+    include[2, 5] = False
+    kept = Lambda2Tracker(3, n, RHO1, RHO2)
+    monkeypatch.setattr(linkstate, "REF_WEIGHTS_MAX", 0)
+    again = Lambda2Tracker(3, n, RHO1, RHO2)
+    assert kept.ref_w.shape == (3, n, n) and again.ref_w.shape == (1, 1, 1)
+    for t in range(60):
+        xy = base[None] + 0.004 * t * rng.normal(size=(3, n, 2)) * (t % 7 != 0)
+        np.testing.assert_array_equal(kept(xy, include), again(xy, include))
+    assert kept.solves == again.solves and kept.solves < kept.asked

@@ -271,6 +271,6 @@ def warm(tracked: bool = False) -> None:
         return
     five = np.array([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0], [1.5, 0.0], [2.0, 0.0]]])
     state = (np.zeros((1, TRACK_BLOCK, 5)), np.zeros((1, 5, 2)), np.zeros((1, 5), dtype=np.bool_),
-             np.full((1, 2), -1.0), np.zeros(1, dtype=np.bool_))
+             np.full((1, 2), -1.0), np.zeros(1, dtype=np.bool_), np.zeros((1, 5, 5)))
     for _ in range(2):  # the full solve, then a tracked one
         tracked_lambda2(five, np.ones((1, 5), dtype=np.bool_), 0.7, 2.3, 1e-6, 6, *state)

@@ -83,6 +83,7 @@ def view_lambda2(xy: FloatArray, include: BoolArray, rho1: float, rho2: float) -
 TRACK_FROM = 32  # robots: below, an exact solve costs less than tracking (decisions §39)
 LAMBDA2_TOL = 1e-6  # relative error a tracked λ2 may have, certified (docs/decisions.md §39)
 TRACK_ITERS = 6  # LOBPCG steps a tracked view may take in a tick before the full solve
+REF_WEIGHTS_MAX = 1 << 24  # entries (128 MiB) a tracker may keep its references' weights in
 
 
 class Lambda2Tracker:
@@ -102,6 +103,9 @@ class Lambda2Tracker:
         self.ref_include = np.zeros((n_views, n_robots), dtype=np.bool_)
         self.ref_lam = np.full((n_views, 2), -1.0)
         self.solved = np.zeros(n_views, dtype=np.bool_)
+        # the reference's pair weights, where they fit (a third of a tracked view's work)
+        cached = n_views * n_robots * n_robots <= REF_WEIGHTS_MAX
+        self.ref_w = np.zeros((n_views, n_robots, n_robots) if cached else (1, 1, 1))
         self.asked = 0  # views asked for, over all calls
         self.solves = 0  # exact solves made
 
@@ -110,7 +114,8 @@ class Lambda2Tracker:
         lam = kernels.tracked_lambda2(
             np.ascontiguousarray(xy, dtype=np.float64),
             np.ascontiguousarray(include, dtype=np.bool_), self.rho1, self.rho2, LAMBDA2_TOL,
-            TRACK_ITERS, self.vec, self.ref_xy, self.ref_include, self.ref_lam, self.solved)
+            TRACK_ITERS, self.vec, self.ref_xy, self.ref_include, self.ref_lam, self.solved,
+            self.ref_w)
         self.asked += lam.shape[0]
         self.solves += int(self.solved.sum())
         return lam

@@ -381,12 +381,17 @@ def _certified_lower(th1: float, th2: float, n11: float, n22: float, n12: float,
 
 
 @numba.njit(cache=True)
-def _edges_and_drift(xy: np.ndarray, ref_xy: np.ndarray, b: int, idx: np.ndarray, m: int,
-                     rho1: float, rho2: float, ei: np.ndarray, ej: np.ndarray, ew: np.ndarray,
-                     row_abs: np.ndarray, row_sum: np.ndarray) -> tuple[int, float]:
+def _edges_and_drift(xy: np.ndarray, ref_xy: np.ndarray, ref_w: np.ndarray, b: int,
+                     idx: np.ndarray, m: int, rho1: float, rho2: float, ei: np.ndarray,
+                     ej: np.ndarray, ew: np.ndarray, row_abs: np.ndarray,
+                     row_sum: np.ndarray) -> tuple[int, float]:
     """View b's edges now (pairs within ρ2: the sparse Laplacian) and ‖L − L_ref‖∞, the most
-    any eigenvalue moved since the reference (Weyl), plus the sums' rounding."""
+    any eigenvalue moved since the reference (Weyl), plus the sums' rounding. The reference's
+    weights come from ref_w (B, N, N) when it holds them (`_reference_weights`), the same bits
+    as computing them again from ref_xy."""
     n_e = 0
+    rr = rho2 * rho2
+    cached = ref_w.shape[1] == xy.shape[1]
     for i in range(m):
         row_abs[i] = 0.0
         row_sum[i] = 0.0
@@ -395,12 +400,20 @@ def _edges_and_drift(xy: np.ndarray, ref_xy: np.ndarray, b: int, idx: np.ndarray
         rx, ry = ref_xy[b, idx[i], 0], ref_xy[b, idx[i], 1]
         for j in range(i + 1, m):
             ex, ey = xi - xy[b, idx[j], 0], yi - xy[b, idx[j], 1]
-            fx, fy = rx - ref_xy[b, idx[j], 0], ry - ref_xy[b, idx[j], 1]
-            dd, dr = ex * ex + ey * ey, fx * fx + fy * fy
-            if dd >= rho2 * rho2 and dr >= rho2 * rho2:
-                continue
-            w = _bump(math.sqrt(dd), rho1, rho2)
-            delta = w - _bump(math.sqrt(dr), rho1, rho2)
+            dd = ex * ex + ey * ey
+            if cached:
+                w_ref = ref_w[b, idx[i], idx[j]]
+                if dd >= rr and w_ref == 0.0:
+                    continue  # ψ is 0 beyond ρ2: neither an edge nor a change
+                w = _bump(math.sqrt(dd), rho1, rho2) if dd < rr else 0.0
+            else:
+                fx, fy = rx - ref_xy[b, idx[j], 0], ry - ref_xy[b, idx[j], 1]
+                dr = fx * fx + fy * fy
+                if dd >= rr and dr >= rr:
+                    continue
+                w = _bump(math.sqrt(dd), rho1, rho2)
+                w_ref = _bump(math.sqrt(dr), rho1, rho2)
+            delta = w - w_ref
             row_abs[i] += abs(delta)
             row_abs[j] += abs(delta)
             row_sum[i] += delta
@@ -412,6 +425,18 @@ def _edges_and_drift(xy: np.ndarray, ref_xy: np.ndarray, b: int, idx: np.ndarray
     for i in range(m):
         shift = max(shift, row_abs[i] + abs(row_sum[i]))
     return n_e, shift + 2e-12 * m  # rounding of the bisection and of the sums (‖L‖ ≤ 2(m − 1))
+
+
+@numba.njit(cache=True)
+def _reference_weights(xy: np.ndarray, b: int, idx: np.ndarray, m: int, rho1: float,
+                       rho2: float, ref_w: np.ndarray) -> None:
+    """ref_w[b, i, j] (i < j, robot indices) ← ψ of view b's included pairs now, as
+    `_edges_and_drift` computes a reference weight from ref_xy."""
+    for i in range(m):
+        rx, ry = xy[b, idx[i], 0], xy[b, idx[i], 1]
+        for j in range(i + 1, m):
+            fx, fy = rx - xy[b, idx[j], 0], ry - xy[b, idx[j], 1]
+            ref_w[b, idx[i], idx[j]] = _bump(math.sqrt(fx * fx + fy * fy), rho1, rho2)
 
 
 @numba.njit(cache=True)
@@ -482,7 +507,8 @@ def _certified_ritz(ei: np.ndarray, ej: np.ndarray, ew: np.ndarray, n_e: int, m:
 @numba.njit(cache=True)
 def _solve_and_reference(xy: np.ndarray, include: np.ndarray, b: int, idx: np.ndarray, m: int,
                          rho1: float, rho2: float, vec: np.ndarray, ref_xy: np.ndarray,
-                         ref_include: np.ndarray, ref_lam: np.ndarray) -> float:
+                         ref_include: np.ndarray, ref_lam: np.ndarray,
+                         ref_w: np.ndarray) -> float:
     """view_lambda2's exact solve of view b (the same bits), plus λ3, λ4 and the vectors
     (inverse iteration on the tridiagonal, back through the reflectors) as its reference."""
     n = include.shape[1]
@@ -515,6 +541,8 @@ def _solve_and_reference(xy: np.ndarray, include: np.ndarray, b: int, idx: np.nd
     for i in range(m):
         vec[b, 0, idx[i]] = y1[i]
         vec[b, 1, idx[i]] = y2[i]
+    if ref_w.shape[1] == n:
+        _reference_weights(xy, b, idx, m, rho1, rho2, ref_w)
     ref_lam[b, 0], ref_lam[b, 1] = lam3, lam4
     return lam2
 
@@ -522,16 +550,18 @@ def _solve_and_reference(xy: np.ndarray, include: np.ndarray, b: int, idx: np.nd
 @numba.njit(cache=True)
 def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: float, tol: float,
                     iters: int, vec: np.ndarray, ref_xy: np.ndarray, ref_include: np.ndarray,
-                    ref_lam: np.ndarray, solved: np.ndarray) -> np.ndarray:
+                    ref_lam: np.ndarray, solved: np.ndarray, ref_w: np.ndarray) -> np.ndarray:
     """λ2 of each view's included nodes (as view_lambda2), within tol·λ2, certified (issue 19).
 
     Tracking state, (B, …), updated in place: vec (B, TRACK_BLOCK, N) the last Ritz vectors;
     ref_xy (B, N, 2), ref_include (B, N) the graph of the last full solve and ref_lam (B, 2)
-    its exact λ3, λ4 (ref_lam[b, 0] < 0: no reference yet). A view whose nodes are the
-    reference's starts from its vectors, takes up to `iters` LOBPCG steps on the sparse
-    Laplacian and returns the Ritz value θ1 ≥ λ2 once the lower bound (`_certified_lower`,
-    with λ3, λ4 ≥ the reference's − ‖L − L_ref‖∞, Weyl) is within tol·θ1. Otherwise, it makes
-    view_lambda2's full solve (the same bits), which resets the reference: solved[b] = True.
+    its exact λ3, λ4 (ref_lam[b, 0] < 0: no reference yet); ref_w (B, N, N) the reference's
+    pair weights, or any array of another shape (e.g. (1, 1, 1)) to compute them each call.
+    A view whose nodes are the reference's starts from its vectors, takes up to `iters`
+    LOBPCG steps on the sparse Laplacian and returns the Ritz value θ1 ≥ λ2 once the lower
+    bound (`_certified_lower`, with λ3, λ4 ≥ the reference's − ‖L − L_ref‖∞, Weyl) is within
+    tol·θ1. Otherwise, it makes view_lambda2's full solve (the same bits), which resets the
+    reference: solved[b] = True.
     """
     n_b, n = include.shape
     out = np.zeros(n_b)
@@ -559,8 +589,8 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
             if include[b, i] != ref_include[b, i]:
                 tracked = False
         if tracked:
-            n_e, shift = _edges_and_drift(xy, ref_xy, b, idx, m, rho1, rho2, ei, ej, ew,
-                                          row_abs, row_sum)
+            n_e, shift = _edges_and_drift(xy, ref_xy, ref_w, b, idx, m, rho1, rho2, ei, ej,
+                                          ew, row_abs, row_sum)
             for c in range(TRACK_BLOCK):
                 for i in range(m):
                     s[i, c] = vec[b, c, idx[i]]
@@ -574,7 +604,7 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
                             vec[b, c, idx[i]] = xs[i, c]
                     continue
         out[b] = _solve_and_reference(xy, include, b, idx, m, rho1, rho2, vec, ref_xy,
-                                      ref_include, ref_lam)
+                                      ref_include, ref_lam, ref_w)
         solved[b] = True
     return out
 

@@ -693,4 +693,5 @@ def warm_blocks(base: ExperimentConfig, tracked: bool = False) -> None:
 
 def _tracker_state(tracker: Lambda2Tracker) -> tuple:
     """A tracker's arrays as released_block_tracked takes them."""
-    return tracker.vec, tracker.ref_xy, tracker.ref_include, tracker.ref_lam, tracker.solved
+    return (tracker.vec, tracker.ref_xy, tracker.ref_include, tracker.ref_lam, tracker.solved,
+            tracker.ref_w)
