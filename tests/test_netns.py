@@ -219,7 +219,8 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         own = lab.ep(host, port)  # a rendezvous dials those before it only, as in `fiedler run`
         dial = rendezvous_connects(rendezvous.index(own), rendezvous) if own in rendezvous \
             else rendezvous
-        return ["--listen", own, *[a for ep in dial for a in ("--connect", ep)]]
+        return ["--listen", own, *(["--rendezvous"] if own in rendezvous else []),
+                *[a for ep in dial for a in ("--connect", ep)]]
 
     out = tmp_path / "run.mcap"
     lab.start("base", "recorder", [*py, "record", str(config), "--out", str(out), *common,

@@ -86,6 +86,12 @@ ConnectOpt = Annotated[
     typer.Option("--connect", help="Zenoh endpoint to connect to (repeatable; default "
                  "runtime.connect)."),
 ]
+RendezvousOpt = Annotated[
+    bool,
+    typer.Option("--rendezvous", help="Every other process dials this one (--connect): it then "
+                 "dials nobody it hears of, so no pair is dialed from both sides "
+                 "(docs/decisions.md §48)."),
+]
 ZenohCfgOpt = Annotated[
     Path | None,
     typer.Option("--zenoh-config", help="Zenoh json5 file used as the base config.",
@@ -115,16 +121,18 @@ class OptionGroup:
 
 @dataclasses.dataclass(frozen=True)
 class Net(OptionGroup):
-    """Where a process's Zenoh session goes: --fleet, --listen, --connect, --zenoh-config."""
+    """Where a process's Zenoh session goes: --fleet, --listen, --connect, --rendezvous,
+    --zenoh-config."""
 
     fleet: FleetOpt = None
     listen: ListenOpt = None
     connect: ConnectOpt = None
+    rendezvous: RendezvousOpt = False
     zenoh_cfg: ZenohCfgOpt = None
 
     def endpoints(self) -> Endpoints:
         return Endpoints(self.fleet, tuple(self.listen or ()), tuple(self.connect or ()),
-                         self.zenoh_cfg)
+                         self.zenoh_cfg, self.rendezvous)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -57,8 +57,13 @@ def zenoh_config(
     mode: str | None = None,
     config_file: str | Path | None = None,
     security: Security | None = None,
+    rendezvous: bool = False,
 ) -> zenoh.Config:
     """The Zenoh config of one process. listen/connect/mode/config_file override rt.
+
+    rendezvous: every other process dials this one, so it dials no peer it hears of (routers
+    still): a peer that dials it while it dials the peer would share a transport of two links
+    (zenoh#2806; docs/decisions.md §45, §48).
 
     security: (identity, access-control section) from agent.security: every endpoint must be
     tls/…, the session authenticates with the identity's certificate under the fleet CA
@@ -102,6 +107,8 @@ def zenoh_config(
         # fleet) keeps dialing everyone it hears of.
         if listen_eps:
             _insert(cfg, "scouting/gossip/autoconnect_strategy", AUTOCONNECT_STRATEGY)
+        if rendezvous and listen_eps:
+            _insert(cfg, "scouting/gossip/autoconnect", RENDEZVOUS_AUTOCONNECT)
         _insert(cfg, "transport/link/tx/lease", rt.lease_ms)
         # Zenoh's default is 2 batches per priority and a drop after 1 ms: a burst of six
         # express mocap poses into the recorder's link on a loaded 2-core machine overflowed
@@ -126,6 +133,8 @@ TX_QUEUE_BATCHES = 16
 MAX_MESSAGE_BYTES = 64 * 1024
 """[B] largest Zenoh message a fiedler process accepts (fiedler's largest: ≈ 51 kB)."""
 AUTOCONNECT_STRATEGY = {"peer": {"to_router": "always", "to_peer": "greater-zid"}}
+RENDEZVOUS_AUTOCONNECT = {"peer": ["router"]}
+"""What a rendezvous dials of what gossip tells it: routers only (its peers dial it)."""
 """Gossip dials a discovered peer only from the side with the greater Zenoh id."""
 _PRIORITIES = ("control", "real_time", "interactive_high", "interactive_low", "data_high", "data",
                "data_low", "background")

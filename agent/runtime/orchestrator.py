@@ -258,6 +258,8 @@ def plan_children(cfg: ExperimentConfig, opts: RunOptions, out: Path, log_dir: P
 
     def zargs(i: int) -> list[str]:
         args = ["--listen", tcp_endpoint(ports[i], tls=tls)]
+        if i < len(rendezvous):  # every other child dials it (decisions §48)
+            args.append("--rendezvous")
         for ep in rendezvous_connects(i, rendezvous):
             args += ["--connect", ep]
         for ep in opts.connect:

@@ -38,12 +38,14 @@ Body = Callable[[zenoh.Session, ExperimentConfig, wire.KeySpace, threading.Event
 @dataclass(frozen=True)
 class Endpoints:
     """Where a process's session goes: the fleet namespace (None: from the config), the Zenoh
-    endpoints to listen on and connect to (added to runtime.listen/connect), a base json5."""
+    endpoints to listen on and connect to (added to runtime.listen/connect), a base json5,
+    and whether every other process dials this one (transport.zenoh_config's rendezvous)."""
 
     fleet: str | None = None
     listen: Sequence[str] = ()
     connect: Sequence[str] = ()
     zenoh_config: Path | None = None
+    rendezvous: bool = False
 
 
 def _hard_exit(signum: int) -> None:
@@ -110,7 +112,7 @@ def serve(
 
     keys = wire.KeySpace(fleet_name(cfg, where.fleet))
     zc = zenoh_config(cfg.runtime, listen=where.listen, connect=where.connect, mode=mode,
-                      config_file=where.zenoh_config,
+                      config_file=where.zenoh_config, rendezvous=where.rendezvous,
                       security=session_security(cfg, config_path, identity, keys))
     with stop_on_signals() as stop, open_session(zc) as session:
         body(session, cfg, keys, stop)
