@@ -40,7 +40,7 @@ def one(n: int, noise: float, ticks: int) -> tuple[float, float, int]:
         t2 = time.perf_counter()
         tracked += t1 - t0
         exact += t2 - t1
-        solves += int(state[-1][0])
+        solves += int(state[4][0])
     return tracked / ticks * 1e6, exact / ticks * 1e6, solves
 
 
