@@ -11,6 +11,7 @@ within a few rounds; `LoggedPublisher.undeclare` must not.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -103,8 +104,6 @@ RUNTIME_CHILD = textwrap.dedent("""
 
 def _session_threads(tmp_path: Path, choice: str | None) -> tuple[bool, int]:
     """(whether ZENOH_RUNTIME was set, the process's threads) of a child with one session."""
-    import os
-
     script = tmp_path / f"child-{choice}.py"
     script.write_text(RUNTIME_CHILD.format(port=transport.free_tcp_ports(1)[0]))
     env = {k: v for k, v in os.environ.items()

@@ -179,6 +179,7 @@ def simulate(
     """
     from fiedler.agent.core.linkstate import TRACK_FROM
     from fiedler.agent.log.writer import LogWriter
+    from fiedler.agent.runtime import jit_cache
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -204,8 +205,6 @@ def simulate(
     if report:
         out_dir(out.with_name(out.stem + "_report"), "--out (its report folder)")
     console = Console(stderr=True, quiet=logs.quiet)
-    from fiedler.agent.runtime import jit_cache
-
     warm_key = "simulate " + ("tracked" if len(cfg.robots) >= TRACK_FROM else "exact")
     if not jit_cache.is_warm(warm_key):  # numba compiles on first use: say what the wait is
         console.print("compiling the simulator for this checkout (once; ~15–40 s) …",

@@ -111,9 +111,11 @@ def _warm(specs: list[RunSpec], say: Callable[[str], None]) -> None:
     from fiedler.agent.sim.simulator import simulate, warm_blocks
 
     t0 = time.perf_counter()
-    for key, s in cold.items():
+    for s in cold.values():
         simulate(s.config, n_ticks=2)
-        warm_blocks(s.config, tracked=len(s.config.robots) >= TRACK_FROM)
+    some = next(iter(cold.values())).config  # the blocks' types are every config's
+    warm_blocks(some, tracked=any(len(s.config.robots) >= TRACK_FROM for s in cold.values()))
+    for key in cold:
         jit_cache.mark_warm(key)
     if time.perf_counter() - t0 > 2.0:
         say(f"compiled the simulator in {time.perf_counter() - t0:.1f} s (once; cached in "

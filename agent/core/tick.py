@@ -426,30 +426,39 @@ class _TickCore:
 
 
 def _fleet_output(c: _TickCore) -> FleetOutput:
-    out = c.out
-    v, omega = out[:, kernels.V], out[:, kernels.OMEGA]
-    diag = FleetDiagnostics(
-        lambda2_hat=c.lam_hat,
-        lambda2_used=c.lam_used,
-        beta2=out[:, kernels.BETA2],
-        n_neighbors=out[:, kernels.N_NB].astype(np.int64),
-        released=c.state.released,
-        pose_ok=c.own_ok,
-        tau_c=out[:, kernels.TAU_C : kernels.TAU_C + 2],
-        tau_f=out[:, kernels.TAU_F : kernels.TAU_F + 2],
-        tau_a=out[:, kernels.TAU_A : kernels.TAU_A + 2],
-        tau=out[:, kernels.TAU : kernels.TAU + 2],
-        e_theta=out[:, kernels.E_THETA],
-        v=v,
-        omega=omega,
-        estimator_reset=c.est_reset,
-        trusted=c.trusted,
-        health=c.health,
-        packed=out,
-    )
+    diag = packed_diagnostics(c.out, c.lam_hat, c.lam_used, c.state.released, c.own_ok,
+                              c.est_reset, c.trusted, c.health)
     return FleetOutput(
-        v=v, omega=omega, tau=out[:, kernels.TAU_SAT : kernels.TAU_SAT + 2], state=c.state,
-        diag=diag,
+        v=diag.v, omega=diag.omega, tau=c.out[:, kernels.TAU_SAT : kernels.TAU_SAT + 2],
+        state=c.state, diag=diag,
+    )
+
+
+def packed_diagnostics(
+    out: FloatArray, lam_hat: FloatArray, lam_used: FloatArray, released: BoolArray,
+    pose_ok: BoolArray, est_reset: BoolArray, trusted: BoolArray,
+    health: npt.NDArray[np.int64],
+) -> FleetDiagnostics:
+    """FleetDiagnostics from kernels.tick_terms' packed rows out (…, N_OUT) and the rest, any
+    leading shape (a tick's agents, or a compiled block's ticks × agents)."""
+    return FleetDiagnostics(
+        lambda2_hat=lam_hat,
+        lambda2_used=lam_used,
+        beta2=out[..., kernels.BETA2],
+        n_neighbors=out[..., kernels.N_NB].astype(np.int64),
+        released=released,
+        pose_ok=pose_ok,
+        tau_c=out[..., kernels.TAU_C : kernels.TAU_C + 2],
+        tau_f=out[..., kernels.TAU_F : kernels.TAU_F + 2],
+        tau_a=out[..., kernels.TAU_A : kernels.TAU_A + 2],
+        tau=out[..., kernels.TAU : kernels.TAU + 2],
+        e_theta=out[..., kernels.E_THETA],
+        v=out[..., kernels.V],
+        omega=out[..., kernels.OMEGA],
+        estimator_reset=est_reset,
+        trusted=trusted,
+        health=health,
+        packed=out,
     )
 
 

@@ -12,8 +12,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-from fiedler.agent.core import kernels
-from fiedler.agent.core.tick import Diagnostics, FleetDiagnostics, health_event
+from fiedler.agent.core.tick import (
+    Diagnostics,
+    FleetDiagnostics,
+    health_event,
+    packed_diagnostics,
+)
 from fiedler.agent.log.writer import TickBlock
 
 if TYPE_CHECKING:
@@ -64,6 +68,7 @@ class LogBuffer:
         """`tick` for the `done` ticks of a released block from `start` (rows of its buffers),
         the logged ones copied a run at a time, each health event after its tick's row."""
         steps = np.arange(start, start + done)
+        t = steps * dt
         health = series.health[start:start + done]
         before = series.health[start - 1] if start > 0 else np.zeros(health.shape[1], np.int64)
         changed = np.flatnonzero((np.diff(health, axis=0, prepend=before[None]) != 0).any(1))
@@ -71,14 +76,9 @@ class LogBuffer:
         for hi, s in [*((int(c) + 1, int(c)) for c in changed), (done, -1)]:
             rows = np.flatnonzero(steps[lo:hi] % log_every == 0) + lo
             if rows.size:
-                self._rows(rows, steps * dt, series, start, meas, cmd, packed, fleet, pair)
+                self._rows(rows, t, series, start, meas, cmd, packed, fleet, pair)
             if s >= 0:
-                prev = health[s - 1] if s > 0 else before
-                for k in np.flatnonzero(health[s] != prev):
-                    msg = health_event(int(prev[k]), int(health[s, k]))
-                    if msg is not None:
-                        self.flush()
-                        self.log.event(float(steps[s] * dt), "estimate", msg, self.ids[k])
+                self._events(float(t[s]), health[s - 1] if s > 0 else before, health[s])
             lo = hi
 
     def _rows(self, rows: npt.NDArray[np.intp], t: FloatArray, series: _Series, start: int,
@@ -87,21 +87,10 @@ class LogBuffer:
         """Append block rows `rows` (a tick's row as `add` makes it), flushing when full."""
         lam = series.lam_hat[start + rows]
         health = series.health[start + rows]
-        n = lam.shape[1]
-        out = packed[rows]
-        diag = {
-            "lambda2_hat": lam, "lambda2_used": lam, "beta2": out[..., kernels.BETA2],
-            "n_neighbors": out[..., kernels.N_NB].astype(np.int64),
-            "released": np.ones((rows.size, n), dtype=bool),
-            "pose_ok": np.ones((rows.size, n), dtype=bool),
-            "tau_c": out[..., kernels.TAU_C:kernels.TAU_C + 2],
-            "tau_f": out[..., kernels.TAU_F:kernels.TAU_F + 2],
-            "tau_a": out[..., kernels.TAU_A:kernels.TAU_A + 2],
-            "tau": out[..., kernels.TAU:kernels.TAU + 2],
-            "e_theta": out[..., kernels.E_THETA], "v": cmd[rows, :, 0], "omega": cmd[rows, :, 1],
-            "estimator_reset": np.zeros((rows.size, n), dtype=bool),
-            "trusted": health == 0, "health": health,
-        }
+        yes = np.ones(lam.shape, dtype=bool)
+        # a released link-state fleet: released, poses usable, no estimator to reset
+        diag = diag_columns(packed_diagnostics(packed[rows], lam, lam, yes, yes, ~yes,
+                                               health == 0, health))
         ids = np.asarray(self.ids)
         i = 0
         while i < rows.size:
@@ -132,8 +121,13 @@ class LogBuffer:
             self.add(t, x, measured, out.est, out.lam_hat, out.released, out.v, out.omega,
                      diag_columns(out.diags), metrics)
         prev = health[step - 1] if step > 0 else np.zeros(health.shape[1], dtype=np.int64)
-        for k in np.flatnonzero(health[step] != prev):
-            msg = health_event(int(prev[k]), int(health[step, k]))
+        self._events(t, prev, health[step])
+
+    def _events(self, t: float, prev: npt.NDArray[np.int64],
+                now: npt.NDArray[np.int64]) -> None:
+        """An `/events` entry for each robot whose estimate health changed from prev to now."""
+        for k in np.flatnonzero(now != prev):
+            msg = health_event(int(prev[k]), int(now[k]))
             if msg is not None:
                 self.flush()  # the file stays in time order
                 self.log.event(t, "estimate", msg, self.ids[k])
