@@ -25,16 +25,14 @@ def one(n: int, noise: float, ticks: int) -> tuple[float, float, int]:
     rng = np.random.default_rng(0)
     side = int(np.ceil(np.sqrt(n)))
     pos = np.array([[0.75 * i, 0.75 * j] for i in range(side) for j in range(side)], float)[:n]
-    state = (np.zeros((1, kernels.TRACK_BLOCK, n)), np.zeros((1, n, 2)),
-             np.zeros((1, n), dtype=np.bool_), np.full((1, 2), -1.0), np.zeros(1, dtype=bool),
-             np.zeros((1, n, n)))
+    state = kernels.tracker_state(1, n)
     include = np.ones((1, n), dtype=bool)
     tracked = exact = 0.0
     solves = 0
     for t in range(ticks):
         xy = (pos + np.array([0.001 * t, 0.0005 * t]))[None] + rng.normal(0.0, noise, (1, n, 2))
         t0 = time.perf_counter()
-        kernels.tracked_lambda2(xy, include, RHO1, RHO2, LAMBDA2_TOL, TRACK_ITERS, *state)
+        kernels.tracked_lambda2(xy, include, RHO1, RHO2, LAMBDA2_TOL, TRACK_ITERS, state)
         t1 = time.perf_counter()
         kernels.view_lambda2(xy, include, RHO1, RHO2)
         t2 = time.perf_counter()

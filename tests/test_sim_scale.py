@@ -105,6 +105,44 @@ def test_a_split_graph_is_solved_exactly_every_time() -> None:
     assert tracker.solves == 5
 
 
+def test_a_tracker_weighing_only_the_moved_entries_gives_what_weighing_all_gives(
+        monkeypatch) -> None:
+    """The last call's graph kept (linkstate.GRAPH_KEPT_MAX): between two deliveries a view
+    moves in its own entry alone, at a delivery in all of them, and sometimes not at all. Only
+    the moved entries' pairs are weighed again, and an unmoved view returns its last value:
+    each value certified against eigvalsh; the bits of a tracker that weighs every pair each
+    call until the first unmoved tick (that tracker refines its vectors once more there, so
+    from then on the two differ by rounding), the same exact solves, and none for an unmoved
+    view."""
+    rng = np.random.default_rng(11)
+    side = 7
+    base = np.array([[0.75 * i, 0.75 * j] for i in range(side) for j in range(side)], float)
+    n, views = base.shape[0], 4
+    include = np.ones((views, n), dtype=bool)
+    include[3, 9] = False  # a view without one robot: its graph is the others'
+    kept = Lambda2Tracker(views, n, RHO1, RHO2)
+    monkeypatch.setattr(linkstate, "GRAPH_KEPT_MAX", 0)
+    again = Lambda2Tracker(views, n, RHO1, RHO2)
+    assert kept.state[7].shape == (views, n, n) and again.state[7].shape == (1, 1, 1)
+    xy = np.repeat(base[None], views, axis=0)
+    for t in range(80):
+        still = t % 20 == 7  # never a delivery tick (7, 27, … ≡ 3 mod 4)
+        if t % 4 == 1:  # a delivery: every entry newer
+            xy = xy + rng.normal(0.0, 0.01, xy.shape)
+        elif not still:  # each view's own entry (robot b of view b) alone
+            for b in range(views):
+                xy[b, b] += rng.normal(0.0, 0.004, 2)
+        solves = kept.solves
+        lam, every = kept(xy, include), again(xy, include)
+        if t < 7:
+            np.testing.assert_array_equal(lam, every)
+        np.testing.assert_allclose(lam, every, rtol=1e-13, atol=0)
+        _assert_certified(lam, _exact(xy, include), n)
+        if still:
+            assert kept.solves == solves  # nothing moved: the last values, no solve
+    assert kept.solves == again.solves and kept.solves < kept.asked / 4
+
+
 def _grid(side: int, **over: object):
     data = formation_grid(yaml.safe_load((CONFIGS / "formation.yaml").read_text()), side, side)
     data.update(over)

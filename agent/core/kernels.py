@@ -24,9 +24,9 @@ import math
 import numba
 import numpy as np
 from fiedler.agent.core.spectrum import (  # re-exported: the tick's callers use kernels.*
-    TRACK_BLOCK,
     linkstate_estimate,
     tracked_lambda2,
+    tracker_state,
     view_lambda2,
 )
 
@@ -270,7 +270,7 @@ def warm(tracked: bool = False) -> None:
     if not tracked:
         return
     five = np.array([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0], [1.5, 0.0], [2.0, 0.0]]])
-    state = (np.zeros((1, TRACK_BLOCK, 5)), np.zeros((1, 5, 2)), np.zeros((1, 5), dtype=np.bool_),
-             np.full((1, 2), -1.0), np.zeros(1, dtype=np.bool_), np.zeros((1, 5, 5)))
-    for _ in range(2):  # the full solve, then a tracked one
-        tracked_lambda2(five, np.ones((1, 5), dtype=np.bool_), 0.7, 2.3, 1e-6, 6, *state)
+    for keep in (True, False):  # the kept graph's kernels, and those computing it each call
+        state = tracker_state(1, 5, keep, keep)
+        for _ in range(2):  # the full solve, then a tracked one
+            tracked_lambda2(five, np.ones((1, 5), dtype=np.bool_), 0.7, 2.3, 1e-6, 6, state)

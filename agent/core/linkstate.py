@@ -84,6 +84,7 @@ TRACK_FROM = 32  # robots: below, an exact solve costs less than tracking (decis
 LAMBDA2_TOL = 1e-6  # relative error a tracked λ2 may have, certified (docs/decisions.md §39)
 TRACK_ITERS = 6  # LOBPCG steps a tracked view may take in a tick before the full solve
 REF_WEIGHTS_MAX = 1 << 24  # entries (128 MiB) a tracker may keep its references' weights in
+GRAPH_KEPT_MAX = 1 << 23  # B·N² at most for the last call's graph too (~3 floats per entry)
 
 
 class Lambda2Tracker:
@@ -98,14 +99,13 @@ class Lambda2Tracker:
 
     def __init__(self, n_views: int, n_robots: int, rho1: float, rho2: float) -> None:
         self.rho1, self.rho2 = float(rho1), float(rho2)
-        self.vec = np.zeros((n_views, kernels.TRACK_BLOCK, n_robots))
-        self.ref_xy = np.zeros((n_views, n_robots, 2))
-        self.ref_include = np.zeros((n_views, n_robots), dtype=np.bool_)
-        self.ref_lam = np.full((n_views, 2), -1.0)
-        self.solved = np.zeros(n_views, dtype=np.bool_)
-        # the reference's pair weights, where they fit (a third of a tracked view's work)
-        cached = n_views * n_robots * n_robots <= REF_WEIGHTS_MAX
-        self.ref_w = np.zeros((n_views, n_robots, n_robots) if cached else (1, 1, 1))
+        # the reference's pair weights, where they fit (a third of a tracked view's work), and
+        # the last call's graph, where it fits too (between deliveries only the own entry moves)
+        entries = n_views * n_robots * n_robots
+        self.state = kernels.tracker_state(n_views, n_robots, entries <= REF_WEIGHTS_MAX,
+                                           entries <= GRAPH_KEPT_MAX)
+        self.vec, self.ref_xy, self.ref_include, self.ref_lam, self.solved, self.ref_w = (
+            self.state[:6])
         self.asked = 0  # views asked for, over all calls
         self.solves = 0  # exact solves made
 
@@ -114,8 +114,7 @@ class Lambda2Tracker:
         lam = kernels.tracked_lambda2(
             np.ascontiguousarray(xy, dtype=np.float64),
             np.ascontiguousarray(include, dtype=np.bool_), self.rho1, self.rho2, LAMBDA2_TOL,
-            TRACK_ITERS, self.vec, self.ref_xy, self.ref_include, self.ref_lam, self.solved,
-            self.ref_w)
+            TRACK_ITERS, self.state)
         self.asked += lam.shape[0]
         self.solves += int(self.solved.sum())
         return lam

@@ -547,26 +547,146 @@ def _solve_and_reference(xy: np.ndarray, include: np.ndarray, b: int, idx: np.nd
     return lam2
 
 
+_EPS = 2.0 ** -52
+
+
+@numba.njit(cache=True)
+def _scan_edges(cur_w: np.ndarray, b: int, idx: np.ndarray, m: int, edges: np.ndarray,
+                ew: np.ndarray) -> int:
+    """View b's edge list (compact indices i < j, in scan order) from its current weights."""
+    n_e = 0
+    for i in range(m):
+        for j in range(i + 1, m):
+            w = cur_w[b, idx[i], idx[j]]
+            if w > 0.0:
+                edges[b, 0, n_e], edges[b, 1, n_e], ew[b, n_e] = i, j, w
+                n_e += 1
+    return n_e
+
+
+@numba.njit(cache=True)
+def _reset_current(xy: np.ndarray, b: int, idx: np.ndarray, m: int, ref_w: np.ndarray,
+                   cur_xy: np.ndarray, cur_w: np.ndarray, drift: np.ndarray,
+                   edges: np.ndarray, ew: np.ndarray, count: np.ndarray) -> None:
+    """After view b's exact solve, its current graph is the reference's (no drift)."""
+    for i in range(m):
+        k = idx[i]
+        cur_xy[b, k, 0], cur_xy[b, k, 1] = xy[b, k, 0], xy[b, k, 1]
+        drift[b, 0, k] = 0.0
+        drift[b, 1, k] = 0.0
+        for j in range(i + 1, m):
+            cur_w[b, k, idx[j]] = ref_w[b, k, idx[j]]
+    count[b, 0] = _scan_edges(cur_w, b, idx, m, edges, ew)
+    count[b, 1] = 0
+
+
+@numba.njit(cache=True)
+def _current_edges(xy: np.ndarray, b: int, idx: np.ndarray, m: int, rho1: float, rho2: float,
+                   ref_w: np.ndarray, cur_xy: np.ndarray, cur_w: np.ndarray,
+                   drift: np.ndarray, edges: np.ndarray, ew: np.ndarray, count: np.ndarray,
+                   moved: np.ndarray) -> tuple[int, float, bool]:
+    """_edges_and_drift from the last call's graph, weighing again only the pairs of moved
+    entries (the same weights): between deliveries a view moves in its own entry alone, so
+    m − 1 pairs, not m(m − 1)/2. A few moved entries update the row sums in place, each update
+    adding its rounding to the bound (count[b, 1]). Returns (edges, bound, nothing moved)."""
+    c = 0
+    for i in range(m):
+        k = idx[i]
+        moved[i] = xy[b, k, 0] != cur_xy[b, k, 0] or xy[b, k, 1] != cur_xy[b, k, 1]
+        if moved[i]:
+            c += 1
+            cur_xy[b, k, 0], cur_xy[b, k, 1] = xy[b, k, 0], xy[b, k, 1]
+    if c == 0:
+        return count[b, 0], 0.0, True
+    rr = rho2 * rho2
+    pattern = False  # an edge appeared or vanished: the list is scanned again
+    if 4 * c <= m:
+        for i in range(m):
+            if not moved[i]:
+                continue
+            ki = idx[i]
+            xi, yi = xy[b, ki, 0], xy[b, ki, 1]
+            for j in range(m):
+                if j == i or (moved[j] and j < i):
+                    continue  # each pair once
+                kj = idx[j]
+                lo, hi = (ki, kj) if ki < kj else (kj, ki)
+                ex, ey = xi - xy[b, kj, 0], yi - xy[b, kj, 1]
+                dd = ex * ex + ey * ey
+                old = cur_w[b, lo, hi]
+                new = _bump(math.sqrt(dd), rho1, rho2) if dd < rr else 0.0
+                if new == old:
+                    continue
+                r = ref_w[b, lo, hi]
+                da = abs(new - r) - abs(old - r)
+                ds = (new - r) - (old - r)
+                drift[b, 0, ki] += da
+                drift[b, 0, kj] += da
+                drift[b, 1, ki] += ds
+                drift[b, 1, kj] += ds
+                count[b, 1] += 1
+                pattern = pattern or (old == 0.0) != (new == 0.0)
+                cur_w[b, lo, hi] = new
+    else:
+        for i in range(m):
+            drift[b, 0, idx[i]] = 0.0
+            drift[b, 1, idx[i]] = 0.0
+        for i in range(m):
+            ki = idx[i]
+            xi, yi = xy[b, ki, 0], xy[b, ki, 1]
+            for j in range(i + 1, m):
+                kj = idx[j]
+                w = cur_w[b, ki, kj]
+                if moved[i] or moved[j]:
+                    ex, ey = xi - xy[b, kj, 0], yi - xy[b, kj, 1]
+                    dd = ex * ex + ey * ey
+                    if dd >= rr and w == 0.0 and ref_w[b, ki, kj] == 0.0:
+                        continue
+                    new = _bump(math.sqrt(dd), rho1, rho2) if dd < rr else 0.0
+                    pattern = pattern or (w == 0.0) != (new == 0.0)
+                    cur_w[b, ki, kj] = w = new
+                delta = w - ref_w[b, ki, kj]
+                if delta != 0.0:
+                    drift[b, 0, ki] += abs(delta)
+                    drift[b, 0, kj] += abs(delta)
+                    drift[b, 1, ki] += delta
+                    drift[b, 1, kj] += delta
+        count[b, 1] = 0
+    if pattern:
+        count[b, 0] = _scan_edges(cur_w, b, idx, m, edges, ew)
+    else:
+        for e in range(count[b, 0]):
+            ew[b, e] = cur_w[b, idx[edges[b, 0, e]], idx[edges[b, 1, e]]]
+    shift = 0.0
+    for i in range(m):
+        shift = max(shift, drift[b, 0, idx[i]] + abs(drift[b, 1, idx[i]]))
+    # each in-place update rounds its two sums by at most 2ε·(m + 2) each (|row| ≤ m)
+    return count[b, 0], shift + 2e-12 * m + count[b, 1] * 4.0 * _EPS * (m + 2), False
+
+
 @numba.njit(cache=True)
 def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: float, tol: float,
-                    iters: int, vec: np.ndarray, ref_xy: np.ndarray, ref_include: np.ndarray,
-                    ref_lam: np.ndarray, solved: np.ndarray, ref_w: np.ndarray) -> np.ndarray:
+                    iters: int, state: tuple) -> np.ndarray:
     """λ2 of each view's included nodes (as view_lambda2), within tol·λ2, certified (issue 19).
 
-    Tracking state, (B, …), updated in place: vec (B, TRACK_BLOCK, N) the last Ritz vectors;
+    State (`tracker_state`), (B, …), in place: vec (B, TRACK_BLOCK, N) the last Ritz vectors;
     ref_xy (B, N, 2), ref_include (B, N) the graph of the last full solve and ref_lam (B, 2)
-    its exact λ3, λ4 (ref_lam[b, 0] < 0: no reference yet); ref_w (B, N, N) the reference's
-    pair weights, or any array of another shape (e.g. (1, 1, 1)) to compute them each call.
-    A view whose nodes are the reference's starts from its vectors, takes up to `iters`
-    LOBPCG steps on the sparse Laplacian and returns the Ritz value θ1 ≥ λ2 once the lower
-    bound (`_certified_lower`, with λ3, λ4 ≥ the reference's − ‖L − L_ref‖∞, Weyl) is within
-    tol·θ1. Otherwise, it makes view_lambda2's full solve (the same bits), which resets the
-    reference: solved[b] = True.
+    its exact λ3, λ4 (< 0: no reference yet); solved (B,); ref_w (B, N, N) the reference's
+    weights or (1, 1, 1); where kept, the last call's graph and value (an unmoved view returns
+    it). A view whose nodes are the reference's starts from its vectors, takes up
+    to `iters` LOBPCG steps on the sparse Laplacian and returns the Ritz value θ1 ≥ λ2 once
+    the lower bound (`_certified_lower`, with λ3, λ4 ≥ the reference's − ‖L − L_ref‖∞, Weyl)
+    is within tol·θ1. Otherwise, it makes view_lambda2's full solve (the same bits), which
+    resets the reference: solved[b] = True.
     """
+    vec, ref_xy, ref_include, ref_lam, solved, ref_w = state[:6]
+    cur_xy, cur_w, drift, edges, ew_kept, count, last = state[6:]
     n_b, n = include.shape
+    kept = cur_w.shape[1] == n
     out = np.zeros(n_b)
     idx = np.empty(n, dtype=np.int64)
-    cap = max(n * (n - 1) // 2, 1)
+    moved = np.empty(n, dtype=np.bool_)
+    cap = 1 if kept else max(n * (n - 1) // 2, 1)
     ei = np.empty(cap, dtype=np.int64)
     ej = np.empty(cap, dtype=np.int64)
     ew = np.empty(cap)
@@ -589,24 +709,58 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
             if include[b, i] != ref_include[b, i]:
                 tracked = False
         if tracked:
-            n_e, shift = _edges_and_drift(xy, ref_xy, ref_w, b, idx, m, rho1, rho2, ei, ej,
-                                          ew, row_abs, row_sum)
             for c in range(TRACK_BLOCK):
                 for i in range(m):
                     s[i, c] = vec[b, c, idx[i]]
-            if _orthonormal_columns(s, m, TRACK_BLOCK, 0) == TRACK_BLOCK:
-                theta = _certified_ritz(ei, ej, ew, n_e, m, s, ref_lam[b, 0] - shift,
-                                        ref_lam[b, 1] - shift, tol, iters, xs)
-                if theta > 0.0:
-                    out[b] = theta
-                    for c in range(TRACK_BLOCK):
-                        for i in range(m):
-                            vec[b, c, idx[i]] = xs[i, c]
+            theta = -1.0
+            if kept:
+                n_e, shift, still = _current_edges(xy, b, idx, m, rho1, rho2, ref_w, cur_xy,
+                                                   cur_w, drift, edges, ew_kept, count, moved)
+                if still:  # the graph of the last call: its value
+                    out[b] = last[b]
                     continue
+                if _orthonormal_columns(s, m, TRACK_BLOCK, 0) == TRACK_BLOCK:
+                    theta = _certified_ritz(edges[b, 0], edges[b, 1], ew_kept[b], n_e, m, s,
+                                            ref_lam[b, 0] - shift, ref_lam[b, 1] - shift, tol,
+                                            iters, xs)
+            else:
+                n_e, shift = _edges_and_drift(xy, ref_xy, ref_w, b, idx, m, rho1, rho2, ei,
+                                              ej, ew, row_abs, row_sum)
+                if _orthonormal_columns(s, m, TRACK_BLOCK, 0) == TRACK_BLOCK:
+                    theta = _certified_ritz(ei, ej, ew, n_e, m, s, ref_lam[b, 0] - shift,
+                                            ref_lam[b, 1] - shift, tol, iters, xs)
+            if theta > 0.0:
+                out[b] = theta
+                if kept:
+                    last[b] = theta
+                for c in range(TRACK_BLOCK):
+                    for i in range(m):
+                        vec[b, c, idx[i]] = xs[i, c]
+                continue
         out[b] = _solve_and_reference(xy, include, b, idx, m, rho1, rho2, vec, ref_xy,
                                       ref_include, ref_lam, ref_w)
         solved[b] = True
+        if kept and ref_lam[b, 0] >= 0.0:
+            _reset_current(xy, b, idx, m, ref_w, cur_xy, cur_w, drift, edges, ew_kept, count)
+            last[b] = out[b]
     return out
+
+
+def tracker_state(n_views: int, n_robots: int, keep_weights: bool = True,
+                  keep_graph: bool = True) -> tuple:
+    """Fresh tracked_lambda2 state for B views of N robots (no reference yet). keep_weights:
+    the references' pair weights (B, N, N); keep_graph (needs keep_weights): the last call's
+    weights and edge list too (about 3 × B·N² floats more)."""
+    b, n = n_views, n_robots
+    keep_graph = keep_graph and keep_weights
+    full = (b, n) if keep_graph else (1, 1)
+    cap = max(n * (n - 1) // 2, 1) if keep_graph else 1
+    return (np.zeros((b, TRACK_BLOCK, n)), np.zeros((b, n, 2)), np.zeros((b, n), dtype=np.bool_),
+            np.full((b, 2), -1.0), np.zeros(b, dtype=np.bool_),
+            np.zeros((b, n, n) if keep_weights else (1, 1, 1)),
+            np.zeros((*full, 2)), np.zeros((*full, full[1])), np.zeros((full[0], 2, full[1])),
+            np.zeros((full[0], 2, cap), dtype=np.int64), np.zeros((full[0], cap)),
+            np.full((full[0], 2), -1, dtype=np.int64), np.zeros(full[0]))
 
 
 @numba.njit(cache=True)

@@ -378,8 +378,7 @@ def released_block_tracked(start: int, n_ticks: int, fleet_every: int, x: np.nda
                            truth: tuple) -> tuple[int, int]:
     """released_block for fleets of linkstate.TRACK_FROM robots and more: each view's λ2 and
     the true λ2 tracked (kernels.tracked_lambda2 on the Lambda2Trackers' arrays `views` and
-    `truth`, each (vec, ref_xy, ref_include, ref_lam, solved, ref_w); track = (tol,
-    iters)), the
+    `truth`, each spectrum.tracker_state's tuple; track = (tol, iters)), the
     bits of the trackers' calls. Returns the ticks done and the exact solves of the views."""
     rho1, rho2, world_rho1, world_rho2 = rho
     tol, iters = track
@@ -393,15 +392,13 @@ def released_block_tracked(start: int, n_ticks: int, fleet_every: int, x: np.nda
         if not _block_begin(k, step, x, frame, wire, view_xy, view_stamp, meas, include,
                             out_pose):
             return k, solves
-        lam = core_kernels.tracked_lambda2(view_xy, include, rho1, rho2, tol, iters, views[0],
-                                           views[1], views[2], views[3], views[4], views[5])
+        lam = core_kernels.tracked_lambda2(view_xy, include, rho1, rho2, tol, iters, views)
         for b in range(n):
             solves += views[4][b]
         if step % fleet_every == 0:
             xy = np.ascontiguousarray(x[:, :2])
             lam2 = core_kernels.tracked_lambda2(xy.reshape(1, n, 2), ones, rho1, rho2, tol,
-                                                iters, truth[0], truth[1], truth[2], truth[3],
-                                                truth[4], truth[5])[0]
+                                                iters, truth)[0]
             _block_metrics(k, xy, lam2, with_det, world_rho1, world_rho2, metrics, outs[7],
                            outs[8])
         _block_end(k, step, x, meas, lam, wire, view_xy, view_stamp, law, world, with_log,

@@ -639,8 +639,7 @@ class _ReleasedBlock:
             done, solves = sim_kernels.released_block(*args), 0
         else:
             done, solves = sim_kernels.released_block_tracked(
-                *args, (LAMBDA2_TOL, TRACK_ITERS), _tracker_state(tracker),
-                _tracker_state(truth))
+                *args, (LAMBDA2_TOL, TRACK_ITERS), tracker.state, truth.state)
         if done < k:  # the generators as if only `done` ticks had drawn
             rng_mocap.bit_generator.state, rng_loss.bit_generator.state = states
             self._noise(rng_mocap, done, n)
@@ -690,8 +689,3 @@ def warm_blocks(base: ExperimentConfig, tracked: bool = False) -> None:
     if tracked:
         simulate(parse_config(formation_grid(data, 6, 6, duration=1.0)), n_ticks=40)
 
-
-def _tracker_state(tracker: Lambda2Tracker) -> tuple:
-    """A tracker's arrays as released_block_tracked takes them."""
-    return (tracker.vec, tracker.ref_xy, tracker.ref_include, tracker.ref_lam, tracker.solved,
-            tracker.ref_w)
