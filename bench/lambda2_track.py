@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 from fiedler.agent.core import kernels
-from fiedler.agent.core.linkstate import LAMBDA2_TOL, TRACK_ITERS
+from fiedler.agent.core.linkstate import LAMBDA2_TOL, TRACK_ITERS, tracker_state
 
 RHO1, RHO2 = 0.7, 2.3
 
@@ -25,7 +25,7 @@ def one(n: int, noise: float, ticks: int) -> tuple[float, float, int]:
     rng = np.random.default_rng(0)
     side = int(np.ceil(np.sqrt(n)))
     pos = np.array([[0.75 * i, 0.75 * j] for i in range(side) for j in range(side)], float)[:n]
-    state = kernels.tracker_state(1, n)
+    state = tracker_state(1, n)
     include = np.ones((1, n), dtype=bool)
     tracked = exact = 0.0
     solves = 0

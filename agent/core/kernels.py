@@ -26,7 +26,6 @@ import numpy as np
 from fiedler.agent.core.spectrum import (  # re-exported: the tick's callers use kernels.*
     linkstate_estimate,
     tracked_lambda2,
-    tracker_state,
     view_lambda2,
 )
 
@@ -269,6 +268,8 @@ def warm(tracked: bool = False) -> None:
                        np.zeros(1, dtype=np.bool_), 1e-6, 16, 32)
     if not tracked:
         return
+    from fiedler.agent.core.linkstate import tracker_state  # (linkstate imports this module)
+
     five = np.array([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0], [1.5, 0.0], [2.0, 0.0]]])
     for keep in (True, False):  # the kept graph's kernels, and those computing it each call
         state = tracker_state(1, 5, keep, keep)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 from fiedler.agent.core import kernels
+from fiedler.agent.core.spectrum import TRACK_BLOCK
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -87,6 +88,24 @@ REF_WEIGHTS_MAX = 1 << 24  # entries (128 MiB) a tracker may keep its references
 GRAPH_KEPT_MAX = 1 << 23  # B·N² at most for the last call's graph too (~3 floats per entry)
 
 
+def tracker_state(n_views: int, n_robots: int, keep_weights: bool = True,
+                  keep_graph: bool = True) -> tuple:
+    """Fresh tracked_lambda2 state for B views of N robots (no reference yet). keep_weights:
+    the references' pair weights (B, N, N); keep_graph (needs keep_weights): the last call's
+    weights and edge list too (about 3 × B·N² floats more)."""
+    b, n = n_views, n_robots
+    keep_graph = keep_graph and keep_weights
+    full = (b, n) if keep_graph else (1, 1)
+    cap = max(n * (n - 1) // 2, 1) if keep_graph else 1
+    return (np.zeros((b, TRACK_BLOCK, n)), np.zeros((b, n, 2)),
+            np.zeros((b, n), dtype=np.bool_), np.full((b, 2), -1.0), np.zeros(b, dtype=np.bool_),
+            np.zeros((b, n, n) if keep_weights else (1, 1, 1)),
+            np.zeros((*full, 2)), np.zeros((*full, full[1])), np.zeros((full[0], 2, full[1])),
+            np.zeros((full[0], 2, cap), dtype=np.int64), np.zeros((full[0], cap)),
+            np.full((*full, full[1]), -1, dtype=np.int32),
+            np.full((full[0], 2), -1, dtype=np.int64), np.zeros(full[0]))
+
+
 class Lambda2Tracker:
     """λ2 of B views of N robots, tracked from call to call (kernels.tracked_lambda2).
 
@@ -102,7 +121,7 @@ class Lambda2Tracker:
         # the reference's pair weights, where they fit (a third of a tracked view's work), and
         # the last call's graph, where it fits too (between deliveries only the own entry moves)
         entries = n_views * n_robots * n_robots
-        self.state = kernels.tracker_state(n_views, n_robots, entries <= REF_WEIGHTS_MAX,
+        self.state = tracker_state(n_views, n_robots, entries <= REF_WEIGHTS_MAX,
                                            entries <= GRAPH_KEPT_MAX)
         self.vec, self.ref_xy, self.ref_include, self.ref_lam, self.solved, self.ref_w = (
             self.state[:6])

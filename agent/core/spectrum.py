@@ -266,6 +266,23 @@ def _back_transform(hv: np.ndarray, hb: np.ndarray, m: int, y: np.ndarray) -> No
             y[i] -= s * hv[k, i]
 
 
+@numba.njit(cache=True, inline="always")
+def _dot(a: np.ndarray, ca: int, b: np.ndarray, cb: int, m: int) -> float:
+    """Σ_i a[i, ca]·b[i, cb] in four running sums, which overlap where one is a chain of adds."""
+    s0 = s1 = s2 = s3 = 0.0
+    i = 0
+    while i + 4 <= m:
+        s0 += a[i, ca] * b[i, cb]
+        s1 += a[i + 1, ca] * b[i + 1, cb]
+        s2 += a[i + 2, ca] * b[i + 2, cb]
+        s3 += a[i + 3, ca] * b[i + 3, cb]
+        i += 4
+    while i < m:
+        s0 += a[i, ca] * b[i, cb]
+        i += 1
+    return (s0 + s1) + (s2 + s3)
+
+
 @numba.njit(cache=True)
 def _orthonormal_columns(s: np.ndarray, m: int, cols: int, first: int) -> int:
     """Columns first… of s[:m, :cols] made orthonormal to the earlier ones, ⊥ 1 (each node's
@@ -277,24 +294,17 @@ def _orthonormal_columns(s: np.ndarray, m: int, cols: int, first: int) -> int:
         for i in range(m):
             mean += s[i, c]
         mean /= m
-        norm0 = 0.0
         for i in range(m):
             s[i, c] -= mean
-            norm0 += s[i, c] * s[i, c]
-        norm0 = math.sqrt(norm0)
+        norm0 = math.sqrt(_dot(s, c, s, c, m))
         if norm0 < 1e-300:
             continue
         for _ in range(2):
             for q in range(out):
-                dot = 0.0
-                for i in range(m):
-                    dot += s[i, q] * s[i, c]
+                dot = _dot(s, q, s, c, m)
                 for i in range(m):
                     s[i, c] -= dot * s[i, q]
-        norm = 0.0
-        for i in range(m):
-            norm += s[i, c] * s[i, c]
-        norm = math.sqrt(norm)
+        norm = math.sqrt(_dot(s, c, s, c, m))
         if norm <= 1e-10 * norm0:
             continue
         for i in range(m):
@@ -348,15 +358,24 @@ def _jacobi_eigh(g: np.ndarray, n: int, vals: np.ndarray, vecs: np.ndarray) -> N
 
 @numba.njit(cache=True)
 def _laplacian_times(ei: np.ndarray, ej: np.ndarray, ew: np.ndarray, n_e: int, m: int,
-                     x: np.ndarray, c: int, y: np.ndarray, cy: int) -> None:
-    """y[:, cy] ← L x[:, c] for the Laplacian of the edge list (ei, ej, ew)[:n_e]."""
-    for i in range(m):
-        y[i, cy] = 0.0
-    for k in range(n_e):
-        i, j = ei[k], ej[k]
-        t = ew[k] * (x[i, c] - x[j, c])
-        y[i, cy] += t
-        y[j, cy] -= t
+                     x: np.ndarray, c0: int, c1: int, y: np.ndarray) -> None:
+    """y[:, c0:c1] ← L x[:, c0:c1] for the edge list (ei, ej, ew)[:n_e]. A run of edges from
+    node i sums into a register, not into y[i] through memory: the same bits, in half the time."""
+    for c in range(c0, c1):
+        for i in range(m):
+            y[i, c] = 0.0
+        k = 0
+        while k < n_e:
+            i = ei[k]
+            xi = x[i, c]
+            acc = y[i, c]
+            while k < n_e and ei[k] == i:
+                j = ej[k]
+                t = ew[k] * (xi - x[j, c])
+                acc += t
+                y[j, c] -= t
+                k += 1
+            y[i, c] = acc
 
 
 @numba.njit(cache=True)
@@ -430,13 +449,16 @@ def _edges_and_drift(xy: np.ndarray, ref_xy: np.ndarray, ref_w: np.ndarray, b: i
 @numba.njit(cache=True)
 def _reference_weights(xy: np.ndarray, b: int, idx: np.ndarray, m: int, rho1: float,
                        rho2: float, ref_w: np.ndarray) -> None:
-    """ref_w[b, i, j] (i < j, robot indices) ← ψ of view b's included pairs now, as
-    `_edges_and_drift` computes a reference weight from ref_xy."""
+    """ref_w[b, i, j] = ref_w[b, j, i] (robot indices) ← ψ of view b's included pairs now, as
+    `_edges_and_drift` computes a reference weight from ref_xy (both halves: a row is a
+    node's pairs, read in one sweep)."""
     for i in range(m):
         rx, ry = xy[b, idx[i], 0], xy[b, idx[i], 1]
         for j in range(i + 1, m):
             fx, fy = rx - xy[b, idx[j], 0], ry - xy[b, idx[j], 1]
-            ref_w[b, idx[i], idx[j]] = _bump(math.sqrt(fx * fx + fy * fy), rho1, rho2)
+            w = _bump(math.sqrt(fx * fx + fy * fy), rho1, rho2)
+            ref_w[b, idx[i], idx[j]] = w
+            ref_w[b, idx[j], idx[i]] = w
 
 
 @numba.njit(cache=True)
@@ -464,19 +486,14 @@ def _certified_ritz(ei: np.ndarray, ej: np.ndarray, ew: np.ndarray, n_e: int, m:
                         s[i, 2 * TRACK_BLOCK + c] = ps[i, c]
             cols = _orthonormal_columns(s, m, 3 * TRACK_BLOCK if it > 1 else 2 * TRACK_BLOCK,
                                         TRACK_BLOCK)
-        for c in range(cols):
-            if it > 0 and c < TRACK_BLOCK:  # the Ritz vectors' images are known
-                for i in range(m):
+        if it > 0:  # the Ritz vectors' images are known
+            for i in range(m):
+                for c in range(TRACK_BLOCK):
                     a_s[i, c] = axs[i, c]
-            else:
-                _laplacian_times(ei, ej, ew, n_e, m, s, c, a_s, c)
+        _laplacian_times(ei, ej, ew, n_e, m, s, TRACK_BLOCK if it > 0 else 0, cols, a_s)
         for r in range(cols):
             for c in range(r, cols):
-                dot = 0.0
-                for i in range(m):
-                    dot += s[i, r] * a_s[i, c]
-                g[r, c] = dot
-                g[c, r] = dot
+                g[r, c] = g[c, r] = _dot(s, r, a_s, c, m)
         _jacobi_eigh(g, cols, vals, cv)
         for c in range(TRACK_BLOCK):  # Ritz vectors, their images, and P
             for i in range(m):
@@ -552,43 +569,46 @@ _EPS = 2.0 ** -52
 
 @numba.njit(cache=True)
 def _scan_edges(cur_w: np.ndarray, b: int, idx: np.ndarray, m: int, edges: np.ndarray,
-                ew: np.ndarray) -> int:
-    """View b's edge list (compact indices i < j, in scan order) from its current weights."""
+                ew: np.ndarray, slot: np.ndarray) -> int:
+    """View b's edge list (i < j, scan order) from its weights; slot: each pair's edge or −1."""
     n_e = 0
     for i in range(m):
         for j in range(i + 1, m):
             w = cur_w[b, idx[i], idx[j]]
+            at = -1
             if w > 0.0:
                 edges[b, 0, n_e], edges[b, 1, n_e], ew[b, n_e] = i, j, w
+                at = n_e
                 n_e += 1
+            slot[b, idx[i], idx[j]] = at
+            slot[b, idx[j], idx[i]] = at
     return n_e
 
 
 @numba.njit(cache=True)
 def _reset_current(xy: np.ndarray, b: int, idx: np.ndarray, m: int, ref_w: np.ndarray,
-                   cur_xy: np.ndarray, cur_w: np.ndarray, drift: np.ndarray,
-                   edges: np.ndarray, ew: np.ndarray, count: np.ndarray) -> None:
+                   kept: tuple) -> None:
     """After view b's exact solve, its current graph is the reference's (no drift)."""
+    cur_xy, cur_w, drift, edges, ew, slot, count = kept
     for i in range(m):
         k = idx[i]
         cur_xy[b, k, 0], cur_xy[b, k, 1] = xy[b, k, 0], xy[b, k, 1]
         drift[b, 0, k] = 0.0
         drift[b, 1, k] = 0.0
-        for j in range(i + 1, m):
+        for j in range(m):
             cur_w[b, k, idx[j]] = ref_w[b, k, idx[j]]
-    count[b, 0] = _scan_edges(cur_w, b, idx, m, edges, ew)
+    count[b, 0] = _scan_edges(cur_w, b, idx, m, edges, ew, slot)
     count[b, 1] = 0
 
 
 @numba.njit(cache=True)
 def _current_edges(xy: np.ndarray, b: int, idx: np.ndarray, m: int, rho1: float, rho2: float,
-                   ref_w: np.ndarray, cur_xy: np.ndarray, cur_w: np.ndarray,
-                   drift: np.ndarray, edges: np.ndarray, ew: np.ndarray, count: np.ndarray,
-                   moved: np.ndarray) -> tuple[int, float, bool]:
-    """_edges_and_drift from the last call's graph, weighing again only the pairs of moved
-    entries (the same weights): between deliveries a view moves in its own entry alone, so
-    m − 1 pairs, not m(m − 1)/2. A few moved entries update the row sums in place, each update
-    adding its rounding to the bound (count[b, 1]). Returns (edges, bound, nothing moved)."""
+                   ref_w: np.ndarray, kept: tuple, moved: np.ndarray) -> tuple[int, float, bool]:
+    """_edges_and_drift from the last call's graph, weighing again only moved entries' pairs:
+    between deliveries a view moves in its own entry alone (m − 1 pairs, not m(m − 1)/2). Few
+    moved: the row sums are updated in place, each update's rounding added to the bound
+    (count[b, 1]). Returns (edges, bound, nothing moved)."""
+    cur_xy, cur_w, drift, edges, ew, slot, count = kept
     c = 0
     for i in range(m):
         k = idx[i]
@@ -600,63 +620,51 @@ def _current_edges(xy: np.ndarray, b: int, idx: np.ndarray, m: int, rho1: float,
         return count[b, 0], 0.0, True
     rr = rho2 * rho2
     pattern = False  # an edge appeared or vanished: the list is scanned again
-    if 4 * c <= m:
-        for i in range(m):
-            if not moved[i]:
-                continue
-            ki = idx[i]
-            xi, yi = xy[b, ki, 0], xy[b, ki, 1]
-            for j in range(m):
-                if j == i or (moved[j] and j < i):
-                    continue  # each pair once
-                kj = idx[j]
-                lo, hi = (ki, kj) if ki < kj else (kj, ki)
-                ex, ey = xi - xy[b, kj, 0], yi - xy[b, kj, 1]
-                dd = ex * ex + ey * ey
-                old = cur_w[b, lo, hi]
-                new = _bump(math.sqrt(dd), rho1, rho2) if dd < rr else 0.0
-                if new == old:
-                    continue
-                r = ref_w[b, lo, hi]
-                da = abs(new - r) - abs(old - r)
-                ds = (new - r) - (old - r)
-                drift[b, 0, ki] += da
-                drift[b, 0, kj] += da
-                drift[b, 1, ki] += ds
-                drift[b, 1, kj] += ds
-                count[b, 1] += 1
-                pattern = pattern or (old == 0.0) != (new == 0.0)
-                cur_w[b, lo, hi] = new
-    else:
+    few = 4 * c <= m
+    if not few:
+        count[b, 1] = 0
         for i in range(m):
             drift[b, 0, idx[i]] = 0.0
             drift[b, 1, idx[i]] = 0.0
-        for i in range(m):
-            ki = idx[i]
-            xi, yi = xy[b, ki, 0], xy[b, ki, 1]
-            for j in range(i + 1, m):
-                kj = idx[j]
-                w = cur_w[b, ki, kj]
-                if moved[i] or moved[j]:
-                    ex, ey = xi - xy[b, kj, 0], yi - xy[b, kj, 1]
-                    dd = ex * ex + ey * ey
-                    if dd >= rr and w == 0.0 and ref_w[b, ki, kj] == 0.0:
-                        continue
-                    new = _bump(math.sqrt(dd), rho1, rho2) if dd < rr else 0.0
-                    pattern = pattern or (w == 0.0) != (new == 0.0)
-                    cur_w[b, ki, kj] = w = new
-                delta = w - ref_w[b, ki, kj]
-                if delta != 0.0:
-                    drift[b, 0, ki] += abs(delta)
-                    drift[b, 0, kj] += abs(delta)
-                    drift[b, 1, ki] += delta
-                    drift[b, 1, kj] += delta
-        count[b, 1] = 0
+    for i in range(m):
+        ki = idx[i]
+        if few and not moved[i]:
+            continue
+        xi, yi = xy[b, ki, 0], xy[b, ki, 1]
+        for j in range(0 if few else i + 1, m):
+            if j == i or (few and moved[j] and j < i):
+                continue  # each pair once
+            kj = idx[j]
+            old = w = cur_w[b, ki, kj]
+            if moved[i] or moved[j]:
+                ex, ey = xi - xy[b, kj, 0], yi - xy[b, kj, 1]
+                dd = ex * ex + ey * ey
+                w = _bump(math.sqrt(dd), rho1, rho2) if dd < rr else 0.0
+                if w != old:
+                    cur_w[b, ki, kj] = w
+                    cur_w[b, kj, ki] = w
+                    if (old == 0.0) != (w == 0.0):
+                        pattern = True
+                    elif w > 0.0:
+                        ew[b, slot[b, ki, kj]] = w
+            r = ref_w[b, ki, kj]
+            if few:
+                if w == old:
+                    continue
+                da = abs(w - r) - abs(old - r)
+                ds = (w - r) - (old - r)
+                count[b, 1] += 1
+            else:
+                ds = w - r
+                da = abs(ds)
+                if ds == 0.0:
+                    continue
+            drift[b, 0, ki] += da
+            drift[b, 0, kj] += da
+            drift[b, 1, ki] += ds
+            drift[b, 1, kj] += ds
     if pattern:
-        count[b, 0] = _scan_edges(cur_w, b, idx, m, edges, ew)
-    else:
-        for e in range(count[b, 0]):
-            ew[b, e] = cur_w[b, idx[edges[b, 0, e]], idx[edges[b, 1, e]]]
+        count[b, 0] = _scan_edges(cur_w, b, idx, m, edges, ew, slot)
     shift = 0.0
     for i in range(m):
         shift = max(shift, drift[b, 0, idx[i]] + abs(drift[b, 1, idx[i]]))
@@ -669,7 +677,7 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
                     iters: int, state: tuple) -> np.ndarray:
     """λ2 of each view's included nodes (as view_lambda2), within tol·λ2, certified (issue 19).
 
-    State (`tracker_state`), (B, …), in place: vec (B, TRACK_BLOCK, N) the last Ritz vectors;
+    State (linkstate.tracker_state), (B, …), in place: vec (B, TRACK_BLOCK, N) the Ritz vectors;
     ref_xy (B, N, 2), ref_include (B, N) the graph of the last full solve and ref_lam (B, 2)
     its exact λ3, λ4 (< 0: no reference yet); solved (B,); ref_w (B, N, N) the reference's
     weights or (1, 1, 1); where kept, the last call's graph and value (an unmoved view returns
@@ -680,9 +688,10 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
     resets the reference: solved[b] = True.
     """
     vec, ref_xy, ref_include, ref_lam, solved, ref_w = state[:6]
-    cur_xy, cur_w, drift, edges, ew_kept, count, last = state[6:]
+    graph, last = state[6:13], state[13]
+    edges, ew_kept = graph[3], graph[4]
     n_b, n = include.shape
-    kept = cur_w.shape[1] == n
+    kept = graph[1].shape[1] == n
     out = np.zeros(n_b)
     idx = np.empty(n, dtype=np.int64)
     moved = np.empty(n, dtype=np.bool_)
@@ -714,8 +723,8 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
                     s[i, c] = vec[b, c, idx[i]]
             theta = -1.0
             if kept:
-                n_e, shift, still = _current_edges(xy, b, idx, m, rho1, rho2, ref_w, cur_xy,
-                                                   cur_w, drift, edges, ew_kept, count, moved)
+                n_e, shift, still = _current_edges(xy, b, idx, m, rho1, rho2, ref_w, graph,
+                                                   moved)
                 if still:  # the graph of the last call: its value
                     out[b] = last[b]
                     continue
@@ -741,26 +750,9 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
                                       ref_include, ref_lam, ref_w)
         solved[b] = True
         if kept and ref_lam[b, 0] >= 0.0:
-            _reset_current(xy, b, idx, m, ref_w, cur_xy, cur_w, drift, edges, ew_kept, count)
+            _reset_current(xy, b, idx, m, ref_w, graph)
             last[b] = out[b]
     return out
-
-
-def tracker_state(n_views: int, n_robots: int, keep_weights: bool = True,
-                  keep_graph: bool = True) -> tuple:
-    """Fresh tracked_lambda2 state for B views of N robots (no reference yet). keep_weights:
-    the references' pair weights (B, N, N); keep_graph (needs keep_weights): the last call's
-    weights and edge list too (about 3 × B·N² floats more)."""
-    b, n = n_views, n_robots
-    keep_graph = keep_graph and keep_weights
-    full = (b, n) if keep_graph else (1, 1)
-    cap = max(n * (n - 1) // 2, 1) if keep_graph else 1
-    return (np.zeros((b, TRACK_BLOCK, n)), np.zeros((b, n, 2)), np.zeros((b, n), dtype=np.bool_),
-            np.full((b, 2), -1.0), np.zeros(b, dtype=np.bool_),
-            np.zeros((b, n, n) if keep_weights else (1, 1, 1)),
-            np.zeros((*full, 2)), np.zeros((*full, full[1])), np.zeros((full[0], 2, full[1])),
-            np.zeros((full[0], 2, cap), dtype=np.int64), np.zeros((full[0], cap)),
-            np.full((full[0], 2), -1, dtype=np.int64), np.zeros(full[0]))
 
 
 @numba.njit(cache=True)

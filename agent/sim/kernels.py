@@ -378,7 +378,7 @@ def released_block_tracked(start: int, n_ticks: int, fleet_every: int, x: np.nda
                            truth: tuple) -> tuple[int, int]:
     """released_block for fleets of linkstate.TRACK_FROM robots and more: each view's λ2 and
     the true λ2 tracked (kernels.tracked_lambda2 on the Lambda2Trackers' arrays `views` and
-    `truth`, each spectrum.tracker_state's tuple; track = (tol, iters)), the
+    `truth`, each linkstate.tracker_state's tuple; track = (tol, iters)), the
     bits of the trackers' calls. Returns the ticks done and the exact solves of the views."""
     rho1, rho2, world_rho1, world_rho2 = rho
     tol, iters = track
