@@ -19,10 +19,10 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from mcap.data_stream import ReadDataStream
-from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
 
 MAGIC = b"\x89MCAP0\r\n"
 _U64 = struct.Struct("<Q")
@@ -30,6 +30,17 @@ _MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish tim
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
 _OP_CHUNK_INDEX, _OP_METADATA, _OP_DATA_END = 8, 12, 15
 _MAX_OPCODE = 15
+_READ_OPS = frozenset((_OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_METADATA))
+_SPAN = struct.Struct("<QQQ")  # a Chunk Index record's message start, end time, chunk offset
+
+
+class ChunkSpan(NamedTuple):
+    """What scan uses of a Chunk Index record (MCAP spec: its first three fields)."""
+
+    message_start_time: int
+    message_end_time: int
+    chunk_start_offset: int
+
 _COMPRESSIONS = ("", "zstd", "lz4")
 
 # Anything damaged bytes can make the decoders raise: struct, zstandard, lz4, UTF-8 and the
@@ -86,8 +97,10 @@ class Scan:
         }
 
 
-def _chunk_index(data: bytes) -> list[ChunkIndex]:
-    """The chunk index of the summary section, or [] when the footer/summary is unusable."""
+def _chunk_index(data: bytes) -> list[ChunkSpan]:
+    """The chunk index of the summary section, or [] when the footer/summary is unusable: of each
+    Chunk Index record only its leading times and offset (its per-channel offsets, ten bytes
+    for each of a large fleet's ~600 channels, are not read: that map cost a third of a scan)."""
     n = len(data)
     if n < 8 + 9 + 20 + 8 or data[-8:] != MAGIC:
         return []
@@ -97,7 +110,7 @@ def _chunk_index(data: bytes) -> list[ChunkIndex]:
     summary_start = _U64.unpack_from(data, footer_at + 9)[0]
     if not 8 <= summary_start < footer_at:
         return []
-    out: list[ChunkIndex] = []
+    out: list[ChunkSpan] = []
     pos = summary_start
     try:
         while pos < footer_at:
@@ -106,7 +119,9 @@ def _chunk_index(data: bytes) -> list[ChunkIndex]:
             if end > footer_at:
                 return []
             if op == _OP_CHUNK_INDEX:
-                out.append(ChunkIndex.read(ReadDataStream(io.BytesIO(data[pos + 9:end]))))
+                if end - pos < 9 + _SPAN.size:
+                    return []
+                out.append(ChunkSpan(*_SPAN.unpack_from(data, pos + 9)))
             pos = end
     except _BAD:
         return []
@@ -225,6 +240,9 @@ def scan(data: bytes) -> Scan:
             out.lost.append(_region(pos, nxt - pos, "unreadable record header", ci))
             pos = nxt
             continue
+        if op not in _READ_OPS:  # message indexes above all: one per channel and chunk
+            pos = end
+            continue
         content = data[pos + 9:end]
         try:
             if op == _OP_CHUNK:
@@ -241,8 +259,12 @@ def scan(data: bytes) -> Scan:
                     out.lost.append(lost)
                 else:
                     out.chunks_read += 1
-                    for rec in records:
-                        _take(out, rec, pending)
+                    channels, messages = out.channels, out.messages
+                    for rec in records:  # _take, inlined for messages (most records)
+                        if type(rec) is Message:
+                            (messages if rec.channel_id in channels else pending).append(rec)
+                        else:
+                            _take(out, rec, pending)
             elif op == _OP_SCHEMA:
                 _take(out, Schema.read(ReadDataStream(io.BytesIO(content))), pending)
             elif op == _OP_CHANNEL:
@@ -265,7 +287,7 @@ def scan(data: bytes) -> Scan:
     return out
 
 
-def _region(pos: int, length: int, reason: str, ci: ChunkIndex | None) -> LostRegion:
+def _region(pos: int, length: int, reason: str, ci: ChunkSpan | None) -> LostRegion:
     r = LostRegion(pos, length, reason)
     if ci is not None:
         r.t_start_ns, r.t_end_ns = ci.message_start_time, ci.message_end_time
