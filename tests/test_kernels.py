@@ -210,3 +210,40 @@ def test_det_m_equals_the_matrix_tree_minor_by_numpy(n):
         seen_positive |= got > 0.0
     assert seen_positive or n == 1
     assert seen_zero or n <= 3  # large spreads split the bigger fleets
+
+
+def test_the_law_cache_gives_the_bits_of_computing_every_neighbour_pair() -> None:
+    """tick_terms with a law_cache (the compiled simulator's) against the same call without:
+    peers that did not move since an agent's last call lend it their pair weights, peers that
+    moved, neighbour sets that change (the agents drive) and more neighbours than the cache
+    holds are weighed again. Every output the same, bit for bit; and the weights are read
+    from the cache (spoiled, they spoil the next unchanged call)."""
+    rng = np.random.default_rng(4)
+    n = 30
+    p = _fleet(n, rng, local_graph="induced", alpha_bar=1.0)
+    cache = kernels.law_cache(n, n - 1)
+    small = kernels.law_cache(n, n - 1)
+    small = (small[0], small[1][:, :3].copy(), small[2][:, :3].copy(),
+             small[3][:, :3, :3].copy())  # holds three neighbours: most agents have more
+    peers = rng.uniform(0.0, 4.0, (n, n - 1, 2))
+    own = np.column_stack([rng.uniform(0.0, 4.0, (n, 2)), rng.uniform(-3, 3, n)])
+    yes = np.ones(n, dtype=bool)
+    valid = rng.random((n, n - 1)) < 0.9
+
+    def args() -> tuple:  # λ2 0.9 < ᾱ = 1: β2 < 0, so the pair weights act on τ_c
+        return (own, peers, valid, np.zeros((n, 0, 2)), np.full(n, 0.9), p.goals, p.fgain,
+                yes, yes, yes, yes, p.no_tau_c, p.no_beta, True, True, *p.kernel_args)
+
+    for t in range(12):
+        step = 0.2 if t % 4 == 0 else 1e-3  # neighbour sets change mostly at deliveries
+        if t % 4 == 0:  # a delivery: every peer position newer
+            peers = peers + rng.normal(0.0, 0.05, peers.shape)
+        own = own + np.column_stack([rng.normal(0.0, step, (n, 2)), np.zeros(n)])
+        plain = kernels.tick_terms(*args(), kernels.NO_LAW_CACHE)
+        np.testing.assert_array_equal(kernels.tick_terms(*args(), cache), plain)
+        np.testing.assert_array_equal(kernels.tick_terms(*args(), small), plain)
+    cache[3][:] = np.nan  # the same inputs again: a weight read from the cache is NaN
+    spoiled = kernels.tick_terms(*args(), cache)
+    held = cache[0] > 1
+    assert np.any(plain[held, kernels.TAU_C] != 0.0)
+    assert np.all(spoiled[held, kernels.TAU_C] != plain[held, kernels.TAU_C])

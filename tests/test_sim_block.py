@@ -113,7 +113,8 @@ def test_the_generators_leave_a_block_where_tick_by_tick_draws_leave_them() -> N
     n = len(cfg.robot_ids)
     block = sim._ReleasedBlock(cfg=cfg, p=None, ids=cfg.robot_ids, reach2=0.0, max_age=1,
                                with_det=False, ka=np.zeros(14), metrics=np.zeros(5),
-                               draws=(2 * n, 0), fleet_every=1)
+                               draws=(2 * n, 0), fleet_every=1,
+                               law_cache=core_kernels.NO_LAW_CACHE)
     a = np.random.default_rng([cfg.seed, sim.MOCAP_STREAM])
     b = np.random.default_rng([cfg.seed, sim.MOCAP_STREAM])
     x = np.zeros((n, 3))

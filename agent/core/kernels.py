@@ -100,6 +100,17 @@ def all_finite(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> bool:
 # Columns of tick_terms' packed output, one row per agent.
 V, OMEGA, E_THETA, TAU_SAT, TAU_C, TAU_A, TAU_F, TAU, BETA2, N_NB = 0, 1, 2, 3, 5, 7, 9, 11, 13, 14
 N_OUT = 15
+LAW_CACHE_PEERS = 64  # neighbours an agent's cached pair weights hold at most (B·64² floats)
+NO_LAW_CACHE = (np.zeros(0, dtype=np.int64), np.zeros((0, 0), dtype=np.int64),
+                np.zeros((0, 0, 2)), np.zeros((0, 0, 0)))
+
+
+def law_cache(n_agents: int, n_peers: int) -> tuple:
+    """tick_terms' cache of B agents' neighbour pair weights (none yet): between deliveries
+    an agent's peers have not moved, so their ψ need not be computed again."""
+    k = min(n_peers, LAW_CACHE_PEERS)
+    return (np.full(n_agents, -1, dtype=np.int64), np.zeros((n_agents, k), dtype=np.int64),
+            np.zeros((n_agents, k, 2)), np.zeros((n_agents, k, k)))
 
 
 @numba.njit(cache=True, inline="always")
@@ -144,12 +155,15 @@ def tick_terms(
     v_max: float,
     omega_max: float,
     v_sign: float,
+    cache: tuple,  # law_cache(B, M), or NO_LAW_CACHE
 ) -> np.ndarray:
     """The control step of B agents after the estimate (IV.3, IV.7–IV.9, IV.14–IV.20).
 
     τ_k = −k_c β2(λ2) g_k − k_f (x_k − x_kd) − k_a ∇V_a, then (v, ω). Only valid peers with
     d_kj < ρ2 are neighbours, and G_k is grounded at k over them (induced) or a star. Returns
     (B, N_OUT): v, ω, e_θ, τ saturated to v_max (zero unless moving), τ_c, τ_a, τ_f, τ, β2, |N_k|.
+    With a law_cache, an agent whose neighbours and their positions are those of its last call
+    takes their pair weights from it (the same bits: ψ of the same positions).
     """
     n_b, n_m = valid.shape
     n_k = obstacles.shape[1]
@@ -161,6 +175,8 @@ def tick_terms(
     w_k = np.empty(n_m)
     rr, big_rr = r * r, R * R
     clamp = R2_CLAMP * rr
+    c_n, c_nbr, c_xy, c_off = cache
+    cached = c_n.shape[0] == n_b
     for b in range(n_b):
         ox, oy = own[b, 0], own[b, 1]
         ax, ay = 0.0, 0.0
@@ -195,13 +211,32 @@ def tick_terms(
                 # L grounded at k: diag(w_k + W_nn·1) − W_nn over the neighbours (IV.8–IV.9)
                 for i in range(m):
                     w_k[i] = max(_bump(dk[i], rho1, rho2), weight_floor)
+                keep = cached and m <= c_off.shape[1]
+                same = keep and c_n[b] == m
+                for i in range(m if same else 0):
+                    j = nbr[i]
+                    if (c_nbr[b, i] != j or c_xy[b, i, 0] != peer_xy[b, j, 0]
+                            or c_xy[b, i, 1] != peer_xy[b, j, 1]):
+                        same = False
+                        break
                 for i in range(m):
                     xi, yi = peer_xy[b, nbr[i], 0], peer_xy[b, nbr[i], 1]
                     for j in range(i + 1, m):
-                        ex, ey = xi - peer_xy[b, nbr[j], 0], yi - peer_xy[b, nbr[j], 1]
-                        w = _bump(math.sqrt(ex * ex + ey * ey), rho1, rho2)
+                        if same:
+                            w = c_off[b, i, j]
+                        else:
+                            ex, ey = xi - peer_xy[b, nbr[j], 0], yi - peer_xy[b, nbr[j], 1]
+                            w = _bump(math.sqrt(ex * ex + ey * ey), rho1, rho2)
+                            if keep:
+                                c_off[b, i, j] = w
                         lap[i, j] = -w
                         lap[j, i] = -w
+                if keep and not same:
+                    c_n[b] = m
+                    for i in range(m):
+                        c_nbr[b, i] = nbr[i]
+                        c_xy[b, i, 0] = peer_xy[b, nbr[i], 0]
+                        c_xy[b, i, 1] = peer_xy[b, nbr[i], 1]
                 for i in range(m):
                     s = w_k[i]
                     for j in range(m):
@@ -262,7 +297,8 @@ def warm(tracked: bool = False) -> None:
     all_finite(own, xy, own)
     tick_terms(own, xy, ok, np.zeros((1, 0, 2)), one, np.zeros((1, 2)), one,
                yes, yes, yes, yes, np.zeros((1, 2)), one, True, True,
-               0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12, 1.0, 1.0, 0.3, 1.0, 1.0)
+               0.7, 2.3, 0.4, 0.9, 1.0, 1.0, 0.5, 0.05, 1e-12, 1.0, 1.0, 0.3, 1.0, 1.0,
+               NO_LAW_CACHE)
     view_lambda2(np.zeros((1, 3, 2)), np.ones((1, 3), dtype=np.bool_), 0.7, 2.3)
     linkstate_estimate(np.zeros((1, 3, 2)), np.zeros((1, 3), dtype=np.int64), 0, 1, 0.7, 2.3,
                        np.zeros(1, dtype=np.bool_), 1e-6, 16, 32)

@@ -403,7 +403,7 @@ def _fleet_tick(
         else np.ascontiguousarray(obstacle_xy, dtype=np.float64),
         np.ascontiguousarray(lam_used, dtype=np.float64),
         p.goals, p.fgain, released, own_ok, p.movable, trusted, tau_c_in, beta_in,
-        decentralized, p.local_graph == "induced", *p.kernel_args,
+        decentralized, p.local_graph == "induced", *p.kernel_args, kernels.NO_LAW_CACHE,
     )
     new_state = AgentState(
         est=est, released=released, hist=hist, ticks=ticks, n_new=state.n_new + advanced

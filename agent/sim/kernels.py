@@ -225,8 +225,9 @@ def _block_law(k: int, step: int, meas: np.ndarray, lam: np.ndarray, split: floa
                bit_disconnected: int, rx_xy: np.ndarray, rx_frame: np.ndarray, max_age_rx: int,
                others: np.ndarray, released: np.ndarray, goals: np.ndarray, fgain: np.ndarray,
                movable: np.ndarray, no_obstacles: np.ndarray, no_tau_c: np.ndarray,
-               no_beta: np.ndarray, induced: bool, ka: np.ndarray, out_lam: np.ndarray,
-               out_health: np.ndarray, out_cmd: np.ndarray, out_packed: np.ndarray) -> None:
+               no_beta: np.ndarray, induced: bool, ka: np.ndarray, cache: tuple,
+               out_lam: np.ndarray, out_health: np.ndarray, out_cmd: np.ndarray,
+               out_packed: np.ndarray) -> None:
     """The released fleet's control step (simulator._tick_batched with link state's estimate:
     health, trust, kernels.tick_terms) into tick k's rows."""
     n, m = others.shape
@@ -246,7 +247,7 @@ def _block_law(k: int, step: int, meas: np.ndarray, lam: np.ndarray, split: floa
     out = core_kernels.tick_terms(
         meas, peer_xy, valid, no_obstacles, lam, goals, fgain, released, own_ok, movable,
         trusted, no_tau_c, no_beta, True, induced, ka[0], ka[1], ka[2], ka[3], ka[4], ka[5],
-        ka[6], ka[7], ka[8], ka[9], ka[10], ka[11], ka[12], ka[13])
+        ka[6], ka[7], ka[8], ka[9], ka[10], ka[11], ka[12], ka[13], cache)
     for b in range(n):
         out_cmd[k, b, 0] = out[b, core_kernels.V]
         out_cmd[k, b, 1] = out[b, core_kernels.OMEGA]
@@ -325,13 +326,13 @@ def _block_end(k: int, step: int, x: np.ndarray, meas: np.ndarray, lam: np.ndarr
     """A block tick from the views' λ2 on: the law, the log rows, publication, the world."""
     arrive, pos_tick, ring_pos, ring_vxy, ring_vstamp, latency, rx_xy, rx_frame = wire
     (split, bit_disconnected, max_age_rx, others, released, goals, fgain, movable, no_obst,
-     no_tau_c, no_beta, induced, ka) = law
+     no_tau_c, no_beta, induced, ka, cache) = law
     state_every, loss_u, loss_p, wheel_base, wheel_max, dt = world
     (out_meas, out_lam, out_health, out_cmd, out_packed, out_fleet, out_pair, _l2,
      _dmin) = outs
     _block_law(k, step, meas, lam, split, bit_disconnected, rx_xy, rx_frame, max_age_rx,
                others, released, goals, fgain, movable, no_obst, no_tau_c, no_beta, induced,
-               ka, out_lam, out_health, out_cmd, out_packed)
+               ka, cache, out_lam, out_health, out_cmd, out_packed)
     _block_publish(k, step, meas, view_xy, view_stamp, pos_tick, ring_pos, ring_vxy,
                    ring_vstamp, arrive, latency, loss_u, loss_p, step % state_every == 0, x,
                    out_cmd, wheel_base, wheel_max, dt, with_log, metrics, out_meas, out_fleet,

@@ -579,6 +579,7 @@ class _ReleasedBlock:
     metrics: FloatArray  # λ2, det M, d_min, pair i, pair j of the last fleet metrics
     draws: tuple[int, int]  # standard normals per tick: positions (2N or 0), headings (N or 0)
     fleet_every: int
+    law_cache: tuple  # tick_terms' neighbour pair weights, kept from block to block
 
     @classmethod
     def start(cls, cfg: ExperimentConfig, p: TickParams, agents: _Agents, reach: float,
@@ -593,7 +594,7 @@ class _ReleasedBlock:
                    metrics=np.zeros(5),
                    draws=(2 * n if sim.pose_noise_m > 0.0 else 0,
                           n if sim.pose_noise_rad > 0.0 else 0),
-                   fleet_every=fleet_every)
+                   fleet_every=fleet_every, law_cache=kernels.law_cache(n, n - 1))
 
     def ready(self, agents: _Agents, world: _World) -> bool:
         return bool(agents.state.released.all()) and bool(np.isfinite(world.x).all())
@@ -626,7 +627,7 @@ class _ReleasedBlock:
                        wire.latency, wire.rx_xy, wire.rx_frame)
         law = (LAMBDA2_SPLIT, HEALTH_DISCONNECTED, self.max_age, agents.others,
                agents.state.released, p.goals, p.fgain, p.movable, p.no_obstacles, p.no_tau_c,
-               p.no_beta, p.local_graph == "induced", self.ka)
+               p.no_beta, p.local_graph == "induced", self.ka, self.law_cache)
         world_args = (cfg.state_every, loss_u, float(sim.loss_probability), world.wheel_base,
                       float(world.wheel_max), float(cfg.dt))
         rho = (float(p.rho1), float(p.rho2), float(world.rho1), float(world.rho2))
