@@ -718,26 +718,24 @@ def tracked_lambda2(xy: np.ndarray, include: np.ndarray, rho1: float, rho2: floa
             if include[b, i] != ref_include[b, i]:
                 tracked = False
         if tracked:
-            for c in range(TRACK_BLOCK):
-                for i in range(m):
-                    s[i, c] = vec[b, c, idx[i]]
-            theta = -1.0
             if kept:
                 n_e, shift, still = _current_edges(xy, b, idx, m, rho1, rho2, ref_w, graph,
                                                    moved)
                 if still:  # the graph of the last call: its value
                     out[b] = last[b]
                     continue
-                if _orthonormal_columns(s, m, TRACK_BLOCK, 0) == TRACK_BLOCK:
-                    theta = _certified_ritz(edges[b, 0], edges[b, 1], ew_kept[b], n_e, m, s,
-                                            ref_lam[b, 0] - shift, ref_lam[b, 1] - shift, tol,
-                                            iters, xs)
+                e_i, e_j, e_w = edges[b, 0], edges[b, 1], ew_kept[b]
             else:
                 n_e, shift = _edges_and_drift(xy, ref_xy, ref_w, b, idx, m, rho1, rho2, ei,
                                               ej, ew, row_abs, row_sum)
-                if _orthonormal_columns(s, m, TRACK_BLOCK, 0) == TRACK_BLOCK:
-                    theta = _certified_ritz(ei, ej, ew, n_e, m, s, ref_lam[b, 0] - shift,
-                                            ref_lam[b, 1] - shift, tol, iters, xs)
+                e_i, e_j, e_w = ei, ej, ew
+            for c in range(TRACK_BLOCK):
+                for i in range(m):
+                    s[i, c] = vec[b, c, idx[i]]
+            theta = -1.0
+            if _orthonormal_columns(s, m, TRACK_BLOCK, 0) == TRACK_BLOCK:
+                theta = _certified_ritz(e_i, e_j, e_w, n_e, m, s, ref_lam[b, 0] - shift,
+                                        ref_lam[b, 1] - shift, tol, iters, xs)
             if theta > 0.0:
                 out[b] = theta
                 if kept:

@@ -133,9 +133,9 @@ TX_QUEUE_BATCHES = 16
 MAX_MESSAGE_BYTES = 64 * 1024
 """[B] largest Zenoh message a fiedler process accepts (fiedler's largest: ≈ 51 kB)."""
 AUTOCONNECT_STRATEGY = {"peer": {"to_router": "always", "to_peer": "greater-zid"}}
+"""Gossip dials a discovered peer only from the side with the greater Zenoh id."""
 RENDEZVOUS_AUTOCONNECT = {"peer": ["router"]}
 """What a rendezvous dials of what gossip tells it: routers only (its peers dial it)."""
-"""Gossip dials a discovered peer only from the side with the greater Zenoh id."""
 _PRIORITIES = ("control", "real_time", "interactive_high", "interactive_low", "data_high", "data",
                "data_low", "background")
 
