@@ -172,33 +172,41 @@ class EstimatorConfig(_Model):
     of the graph it knows exactly. kind yang: the paper's Yang et al. estimator (docs/maths.md
     §1; gains below are the 100 Hz recommended set), in numbered rounds: round r + 1 of an
     agent uses its neighbours' round-r states, so delay stretches time but changes nothing.
+    kind power: Yang's power iteration as one exact step a round in the same rounds
+    (agent.core.power; no gains; docs/decisions.md §51).
     """
 
-    kind: Literal["linkstate", "yang"] = Field(
-        "linkstate", description="linkstate (exact λ2 from flooded positions) or yang (paper)."
+    kind: Literal["linkstate", "yang", "power"] = Field(
+        "linkstate", description="linkstate (exact λ2 from flooded positions), yang (paper), "
+        "or power (Yang's power iteration as one exact step a round: local, timing-proof)."
     )
     linkstate_max_age_s: PositiveFloat = Field(
         0.5, description="[s] a view entry older than this (in mocap frames) leaves the graph."
     )
     round_timeout_s: PositiveFloat = Field(
         0.5,
-        description="[s] yang: how long a round waits for a silent neighbour before it goes "
+        description="[s] yang, power: how long a round waits for a silent neighbour before it goes "
         "on without it (the estimate is then flagged stale).",
     )
     candidate_margin_m: NonNegFloat = Field(
         0.5,
-        description="[m] yang: a peer last seen within rho2 + this is waited for in a round.",
+        description="[m] yang, power: a peer last seen within rho2 + this is waited for in a "
+        "round.",
     )
     health_tolerance: PositiveFloat = Field(
-        0.2, description="yang: relative gap to a neighbour's λ̂2 that makes it untrusted."
+        0.2, description="yang, power: relative gap to a neighbour's λ̂2 that makes it untrusted."
     )
     audit: bool = Field(
         True,
-        description="yang: also keep the link-state view and flag an estimate far from its "
+        description="yang, power: also keep the link-state view and flag an estimate far from its "
         "λ2 (e.g. locked on λ3 after an eigenvalue crossing) as untrusted.",
     )
     audit_tolerance: PositiveFloat = Field(
-        0.3, description="yang: relative gap to the view's λ2 that makes it untrusted."
+        0.3, description="yang, power: relative gap to the view's λ2 that makes it untrusted."
+    )
+    power_window_rounds: Annotated[int, Field(ge=2, le=10_000)] = Field(
+        20, description="power: rounds of the settling window (each round's estimate is the "
+        "exact step's read-out, so the window counts rounds, not seconds)."
     )
     k1: PositiveFloat = 14.0
     k2: PositiveFloat = 2.0

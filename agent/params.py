@@ -74,7 +74,8 @@ def tick_params(cfg: ExperimentConfig, robot_ids: list[int]) -> TickParams:
         consensus_rho1=est.consensus_rho1 if est.consensus_rho1 is not None else c.rho2 - 0.3,
         dt=cfg.dt,
         hold_ticks=int(round(cfg.hold_s * cfg.rate_hz)),
-        window_ticks=max(1, int(round(cfg.release.window_s * cfg.rate_hz))),
+        window_ticks=(est.power_window_rounds if est.kind == "power"
+                      else max(1, int(round(cfg.release.window_s * cfg.rate_hz)))),
         tolerance=cfg.release.tolerance,
         neighbor_tolerance=cfg.release.neighbor_tolerance,
         kind=est.kind,

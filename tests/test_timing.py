@@ -32,7 +32,7 @@ def with_network(cfg: ExperimentConfig, kind: str, delay: int, loss: float, nois
                  **extra: object) -> ExperimentConfig:
     data = cfg.model_dump()
     data["estimator"]["kind"] = kind
-    if kind == "yang":
+    if kind in ("yang", "power"):
         data["state_every"] = 1  # the Yang iteration needs every tick's states (decisions §23)
     data["sim"].update(delay_ticks=delay, loss_probability=loss, pose_noise_m=noise)
     for section, values in extra.items():

@@ -10,6 +10,8 @@ tick, and says what the agent sends next (`PeerMessage`). Two kinds (estimator.k
 - yang: the Yang et al. estimator in numbered rounds (agent.core.rounds). Untrusted when a
   round is late, when neighbours' λ̂2 disagree by more than health_tolerance, or (audit on)
   when λ̂2 is far from λ2 of the link-state view, which the agent keeps as well.
+- power: Yang et al.'s power iteration as one exact step a round (agent.core.power), in the
+  same rounds and with the same health flags as yang.
 
 Messages are used only from peers that may matter: whose own position is within
 max(ρ2, R) + candidate_margin_m of ours. Pure and deterministic (ticks, no clock, no I/O):
@@ -19,6 +21,7 @@ the simulator's per-agent engine and the agent process run this very class.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +35,17 @@ from fiedler.agent.core.linkstate import (
     fresh_entries,
     stage_estimate,
     view_lambda2,
+)
+from fiedler.agent.core.power import (
+    CAUTION_EPOCHS,
+    FLIPS,
+    PHASE,
+    RUN,
+    SEED,
+    Y,
+    epoch_end,
+    power_alpha,
+    power_round,
 )
 from fiedler.agent.core.record import record
 from fiedler.agent.core.rounds import RoundBook, RoundData
@@ -49,6 +63,7 @@ from fiedler.agent.core.tick import (
 FloatArray = npt.NDArray[np.float64]
 Est = tuple[float, float, float, float, float]
 
+POWER_SMOOTH = 3  # kind power: λ̂2 is the mean of this many rounds' read-outs (pose noise)
 STALE_ROUNDS = 10  # rounds after a late one during which the estimate stays flagged stale
 LAMBDA2_SPLIT = 1e-6  # λ2 at or below this: the graph is split (a meaningful tolerance)
 
@@ -120,6 +135,15 @@ class AgentEstimator:
         self.complete = False
         self.stale_ticks = 0
         self.credit = 0  # ticks of the last round's ODE time not yet entered in the window
+        self.rounds_kind = params.kind in ("yang", "power")
+        self.power_lam = math.nan  # kind power: the mean of the last POWER_SMOOTH read-outs
+        self.power_raw: deque[float] = deque(maxlen=POWER_SMOOTH)
+        self.power_window: deque[float] = deque(maxlen=params.window_ticks)  # read-outs
+        self.restart_wanted = False  # kind power: an edge went one-sided; start y afresh
+        self.power_alpha = power_alpha(n)  # kind power: the epoch's step, common to the fleet
+        self.caution = 0  # kind power: epochs left with the cautious step (after a fresh start)
+        self.flips = 0  # kind power: rounds in a row in which y changed sign
+        self.reseed = np.random.default_rng([self.rid, 20])  # kind power: ξ of a fresh start
 
     # -- receiving --------------------------------------------------------------------------
     def receive(self, msg: PeerMessage, own_xy: tuple[float, float] | None) -> bool:
@@ -142,12 +166,13 @@ class AgentEstimator:
                     known[i] = stamp
                     vst[i] = stamp
                     vxy[i] = (x, y)
-        if self.p.kind == "yang":
+        if self.rounds_kind:
             r = msg.round
             self.book.add(msg.robot_id, r, RoundData(*msg.round_xy, msg.round_est))
             if r > 0:
                 self.book.add(msg.robot_id, r - 1, RoundData(*msg.prev_xy, msg.prev_est))
-            lam = (self.p.gains.k3 / self.p.gains.k2) * (1.0 - msg.round_est[2])
+            lam = ((self.p.gains.k3 / self.p.gains.k2) * (1.0 - msg.round_est[2])
+                   if self.p.kind == "yang" else msg.lambda2_hat)
             if r >= self.peer_lam.get(msg.robot_id, (-1, 0.0))[0]:
                 self.peer_lam[msg.robot_id] = (r, lam)
             if msg.frame >= self.peer_released.get(msg.robot_id, (-1, False))[0]:
@@ -182,21 +207,50 @@ class AgentEstimator:
             lam = (self.tracker(self.view.xy, fresh) if self.tracker is not None
                    else view_lambda2(self.view.xy, fresh, self.p.rho1, self.p.rho2))
             self.lam_view = float(lam[0])
-        return self._yang_step(own_xy, alive)
+        return self._round_step(own_xy, alive)
 
-    def _yang_step(self, own_xy: tuple[float, float], alive: set[int] | frozenset[int]
-                   ) -> EstimateInput:
+    def _round_step(self, own_xy: tuple[float, float], alive: set[int] | frozenset[int]
+                    ) -> EstimateInput:
+        """Kinds yang and power: a round when its inputs are in, then the estimate's health."""
         if self.round_xy is None:  # round 0 is where we stand at the first tick
             self.round_xy = self.prev_xy = own_xy
         advanced = False
         inputs = self.book.inputs(self.round, self.round_xy, alive, self.reach,
                                   self.s.timeout_ticks)
         if inputs is not None:
-            ticks = self._round_ticks(inputs.xy)
-            new = yang_round(
-                self.est, np.array([self.round_xy]), inputs.xy[None], inputs.est[None],
-                np.ones((1, len(inputs.ids)), bool), self.p, ticks,
-            )
+            if self.p.kind == "power":
+                prev = inputs.prev_est if inputs.prev_est is not None else \
+                    np.full(inputs.est.shape, np.nan)
+                new, lam_read, ask, self.power_alpha = power_round(
+                    self.est[0], self.prev_est[0], self.rid, self.round_xy,
+                    np.array(inputs.ids, np.int64), inputs.xy, inputs.est, prev, self.round,
+                    len(self.ids), self.power_alpha, self.p.rho1, self.p.rho2,
+                    self.restart_wanted, self.reseed, 1.0 if self.caution > 0 else 0.0)
+                if epoch_end(self.round + 1, len(self.ids)):
+                    self.restart_wanted = False  # proposed with this epoch's exponent
+                    self.caution = max(self.caution - 1, 0)
+                    if new[PHASE] == SEED:  # a fresh start, granted everywhere this round
+                        self.caution = CAUTION_EPOCHS
+                # y changing sign round after round: the λ_N mode won (a step too big for a
+                # dense graph); ask for a fresh start, after which α is the cautious one.
+                flipped = new[Y] * self.est[0, Y] < 0.0 and self.est[0, PHASE] == RUN
+                self.flips = self.flips + 1 if flipped else 0
+                ask |= self.flips >= FLIPS
+                # A one-sided edge (we went on without a neighbour) or a split epoch: Σ y
+                # may no longer be 0, and the mean mode would win; ask for a fresh start.
+                self.restart_wanted |= ask or bool(inputs.late)
+                if not math.isnan(lam_read):
+                    self.power_raw.append(lam_read)
+                    self.power_window.append(lam_read)
+                    self.power_lam = sum(self.power_raw) / len(self.power_raw)
+                ticks = 1
+                new = new.reshape(1, 5)
+            else:
+                ticks = self._round_ticks(inputs.xy)
+                new = yang_round(
+                    self.est, np.array([self.round_xy]), inputs.xy[None], inputs.est[None],
+                    np.ones((1, len(inputs.ids)), bool), self.p, ticks,
+                )
             self.prev_est, self.est = self.est, new
             self.prev_xy, self.round_xy = self.round_xy, own_xy
             self.round += 1
@@ -210,8 +264,13 @@ class AgentEstimator:
         if self.credit > 0:  # one window entry per tick of ODE time the estimate integrated
             advanced = True
             self.credit -= 1
-        lam = float((self.p.gains.k3 / self.p.gains.k2) * (1.0 - self.est[0, 2]))
         health = 0
+        if self.p.kind == "power":
+            lam = 0.0 if math.isnan(self.power_lam) else self.power_lam
+            if math.isnan(self.power_lam) or self.est[0, PHASE] != RUN:
+                health |= HEALTH_STALE  # no read-out yet: the first rounds, or a fresh start
+        else:
+            lam = float((self.p.gains.k3 / self.p.gains.k2) * (1.0 - self.est[0, 2]))
         if self.round - self.last_late < STALE_ROUNDS or self.stale_ticks > self.s.timeout_ticks:
             health |= HEALTH_STALE
         near = [(peer, pl) for peer, (r, pl) in self.peer_lam.items()
@@ -234,8 +293,22 @@ class AgentEstimator:
         return EstimateInput(
             est=self.est, lam_hat=np.array([lam]), advanced=np.array([advanced]),
             agree=np.array([agree]), health=np.array([health], dtype=np.int64),
-            settle=not (vouched and health == 0),
+            settle=not ((vouched or self._power_settled()) and health == 0),
         )
+
+    def _power_settled(self) -> bool:
+        """Kind power: the window's two halves agree in mean within the release tolerance.
+
+        The exact step converges geometrically, so a transient shows as drift between the
+        halves; pose noise moves λ2 of the measured graph by 1–2.5 % a round and would keep a
+        max − min spread above 1 % for ever (docs/decisions.md §51)."""
+        w = self.power_window
+        if self.p.kind != "power" or len(w) < (w.maxlen or 0):
+            return False
+        half = len(w) // 2
+        vals = list(w)
+        first, second = sum(vals[:half]) / half, sum(vals[half:]) / (len(vals) - half)
+        return abs(second - first) <= self.p.tolerance * abs(second)
 
     def _round_ticks(self, peer_xy: FloatArray) -> int:
         """Ticks of ODE time this round integrates: its wall-clock span, within the bound."""

@@ -21,6 +21,7 @@ agent process use this same class.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +30,7 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 
 HISTORY = 8  # rounds kept per peer
+_NO_STATE = (math.nan,) * 5
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,6 +50,7 @@ class RoundInputs:
     xy: FloatArray  # (m, 2)
     est: FloatArray  # (m, 5)
     late: list[int]  # candidates given up on (timeout)
+    prev_est: FloatArray | None = None  # (m, 5) their round r − 1 states, NaN where not kept
 
 
 @dataclass
@@ -100,6 +103,7 @@ class RoundBook:
         """
         ids: list[int] = []
         rows: list[RoundData] = []
+        prev: list[tuple[float, ...]] = []
         missing: list[int] = []
         for peer in sorted(alive):
             last = self.last_xy(peer)
@@ -108,10 +112,13 @@ class RoundBook:
                 continue
             if np.hypot(last[0] - own_xy[0], last[1] - own_xy[1]) >= reach:
                 continue
-            data = self.rounds.get(peer, {}).get(r)
+            book = self.rounds.get(peer, {})
+            data = book.get(r)
             if data is not None:
                 ids.append(peer)
                 rows.append(data)
+                before = book.get(r - 1)
+                prev.append(before.est if before is not None else _NO_STATE)
             elif self.newest.get(peer, -1) < r + 2:
                 missing.append(peer)
         if missing and self.waited < timeout_ticks:
@@ -123,4 +130,5 @@ class RoundBook:
             xy=np.array([(d.x, d.y) for d in rows], dtype=float).reshape(-1, 2),
             est=np.array([d.est for d in rows], dtype=float).reshape(-1, 5),
             late=missing,
+            prev_est=np.array(prev, dtype=float).reshape(-1, 5),
         )

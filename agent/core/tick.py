@@ -43,6 +43,7 @@ from fiedler.agent.core.health import (  # noqa: F401  (re-exported: tick's publ
     health_event,
     health_names,
 )
+from fiedler.agent.core.power import seed_state
 from fiedler.agent.core.record import record
 
 FloatArray = npt.NDArray[np.float64]
@@ -91,7 +92,7 @@ class TickParams:
     window_ticks: int
     tolerance: float
     neighbor_tolerance: float
-    kind: Literal["linkstate", "yang"] = "linkstate"
+    kind: Literal["linkstate", "yang", "power"] = "linkstate"
     health_tolerance: float = 0.2
     audit: bool = True
     audit_tolerance: float = 0.3
@@ -161,9 +162,8 @@ class AgentState:
 
 def initial_agent_state(params: TickParams, seed: int) -> AgentState:
     """Random y_k(0) ~ U(−1, 1) from rng([seed, id]): the same for simulator and agent process."""
-    est = np.stack(
-        [initial_estimator_state(np.random.default_rng([seed, rid])) for rid in params.robot_ids]
-    )
+    first = seed_state if params.kind == "power" else initial_estimator_state
+    est = np.stack([first(np.random.default_rng([seed, rid])) for rid in params.robot_ids])
     b = len(params.robot_ids)
     return AgentState(
         est=est,

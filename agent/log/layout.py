@@ -184,8 +184,9 @@ def json_schemas() -> dict[str, dict[str, Any]]:
 
     estimator = own(
         "fiedler.EstimatorState",
-        "Yang et al. λ2 estimator state of one robot [y, z1, z2, w1, w2], its λ2 estimate and "
-        "whether the robot has been released to move.",
+        "λ2 estimator state of one robot: kind yang [y, z1, z2, w1, w2]; kind power the same "
+        "five slots hold y(r), y(r-1), (Ly)(r-1), the epoch max and the phase "
+        "(docs/estimators.md); its λ2 estimate and whether the robot has been released.",
         {
             "y": nnum,
             "z1": nnum,
