@@ -1,13 +1,15 @@
-"""The two λ2 estimators side by side: message size, per-tick cost against N, release times.
+"""The λ2 estimators side by side: message size, per-tick cost against N, release times.
 
     .venv/bin/python bench/estimators.py [--reps 300]
 
 Per-tick cost: one agent's estimator stage (AgentEstimator.step, i.e. merge of what arrived,
-λ2 of the view or one Yang round and its audit) plus the control tick, in thread CPU time,
-for an agent with 5 neighbours in a fleet of N (every robot in the view, fresh, with 2 mm of
-pose noise each frame: from 32 robots on link state tracks λ2, docs/decisions.md §39). Message: the
-encoded AgentState record (agent.wire) with a full view. Release: `simulate` of every shipped
-config, each kind; with --run also a real-time `fiedler run` of each (from its MCAP).
+λ2 of the view or one Yang / power round and its audit; the peers' states are re-sent for
+the agent's round every tick, so every tick completes one) plus the control tick, in thread
+CPU time, for an agent with 5 neighbours in a fleet of N (every robot in the view, fresh,
+with 2 mm of pose noise each frame: from 32 robots on link state tracks λ2, docs/decisions.md
+§39). Message: the encoded AgentState record (agent.wire) with a full view. Release:
+`simulate` of every shipped config, each kind; with --run also a real-time `fiedler run` of
+each (from its MCAP).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -62,8 +65,8 @@ def tick_cost(n: int, kind: str, reps: int, audit: bool = True) -> tuple[float, 
     rng = np.random.default_rng(0)
     base = np.array([xy[r] for r in cfg.robot_ids])
     for k in range(reps):
-        for p in near:
-            stage.receive(msgs[p], own)
+        for p in near:  # the peers' states of our round, so every tick completes a round
+            stage.receive(replace(msgs[p], frame=k, round=stage.round), own)
         if stage.needs_view:  # a fresh view of a fleet in motion: 2 mm of noise each frame
             stage.view.stamp[0] = k
             stage.view.xy[0] = base + rng.normal(0.0, 0.002, base.shape)
@@ -80,7 +83,7 @@ def tick_cost(n: int, kind: str, reps: int, audit: bool = True) -> tuple[float, 
 
 def _yang_states(kind: str) -> dict:
     """Yang needs every tick's states (decisions §23): state_every 1 for it."""
-    return {"state_every": 1} if kind == "yang" else {}
+    return {"state_every": 1} if kind in ("yang", "power") else {}
 
 
 def release_time(name: str, kind: str) -> float:
@@ -124,21 +127,21 @@ def main() -> None:
     print("| N | kind | tick + stage [µs] | message [B] |")
     print("|---|---|---|---|")
     for n in (6, 25, 100):
-        for kind, audit in (("linkstate", True), ("yang", True), ("yang", False)):
+        for kind, audit in (("linkstate", True), ("yang", True), ("yang", False),
+                            ("power", True), ("power", False)):
             us, size = tick_cost(n, kind, args.reps, audit)
             label = kind if kind == "linkstate" else f"{kind}, audit {'on' if audit else 'off'}"
             print(f"| {n} | {label} | {us:.0f} | {size} |", flush=True)
     print()
-    head = "| config | linkstate release [s] | yang release [s] |"
-    print(head + (" run linkstate [s] | run yang [s] |" if args.run else ""))
-    print("|---|---|---|" + ("---|---|" if args.run else ""))
+    kinds = ("linkstate", "yang", "power")
+    head = "| config | " + " | ".join(f"{k} release [s]" for k in kinds) + " |"
+    print(head + "".join(f" run {k} [s] |" for k in kinds if args.run))
+    print("|---|" + "---|" * len(kinds) * (2 if args.run else 1))
     for name in ("formation", "dragged", "table_v1_exp1", "table_v1_exp3", "section3_logdet",
                  "remark2_disconnected"):
-        row = f"| {name} | {release_time(name, 'linkstate'):.2f} | " \
-              f"{release_time(name, 'yang'):.2f} |"
+        row = f"| {name} | " + " | ".join(f"{release_time(name, k):.2f}" for k in kinds) + " |"
         if args.run:
-            row += f" {run_release_time(name, 'linkstate'):.2f} | " \
-                   f"{run_release_time(name, 'yang'):.2f} |"
+            row += "".join(f" {run_release_time(name, k):.2f} |" for k in kinds)
         print(row, flush=True)
 
 

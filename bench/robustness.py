@@ -55,7 +55,7 @@ def run_one(job: tuple[str, dict, bool, str, int, float, float]) -> dict:
     name, data, feasible, kind, delay, loss, noise = job
     data = json.loads(json.dumps(data))
     data.setdefault("estimator", {})["kind"] = kind
-    if kind == "yang":
+    if kind in ("yang", "power"):
         data["state_every"] = 1  # the Yang rounds need every tick's states (decisions §23)
     data.setdefault("sim", {}).update(delay_ticks=delay, loss_probability=loss,
                                       pose_noise_m=noise)
@@ -82,7 +82,7 @@ def run_one(job: tuple[str, dict, bool, str, int, float, float]) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--kind", default="linkstate", choices=("linkstate", "yang"))
+    ap.add_argument("--kind", default="linkstate", choices=("linkstate", "yang", "power"))
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--only", default="", help="comma-separated scenario names")
