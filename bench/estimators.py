@@ -65,8 +65,10 @@ def tick_cost(n: int, kind: str, reps: int, audit: bool = True) -> tuple[float, 
     rng = np.random.default_rng(0)
     base = np.array([xy[r] for r in cfg.robot_ids])
     for k in range(reps):
-        for p in near:  # the peers' states of our round, so every tick completes a round
-            stage.receive(replace(msgs[p], frame=k, round=stage.round), own)
+        mine = tuple(stage.est[0].tolist())  # the peers' states of our round (as ours, so
+        for p in near:  # the iteration stays finite): every tick completes a round
+            stage.receive(replace(msgs[p], frame=k, round=stage.round, round_est=mine,
+                                  prev_est=mine), own)
         if stage.needs_view:  # a fresh view of a fleet in motion: 2 mm of noise each frame
             stage.view.stamp[0] = k
             stage.view.xy[0] = base + rng.normal(0.0, 0.002, base.shape)

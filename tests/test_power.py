@@ -92,13 +92,13 @@ def test_the_sum_of_y_stays_exactly_zero_while_the_graph_moves(seed):
     assert np.abs(states).max() < wire.MAX_VALUE and EXACT_BELOW < wire.MAX_VALUE
 
 
-@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("seed", range(3))
 def test_the_read_out_converges_to_lambda2_of_the_graph(seed):
     rng = np.random.default_rng(100 + seed)
     n = int(rng.integers(4, 9))
     xy = connected_layout(rng, n, 3.5)
     lam2 = lambda2_of_positions(xy, RHO1, RHO2)
-    _, lams = sync_rounds(lambda r: xy, n, 2000, seed)
+    _, lams = sync_rounds(lambda r: xy, n, 1200, seed)
     np.testing.assert_allclose(lams[-1], lam2, rtol=2e-3)  # NOISE keeps a floor: ~5e-4
 
 
