@@ -163,6 +163,20 @@ def test_a_peer_two_rounds_ahead_without_our_round_is_not_waited_for():
     assert got is not None and got.ids == [] and got.late == []
 
 
+def test_a_candidate_whose_messages_are_dropped_as_out_of_reach_is_not_waited_for():
+    """Last seen 2.7 m from our round position (within the 2.8 m reach), but its messages now
+    arrive from ≥ 2.8 m and are dropped (`saw`): its round would never come. It stalled
+    random-10 for the 0.5 s timeout a few times a minute (issue 20)."""
+    book = RoundBook()
+    book.add(2, 4, RoundData(1.0, 0.0, (0.1,) * 5))
+    book.saw(3, 2.7, 0.0)
+    got = book.inputs(4, (0.0, 0.0), {2, 3}, 2.8, timeout_ticks=50)
+    assert got is not None and got.ids == [2] and got.late == []
+    book.add(3, 5, RoundData(2.2, 0.0, (0.2,) * 5))  # heard again, from within reach
+    book.add(2, 6, RoundData(1.0, 0.0, (0.1,) * 5))
+    assert book.inputs(6, (0.0, 0.0), {2, 3}, 2.8, timeout_ticks=50) is None  # waits for 3
+
+
 def _message(stage: AgentEstimator, frame: int, xy: tuple[float, float]) -> PeerMessage:
     return stage.message(frame, xy, 0.0, False)
 

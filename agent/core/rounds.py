@@ -12,6 +12,8 @@ Which peers a round waits for (docs/decisions.md, "Estimator rounds"):
 - a candidate whose round-r data is here is used (a neighbour if within ρ2 at round r);
 - a candidate already two or more rounds ahead without round-r data went on without us,
   which it does only for a peer it did not count as a neighbour: it is not one this round;
+- a candidate whose messages are dropped as out of reach (`saw`) is not waited for: its
+  round never arrives, and it is farther than ρ2;
 - any other candidate is waited for, at most `timeout_ticks` ticks; then the round goes on
   without it and is marked late (the estimate is flagged stale until rounds are on time).
 
@@ -119,6 +121,11 @@ class RoundBook:
                 rows.append(data)
                 before = book.get(r - 1)
                 prev.append(before.est if before is not None else _NO_STATE)
+            elif peer in self.seen:
+                # Its messages are dropped as out of reach (their sender ≥ reach from us now),
+                # so its round will never be kept; and ≥ reach apart now is > ρ2 apart at the
+                # round, a few ticks ago: not a neighbour. Waiting for it was a 0.5 s stall.
+                continue
             elif self.newest.get(peer, -1) < r + 2:
                 missing.append(peer)
         if missing and self.waited < timeout_ticks:
