@@ -1,7 +1,7 @@
 """One agent's estimator stage: what it hears of its peers → the λ̂2 its control step uses.
 
 `AgentEstimator` turns the peer messages an agent received into an `EstimateInput` for the
-tick, and says what the agent sends next (`PeerMessage`). Two kinds (estimator.kind):
+tick, and says what the agent sends next (`PeerMessage`). Three kinds (estimator.kind):
 
 - linkstate: merge the peers' views of the fleet (agent.core.linkstate), compute λ2 of the
   fresh part exactly (from TRACK_FROM robots on, tracked within a certified LAMBDA2_TOL).
@@ -136,9 +136,9 @@ class AgentEstimator:
         self.stale_ticks = 0
         self.credit = 0  # ticks of the last round's ODE time not yet entered in the window
         self.rounds_kind = params.kind in ("yang", "power")
-        self.power_lam = math.nan  # kind power: the mean of the last POWER_SMOOTH read-outs
-        self.power_raw: deque[float] = deque(maxlen=POWER_SMOOTH)
-        self.power_window: deque[float] = deque(maxlen=params.window_ticks)  # read-outs
+        # kind power: the last read-outs (the settling window); λ̂2 is the mean of the newest
+        # POWER_SMOOTH of them
+        self.power_window: deque[float] = deque(maxlen=max(params.window_ticks, POWER_SMOOTH))
         self.restart_wanted = False  # kind power: an edge went one-sided; start y afresh
         self.power_alpha = power_alpha(n)  # kind power: the epoch's step, common to the fleet
         self.caution = 0  # kind power: epochs left with the cautious step (after a fresh start)
@@ -219,11 +219,10 @@ class AgentEstimator:
                                   self.s.timeout_ticks)
         if inputs is not None:
             if self.p.kind == "power":
-                prev = inputs.prev_est if inputs.prev_est is not None else \
-                    np.full(inputs.est.shape, np.nan)
                 new, lam_read, ask, self.power_alpha = power_round(
                     self.est[0], self.prev_est[0], self.rid, self.round_xy,
-                    np.array(inputs.ids, np.int64), inputs.xy, inputs.est, prev, self.round,
+                    np.array(inputs.ids, np.int64), inputs.xy, inputs.est, inputs.prev_est,
+                    self.round,
                     len(self.ids), self.power_alpha, self.p.rho1, self.p.rho2,
                     self.restart_wanted, self.reseed, 1.0 if self.caution > 0 else 0.0)
                 if epoch_end(self.round + 1, len(self.ids)):
@@ -240,9 +239,7 @@ class AgentEstimator:
                 # may no longer be 0, and the mean mode would win; ask for a fresh start.
                 self.restart_wanted |= ask or bool(inputs.late)
                 if not math.isnan(lam_read):
-                    self.power_raw.append(lam_read)
                     self.power_window.append(lam_read)
-                    self.power_lam = sum(self.power_raw) / len(self.power_raw)
                 ticks = 1
                 new = new.reshape(1, 5)
             else:
@@ -266,8 +263,9 @@ class AgentEstimator:
             self.credit -= 1
         health = 0
         if self.p.kind == "power":
-            lam = 0.0 if math.isnan(self.power_lam) else self.power_lam
-            if math.isnan(self.power_lam) or self.est[0, PHASE] != RUN:
+            newest = list(self.power_window)[-POWER_SMOOTH:]
+            lam = sum(newest) / len(newest) if newest else 0.0
+            if not newest or self.est[0, PHASE] != RUN:
                 health |= HEALTH_STALE  # no read-out yet: the first rounds, or a fresh start
         else:
             lam = float((self.p.gains.k3 / self.p.gains.k2) * (1.0 - self.est[0, 2]))

@@ -23,8 +23,9 @@ neighbours' round-r states and positions):
 
 Per round the error along the other eigenvectors shrinks by (1 − αλ3)/(1 − αλ2): a six-robot
 formation settles to 1 % in 3–11 rounds, where the Yang ODE takes 35–180 (docs/decisions.md
-§51). State slots (the wire's s(r), five floats): y(r), y(r − 1), (Ly)(r − 1), the epoch's
-running max exponent (+ RESTART when some agent asked for a fresh start), and the phase.
+§51). State slots (the wire's s(r), five floats): y(r), (Ly)(r − 1), the epoch's running max
+exponent (+ RESTART when some agent asked for a fresh start), its running max degree, and the
+phase; y(r − 1) of a read-out pair comes from the round r − 1 state.
 Pure and deterministic: no clock, no I/O, no globals.
 """
 

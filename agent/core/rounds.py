@@ -52,7 +52,7 @@ class RoundInputs:
     xy: FloatArray  # (m, 2)
     est: FloatArray  # (m, 5)
     late: list[int]  # candidates given up on (timeout)
-    prev_est: FloatArray | None = None  # (m, 5) their round r − 1 states, NaN where not kept
+    prev_est: FloatArray  # (m, 5) their round r − 1 states, NaN where not kept
 
 
 @dataclass

@@ -185,8 +185,8 @@ def json_schemas() -> dict[str, dict[str, Any]]:
     estimator = own(
         "fiedler.EstimatorState",
         "λ2 estimator state of one robot: kind yang [y, z1, z2, w1, w2]; kind power the same "
-        "five slots hold y(r), y(r-1), (Ly)(r-1), the epoch max and the phase "
-        "(docs/estimators.md); its λ2 estimate and whether the robot has been released.",
+        "five slots hold y(r), (Ly)(r-1), the epoch's max exponent and max degree, and the "
+        "phase (docs/estimators.md); its λ2 estimate and whether the robot has been released.",
         {
             "y": nnum,
             "z1": nnum,
