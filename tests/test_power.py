@@ -174,12 +174,13 @@ def test_power_holds_the_issue_20_check_on_the_formation():
 
 
 @pytest.mark.slow
-def test_power_releases_table_v1_exp1_at_the_papers_hold_under_the_worst_network():
-    """Table V.1 Exp 1 at 5 ticks / 30 % / 2 mm: released at the paper's 9 s hold (the Yang ODE
-    never released it), safe, and tracking within the grid's 0.3 while the robots aggregate
-    (λ2 goes 0.42 → 5.6 in 4 s; over 60 s its p95 is 0.12, above the issue's 0.1)."""
-    base = load_config(CONFIGS / "table_v1_exp1.yaml").with_overrides(duration_s=20.0)
+def test_power_holds_the_issue_20_check_on_table_v1_exp1():
+    """Table V.1 Exp 1 at 5 ticks / 30 % / 2 mm over the check's 60 s: released at the paper's
+    9 s hold (the Yang ODE never released it), safe, and p95 ≤ 0.1 over the released ticks,
+    although λ2 goes 0.42 → 5.6 in 4 s as the robots aggregate (the newest read-out, not a
+    mean of three, which lagged 0.25 s behind that rise: p95 0.12; decisions §51)."""
+    base = load_config(CONFIGS / "table_v1_exp1.yaml").with_overrides(duration_s=60.0)
     res = simulate(with_network(base, "power", 5, 0.3, 0.002))
     assert_paper_claims(res, feasible=False)
     assert res.released.argmax(0).max() * res.config.dt <= 1.5 * 8.99
-    assert p95_tracking(res) <= 0.3
+    assert p95_tracking(res) <= 0.1

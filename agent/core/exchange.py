@@ -63,7 +63,9 @@ from fiedler.agent.core.tick import (
 FloatArray = npt.NDArray[np.float64]
 Est = tuple[float, float, float, float, float]
 
-POWER_SMOOTH = 3  # kind power: λ̂2 is the mean of this many rounds' read-outs (pose noise)
+POWER_SMOOTH = 1
+"""kind power: λ̂2 is the mean of this many rounds' newest read-outs. One: a mean of three lagged
+~0.25 s behind λ2 as Exp 1's robots aggregate (p95 0.12 against 0.086; decisions §51)."""
 STALE_ROUNDS = 10  # rounds after a late one during which the estimate stays flagged stale
 LAMBDA2_SPLIT = 1e-6  # λ2 at or below this: the graph is split (a meaningful tolerance)
 
