@@ -237,7 +237,17 @@ def monitor_for_run(tmp: Path, config: Path, *args: str) -> Iterator[tuple[Monit
             kill_fleet(fleet_run.fleet, fleet_run.proc)
 
 
-def lockstep_deviation(log: Any, cfg: Any) -> float:
+class Deviation(float):
+    """A lockstep deviation that names where it is largest, so a failed `assert dev < 1e-9`
+    says which robot, quantity and frame differed (a bare float told only its size)."""
+
+    where: str = ""
+
+    def __repr__(self) -> str:
+        return f"{float(self)!r} ({self.where})" if self.where else repr(float(self))
+
+
+def lockstep_deviation(log: Any, cfg: Any) -> Deviation:
     """Largest difference between a lockstep run's MCAP and `simulate(cfg, "per-agent")`:
     true poses at every integration step and commands at every frame (≥ 98 % of each must be
     in the log; the recorder's copies are compared at their own frame)."""
@@ -246,19 +256,35 @@ def lockstep_deviation(log: Any, cfg: Any) -> float:
     sim = simulate(cfg, engine="per-agent")
     sim_pose = np.concatenate([sim.pose, sim.final_pose[None]], axis=0)  # steps 0..n
     dt = 1.0 / cfg.rate_hz
-    worst = 0.0
+    worst, where = 0.0, ""
+
+    def note(diff: np.ndarray, what: str, rid: int, steps: np.ndarray, logged: np.ndarray,
+             simulated: np.ndarray) -> None:
+        nonlocal worst, where
+        if diff.size and float(diff.max()) > worst:
+            i = int(diff.argmax())
+            worst = float(diff.max())
+            where = (f"robot {rid} {what} at step {int(steps[i])}: log {float(logged[i]):.6g}, "
+                     f"simulate {float(simulated[i]):.6g}")
+
     for k, rid in enumerate(sim.ids):
         tp = log.robots[rid].true_pose
         step = np.rint(tp.t / dt).astype(int)
         assert len(np.unique(step)) >= 0.98 * (cfg.n_ticks + 1)
         assert step.max() <= cfg.n_ticks
-        xy = np.column_stack([tp.x, tp.y])
-        worst = max(worst, float(np.abs(xy - sim_pose[step, k, :2]).max()),
-                    float(np.abs(np.angle(np.exp(1j * (tp.theta - sim_pose[step, k, 2])))).max()))
+        for what, got, col in (("x", tp.x, 0), ("y", tp.y, 1)):
+            want = sim_pose[step, k, col]
+            note(np.abs(got - want), what, rid, step, got, want)
+        want = sim_pose[step, k, 2]
+        note(np.abs(np.angle(np.exp(1j * (tp.theta - want)))), "theta", rid, step, tp.theta,
+             want)
         cmd = log.robots[rid].command
         frame = np.rint(cmd.t / dt).astype(int)
         real = frame < cfg.n_ticks  # the exit zero is stamped with the frame after the last
         assert len(np.unique(frame[real])) >= 0.98 * cfg.n_ticks
-        worst = max(worst, float(np.abs(cmd.v[real] - sim.command[frame[real], k, 0]).max()),
-                    float(np.abs(cmd.omega[real] - sim.command[frame[real], k, 1]).max()))
-    return worst
+        for what, got, col in (("v", cmd.v, 0), ("omega", cmd.omega, 1)):
+            want = sim.command[frame[real], k, col]
+            note(np.abs(got[real] - want), what, rid, frame[real], got[real], want)
+    dev = Deviation(worst)
+    dev.where = where
+    return dev
