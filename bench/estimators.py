@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from fiedler.agent.config import load_config, parse_config
 from fiedler.agent.core.exchange import AgentEstimator
+from fiedler.agent.core.rounds import ROUND_KINDS
 from fiedler.agent.core.tick import agent_tick, initial_agent_state
 from fiedler.agent.net import wire
 from fiedler.agent.params import agent_params, stage_settings
@@ -85,7 +86,7 @@ def tick_cost(n: int, kind: str, reps: int, audit: bool = True) -> tuple[float, 
 
 def _yang_states(kind: str) -> dict:
     """Yang needs every tick's states (decisions §23): state_every 1 for it."""
-    return {"state_every": 1} if kind in ("yang", "power") else {}
+    return {"state_every": 1} if kind in ROUND_KINDS else {}
 
 
 def release_time(name: str, kind: str) -> float:

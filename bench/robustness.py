@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 from fiedler.agent.config import load_config, parse_config
+from fiedler.agent.core.rounds import ROUND_KINDS
 from fiedler.agent.sim.scenarios import grid_case, random_case
 from fiedler.agent.sim.simulator import simulate
 
@@ -55,7 +56,7 @@ def run_one(job: tuple[str, dict, bool, str, int, float, float]) -> dict:
     name, data, feasible, kind, delay, loss, noise = job
     data = json.loads(json.dumps(data))
     data.setdefault("estimator", {})["kind"] = kind
-    if kind in ("yang", "power"):
+    if kind in ROUND_KINDS:
         data["state_every"] = 1  # the Yang rounds need every tick's states (decisions §23)
     data.setdefault("sim", {}).update(delay_ticks=delay, loss_probability=loss,
                                       pose_noise_m=noise)

@@ -19,7 +19,7 @@ from fiedler.agent.config import ExperimentConfig, load_config, parse_config
 from fiedler.agent.core.exchange import AgentEstimator, PeerMessage
 from fiedler.agent.core.graph import lambda2_of_positions
 from fiedler.agent.core.linkstate import empty_views, merge_views, view_lambda2
-from fiedler.agent.core.rounds import RoundBook, RoundData
+from fiedler.agent.core.rounds import ROUND_KINDS, RoundBook, RoundData
 from fiedler.agent.core.tick import HEALTH_AUDIT, initial_agent_state
 from fiedler.agent.params import stage_settings, tick_params
 from fiedler.agent.sim.scenarios import grid_case, random_case
@@ -32,7 +32,7 @@ def with_network(cfg: ExperimentConfig, kind: str, delay: int, loss: float, nois
                  **extra: object) -> ExperimentConfig:
     data = cfg.model_dump()
     data["estimator"]["kind"] = kind
-    if kind in ("yang", "power"):
+    if kind in ROUND_KINDS:
         data["state_every"] = 1  # the Yang iteration needs every tick's states (decisions §23)
     data["sim"].update(delay_ticks=delay, loss_probability=loss, pose_noise_m=noise)
     for section, values in extra.items():

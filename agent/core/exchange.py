@@ -48,7 +48,7 @@ from fiedler.agent.core.power import (
     power_round,
 )
 from fiedler.agent.core.record import record
-from fiedler.agent.core.rounds import RoundBook, RoundData
+from fiedler.agent.core.rounds import ROUND_KINDS, RoundBook, RoundData
 from fiedler.agent.core.tick import (
     HEALTH_AUDIT,
     HEALTH_DISAGREE,
@@ -63,9 +63,6 @@ from fiedler.agent.core.tick import (
 FloatArray = npt.NDArray[np.float64]
 Est = tuple[float, float, float, float, float]
 
-POWER_SMOOTH = 1
-"""kind power: λ̂2 is the mean of this many rounds' newest read-outs. One: a mean of three lagged
-~0.25 s behind λ2 as Exp 1's robots aggregate (p95 0.12 against 0.086; decisions §51)."""
 STALE_ROUNDS = 10  # rounds after a late one during which the estimate stays flagged stale
 LAMBDA2_SPLIT = 1e-6  # λ2 at or below this: the graph is split (a meaningful tolerance)
 
@@ -137,10 +134,9 @@ class AgentEstimator:
         self.complete = False
         self.stale_ticks = 0
         self.credit = 0  # ticks of the last round's ODE time not yet entered in the window
-        self.rounds_kind = params.kind in ("yang", "power")
-        # kind power: the last read-outs (the settling window); λ̂2 is the mean of the newest
-        # POWER_SMOOTH of them
-        self.power_window: deque[float] = deque(maxlen=max(params.window_ticks, POWER_SMOOTH))
+        self.rounds_kind = params.kind in ROUND_KINDS
+        # kind power: the last read-outs (the settling window); λ̂2 is the newest
+        self.power_window: deque[float] = deque(maxlen=params.window_ticks)
         self.restart_wanted = False  # kind power: an edge went one-sided; start y afresh
         self.power_alpha = power_alpha(n)  # kind power: the epoch's step, common to the fleet
         self.caution = 0  # kind power: epochs left with the cautious step (after a fresh start)
@@ -265,9 +261,10 @@ class AgentEstimator:
             self.credit -= 1
         health = 0
         if self.p.kind == "power":
-            newest = list(self.power_window)[-POWER_SMOOTH:]
-            lam = sum(newest) / len(newest) if newest else 0.0
-            if not newest or self.est[0, PHASE] != RUN:
+            # The newest read-out alone: a mean of three lagged ~0.25 s behind λ2 as Exp 1's
+            # robots aggregate (p95 0.12 against 0.086; docs/decisions.md §51).
+            lam = self.power_window[-1] if self.power_window else 0.0
+            if not self.power_window or self.est[0, PHASE] != RUN:
                 health |= HEALTH_STALE  # no read-out yet: the first rounds, or a fresh start
         else:
             lam = float((self.p.gains.k3 / self.p.gains.k2) * (1.0 - self.est[0, 2]))

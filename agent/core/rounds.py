@@ -32,6 +32,7 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 
 HISTORY = 8  # rounds kept per peer
+ROUND_KINDS = frozenset({"yang", "power"})  # estimator.kind values that run in these rounds
 _NO_STATE = (math.nan,) * 5
 
 
