@@ -41,6 +41,7 @@ from fiedler.agent.net.streams import declare_logged_publisher
 log = logging.getLogger(__name__)
 
 REPUBLISH_S = 0.1  # [s] lockstep: re-send the current true pose while nothing advances
+LOCKSTEP_WAIT_S = 0.05  # [s] lockstep: the wake-up period without messages
 LOCKSTEP_AHEAD = 4  # lockstep: commands kept for frames this far past the next step (the
 # agent's exit zero is one frame ahead; a forged far-future frame must not grow the table)
 ACK_REPEAT_S = 0.01  # [s] shortest interval between two acks of the same Estop
@@ -114,8 +115,12 @@ class BridgeService:
         # poll's and the truth's own timers; each wake-up costs more than the command's work,
         # issue 16). Its integration runs in fixed steps up to now at every wake-up, so the
         # wake-up rate does not change the motion.
-        self.wait_s = self.poll_period if self.sim is None or lockstep \
-            else 1.2 * self.truth_period
+        # Lockstep wakes for its own command (or, with its agent gone, for the mocap frame it
+        # then steps on at once): nothing in it is due on a clock but the truth's re-send
+        # (REPUBLISH_S) and the status, so it need not poll at poll_hz between frames
+        # (decisions §52).
+        self.wait_s = (self.poll_period if self.sim is None
+                       else LOCKSTEP_WAIT_S if lockstep else 1.2 * self.truth_period)
         self.rejects = wire.RejectCounter()
         self.counters = BridgeCounters()
         self.cond = threading.Condition()
@@ -150,6 +155,16 @@ class BridgeService:
         with self.cond:
             self._inbox.append(item)
             self.cond.notify_all()
+
+    def _on_mocap(self, sample: zenoh.Sample) -> None:
+        """Lockstep: a mocap frame is stepped on with its command, whose arrival wakes us. It
+        wakes us itself only while no live agent will send one (then we step on at once) or
+        when a command came first and waits for it (its route may be the slower one)."""
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
+        with self.cond:
+            self._inbox.append(item)
+            if self._agent_alive is not True or self._frame_cmds:
+                self.cond.notify_all()
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         """Zenoh thread: decode (cheap, bounded size) and keep the newest valid Estop."""
@@ -195,7 +210,7 @@ class BridgeService:
             k.estop, direct(self._on_estop, indirect=False)))
         if self.lockstep:
             self._declared.append(s.declare_subscriber(
-                k.mocap, direct(self._on_sample, indirect=False)))
+                k.mocap, direct(self._on_mocap, indirect=False)))
         self._declared.append(
             s.liveliness().declare_subscriber(k.alive("agent", self.rid), self._on_alive,
                                               history=True)
@@ -221,8 +236,8 @@ class BridgeService:
             self._publish_truth()
             while not self.stop.is_set():
                 with self.cond:
-                    if not self._inbox:
-                        self.cond.wait(self.wait_s)
+                    if not self._inbox:  # an ack held back by ACK_REPEAT_S is sent on time
+                        self.cond.wait(ACK_REPEAT_S if self._ack_due else self.wait_s)
                     items = list(self._inbox)
                     self._inbox.clear()
                     estop, self._estop_slot = self._estop_slot, None

@@ -99,6 +99,8 @@ class SimMocapSource:
         self.rejects = wire.RejectCounter()
         self.cond = threading.Condition()
         self._raw: dict[int, deque[bytes]] = {}
+        self.raw_count = 0  # true poses in _raw (since the last _drain)
+        self.raw_need = 1  # ... at which _on_truth wakes a waiting reader
         self.truth: dict[int, dict[int, wire.TruePose]] = {rid: {} for rid in self.known}
         self.latest: dict[int, wire.TruePose] = {}
         self.arrived: dict[int, float] = {}  # [s, monotonic] when latest[rid] came in
@@ -124,7 +126,9 @@ class SimMocapSource:
                 self.rejects.add("true_pose", "unknown_id")
                 return
             self._raw.setdefault(rid, deque(maxlen=64)).append(data)
-            self.cond.notify_all()
+            self.raw_count += 1
+            if self.raw_count >= self.raw_need:
+                self.cond.notify_all()
 
     def _drain(self) -> None:
         if self.ring:
@@ -134,6 +138,7 @@ class SimMocapSource:
             raw = {k: list(v) for k, v in self._raw.items()}
             for v in self._raw.values():
                 v.clear()
+            self.raw_count = 0
         for rid, items in raw.items():
             for data in items:
                 rec, reason = wire.decode(data, wire.MsgType.TRUE_POSE, rid, self.known)
@@ -211,14 +216,21 @@ class SimMocapSource:
         while True:
             self._drain()
             live = self.bridges.snapshot()
-            if all(n in self.truth[rid] for rid in live):
+            missing = sum(n not in self.truth[rid] for rid in live)
+            if not missing:
                 break
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return None
+            # Woken by the k-th true pose for k missing ones (fewer cannot complete step n):
+            # one wake-up a frame, not one a robot (docs/decisions.md §52).
             with self.cond:
-                if not any(self._raw.values()):
-                    self.cond.wait(min(remaining, 0.05))
+                if self.raw_count < missing:
+                    self.raw_need = missing
+                    try:
+                        self.cond.wait(min(remaining, 0.05))
+                    finally:
+                        self.raw_need = 1
         # A body whose bridge is gone stays in the world where it last was (a camera still
         # sees the robot): its peers keep avoiding it there.
         bodies = tuple(

@@ -588,7 +588,7 @@ class AgentLoop:
                 log.error("agent %d: lockstep gave up waiting for frame %d of live peers %s",
                           self.rid, frame, missing)
                 return
-            gen = self.inbox.wait(gen, IDLE_WAIT_S)
+            gen = self.inbox.wait_for_peers(gen, len(missing), IDLE_WAIT_S)
             _, peers, live = self.inbox.take()
             self._absorb(peers, live)
 

@@ -4,6 +4,7 @@ thread's book of its peers (`PeerBook`). Used by agent/runtime/agent_loop.py onl
 from __future__ import annotations
 
 import heapq
+import math
 import operator
 import random
 import threading
@@ -40,8 +41,12 @@ class Inbox:
         # Real time: peer states are only read at the next own mocap frame, so they need not
         # wake the agent thread (5 peers × 100 Hz of wake-ups, each a GIL hand-over, were the
         # largest cost between frame arrival and command; docs/runtime.md "Benchmarks").
-        # Lockstep waits for them (_wait_for_peers), so there they do wake it.
+        # Lockstep waits for them (_wait_for_peers), and only there: a wait for k missing
+        # peers wakes at the k-th peer message since the last take, as fewer cannot settle
+        # them all (one wake-up a frame instead of one a peer, docs/decisions.md §52).
         self.wake_on_peers = wake_on_peers
+        self.peers_heard = 0  # peer messages delivered since the last take()
+        self.peer_need = math.inf  # ... at which a waiter wakes (inf: nobody waits for peers)
         self.cond = threading.Condition()
         self.mocap: deque[tuple[bytes, float]] = deque(maxlen=MOCAP_QUEUE)
         self.peers: dict[int, deque[bytes]] = {}
@@ -84,7 +89,8 @@ class Inbox:
                                                   rid, data))
                     return
             self._deliver(rid, data)
-            if self.wake_on_peers:
+            self.peers_heard += 1
+            if self.wake_on_peers and self.peers_heard >= self.peer_need:
                 self.generation += 1
                 self.cond.notify_all()
 
@@ -117,6 +123,7 @@ class Inbox:
                 v.clear()
             live = list(self.liveliness)
             self.liveliness.clear()
+            self.peers_heard = 0
         return mocap, peers, live
 
     def wait(self, generation: int, timeout: float) -> int:
@@ -124,6 +131,17 @@ class Inbox:
         with self.cond:
             if self.generation == generation:
                 self.cond.wait(timeout)
+            return self.generation
+
+    def wait_for_peers(self, generation: int, need: int, timeout: float) -> int:
+        """`wait`, woken also once `need` peer messages came in since the last take()."""
+        with self.cond:
+            if self.generation == generation and self.peers_heard < need:
+                self.peer_need = need
+                try:
+                    self.cond.wait(timeout)
+                finally:
+                    self.peer_need = math.inf
             return self.generation
 
 
