@@ -278,6 +278,7 @@ def _session(mode: str, connect: str) -> zenoh.Session:
                                    listen=[] if mode == "peer" else None))
 
 
+@pytest.mark.light  # one router process and two sessions of this test
 def test_router_relays_between_client_and_peer_and_exits_0_on_sigterm() -> None:
     """`fiedler router` + a client session and a peer session that connect only to the router
     (no listener, no multicast): messages go both ways through it; SIGTERM → exit 0."""

@@ -24,7 +24,8 @@ import pytest
 from fiedler.agent.net.transport import free_tcp_ports
 from fiedler.mocap.vicon_datagram import pack_datagram
 
-pytestmark = pytest.mark.e2e
+# Each test starts one or two processes, never a fleet: they run beside the fleet lane.
+pytestmark = [pytest.mark.e2e, pytest.mark.light]
 REPO = Path(__file__).resolve().parents[1]
 THREE = REPO / "tests" / "configs" / "runtime_three.yaml"
 FIRST_LINE_S = 60.0

@@ -45,9 +45,11 @@ pytestmark = pytest.mark.e2e
 CONFIG = CONFIGS / "runtime_three.yaml"
 HOSTS = {"base": 1, "r1": 2, "r2": 3, "test": 254}  # host → last octet
 CUT_S = 3.0  # [s] how long robot 1's host is cut off
-# [s] a cut past the 10 s Zenoh lease: everyone drops robot 1's processes by liveliness (and
-# they drop everyone), so it must rejoin from scratch (issue 17)
-LONG_CUT_S = 12.0
+# A cut past the Zenoh lease: everyone drops robot 1's processes by liveliness (and they drop
+# everyone), so it must rejoin from scratch (issue 17). The fleet's lease is set to 4 s there
+# (runtime.lease_ms; 10 s by default), so the cut outlasts it by 2 s in 6 s, not in 12.
+PAST_LEASE_MS = 4000
+LONG_CUT_S = PAST_LEASE_MS / 1000 + 2.0
 # Bound on "partitioned robot stopped" (docs/runtime.md, "Partitions"): without mocap frames its
 # agent commands zero after own_pose_max_age_s (0.1 s) + one idle wake-up (0.05 s); whatever
 # the agent does, the bridge's deadman zeroes the wheels deadman_s (0.2 s) after the last
@@ -201,6 +203,11 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
         config.write_text(yaml.safe_dump(data))
         init_credentials(tmp_path / "creds", identities(load_config(config)))
         lab.scheme = "tls"
+    if topology.endswith("past-lease"):
+        data = yaml.safe_load(CONFIG.read_text())
+        data.setdefault("runtime", {})["lease_ms"] = PAST_LEASE_MS
+        config = tmp_path / "short_lease.yaml"
+        config.write_text(yaml.safe_dump(data))
     cfg = load_config(config)
     py = [sys.executable, "-m", "fiedler.agent.cli"]
     common = ["--fleet", fleet, "--clock", "realtime", "--log-level", "info"]
@@ -292,6 +299,9 @@ def test_three_hosts_run_the_formation_and_survive_a_3_s_partition(lab: Lab, tmp
           f"(bound {1e3 * PARTITION_STOP_BOUND_S:.0f} ms), drove again "
           f"{1e3 * resume_s:.0f} ms after the link returned; mocap {mocap.get('frames')} frames")
     assert stop_s < PARTITION_STOP_BOUND_S
+    if topology.endswith("past-lease"):  # the cut outlasted the lease: robot 1 was dropped
+        seen = (lab.log_dir / "agent-2.log").read_text()
+        assert "agent 2: peer 1 left" in seen, _logs(lab)
     assert len(moving_again), "robot 1 never drove again after the link returned"
     log = read_log(out)
     assert not log.truncated

@@ -154,6 +154,7 @@ def _put_all(pubs: dict[str, Any], frame: int) -> None:
 
 
 @pytest.mark.e2e
+@pytest.mark.light  # one in-process recorder and one publishing session
 def test_a_real_recorder_writes_the_agent_that_never_published(tmp_path: Path) -> None:
     """A real Recorder on a real Zenoh link; a fleet session publishes every owed stream of
     runtime_three but agent 3's (as if it had died on a bad flag), for 1.5 s."""

@@ -27,6 +27,7 @@ STOP_BOUND_S = 5.0  # [s] issue 17: the summary and footer within 5 s of the sto
 
 
 @pytest.mark.e2e
+@pytest.mark.light  # one in-process recorder and one flooding session
 def test_a_recorder_behind_its_channel_stops_and_writes_its_footer(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(rec_mod, "RING_CAPACITY", 4)
