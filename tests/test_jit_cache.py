@@ -4,6 +4,8 @@ to hold this code's kernels for this config, on this machine."""
 from __future__ import annotations
 
 import shutil
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -61,3 +63,21 @@ def test_the_marker_keeps_the_latest_configs(cache: Path) -> None:
         jit_cache.mark_warm(f"cfg-{k}")
     assert jit_cache.is_warm(f"cfg-{jit_cache.MAX_KEYS + 4}")
     assert not jit_cache.is_warm("cfg-0")
+
+
+def test_compiling_is_said_only_when_the_warm_up_outlasts_loading(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A config not seen before mostly only loads the cached tick (~0.5 s): `fiedler run`
+    says "compiling" only once its warm-up runs past COMPILE_NOTE_S, and never after it."""
+    said: list[str] = []
+    with jit_cache.said_if_slow(True, said.append, "compiling"):
+        pass  # a load: over long before the note is due
+    assert said == []
+    monkeypatch.setattr(jit_cache, "COMPILE_NOTE_S", 0.01)
+    heard = threading.Event()
+    with jit_cache.said_if_slow(True, lambda line: (said.append(line), heard.set()), "compiling"):
+        assert heard.wait(30.0)  # a compile: still running when the note is due
+    assert said == ["compiling"]
+    with jit_cache.said_if_slow(False, said.append, "compiling"):  # known warm: never said
+        time.sleep(0.1)
+    assert said == ["compiling"]

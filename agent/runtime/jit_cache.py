@@ -19,11 +19,14 @@ anything imports numba.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import platform
 import sys
+import threading
+from collections.abc import Callable, Iterator
 from importlib import metadata
 from pathlib import Path
 
@@ -110,3 +113,23 @@ def _warmed(fp: str) -> list[str]:
         return []
     keys = data.get("configs")
     return [k for k in keys if isinstance(k, str)] if isinstance(keys, list) else []
+
+
+COMPILE_NOTE_S = 2.0  # [s] a warm-up still running this long compiles; loading takes ~0.5 s
+
+
+@contextlib.contextmanager
+def said_if_slow(maybe: bool, say: Callable[[str], object], line: str) -> Iterator[None]:
+    """Say `line` if the block (a warm-up) is still running after COMPILE_NOTE_S, and only if
+    `maybe` (the cache may lack it): a config not seen before mostly only loads the cached
+    tick, so saying "compiling" up front was wrong for every new config. The timer thread is
+    gone when the block ends (`fiedler run` forks its agents next)."""
+    note = threading.Timer(COMPILE_NOTE_S, say, (line,))
+    if maybe:
+        note.start()
+    try:
+        yield
+    finally:
+        note.cancel()
+        if note.ident is not None:
+            note.join()

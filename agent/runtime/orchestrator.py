@@ -91,7 +91,6 @@ END_SLACK_S = 0.5  # [s] the mocap's first frame reaches us up to a status perio
 END_SLACK_FRACTION = 0.2
 END_GRACE_S = 2.0  # [s] real time: the run ends this long after its duration, done or not
 LINK_TIMEOUT_S = 30.0  # [s] for a virtual Create's pty link to appear (imports + session)
-COMPILE_NOTE_S = 2.0  # [s] a warm-up still running this long is compiling, not loading
 
 
 def fork_children(opts: RunOptions) -> bool:
@@ -570,19 +569,9 @@ def run_fleet(cfg: ExperimentConfig, opts: RunOptions) -> int:
             return  # exec'd agents load the cache themselves; forked ones share this warm-up
         from fiedler.agent.runtime.agent_loop import warm_up
 
-        # Say what a long wait is for while it lasts. A config not seen before mostly only
-        # loads the cached tick (~0.5 s): the line comes only when the warm-up outlasts that,
-        # i.e. when it compiles, and the timer thread is gone before any agent is forked.
-        note = threading.Timer(COMPILE_NOTE_S, console.print,
-                               ("compiling the tick for this checkout (once; ~10–20 s) …",))
-        if not jit_cache.is_warm(key):
-            note.start()
-        try:
+        with jit_cache.said_if_slow(not jit_cache.is_warm(key), console.print,
+                                    "compiling the tick for this checkout (once; ~10–20 s) …"):
             warm_s = warm_up(cfg)
-        finally:
-            note.cancel()
-            if note.is_alive():
-                note.join()
         jit_cache.mark_warm(key)
         if warm_s > 2.0:
             console.print(f"compiled the tick in {warm_s:.1f} s (once; cached in "
