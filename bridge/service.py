@@ -150,21 +150,18 @@ class BridgeService:
         self._recorder_truth_sent = False
 
     # -- Zenoh callbacks: hand over only ------------------------------------------------------
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample, mocap: bool = False) -> None:
         item = (str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
         with self.cond:
             self._inbox.append(item)
-            self.cond.notify_all()
+            # Lockstep: a mocap frame is stepped on with its command, whose arrival wakes us;
+            # the frame wakes us itself only while no live agent will send one (we then step
+            # on at once) or when a command came first and waits for it.
+            if not mocap or self._agent_alive is not True or self._frame_cmds:
+                self.cond.notify_all()
 
     def _on_mocap(self, sample: zenoh.Sample) -> None:
-        """Lockstep: a mocap frame is stepped on with its command, whose arrival wakes us. It
-        wakes us itself only while no live agent will send one (then we step on at once) or
-        when a command came first and waits for it (its route may be the slower one)."""
-        item = (str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
-        with self.cond:
-            self._inbox.append(item)
-            if self._agent_alive is not True or self._frame_cmds:
-                self.cond.notify_all()
+        self._on_sample(sample, mocap=True)
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         """Zenoh thread: decode (cheap, bounded size) and keep the newest valid Estop."""

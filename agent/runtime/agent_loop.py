@@ -138,7 +138,7 @@ class AgentLoop:
         warm_up(cfg)  # the compiled tick, from the cache fiedler run filled
         self.params = agent_params(cfg, robot_id)
         self.state = initial_agent_state(self.params, seed=cfg.seed)
-        self.inbox = Inbox(robot_id, self.known, wake_on_peers=self.lockstep,
+        self.inbox = Inbox(robot_id, self.known,
                            faults=cfg.runtime.faults)
         self.inbox.on_frame = on_frame
         self.stage = AgentEstimator(self.params, cfg.robot_ids, stage_settings(cfg),

@@ -28,7 +28,7 @@ class Inbox:
     """Thread-safe handover from Zenoh callback threads to the agent thread."""
 
     def __init__(self, own_id: int, known_ids: frozenset[int], *,
-                 wake_on_peers: bool = True, faults: Any = None) -> None:
+                 faults: Any = None) -> None:
         self.own_id = own_id
         # Injected network faults (runtime.faults): each peer message is dropped, or held
         # until its delivery time, on receipt; seeded per robot so a run can be repeated.
@@ -38,13 +38,11 @@ class Inbox:
         self.fault_drops = 0
         self.fault_delayed = 0
         self.known_ids = known_ids
-        # Real time: peer states are only read at the next own mocap frame, so they need not
-        # wake the agent thread (5 peers × 100 Hz of wake-ups, each a GIL hand-over, were the
-        # largest cost between frame arrival and command; docs/runtime.md "Benchmarks").
-        # Lockstep waits for them (_wait_for_peers), and only there: a wait for k missing
-        # peers wakes at the k-th peer message since the last take, as fewer cannot settle
-        # them all (one wake-up a frame instead of one a peer, docs/decisions.md §52).
-        self.wake_on_peers = wake_on_peers
+        # Peer states are read with the next own mocap frame, so they wake nobody (5 peers ×
+        # 100 Hz of wake-ups, each a GIL hand-over, were the largest cost between frame
+        # arrival and command; docs/runtime.md "Benchmarks"), except a lockstep wait for k
+        # missing peers (wait_for_peers): it wakes at the k-th peer message since the last
+        # take, as fewer cannot settle them all (docs/decisions.md §52).
         self.peers_heard = 0  # peer messages delivered since the last take()
         self.peer_need = math.inf  # ... at which a waiter wakes (inf: nobody waits for peers)
         self.cond = threading.Condition()
@@ -90,7 +88,7 @@ class Inbox:
                     return
             self._deliver(rid, data)
             self.peers_heard += 1
-            if self.wake_on_peers and self.peers_heard >= self.peer_need:
+            if self.peers_heard >= self.peer_need:
                 self.generation += 1
                 self.cond.notify_all()
 
