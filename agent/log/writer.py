@@ -628,24 +628,23 @@ class LogWriter:
         else:
             w = np.zeros((len(ids), len(ids)))
         lines = []
-        for a in range(len(ids)):
+        pts = [{"x": x, "y": y, "z": 0.02} for x, y in xy.tolist()]
+        for a, row in enumerate(w.tolist()):
             for b in range(a + 1, len(ids)):
-                psi = float(w[a, b])
+                psi = row[b]
                 if psi <= 0.0:
                     continue
-                pts = [{"x": xy[k, 0], "y": xy[k, 1], "z": 0.02} for k in (a, b)]
                 color = {"r": 0.2, "g": 0.5, "b": 1.0, "a": 0.25 + 0.75 * min(psi, 1.0)}
-                lines.append(_line(0, pts, 0.005 + 0.03 * min(psi, 1.0), color))  # LINE_STRIP
+                lines.append(_line(0, [pts[a], pts[b]], 0.005 + 0.03 * min(psi, 1.0),
+                                   color))  # LINE_STRIP
         meta = [
             {"key": "lambda2", "value": f"{lambda2:.6g}"},
             {"key": "edges", "value": str(len(lines))},
         ]
         entity = _entity("graph", WORLD_FRAME, _stamp(ns), lines=lines, metadata=meta)
-        msg = {"deletions": [], "entities": [entity]}
-        try:  # every value is already a finite float, int, bool or str: json_clean not needed
-            return json.dumps(msg, allow_nan=False, separators=(",", ":")).encode()
-        except ValueError:
-            return _dumps(msg)
+        # Python floats, ints, bools and str only: orjson as is (the log's numbers, NaN as
+        # null), ~10× the json module at the recorder's 10 graphs a second
+        return orjson.dumps({"deletions": [], "entities": [entity]})
 
 
 def _pose(x: float, y: float, z: float = 0.0) -> dict[str, Any]:

@@ -50,11 +50,15 @@ RING_CAPACITY × 64 KiB whatever arrives, and only payloads of at most MAX_SAMPL
 copied out: the recorder's memory stays bounded. When the ring is full its oldest sample goes:
 Zenoh never waits on the recorder, and the gap shows in the sequence numbers."""
 DRAIN_BATCH = 2000
-IDLE_SLEEP_S = 0.02
+IDLE_SLEEP_S = 0.1
 """[s] the writer's nap when nothing waits: samples gather meanwhile and are written in one pass.
-Every wake-up costs this machine 44–110 µs of CPU (bench/wakeup.py); at 2 ms the recorder woke
-~5 times a frame and its Python thread cost 1.7–1.9 ms a frame, at 20 ms 1.4–1.6 ms
-(bench/cost.py, interleaved; docs/decisions.md §46). The rings hold seconds of samples."""
+Every wake-up costs this machine 44–110 µs of CPU (bench/wakeup.py), and a pass that starts on
+caches the fleet has emptied costs more per record than one that runs on: at 2 ms the recorder
+woke ~5 times a frame and its Python thread cost 1.7–1.9 ms a frame, at 20 ms 1.4–1.6 ms, at
+100 ms 10 % less again (bench/cost.py, interleaved; docs/decisions.md §46, §53). The rings hold
+seconds of samples."""
+LIVE_SLEEP_S = 0.02
+"""[s] the nap while a live view is served: its viewers see 50 updates a second, not 10."""
 STOP_DRAIN_S = 0.5
 """[s] the recorder keeps draining after the stop request (recoveries in flight)."""
 STOP_QUIET_S = 0.1
@@ -249,7 +253,7 @@ class Recorder:
                                 "closing the log", STOP_DRAIN_MAX_S)
                     return
             if not n and not events:
-                time.sleep(IDLE_SLEEP_S)
+                time.sleep(IDLE_SLEEP_S if self.live is None else LIVE_SLEEP_S)
 
     def _drain(self, writer: LogWriter, sub: Any) -> int:
         """Write up to DRAIN_BATCH samples waiting in the FIFO; how many were taken."""
