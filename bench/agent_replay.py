@@ -176,18 +176,28 @@ def replay(cap: dict, robot: int, repeat: int, profile: bool, cold: bool = False
     return best
 
 
-def replay_recorder(cap: dict, repeat: int) -> float:
+def replay_recorder(cap: dict, repeat: int, nap_s: float | None = None) -> float:
     """µs of thread CPU per mocap frame for the recorder's decoding and writing of every
-    sample of the capture (the whole fleet namespace), best of `repeat`."""
+    sample of the capture (the whole fleet namespace) in its drain passes (what arrived
+    within each nap, `recorder.IDLE_SLEEP_S` unless given), best of `repeat`."""
     from fiedler.agent.config import load_config
     from fiedler.agent.log.writer import LogWriter
     from fiedler.agent.net import wire
-    from fiedler.agent.runtime.recorder import Recorder, warm_connectivity
+    from fiedler.agent.runtime.recorder import IDLE_SLEEP_S, Recorder, warm_connectivity
+
+    nap_s = IDLE_SLEEP_S if nap_s is None else nap_s
 
     cfg = load_config(Path(cap["config"]))
     keys = wire.KeySpace(cap["fleet"])
-    samples = [(k, p) for k, p, _ in cap["samples"] if "/alive/" not in k]
-    n_frames = sum(1 for k, _ in samples if k.endswith("/mocap"))
+    samples = [(k, p, t) for k, p, t in cap["samples"] if "/alive/" not in k]
+    n_frames = sum(1 for k, _, _ in samples if k.endswith("/mocap"))
+    passes: list[list[tuple[str, bytes]]] = []  # what arrived within each nap: one drain pass
+    t_pass = -math.inf
+    for key, payload, t in samples:
+        if t - t_pass >= nap_s:
+            passes.append([])
+            t_pass = t
+        passes[-1].append((key, payload))
     warm_connectivity()
     best = math.inf
     with tempfile.TemporaryDirectory() as tmp:
@@ -196,8 +206,8 @@ def replay_recorder(cap: dict, repeat: int) -> float:
                            stop=threading.Event())
             with LogWriter(rec.out, cfg, source="run") as w:
                 t0 = time.thread_time_ns()
-                for key, payload in samples:
-                    rec._write_or_count(w, key, payload, True)
+                for items in passes:
+                    rec._write_pass(w, items)
                 best = min(best, (time.thread_time_ns() - t0) / 1e3 / max(1, n_frames))
     return best
 

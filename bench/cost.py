@@ -1,4 +1,4 @@
-"""What a robot costs: CPU per 10 ms frame, RSS and threads of every process of `fiedler run`.
+"""What a robot costs: CPU per 10 ms frame, memory and threads of every process of `fiedler run`.
 
 Runs `fiedler run CONFIG` (real-time clock, loopback bridges, simulated mocap), waits until the
 fleet moves, then reads /proc/<pid>/stat and /proc/<pid>/task/*/stat of every child over a
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -53,6 +54,21 @@ def _rss_mb(pid: int) -> float:
     except OSError:
         pass
     return float("nan")
+
+
+def _shares_mb(pid: int) -> tuple[float, float]:
+    """(PSS, private) [MB] from /proc/<pid>/smaps_rollup. A forked child's RSS counts every
+    page it still shares with `fiedler run` and its siblings (numba's code, the imports);
+    PSS splits those among the sharers, and private is what the process alone adds."""
+    got = {"Pss": math.nan, "Private_Clean": 0.0, "Private_Dirty": 0.0}
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            name, _, rest = line.partition(":")
+            if name in got:
+                got[name] = int(rest.split()[0]) / 1024
+    except OSError:
+        pass
+    return got["Pss"], got["Private_Clean"] + got["Private_Dirty"]
 
 
 def children(fleet: str) -> dict[int, str]:
@@ -185,6 +201,7 @@ def main() -> None:
             time.sleep(a.window)
             s1, t1 = snapshot(pids), time.monotonic()
             rss = {p: _rss_mb(p) for p in pids}
+            shares = {p: _shares_mb(p) for p in pids}
             text, _ = run.communicate(timeout=duration + 120)
         finally:
             if run.poll() is None:
@@ -200,6 +217,7 @@ def main() -> None:
              for k in s1[pid] if not k.startswith("_threads")}
         d["_threads"] = s1[pid]["_threads"]
         d["_rss_mb"] = rss[pid]
+        d["_pss_mb"], d["_private_mb"] = shares[pid]
         by_role[role.split("-")[0]].append(d)
     result: dict[str, dict[str, float]] = {}
     print(f"{Path(a.config).name}: CPU per {1e3 * frame_s:.0f} ms frame over {t1 - t0:.1f} s"
@@ -216,9 +234,13 @@ def main() -> None:
         result[role] = {"ms_per_frame_mean": sum(tot) / len(tot), "ms_per_frame_max": max(tot),
                         "wakeups_per_frame": wakes,
                         "rss_mb_max": max(r["_rss_mb"] for r in rows),
+                        "pss_mb_max": max(r["_pss_mb"] for r in rows),
+                        "private_mb_max": max(r["_private_mb"] for r in rows),
                         "threads": max(r["_threads"] for r in rows), "n": len(rows)}
         print(f"  {role:8s} ×{len(rows):2d}: {sum(tot) / len(tot):.3f} ms mean, {max(tot):.3f} max;"
-              f" {wakes:.1f} wake-ups; RSS ≤ {result[role]['rss_mb_max']:.0f} MB;"
+              f" {wakes:.1f} wake-ups; RSS ≤ {result[role]['rss_mb_max']:.0f} MB"
+              f" (PSS ≤ {result[role]['pss_mb_max']:.0f}, private ≤"
+              f" {result[role]['private_mb_max']:.0f});"
               f" {int(result[role]['threads'])} threads;"
               f" by thread: {share}")
     total = sum(r["_total"] for rows in by_role.values() for r in rows) * frames / (t1 - t0) / 1e3

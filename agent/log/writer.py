@@ -121,6 +121,14 @@ def seconds_to_ns(t: float) -> int:
     return round(tf * NS_PER_S)
 
 
+def log_ns(t: float) -> int:
+    """`seconds_to_ns`, refusing as the file would a time beyond MCAP's 64-bit log time."""
+    ns = seconds_to_ns(t)
+    if ns >= 1 << 64:
+        raise OverflowError(f"experiment time {t!r} s is beyond a 64-bit log time")
+    return ns
+
+
 def _stamp(ns: int) -> dict[str, int]:
     sec, nsec = divmod(ns, NS_PER_S)
     return {"sec": sec, "nsec": nsec}
@@ -223,6 +231,7 @@ class LogWriter:
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
         self._channel_schema: dict[int, str] = {}
+        self._channel_topic: dict[int, str] = {}
         self._next_graph_ns = 0  # log time [ns] from which the next /scene/graph is due
         self._file = self.path.open("wb")
         try:
@@ -327,6 +336,37 @@ class LogWriter:
         if not truth:
             self._write_raw("/tf", "foxglove.FrameTransforms", ns,
                             (_TF % (stamp, rid, *xyzw)).encode())
+
+    def poses(self, rows: Sequence[tuple[int, int, float, float, float]], *, truth: bool
+              ) -> None:
+        """`pose` of each (log time [ns], robot id, x, y, θ) row, in order: the same messages,
+        each channel's in the same order, with the numbers encoded column by column as `ticks`
+        does (the recorder's drain pass; the caller has checked each ns with `log_ns`)."""
+        self._check_open()
+        if not rows:
+            return
+        ns, rids, xs, ys, ths = zip(*rows, strict=True)
+        px, py, qz, qw = _pose_texts(np.array([xs, ys, ths], dtype=float).T[None])
+        kind = "true_pose" if truth else "pose"
+        get, chan, seq = self._channels.get, self._channel, self._sequence
+        out: list[tuple[int, int, int, bytes]] = []
+        for j, (t_ns, rid) in enumerate(zip(ns, rids, strict=True)):
+            stamp = _STAMP % divmod(t_ns, NS_PER_S)
+            topic = f"/robots/{rid}/{kind}"
+            cid = get(topic) or chan(topic, "foxglove.PoseInFrame", rid)
+            xyzw = (px[j], py[j], qz[j], qw[j])
+            out.append((cid, seq[cid], t_ns, (_POSE % (stamp, *xyzw)).encode()))
+            seq[cid] += 1
+            if not truth:
+                cid = get("/tf") or chan("/tf", "foxglove.FrameTransforms", None)
+                out.append((cid, seq[cid], t_ns, (_TF % (stamp, rid, *xyzw)).encode()))
+                seq[cid] += 1
+        self._writer.add_messages(out)
+        if self.live is not None:
+            for cid, _, t_ns, data in out:
+                schema = self._channel_schema[cid]
+                self.live.publish(self._channel_topic[cid], schema, self._schema_json[schema],
+                                  t_ns, data)
 
     def estimator(
         self,
@@ -539,6 +579,7 @@ class LogWriter:
             )
             self._channels[topic] = cid
             self._channel_schema[cid] = schema
+            self._channel_topic[cid] = topic
             self._sequence[cid] = 0
         return cid
 

@@ -628,6 +628,36 @@ def _decode_truth(body: bytes, c: _Check) -> Decoded:
     return TruePose(rid, step, t_sim, x, y, th, v, om), None
 
 
+_TRUTH_ROW = np.dtype({"names": ["rid", "step", "t", "x", "y", "th", "v", "om"],
+                       "formats": ["<u2", "<u8"] + ["<f8"] * 6,
+                       "offsets": [0, 2, 10, 18, 26, 34, 42, 50], "itemsize": _TRUTH.size})
+
+
+def truth_rows(payloads: list[bytes], key_ids: list[int], known_ids: frozenset[int] | None
+               ) -> list[tuple | None]:
+    """The fields of `TruePose` (robot id, step, t_sim, x, y, θ, v, ω) of each payload that
+    `decode` accepts as a TruePose on a key of id key_ids[i], None for any other (`decode`
+    says why). `_decode_truth`'s checks on every row at once: the recorder's drain pass."""
+    size, head = HEADER.size + _TRUTH.size, _head(MsgType.TRUE_POSE)
+    take = [i for i, p in enumerate(payloads) if len(p) == size and p[:HEADER.size] == head]
+    out: list[tuple | None] = [None] * len(payloads)
+    if not take:
+        return out
+    a = np.frombuffer(b"".join([payloads[i][HEADER.size:] for i in take]), dtype=_TRUTH_ROW)
+    ok = a["rid"] == np.array([key_ids[i] for i in take])
+    if known_ids is not None:
+        ok &= np.isin(a["rid"], np.fromiter(known_ids, dtype=np.int64))
+    with np.errstate(invalid="ignore"):  # NaN compares False: rejected
+        ok &= (a["step"] <= MAX_FRAME) & (a["t"] >= 0.0) & (a["t"] <= MAX_TIME_S)
+        for f, limit in (("x", MAX_POSITION_M), ("y", MAX_POSITION_M), ("th", MAX_POSITION_M),
+                         ("v", MAX_VALUE), ("om", MAX_VALUE)):
+            ok &= np.abs(a[f]) <= limit
+    for i, good, row in zip(take, ok.tolist(), a.tolist(), strict=True):
+        if good:
+            out[i] = row
+    return out
+
+
 def _decode_estop(body: bytes, c: _Check) -> Decoded:
     engaged, t_pub = _ESTOP.unpack(body)
     if engaged > 1:

@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 from fiedler.agent.config import ExperimentConfig
 from fiedler.agent.core.health import health_event
-from fiedler.agent.log.writer import LogWriter
+from fiedler.agent.log.writer import LogWriter, log_ns
 from fiedler.agent.net import wire
 from fiedler.agent.net.streams import (
     StreamBook,
@@ -155,6 +155,8 @@ class Recorder:
         self.health: dict[int, int] = {}  # last estimate-health bits per robot (events)
         self.joined: set[str] = set()  # "<role>/<id>" of every liveliness token seen
         self.alive: set[str] = set()  # ... of those still declared, the recorder's own aside
+        # in a drain pass: its mocap poses (log ns, id, x, y, θ), written at its end
+        self._mocap_due: list[tuple[int, int, float, float, float]] | None = None
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         item = (str(sample.key_expr), b"", True, sample.kind == zenoh.SampleKind.PUT)
@@ -256,8 +258,10 @@ class Recorder:
                 time.sleep(IDLE_SLEEP_S if self.live is None else LIVE_SLEEP_S)
 
     def _drain(self, writer: LogWriter, sub: Any) -> int:
-        """Write up to DRAIN_BATCH samples waiting in the FIFO; how many were taken."""
+        """Write up to DRAIN_BATCH samples waiting in the ring, as one pass; how many were
+        taken."""
         n = 0
+        items: list[tuple[str, bytes]] = []
         while n < DRAIN_BATCH:
             sample = sub.try_recv()
             if sample is None:
@@ -268,12 +272,77 @@ class Recorder:
             if size > wire.MAX_SAMPLE_BYTES:  # never copied: a flood of these costs no memory
                 self.rejects.add("sample", "oversized")
                 continue
-            put = sample.kind == zenoh.SampleKind.PUT
-            if put:
+            if sample.kind == zenoh.SampleKind.PUT:  # a DELETE is counted, never written
                 info = sample.source_info
                 self.streams.seen(key, None if info is None else info.source_sn)
-            self._write_or_count(writer, key, sample.payload.to_bytes(), put)
+                items.append((key, sample.payload.to_bytes()))
+        self._write_pass(writer, items)
         return n
+
+    def _write_pass(self, w: LogWriter, items: list[tuple[str, bytes]]) -> None:
+        """Write a pass's samples in arrival order; the poses are encoded together at its end.
+
+        A pose is ~6 µs written alone, and a true pose ~28 µs from sample to file, most of it
+        per call. Here the true poses are decoded at once (`wire.truth_rows`), each row then
+        takes `_write_record`'s steps in its place in the pass, and every pose of the pass is
+        encoded column by column (`LogWriter.poses`). Each channel gets the messages, in the
+        order, that one sample at a time gives (tests/test_recorder_pass.py)."""
+        rows = self._truth_rows(items)
+        self._mocap_due = mocap_due = []
+        truth_due: list[tuple[int, int, float, float, float]] = []
+        try:
+            for i, (key, data) in enumerate(items):
+                row = rows.get(i) if rows else None
+                if row is None:
+                    self._write_or_count(w, key, data, True)
+                else:
+                    self._true_row(row, truth_due)
+        finally:
+            self._mocap_due = None
+            w.poses(mocap_due, truth=False)
+            w.poses(truth_due, truth=True)
+
+    def _truth_rows(self, items: list[tuple[str, bytes]]) -> dict[int, tuple]:
+        """{index in items: TruePose fields} of the pass's true poses that decode accepts."""
+        at, data, ids = [], [], []
+        for i, (key, payload) in enumerate(items):
+            mtype, chunk = self.keys.classify(key)
+            if mtype is wire.MsgType.TRUE_POSE:
+                rid = wire.parse_id(chunk, self.known)
+                if rid is not None:
+                    at.append(i)
+                    data.append(payload)
+                    ids.append(rid)
+        if not at:
+            return {}
+        rows = wire.truth_rows(data, ids, self.known)
+        return {i: r for i, r in zip(at, rows, strict=True) if r is not None}
+
+    def _true_row(self, row: tuple, due: list[tuple[int, int, float, float, float]]) -> None:
+        """`_write_record` of the TruePose `row` (wire.truth_rows), its pose left in `due`."""
+        rid, step, _t_sim, x, y, th, _v, _om = row
+        seen = self.recent.get(("truth", rid))
+        if seen is None:
+            seen = self.recent[("truth", rid)] = RecentMarks(DUPLICATE_WINDOW)
+        if not seen.add(step):
+            self._count("duplicate")
+            return
+        book = self.truth_xy.setdefault(rid, {})
+        book[step] = (x, y)
+        if len(book) > 16:
+            del book[min(book)]
+        if self.lockstep:
+            t = step * self.dt
+        elif self.frame0 is None:
+            return  # nothing frame-stamped before the first mocap frame
+        else:
+            t = self.t_now
+        try:
+            due.append((log_ns(t), rid, x, y, th))
+        except (ValueError, OverflowError):
+            self.rejects.add("sample", "unwritable")
+            return
+        self._count("TruePose")
 
     def _write_or_count(self, w: LogWriter, key: str, data: bytes, put: bool) -> None:
         """A record the log cannot hold (a valid record with a stamp the file format cannot
@@ -410,7 +479,10 @@ class Recorder:
         if rec.occluded:
             self.unseen[rec.robot_id] += 1
         else:
-            w.pose(t, rec.robot_id, rec.x, rec.y, rec.theta)
+            if self._mocap_due is None:
+                w.pose(t, rec.robot_id, rec.x, rec.y, rec.theta)
+            else:  # in a pass: written at its end (raises here what pose would)
+                self._mocap_due.append((log_ns(t), rec.robot_id, rec.x, rec.y, rec.theta))
             if rec.frame == self.cur_frame:
                 self.frame_poses[rec.robot_id] = (rec.x, rec.y)
 
