@@ -282,7 +282,7 @@ class Recorder:
     def _write_pass(self, w: LogWriter, items: list[tuple[str, bytes]]) -> None:
         """Write a pass's samples in arrival order; the poses are encoded together at its end.
 
-        A pose is ~6 µs written alone, and a true pose ~28 µs from sample to file, most of it
+        A pose is ~6 µs written alone, and a true pose ~18 µs from sample to file, most of it
         per call. Here the true poses are decoded at once (`wire.truth_rows`), each row then
         takes `_write_record`'s steps in its place in the pass, and every pose of the pass is
         encoded column by column (`LogWriter.poses`). Each channel gets the messages, in the
