@@ -16,7 +16,6 @@ Namespaces and links are always removed by the fixture.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import shutil
 import signal
@@ -48,16 +47,9 @@ HOSTS = {"base": 1, "r1": 2, "r2": 3, "test": 254}  # host → last octet
 CUT_S = 3.0  # [s] how long robot 1's host is cut off
 # A cut past the Zenoh lease: everyone drops robot 1's processes by liveliness (and they drop
 # everyone), so it must rejoin from scratch (issue 17). The fleet's lease is set to 4 s there
-# (runtime.lease_ms; 10 s by default). A process may only notice the lease late: a message
-# that must not be dropped (congestion control BLOCK) bound for the dead link's full queue holds
-# the pushing thread, with Zenoh's runtime capped at one worker that whole runtime, for up to
-# `block.wait_before_close` (5 s) before the link is closed. One fresh-clone run saw agent 2's
-# runtime held 3 s that way, from 3.5 s into a 6 s cut to the link's return, so agent 2 never
-# dropped robot 1. The cut outlasts the lease plus that wait, plus 2 s.
+# (runtime.lease_ms; 10 s by default), so the cut outlasts it by 2 s in 6 s, not in 12.
 PAST_LEASE_MS = 4000
-_BLOCK_CLOSE_S = zenoh.Config().get_json("transport/link/tx/queue/congestion_control")
-BLOCK_CLOSE_S = json.loads(_BLOCK_CLOSE_S)["block"]["wait_before_close"] / 1e6
-LONG_CUT_S = PAST_LEASE_MS / 1000 + BLOCK_CLOSE_S + 2.0
+LONG_CUT_S = PAST_LEASE_MS / 1000 + 2.0
 # Bound on "partitioned robot stopped" (docs/runtime.md, "Partitions"): without mocap frames its
 # agent commands zero after own_pose_max_age_s (0.1 s) + one idle wake-up (0.05 s); whatever
 # the agent does, the bridge's deadman zeroes the wheels deadman_s (0.2 s) after the last
