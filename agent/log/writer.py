@@ -362,11 +362,7 @@ class LogWriter:
                 out.append((cid, seq[cid], t_ns, (_TF % (stamp, rid, *xyzw)).encode()))
                 seq[cid] += 1
         self._writer.add_messages(out)
-        if self.live is not None:
-            for cid, _, t_ns, data in out:
-                schema = self._channel_schema[cid]
-                self.live.publish(self._channel_topic[cid], schema, self._schema_json[schema],
-                                  t_ns, data)
+        self._publish_live(out)
 
     def estimator(
         self,
@@ -554,12 +550,7 @@ class LogWriter:
                     t_ns, dict(zip(ids, xy, strict=True)), float(block.lambda2[i]))))
                 seq[cid] += 1
         self._writer.add_messages(out)
-        if self.live is not None:
-            topics = {cid: (topic, self._channel_schema[cid])
-                      for topic, cid in self._channels.items()}
-            for cid, _, t_ns, data in out:
-                topic, schema = topics[cid]
-                self.live.publish(topic, schema, self._schema_json[schema], t_ns, data)
+        self._publish_live(out)
 
     # -- internals ------------------------------------------------------------------------
 
@@ -604,6 +595,15 @@ class LogWriter:
         )
         if self.live is not None:
             self.live.publish(topic, schema, self._schema_json[schema], ns, data)
+
+    def _publish_live(self, messages: list[tuple[int, int, int, bytes]]) -> None:
+        """Serve (channel, sequence, ns, data) messages just written to the live view too."""
+        if self.live is None:
+            return
+        for cid, _, t_ns, data in messages:
+            schema = self._channel_schema[cid]
+            self.live.publish(self._channel_topic[cid], schema, self._schema_json[schema],
+                              t_ns, data)
 
     def _write_scene(self) -> None:
         """`/scene` at t = 0, lifetime 0 (stays): goal spheres in `world`; per robot the r and R

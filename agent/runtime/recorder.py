@@ -321,16 +321,10 @@ class Recorder:
     def _true_row(self, row: tuple, due: list[tuple[int, int, float, float, float]]) -> None:
         """`_write_record` of the TruePose `row` (wire.truth_rows), its pose left in `due`."""
         rid, step, _t_sim, x, y, th, _v, _om = row
-        seen = self.recent.get(("truth", rid))
-        if seen is None:
-            seen = self.recent[("truth", rid)] = RecentMarks(DUPLICATE_WINDOW)
-        if not seen.add(step):
+        if not self._new_mark(("truth", rid), step):
             self._count("duplicate")
             return
-        book = self.truth_xy.setdefault(rid, {})
-        book[step] = (x, y)
-        if len(book) > 16:
-            del book[min(book)]
+        self._keep_truth(rid, step, x, y)
         if self.lockstep:
             t = step * self.dt
         elif self.frame0 is None:
@@ -398,10 +392,7 @@ class Recorder:
             self._count("duplicate")
             return
         if isinstance(rec, wire.TruePose):
-            book = self.truth_xy.setdefault(rec.robot_id, {})
-            book[rec.step] = (rec.x, rec.y)
-            if len(book) > 16:
-                del book[min(book)]
+            self._keep_truth(rec.robot_id, rec.step, rec.x, rec.y)
         if isinstance(rec, wire.MocapPose):
             self._on_mocap(w, rec)
         elif isinstance(rec, wire.TruePose) and self.lockstep:
@@ -452,10 +443,21 @@ class Recorder:
             return False
         else:
             return False
+        return not self._new_mark(key, mark)
+
+    def _new_mark(self, key: tuple[str, int], mark: Any) -> bool:
+        """True when `mark` was not logged yet for `key` (robot and kind); now it is."""
         seen = self.recent.get(key)
         if seen is None:
             seen = self.recent[key] = RecentMarks(DUPLICATE_WINDOW)
-        return not seen.add(mark)
+        return seen.add(mark)
+
+    def _keep_truth(self, rid: int, step: int, x: float, y: float) -> None:
+        """The last 16 steps' true positions of robot `rid`, for the safety checks."""
+        book = self.truth_xy.setdefault(rid, {})
+        book[step] = (x, y)
+        if len(book) > 16:
+            del book[min(book)]
 
     def _on_mocap(self, w: LogWriter, rec: wire.MocapPose) -> None:
         if self.frame0 is None:
